@@ -1,0 +1,35 @@
+"""The `stamp` command line: thin wrappers over stamp_deploy."""
+
+from __future__ import annotations
+
+import typer
+
+from stamp_deploy import __version__
+
+from . import world
+
+app = typer.Typer(
+    help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+app.add_typer(world.app, name="world")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"stamp {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit.")) -> None:
+    """stamp: heterogeneous collaborative perception with STAMP adapters and reverters."""
+
+
+def run() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,161 @@
+"""`stamp world ...`: generate, preview and measure the simulated world; OPV2V I/O."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from stamp_deploy.world import DEFAULT_HALF_EXTENT
+
+from .errors import clean_errors
+from .progress import progress_bar
+
+app = typer.Typer(help="The simulated collaborative world (the embedded default data) and OPV2V folders.", no_args_is_help=True)
+console = Console()
+
+RootOpt = typer.Option(None, "--root", help="Dataset root (default $STAMP_DATA or ~/.cache/stamp/world).")
+SeedOpt = typer.Option(0, "--seed", help="Dataset seed: splits and every sample derive from it.")
+
+
+def _dataset(root: Optional[Path], seed: int) -> Path:
+    from stamp_deploy.world.dataset import dataset_dir, default_root
+    from stamp_deploy.world.simulate import WorldConfig
+
+    return dataset_dir(root or default_root(), WorldConfig(), seed)
+
+
+def _spec(half_extent: float, cells: int = 128):
+    from stamp_deploy.spec import FeatureSpec
+
+    return FeatureSpec.square(1, cells, half_extent)
+
+
+@app.command()
+@clean_errors
+def generate(
+    root: Optional[Path] = RootOpt,
+    seed: int = SeedOpt,
+    train: int = typer.Option(800, help="Number of training samples."),
+    val: int = typer.Option(100, help="Number of validation samples."),
+    test: int = typer.Option(200, help="Number of test samples."),
+    workers: int = typer.Option(2, help="Worker processes."),
+) -> None:
+    """Generate train/val/test splits as safetensors shards (resumes if interrupted)."""
+    from stamp_deploy.world.dataset import generate_split
+    from stamp_deploy.world.simulate import WorldConfig
+
+    out = _dataset(root, seed)
+    t0 = time.perf_counter()
+    total = train + val + test
+    with progress_bar("simulating scenes", total) as advance:
+        for split, n in (("train", train), ("val", val), ("test", test)):
+            generate_split(out, split, n, WorldConfig(), seed=seed, workers=workers, progress=advance)
+    dt = time.perf_counter() - t0
+    console.print(f"dataset: [bold]{out}[/]  ({total} samples in {dt:.1f} s, {dt / max(total, 1) * 1000:.0f} ms/sample)")
+
+
+@app.command()
+@clean_errors
+def preview(
+    out: Path = typer.Option(Path("preview.png"), "--out", help="PNG to write."),
+    seed: int = typer.Option(7, "--scene-seed", help="Seed of a freshly simulated scene (when no --split is given)."),
+    split: Optional[str] = typer.Option(None, help="Draw a sample of a generated split instead."),
+    index: int = typer.Option(0, help="Sample index in --split."),
+    root: Optional[Path] = RootOpt,
+    dataset_seed: int = typer.Option(0, "--seed", help="Dataset seed for --split."),
+    extent: float = typer.Option(DEFAULT_HALF_EXTENT, help="Half size (m) of the label extent drawn around each agent."),
+) -> None:
+    """Draw one scene: BEV map, boxes, agents, LiDAR, label rasters and camera images."""
+    from stamp_deploy.world.preview import draw_scene, save_figure
+
+    if split is None:
+        from stamp_deploy.world.simulate import simulate_scene
+
+        scene = simulate_scene(seed)
+    else:
+        from stamp_deploy.world.dataset import SceneShards
+
+        scene = SceneShards(_dataset(root, dataset_seed), split)[index]
+    path = save_figure(draw_scene(scene, _spec(extent)), out)
+    console.print(f"wrote {path} (scene {scene.scene_id}: {scene.num_agents} CAVs, {len(scene.vehicles)} vehicles)")
+
+
+@app.command()
+@clean_errors
+def stats(
+    split: str = typer.Option("test", help="Split to measure."),
+    root: Optional[Path] = RootOpt,
+    seed: int = SeedOpt,
+    extent: float = typer.Option(DEFAULT_HALF_EXTENT, help="Half size (m) of each agent's extent."),
+    min_points: int = typer.Option(1, help="A vehicle counts as seen with at least this many LiDAR points on it."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the numbers as JSON."),
+) -> None:
+    """Does collaboration matter? Vehicles seen by the ego's own LiDAR vs. by any agent's."""
+    from stamp_deploy.world.dataset import SceneShards
+    from stamp_deploy.world.stats import coverage
+
+    scenes = SceneShards(_dataset(root, seed), split)
+    with progress_bar(f"measuring {split}", len(scenes)) as advance:
+        result = coverage(scenes, _spec(extent), min_points=min_points, progress=advance)
+    result["split"] = split
+    table = Table(title=f"visibility on {split} ({result['frames']} frames, {result['ego_views']} ego views)")
+    for col in ("GT vehicles in extent", "seen by own LiDAR", "seen by any agent", "own fraction", "union fraction"):
+        table.add_column(col, justify="right")
+    table.add_row(
+        str(result["gt_vehicles_in_extent"]),
+        str(result["seen_by_own_lidar"]),
+        str(result["seen_by_any_agent_lidar"]),
+        f"{result['own_fraction']:.3f}",
+        f"{result['union_fraction']:.3f}",
+    )
+    console.print(table)
+    if json_out:
+        json_out.write_text(json.dumps(result, indent=2))
+
+
+@app.command("to-opv2v")
+@clean_errors
+def to_opv2v(
+    out: Path = typer.Option(..., "--out", help="Folder to write the OPV2V layout into."),
+    split: str = typer.Option("test", help="Split to export."),
+    limit: int = typer.Option(10, help="Number of samples."),
+    root: Optional[Path] = RootOpt,
+    seed: int = SeedOpt,
+) -> None:
+    """Write simulated scenes in the OPV2V layout (yaml + binary .pcd + camera PNGs)."""
+    from stamp_deploy.world.dataset import SceneShards
+    from stamp_deploy.world.opv2v import write_scene
+
+    scenes = SceneShards(_dataset(root, seed), split)
+    n = min(limit, len(scenes))
+    with progress_bar("writing OPV2V", n) as advance:
+        for i in range(n):
+            write_scene(scenes[i], out, split)
+            advance()
+    console.print(f"wrote {n} scenes to {out / split}")
+
+
+@app.command("read-opv2v")
+@clean_errors
+def read_opv2v(
+    root: Path = typer.Argument(..., help="OPV2V root folder (containing split folders)."),
+    split: str = typer.Option("test", help="Split folder to read."),
+    extent: float = typer.Option(DEFAULT_HALF_EXTENT, help="Half size (m) of each agent's extent for the visibility numbers."),
+) -> None:
+    """Read every frame of an OPV2V folder, check it, and summarise it."""
+    from stamp_deploy.world.opv2v import OPV2VDataset
+    from stamp_deploy.world.stats import coverage
+
+    ds = OPV2VDataset(root, split)
+    with progress_bar(f"reading {root / split}", len(ds)) as advance:
+        result = coverage((ds[i] for i in range(len(ds))), _spec(extent), progress=advance)
+    console.print(
+        f"{result['frames']} frames, {result['ego_views']} agent views, {result['mean_points_per_sweep']:.0f} points per sweep; "
+        f"vehicles in extent seen by own LiDAR {result['own_fraction']:.3f}, by any agent {result['union_fraction']:.3f}"
+    )

@@ -1,0 +1,341 @@
+"""Generated datasets of the simulated world: safetensors shards and a torch Dataset.
+
+Layout of a dataset folder (one per world configuration)::
+
+    ROOT/<config digest>/world.json             the WorldConfig and seed
+    ROOT/<config digest>/<split>/index.json     sample count, shard list with sha256
+    ROOT/<config digest>/<split>/shard-00000.safetensors
+
+Every sample's seed is derived from (dataset seed, split, index), so splits are
+disjoint and any sample can be regenerated alone, whatever the worker count.
+Shards are written atomically and a rerun skips shards that are complete, so
+an interrupted ``stamp world generate`` resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+from safetensors import safe_open
+from safetensors.numpy import save_file
+
+from .sample import AgentFrame, RoadMap, Scene
+from .simulate import WorldConfig, simulate_scene
+
+__all__ = [
+    "SPLITS",
+    "DatasetError",
+    "sample_seed",
+    "default_root",
+    "dataset_dir",
+    "generate_split",
+    "SceneShards",
+    "WorldDataset",
+    "SceneBatch",
+    "collate_scenes",
+]
+
+SPLITS = {"train": 0, "val": 1, "test": 2}
+SHARD_SIZE = 50
+FORMAT_VERSION = 1
+
+
+class DatasetError(RuntimeError):
+    """A dataset folder is missing, incomplete or inconsistent."""
+
+
+def default_root() -> Path:
+    """``$STAMP_DATA`` or ``~/.cache/stamp/world``."""
+    return Path(os.environ.get("STAMP_DATA", Path.home() / ".cache" / "stamp" / "world"))
+
+
+def dataset_dir(root: str | Path, cfg: WorldConfig, seed: int) -> Path:
+    return Path(root) / f"{cfg.digest()}-s{seed}"
+
+
+def sample_seed(seed: int, split: str, index: int) -> int:
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+    return int(np.random.SeedSequence([int(seed), SPLITS[split], int(index)]).generate_state(1)[0])
+
+
+# -- shard (de)serialisation ---------------------------------------------------
+
+def _scene_tensors(i: int, s: Scene) -> dict[str, np.ndarray]:
+    t = {
+        f"{i}.vehicles": s.vehicles,
+        f"{i}.vehicle_ids": s.vehicle_ids,
+        f"{i}.roads": s.road_map.roads,
+        f"{i}.lanes": s.road_map.lanes,
+        f"{i}.buildings": s.road_map.buildings,
+    }
+    for k, a in enumerate(s.agents):
+        p = f"{i}.{k}."
+        t[p + "pose"] = a.lidar_pose
+        t[p + "lidar"] = a.lidar
+        t[p + "images"] = a.camera_images
+        t[p + "intrinsics"] = a.camera_intrinsics
+        t[p + "extrinsics"] = a.camera_extrinsics
+        t[p + "hits"] = a.lidar_hits
+    return {k: np.ascontiguousarray(v) for k, v in t.items()}
+
+
+def _atomic_save(tensors: dict[str, np.ndarray], meta: dict[str, str], path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=meta)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _shard_meta(path: Path) -> dict | None:
+    """Metadata of a complete shard, or None if it is missing or unreadable."""
+    if not path.exists():
+        return None
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+        return json.loads(meta["stamp"])
+    except Exception:  # a truncated or foreign file is simply regenerated
+        return None
+
+
+def _simulate(args: tuple[int, str]) -> Scene:
+    seed, cfg_json = args
+    return simulate_scene(seed, WorldConfig.from_dict(json.loads(cfg_json)))
+
+
+def generate_split(
+    out_dir: str | Path,
+    split: str,
+    num_samples: int,
+    cfg: WorldConfig,
+    seed: int = 0,
+    workers: int = 1,
+    shard_size: int = SHARD_SIZE,
+    progress: Callable[[int], None] | None = None,
+) -> Path:
+    """Generate (or complete) one split; returns the split folder.
+
+    ``progress(n)`` is called with the number of newly finished samples.
+    """
+    if num_samples < 0:
+        raise ValueError("num_samples must be >= 0")
+    out = Path(out_dir)
+    split_dir = out / split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    world_json = out / "world.json"
+    info = {"format": FORMAT_VERSION, "seed": seed, "config": cfg.to_dict(), "digest": cfg.digest()}
+    if world_json.exists():
+        old = json.loads(world_json.read_text())
+        if old.get("digest") != cfg.digest() or old.get("seed") != seed:
+            raise DatasetError(f"{world_json}: dataset was made with another world config or seed; use another folder")
+    else:
+        _atomic_write_text(world_json, json.dumps(info, indent=2, sort_keys=True))
+
+    n_shards = (num_samples + shard_size - 1) // shard_size
+    cfg_json = json.dumps(cfg.to_dict())
+    shards = []
+    todo: list[tuple[int, list[int]]] = []
+    for sh in range(n_shards):
+        idx = list(range(sh * shard_size, min(num_samples, (sh + 1) * shard_size)))
+        path = split_dir / f"shard-{sh:05d}.safetensors"
+        meta = _shard_meta(path)
+        if meta and meta.get("indices") == idx and meta.get("digest") == cfg.digest() and meta.get("seed") == seed:
+            if progress:
+                progress(len(idx))
+            continue
+        todo.append((sh, idx))
+
+    def write(sh: int, idx: list[int], scenes: list[Scene]) -> None:
+        tensors: dict[str, np.ndarray] = {}
+        for local, s in enumerate(scenes):
+            tensors.update(_scene_tensors(local, s))
+        meta = {
+            "indices": idx,
+            "digest": cfg.digest(),
+            "seed": seed,
+            "split": split,
+            "samples": [{"scene_id": s.scene_id, "timestamp": s.timestamp, "agent_ids": [a.agent_id for a in s.agents]} for s in scenes],
+        }
+        _atomic_save(tensors, {"stamp": json.dumps(meta)}, split_dir / f"shard-{sh:05d}.safetensors")
+
+    jobs = [(sh, idx) for sh, idx in todo]
+    if workers <= 1:
+        for sh, idx in jobs:
+            scenes = []
+            for i in idx:
+                scenes.append(_simulate((sample_seed(seed, split, i), cfg_json)))
+                if progress:
+                    progress(1)
+            write(sh, idx, scenes)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for sh, idx in jobs:
+                scenes = []
+                for s in pool.map(_simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx]):
+                    scenes.append(s)
+                    if progress:
+                        progress(1)
+                write(sh, idx, scenes)
+
+    for sh in range(n_shards):
+        path = split_dir / f"shard-{sh:05d}.safetensors"
+        shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": _sha256(path)})
+    index = {"format": FORMAT_VERSION, "split": split, "num_samples": num_samples, "digest": cfg.digest(), "seed": seed, "shards": shards}
+    _atomic_write_text(split_dir / "index.json", json.dumps(index, indent=2))
+    return split_dir
+
+
+# -- reading -----------------------------------------------------------------
+
+class SceneShards(Sequence[Scene]):
+    """Random access to the scenes of one generated split (numpy, no torch)."""
+
+    def __init__(self, dataset: str | Path, split: str, verify: bool = False):
+        self.dir = Path(dataset) / split
+        index_path = self.dir / "index.json"
+        if not index_path.exists():
+            raise DatasetError(f"{index_path}: no such split; run `stamp world generate` first")
+        try:
+            self.index = json.loads(index_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"{index_path}: malformed index ({exc})") from None
+        self._where: list[tuple[int, int]] = []
+        for k, sh in enumerate(self.index["shards"]):
+            path = self.dir / sh["file"]
+            if not path.exists():
+                raise DatasetError(f"{path}: shard listed in index.json is missing")
+            if verify and _sha256(path) != sh["sha256"]:
+                raise DatasetError(f"{path}: sha256 does not match index.json (corrupted or edited)")
+            self._where.extend((k, j) for j in range(sh["count"]))
+        self._handles: dict[int, object] = {}
+        self._pid = os.getpid()
+
+    def __len__(self) -> int:
+        return len(self._where)
+
+    def _handle(self, k: int):
+        if self._pid != os.getpid():  # re-open after fork (DataLoader workers)
+            self._handles, self._pid = {}, os.getpid()
+        if k not in self._handles:
+            self._handles[k] = safe_open(str(self.dir / self.index["shards"][k]["file"]), framework="numpy")
+        return self._handles[k]
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sample {i} out of range for {len(self)} samples")
+        k, j = self._where[i]
+        f = self._handle(k)
+        meta = json.loads(f.metadata()["stamp"])["samples"][j]
+        g = lambda name: f.get_tensor(f"{j}.{name}")  # noqa: E731
+        agents = [
+            AgentFrame(
+                agent_id=agent_id,
+                lidar_pose=g(f"{a}.pose"),
+                lidar=g(f"{a}.lidar"),
+                camera_images=g(f"{a}.images"),
+                camera_intrinsics=g(f"{a}.intrinsics"),
+                camera_extrinsics=g(f"{a}.extrinsics"),
+                lidar_hits=g(f"{a}.hits"),
+            )
+            for a, agent_id in enumerate(meta["agent_ids"])
+        ]
+        return Scene(meta["scene_id"], meta["timestamp"], RoadMap(g("roads"), g("lanes"), g("buildings")), g("vehicles"), g("vehicle_ids"), agents)
+
+    def __iter__(self) -> Iterator[Scene]:
+        for i in range(len(self)):
+            yield self[i]
+
+
+# -- torch side ----------------------------------------------------------------
+
+try:  # the torch Dataset is optional: the runtime never imports this module with torch absent
+    import torch
+    from torch.utils.data import Dataset as _TorchDataset
+except ImportError:  # pragma: no cover
+    torch = None
+    _TorchDataset = object
+
+
+class WorldDataset(_TorchDataset):
+    """torch Dataset of multi-agent scenes (any Sequence[Scene] works as source,
+    e.g. :class:`SceneShards` or an OPV2V folder reader)."""
+
+    def __init__(self, source: Sequence[Scene]):
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, i: int) -> Scene:
+        return self.source[i]
+
+
+@dataclass
+class SceneBatch:
+    """A batch of scenes with a variable number of agents each.
+
+    Agents of all scenes are concatenated; ``record_len[b]`` agents belong to
+    scene b, the first of them being its ego.
+    """
+
+    scenes: list[Scene]
+    record_len: "torch.Tensor"  # (B,) int64
+    lidar_pose: "torch.Tensor"  # (A, 6) float64, clean poses
+    points: "torch.Tensor"  # (P, 5) float32: agent index, x, y, z, intensity
+    images: "torch.Tensor"  # (A, 4, H, W, 3) uint8
+    intrinsics: "torch.Tensor"  # (A, 4, 3, 3)
+    extrinsics: "torch.Tensor"  # (A, 4, 4, 4)
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.record_len.sum())
+
+
+def collate_scenes(scenes: list[Scene]) -> SceneBatch:
+    if torch is None:  # pragma: no cover
+        raise RuntimeError("collate_scenes needs torch")
+    agents = [a for s in scenes for a in s.agents]
+    pts = [np.concatenate([np.full((len(a.lidar), 1), k, np.float32), a.lidar], axis=1) for k, a in enumerate(agents)]
+    return SceneBatch(
+        scenes=list(scenes),
+        record_len=torch.tensor([s.num_agents for s in scenes], dtype=torch.int64),
+        lidar_pose=torch.from_numpy(np.stack([a.lidar_pose for a in agents])),
+        points=torch.from_numpy(np.concatenate(pts) if pts else np.zeros((0, 5), np.float32)),
+        images=torch.from_numpy(np.stack([a.camera_images for a in agents])),
+        intrinsics=torch.from_numpy(np.stack([a.camera_intrinsics for a in agents])),
+        extrinsics=torch.from_numpy(np.stack([a.camera_extrinsics for a in agents])),
+    )

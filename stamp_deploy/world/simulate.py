@@ -1,0 +1,75 @@
+"""The simulated collaborative world: one seed -> one multi-agent Scene."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .camera import CameraConfig, camera_rig, render
+from .lidar import LidarConfig, scan
+from .sample import AgentFrame, RoadMap, Scene
+from .scene import SceneConfig, build_static_world, choose_agents, place_vehicles
+
+__all__ = ["WorldConfig", "simulate_scene", "lidar_pose_of"]
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that determines the simulated data, besides the seed."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "WorldConfig":
+        try:
+            return cls(SceneConfig(**data["scene"]), LidarConfig(**data["lidar"]), CameraConfig(**data["camera"]))
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"invalid world config: {exc}") from None
+
+    def digest(self) -> str:
+        """Short stable hash of the configuration: names a dataset cache."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+
+
+def lidar_pose_of(box: np.ndarray, lidar: LidarConfig) -> np.ndarray:
+    """OPV2V lidar_pose of a sensor on the roof of vehicle ``box`` (flat world)."""
+    x, y, _z, _l, _w, h, yaw = box
+    return np.array([x, y, h + lidar.mount_height, 0.0, np.degrees(yaw), 0.0])
+
+
+def simulate_scene(seed: int, cfg: WorldConfig | None = None, timestamp: int = 0) -> Scene:
+    """Build the scene of ``seed`` and run every CAV's LiDAR and cameras."""
+    from ..geometry.pose import x_to_world
+
+    cfg = cfg or WorldConfig()
+    rng = np.random.default_rng(seed)
+    for _attempt in range(20):
+        static = build_static_world(rng, cfg.scene)
+        vehicles = place_vehicles(rng, static, cfg.scene, region_half=cfg.scene.vehicle_region_half)
+        if len(vehicles) < cfg.scene.min_vehicles:
+            continue
+        agents = choose_agents(rng, vehicles, cfg.scene)
+        if len(agents) >= cfg.scene.min_agents:
+            break
+    else:
+        raise RuntimeError(f"seed {seed}: could not build a scene with {cfg.scene.min_agents} agents in 20 attempts")
+
+    vehicle_ids = rng.permutation(np.arange(100, 100 + 10 * len(vehicles), 10))[: len(vehicles)] + rng.integers(0, 10)
+    road_map = RoadMap(static.roads, static.lanes, static.buildings)
+    k, ext = camera_rig(cfg.camera)
+    frames = []
+    for a in agents:
+        pose = lidar_pose_of(vehicles[a], cfg.lidar)
+        to_world = x_to_world(pose)
+        points, hits = scan(cfg.lidar, to_world, vehicles, a, static.buildings, static.roads, static.lanes, rng)
+        images = render(cfg.camera, to_world, vehicles, vehicle_ids, a, static.buildings, static.roads, static.lanes, rng)
+        frames.append(AgentFrame(int(vehicle_ids[a]), pose, points, images, k, ext, hits))
+    return Scene(int(seed), int(timestamp), road_map, vehicles, vehicle_ids, frames)

@@ -1,0 +1,1 @@
+"""Data package: the model zoo (cards and weights). Located by stamp_deploy.zoo."""
