@@ -7,11 +7,16 @@ import sys
 
 import typer
 from rich.console import Console
+from rich.text import Text
+
+from stamp_deploy.world.dataset import DatasetError
 
 err_console = Console(stderr=True)
 
-# Expected failures: bad input the user can fix. Anything else is a bug and keeps its traceback.
-EXPECTED = (ValueError, FileNotFoundError, PermissionError, KeyError, RuntimeError)
+# Expected failures: bad input the user can fix (every input error of the
+# library is a ValueError subclass or DatasetError). Anything else is a bug
+# and keeps its traceback.
+EXPECTED = (ValueError, DatasetError, FileNotFoundError, PermissionError)
 
 
 def clean_errors(fn):
@@ -22,9 +27,9 @@ def clean_errors(fn):
         except typer.Exit:
             raise
         except EXPECTED as exc:
-            name = type(exc).__name__
-            msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-            err_console.print(f"[bold red]error[/] ({name}): {msg}", highlight=False)
+            message = Text("error", style="bold red")
+            message.append(f" ({type(exc).__name__}): {exc}")  # plain text: paths and lists are not markup
+            err_console.print(message, highlight=False, soft_wrap=True)
             sys.exit(2)
 
     return wrapper

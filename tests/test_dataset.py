@@ -1,18 +1,11 @@
 import json
-import os
 
 import numpy as np
 import pytest
 import torch
 
-from stamp_deploy.world.dataset import (
-    DatasetError,
-    SceneShards,
-    WorldDataset,
-    collate_scenes,
-    generate_split,
-    sample_seed,
-)
+from stamp_deploy.world.dataset import DatasetError, SceneShards, generate_split, sample_seed
+from stamp_deploy.world.loader import WorldDataset, collate_scenes
 from stamp_deploy.world.simulate import WorldConfig, simulate_scene
 from stamp_deploy.world.scene import SceneConfig
 

@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from stamp_deploy.geometry.boxes import points_in_boxes
 from stamp_deploy.geometry.pose import transform_points, x_to_world

@@ -1,4 +1,5 @@
-"""Generated datasets of the simulated world: safetensors shards and a torch Dataset.
+"""Generated datasets of the simulated world as safetensors shards (numpy only;
+the torch Dataset and collate live in :mod:`stamp_deploy.world.loader`).
 
 Layout of a dataset folder (one per world configuration)::
 
@@ -19,7 +20,6 @@ import json
 import os
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -38,9 +38,6 @@ __all__ = [
     "dataset_dir",
     "generate_split",
     "SceneShards",
-    "WorldDataset",
-    "SceneBatch",
-    "collate_scenes",
 ]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
@@ -165,7 +162,6 @@ def generate_split(
 
     n_shards = (num_samples + shard_size - 1) // shard_size
     cfg_json = json.dumps(cfg.to_dict())
-    shards = []
     todo: list[tuple[int, list[int]]] = []
     for sh in range(n_shards):
         idx = list(range(sh * shard_size, min(num_samples, (sh + 1) * shard_size)))
@@ -190,9 +186,8 @@ def generate_split(
         }
         _atomic_save(tensors, {"stamp": json.dumps(meta)}, split_dir / f"shard-{sh:05d}.safetensors")
 
-    jobs = [(sh, idx) for sh, idx in todo]
     if workers <= 1:
-        for sh, idx in jobs:
+        for sh, idx in todo:
             scenes = []
             for i in idx:
                 scenes.append(_simulate((sample_seed(seed, split, i), cfg_json)))
@@ -201,7 +196,7 @@ def generate_split(
             write(sh, idx, scenes)
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for sh, idx in jobs:
+            for sh, idx in todo:
                 scenes = []
                 for s in pool.map(_simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx]):
                     scenes.append(s)
@@ -209,6 +204,7 @@ def generate_split(
                         progress(1)
                 write(sh, idx, scenes)
 
+    shards = []
     for sh in range(n_shards):
         path = split_dir / f"shard-{sh:05d}.safetensors"
         shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": _sha256(path)})
@@ -278,64 +274,3 @@ class SceneShards(Sequence[Scene]):
     def __iter__(self) -> Iterator[Scene]:
         for i in range(len(self)):
             yield self[i]
-
-
-# -- torch side ----------------------------------------------------------------
-
-try:  # the torch Dataset is optional: the runtime never imports this module with torch absent
-    import torch
-    from torch.utils.data import Dataset as _TorchDataset
-except ImportError:  # pragma: no cover
-    torch = None
-    _TorchDataset = object
-
-
-class WorldDataset(_TorchDataset):
-    """torch Dataset of multi-agent scenes (any Sequence[Scene] works as source,
-    e.g. :class:`SceneShards` or an OPV2V folder reader)."""
-
-    def __init__(self, source: Sequence[Scene]):
-        self.source = source
-
-    def __len__(self) -> int:
-        return len(self.source)
-
-    def __getitem__(self, i: int) -> Scene:
-        return self.source[i]
-
-
-@dataclass
-class SceneBatch:
-    """A batch of scenes with a variable number of agents each.
-
-    Agents of all scenes are concatenated; ``record_len[b]`` agents belong to
-    scene b, the first of them being its ego.
-    """
-
-    scenes: list[Scene]
-    record_len: "torch.Tensor"  # (B,) int64
-    lidar_pose: "torch.Tensor"  # (A, 6) float64, clean poses
-    points: "torch.Tensor"  # (P, 5) float32: agent index, x, y, z, intensity
-    images: "torch.Tensor"  # (A, 4, H, W, 3) uint8
-    intrinsics: "torch.Tensor"  # (A, 4, 3, 3)
-    extrinsics: "torch.Tensor"  # (A, 4, 4, 4)
-
-    @property
-    def num_agents(self) -> int:
-        return int(self.record_len.sum())
-
-
-def collate_scenes(scenes: list[Scene]) -> SceneBatch:
-    if torch is None:  # pragma: no cover
-        raise RuntimeError("collate_scenes needs torch")
-    agents = [a for s in scenes for a in s.agents]
-    pts = [np.concatenate([np.full((len(a.lidar), 1), k, np.float32), a.lidar], axis=1) for k, a in enumerate(agents)]
-    return SceneBatch(
-        scenes=list(scenes),
-        record_len=torch.tensor([s.num_agents for s in scenes], dtype=torch.int64),
-        lidar_pose=torch.from_numpy(np.stack([a.lidar_pose for a in agents])),
-        points=torch.from_numpy(np.concatenate(pts) if pts else np.zeros((0, 5), np.float32)),
-        images=torch.from_numpy(np.stack([a.camera_images for a in agents])),
-        intrinsics=torch.from_numpy(np.stack([a.camera_intrinsics for a in agents])),
-        extrinsics=torch.from_numpy(np.stack([a.camera_extrinsics for a in agents])),
-    )

@@ -163,13 +163,17 @@ _Loader.add_implicit_resolver(
 )
 
 
-def _load_yaml(path: Path, what: str = "yaml file") -> dict:
+def _read_bytes(path: Path, what: str) -> bytes:
     try:
-        raw = path.read_bytes()
+        return path.read_bytes()
     except FileNotFoundError:
         raise OPV2VFormatError(f"{path}: missing {what}") from None
     except OSError as exc:
         raise OPV2VFormatError(f"{path}: cannot read {what}: {exc}") from None
+
+
+def _load_yaml(path: Path, what: str = "yaml file") -> dict:
+    raw = _read_bytes(path, what)
     try:
         data = yaml.load(raw, Loader=_Loader)
     except Exception as exc:  # yaml errors, bad dates, deep nesting: all mean "malformed"
@@ -267,12 +271,7 @@ def read_pcd(path) -> np.ndarray:
     ``binary_compressed`` data (unsupported).
     """
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise OPV2VFormatError(f"{path}: missing point cloud file") from None
-    except OSError as exc:
-        raise OPV2VFormatError(f"{path}: cannot read point cloud: {exc}") from None
+    raw = _read_bytes(path, "point cloud file")
     header, offset = _pcd_header(path, raw)
     for key in ("FIELDS", "SIZE", "TYPE"):
         if key not in header:

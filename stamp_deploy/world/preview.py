@@ -13,7 +13,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
 
 from ..spec import FeatureSpec  # noqa: E402
 from .labels import bev_dynamic, bev_static  # noqa: E402

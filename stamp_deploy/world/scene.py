@@ -213,6 +213,18 @@ def _rotate_xy(xy: np.ndarray, theta: float) -> np.ndarray:
     return xy @ np.array([[c, s], [-s, c]])
 
 
+def _path(road: Road, lateral: float, direction: float, theta: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """A straight path along ``road`` at ``lateral`` metres right of its centre line
+    for traffic in ``direction`` (+1 along the axis, -1 against it; right-hand
+    traffic), as (origin, unit direction, length) in the world frame."""
+    start_along = road.start if direction > 0 else road.end
+    if road.axis == 0:
+        origin, d = np.array([start_along, road.offset - direction * lateral]), np.array([direction, 0.0])
+    else:
+        origin, d = np.array([road.offset + direction * lateral, start_along]), np.array([0.0, direction])
+    return _rotate_xy(origin[None], theta)[0], _rotate_xy(d[None], theta)[0], road.end - road.start
+
+
 def build_static_world(rng: np.random.Generator, cfg: SceneConfig) -> StaticWorld:
     roads = _layout(rng, cfg.map_half_size)
     theta = float(rng.uniform(-np.pi, np.pi))
@@ -225,28 +237,12 @@ def build_static_world(rng: np.random.Generator, cfg: SceneConfig) -> StaticWorl
         length, width = (x1 - x0, y1 - y0) if r.axis == 0 else (y1 - y0, x1 - x0)
         centre = _rotate_xy(np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]), theta)[0]
         road_rows.append((centre[0], centre[1], length, width, theta + (0.0 if r.axis == 0 else np.pi / 2)))
-        axis_dir = np.array([1.0, 0.0]) if r.axis == 0 else np.array([0.0, 1.0])
         for k in range(r.lanes_per_dir):
-            lat = (k + 0.5) * LANE_WIDTH
-            # right-hand traffic: the lane lies on the right of the driving direction
             for direction in (1.0, -1.0):
-                start_along = r.start if direction > 0 else r.end
-                if r.axis == 0:
-                    origin = np.array([start_along, r.offset - direction * lat])
-                else:
-                    origin = np.array([r.offset + direction * lat, start_along])
-                d = axis_dir * direction
-                lane_paths.append((_rotate_xy(origin[None], theta)[0], _rotate_xy(d[None], theta)[0], r.end - r.start))
+                lane_paths.append(_path(r, (k + 0.5) * LANE_WIDTH, direction, theta))
         # kerbside parking strips just outside both road edges
         for direction in (1.0, -1.0):
-            lat = r.width / 2 + PARKING_OFFSET
-            start_along = r.start if direction > 0 else r.end
-            if r.axis == 0:
-                origin = np.array([start_along, r.offset - direction * lat])
-            else:
-                origin = np.array([r.offset + direction * lat, start_along])
-            d = axis_dir * direction
-            parking_paths.append((_rotate_xy(origin[None], theta)[0], _rotate_xy(d[None], theta)[0], r.end - r.start))
+            parking_paths.append(_path(r, r.width / 2 + PARKING_OFFSET, direction, theta))
 
     segs = [s for r in roads for s in _markings(r, roads)]
     lanes = np.asarray(segs, dtype=np.float64).reshape(-1, 4)
