@@ -6,7 +6,7 @@ import typer
 
 from stamp_deploy import __version__
 
-from . import world
+from . import evaluate, fit, group, world, zoo
 
 app = typer.Typer(
     help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
@@ -14,6 +14,10 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(world.app, name="world")
+app.add_typer(zoo.app, name="zoo")
+app.add_typer(evaluate.app, name="eval")
+app.command("fit-adapter")(fit.fit_adapter)
+app.add_typer(group.app, name="group")
 
 
 def _version(value: bool) -> None:

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import pytest
 
+from stamp_deploy.models.train import TrainRecipe
+from stamp_deploy.world.dataset import dataset_dir, generate_split
+
 from stamp_deploy.world.camera import CameraConfig
 from stamp_deploy.world.lidar import LidarConfig
 from stamp_deploy.world.scene import SceneConfig
 from stamp_deploy.world.simulate import WorldConfig
+from stamp_deploy.zoo.trainer import train_entry
 
 
 @pytest.fixture(scope="session")
@@ -18,10 +22,25 @@ def small_world() -> WorldConfig:
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory, small_world):
-    from stamp_deploy.world.dataset import dataset_dir, generate_split
-
     root = tmp_path_factory.mktemp("world")
     out = dataset_dir(root, small_world, seed=3)
     generate_split(out, "train", 3, small_world, seed=3, shard_size=2)
     generate_split(out, "test", 12, small_world, seed=3, shard_size=5, workers=2)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_zoo(tmp_path_factory):
+    """A protocol trained for one epoch on two scenes of the default world (real, if weak)."""
+    base = tmp_path_factory.mktemp("cfa")
+    data = dataset_dir(base / "data", WorldConfig(), 0)
+    generate_split(data, "train", 4, WorldConfig(), seed=0)
+    generate_split(data, "val", 2, WorldConfig(), seed=0)
+    generate_split(data, "test", 2, WorldConfig(), seed=0)
+    zoo = base / "zoo"
+    train_entry("protocol", data, zoo, base / "work", TrainRecipe(epochs=1, lr_step=1), train_samples=2, test_samples=2)
+    train_entry("agent4-lidar-pillars-pyramid-dynamic", data, zoo, base / "work", TrainRecipe(epochs=1, lr_step=1),
+                train_samples=2, test_samples=2)
+    return {"zoo": zoo, "root": base / "data", "base": base}
+
+

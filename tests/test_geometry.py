@@ -88,3 +88,40 @@ def test_pose_noise_is_seeded_per_agent_and_frame():
     assert abs(draws[:, 0].std() - 0.4) < 0.03 and abs(draws[:, 4].std() - 0.4) < 0.03
     with pytest.raises(ValueError):
         PoseNoise(-1.0)
+
+
+def test_batch_warp_uses_each_scenes_own_ego():
+    from stamp_deploy.geometry.warp import warp_batch_to_egos
+
+    spec = FeatureSpec.square(1, 64, 32.0)
+    poses = np.array([
+        [0.0, 0.0, 1.9, 0, 0.0, 0], [10.0, 5.0, 1.9, 0, 90.0, 0],  # scene 0
+        [100.0, 100.0, 1.9, 0, 180.0, 0],  # scene 1: a lone ego
+    ])
+    feats = torch.cat([_blob(spec, 8.5, 0.5)] * 3)
+    out = warp_batch_to_egos(feats, poses, torch.tensor([2, 1]), spec)
+    torch.testing.assert_close(out[0], feats[0])
+    torch.testing.assert_close(out[2], feats[2])
+    x, y = _peak(out[1:2], spec)
+    assert abs(x - 9.5) <= 0.5 and abs(y - 13.5) <= 0.5
+    with pytest.raises(ValueError, match="record_len"):
+        warp_batch_to_egos(feats, poses, torch.tensor([2, 2]), spec)
+
+
+def test_resize_features_between_specs():
+    from stamp_deploy.geometry.warp import resize_features
+
+    src = FeatureSpec.square(128, 32, 32.0)
+    dst = FeatureSpec.square(64, 64, 32.0)
+    f = torch.randn(3, *src.shape)
+    out = resize_features(f, src, dst)
+    assert out.shape == (3, 64, 64, 64)
+    const = torch.full((1, *src.shape), 2.5)
+    torch.testing.assert_close(resize_features(const, src, dst), torch.full((1, *dst.shape), 2.5))
+    assert resize_features(f, src, src) is f
+    with pytest.raises(ValueError, match="FeatureSpec says"):
+        resize_features(torch.randn(1, 3, 32, 32), src, dst)
+    from stamp_deploy.spec import FeatureSpecError
+
+    with pytest.raises(FeatureSpecError, match="misplace"):
+        resize_features(f, src, FeatureSpec.square(64, 64, 51.2))

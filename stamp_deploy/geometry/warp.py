@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from ..spec import FeatureSpec
 from .pose import bev_affine_theta, relative_transform
 
-__all__ = ["warp_features", "warp_to_ego"]
+__all__ = ["warp_features", "warp_to_ego", "warp_batch_to_egos", "resize_features"]
 
 
 def warp_features(features: torch.Tensor, theta: torch.Tensor | np.ndarray, out_hw: tuple[int, int]) -> torch.Tensor:
@@ -37,3 +37,42 @@ def warp_to_ego(features: torch.Tensor, poses, ego_index: int, src: FeatureSpec,
     dst = dst or src
     thetas = np.stack([bev_affine_theta(relative_transform(p, poses[ego_index]), src, dst) for p in poses])
     return warp_features(features, thetas, (dst.height, dst.width))
+
+
+def warp_batch_to_egos(features: torch.Tensor, poses, record_len, src: FeatureSpec, dst: FeatureSpec | None = None) -> torch.Tensor:
+    """Warp a batch of scenes: every agent's map into its own scene's ego frame.
+
+    ``features`` (A, C, H, W) and ``poses`` (A, 6) hold the agents scene after
+    scene; ``record_len[b]`` agents belong to scene b, the first being its ego.
+    Returns (A, C, H_dst, W_dst); the egos' own maps pass through unchanged
+    when src == dst.
+    """
+    dst = dst or src
+    poses = np.asarray(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
+    counts = [int(n) for n in (record_len.tolist() if isinstance(record_len, torch.Tensor) else record_len)]
+    if sum(counts) != features.shape[0] or len(poses) != features.shape[0]:
+        raise ValueError(f"record_len sums to {sum(counts)} but there are {features.shape[0]} feature maps and {len(poses)} poses")
+    thetas = []
+    start = 0
+    for n in counts:
+        ego = poses[start]
+        thetas.extend(bev_affine_theta(relative_transform(p, ego), src, dst) for p in poses[start : start + n])
+        start += n
+    return warp_features(features, np.stack(thetas), (dst.height, dst.width))
+
+
+def resize_features(features: torch.Tensor, src: FeatureSpec, dst: FeatureSpec) -> torch.Tensor:
+    """Resize (A, C, H, W) maps of ``src`` to ``dst`` over channels and space (trilinear).
+
+    This is the "identity adapter" of collaboration without alignment: raw
+    features are only interpolated onto the other grid and channel count, so
+    their meaning is left as it was. The extents must match (see
+    :meth:`FeatureSpec.check_resizable_to`).
+    """
+    src.check_resizable_to(dst)
+    if features.shape[1:] != torch.Size(src.shape):
+        raise ValueError(f"features have shape {tuple(features.shape[1:])}, the FeatureSpec says {src.shape}")
+    if src.shape == dst.shape:
+        return features
+    out = F.interpolate(features.unsqueeze(1), size=dst.shape, mode="trilinear", align_corners=False)
+    return out.squeeze(1)

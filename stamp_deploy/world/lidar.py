@@ -93,7 +93,7 @@ def scan(
         gxy = pts_world[ground, :2]
         road = on_road(gxy, roads)
         paint = near_lane(gxy, lanes)
-        reflect[ground] = np.where(paint, 0.75, np.where(road, 0.12, 0.2))
+        reflect[ground] = np.where(paint, 0.75, np.where(road, 0.1, 0.3))  # paint > verge (grass) > asphalt
     is_vehicle = (hit >= 0) & (hit < n_veh)
     reflect[is_vehicle] = 0.45
     is_building = hit >= n_veh

@@ -13,7 +13,11 @@ from .lidar import LidarConfig, scan
 from .sample import AgentFrame, RoadMap, Scene
 from .scene import SceneConfig, build_static_world, choose_agents, place_vehicles
 
-__all__ = ["WorldConfig", "simulate_scene", "lidar_pose_of"]
+__all__ = ["WorldConfig", "simulate_scene", "lidar_pose_of", "SIMULATOR_VERSION"]
+
+# Bump whenever the simulator's output for a given config and seed changes, so
+# that caches made by an older simulator are not mistaken for current ones.
+SIMULATOR_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -36,7 +40,8 @@ class WorldConfig:
 
     def digest(self) -> str:
         """Short stable hash of the configuration: names a dataset cache."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+        payload = {"simulator": SIMULATOR_VERSION, **self.to_dict()}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def lidar_pose_of(box: np.ndarray, lidar: LidarConfig) -> np.ndarray:

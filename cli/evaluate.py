@@ -1,0 +1,131 @@
+"""`stamp eval ...`: run models over a split and report their metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from .errors import clean_errors
+from .progress import progress_bar
+
+app = typer.Typer(help="Evaluate models on the simulated world (non-collaborative and collaborative, with pose noise).",
+                  no_args_is_help=True)
+console = Console()
+
+
+@app.command()
+@clean_errors
+def agent(
+    ref: str = typer.Argument(..., help="Zoo entry, or package.module:factory for your own model."),
+    split: str = typer.Option("test", help="Split to evaluate on."),
+    samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
+    noise: List[float] = typer.Option([0.0, 0.2, 0.4], "--noise", help="Pose-noise sigma(s): metres on x, y and degrees on yaw."),
+    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise)."),
+    neighbour: Optional[str] = typer.Option(None, help="Also let the other CAVs run this model and fuse its raw, resized features (no alignment)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the metrics as JSON."),
+) -> None:
+    """One agent model as ego of every scene: non-collaborative, with homogeneous collaboration,
+    and optionally with a different neighbour model whose features are not aligned."""
+    from stamp_deploy.evaluate.runner import evaluate_model
+    from stamp_deploy.models.resolve import resolve_agent
+    from stamp_deploy.world.dataset import SceneShards, dataset_dir, default_root
+    from stamp_deploy.world.simulate import WorldConfig
+
+    model = resolve_agent(ref)
+    other = resolve_agent(neighbour) if neighbour else None
+    scenes = SceneShards(dataset_dir(root or default_root(), WorldConfig(), seed), split)
+    scenes = scenes[: samples or len(scenes)]
+    rows = {}
+    with progress_bar(f"evaluating {ref}", len(scenes) * (1 + len(noise) * (2 if other else 1))) as advance:
+        rows["non-collaborative"] = evaluate_model(model, scenes, collaborate=False, progress=advance)
+        for sigma in noise:
+            rows[f"collaborative sigma={sigma}"] = evaluate_model(model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=advance)
+        for sigma in noise if other else ():
+            rows[f"with {neighbour} unaligned sigma={sigma}"] = evaluate_model(
+                model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=advance, neighbour_model=other)
+    keys = [k for k in rows["non-collaborative"] if not k.startswith("num_")]
+    table = Table(title=f"{ref} on {split} ({len(scenes)} scenes); main metric {model.main_metric}")
+    table.add_column("setting")
+    for k in keys:
+        table.add_column(k, justify="right")
+    for name, r in rows.items():
+        table.add_row(name, *[f"{r[k]:.3f}" for k in keys])
+    console.print(table)
+    if json_out:
+        json_out.write_text(json.dumps({"model": ref, "neighbour": neighbour, "split": split, "scenes": len(scenes), "main_metric": model.main_metric,
+                                        "results": rows}, indent=2))
+
+
+@app.command()
+@clean_errors
+def hetero(
+    fits: Optional[Path] = typer.Option(None, "--fits", help="Folder with one `stamp fit-adapter` output per agent: FITS/<agent>/fit.json."),
+    groups: Optional[Path] = typer.Option(None, "--groups", help="Groups file: who collaborates with whom, through which pairs."),
+    agents: List[str] = typer.Option([], "--agent", help="Agents to evaluate (default: every zoo agent)."),
+    split: str = typer.Option("test", help="Split to evaluate on."),
+    samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
+    noise: List[float] = typer.Option([0.0, 0.2, 0.4], "--noise", help="Pose-noise sigma(s)."),
+    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+    markdown: Optional[Path] = typer.Option(None, "--markdown", help="Write the table as markdown."),
+    figure: Optional[Path] = typer.Option(None, "--figure", help="PNG of fused features and outputs before/after alignment for one scene."),
+) -> None:
+    """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
+    from stamp_deploy.cfa.job import load_pair
+    from stamp_deploy.evaluate.hetero import HeteroSetting, evaluate_hetero
+    from stamp_deploy.evaluate.report import hetero_markdown
+    from stamp_deploy.world.dataset import SceneShards, dataset_dir, default_root
+    from stamp_deploy.world.simulate import WorldConfig
+    from stamp_deploy.zoo.registry import list_cards, load_model
+
+    if (fits is None) == (groups is None):
+        raise ValueError("give --fits (one group of everyone) or --groups FILE")
+    names = agents or [c.name for c in list_cards() if c.kind == "agent"]
+    models = {n: load_model(n) for n in names}
+    if groups is None:
+        pairs, protocols = {}, set()
+        for n in names:
+            pair, fit = load_pair(fits / n)
+            pairs[n] = pair
+            protocols.add((fit["protocol"]["id"], fit["protocol"]["version"]))
+        if len(protocols) != 1:
+            raise ValueError(f"the pairs in {fits} were fitted against different protocols {sorted(protocols)}; use --groups")
+        setting = HeteroSetting(models, {"all": pairs})
+    else:
+        from stamp_deploy.evaluate.hetero import Group
+
+        from .group import resolve_members
+
+        gf, decisions = resolve_members(groups)
+        pairs, group_list = {}, []
+        for rule in gf.rules:
+            members = [a for a, (ok, _, _) in decisions[rule.name].items() if ok and a in models]
+            pairs[rule.name] = {a: load_pair(decisions[rule.name][a][2])[0] for a in members}
+            group_list.append(Group(rule.name, rule.protocol, tuple(members)))
+            console.print(f"group {rule.name} ({rule.protocol}): {', '.join(members) or 'nobody'} admitted")
+        setting = HeteroSetting(models, pairs, group_list)
+    scenes = SceneShards(dataset_dir(root or default_root(), WorldConfig(), seed), split)
+    scenes = scenes[: samples or len(scenes)]
+    with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
+        result = evaluate_hetero(setting, scenes, sigmas=noise, seed=seed, progress=advance)
+    metrics = {n: m.main_metric for n, m in models.items()}
+    text = hetero_markdown(result, metrics, title=f"Heterogeneous collaboration on {split} ({len(scenes)} scenes)")
+    console.print(text)
+    if markdown:
+        markdown.write_text(text + "\n")
+    if json_out:
+        json_out.write_text(json.dumps({"split": split, "scenes": len(scenes), "main_metrics": metrics, "results": result}, indent=2))
+    if figure:
+        from stamp_deploy.evaluate.figures import alignment_figure
+        from stamp_deploy.world.preview import save_figure
+
+        pick = max(range(len(scenes)), key=lambda i: (min(scenes[i].num_agents, len(names)), -i))
+        save_figure(alignment_figure(setting, scenes[pick], pick), figure)
+        console.print(f"wrote {figure} (scene index {pick})")

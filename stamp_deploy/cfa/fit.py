@@ -1,0 +1,222 @@
+"""Collaborative feature alignment (CFA): fit an agent's adapter/reverter pair.
+
+With the agent's model (E_i, U_i, D_i) and the protocol model (E_P, U_P, D_P)
+frozen, the pair is fitted on paired data (the same scenes seen by both
+models) with the paper's losses:
+
+* feature space (MSE): ``adapter(F_i)`` vs ``F_P``; ``reverter(F_P)`` vs ``F_i``;
+  ``reverter(adapter(F_i).detach())`` vs ``F_i``;
+* decision space: the protocol task loss of ``D_P(U_P(adapter(F_i)))`` (its
+  gradient reaches only the adapter) and the local task loss of
+  ``D_i(U_i(reverter(F_P)))`` plus ``D_i(U_i(reverter(adapter(F_i).detach())))``
+  (gradient reaches only the reverter).
+
+The encoders' outputs come from :class:`~stamp_deploy.cfa.cache.FeatureCache`.
+Adam, lr 0.01 then x0.1 after the first epoch, 5 epochs by default. Each
+epoch ends with an atomic checkpoint; a killed fit resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..models.train import load_checkpoint, run_epochs, save_weights
+from .cache import FeatureCache
+from .translator import AdapterReverterPair
+
+__all__ = ["LossWeights", "FitRecipe", "FeatureBatch", "fit_pair", "validate_pair", "LOSS_MODES"]
+
+LOSS_MODES = ("both", "feature", "decision")
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    feature_adapt: float = 0.5
+    feature_revert: float = 0.5
+    feature_cycle: float = 0.5
+    decision_adapt: float = 0.5
+    decision_revert: float = 0.5
+
+
+@dataclass(frozen=True)
+class FitRecipe:
+    epochs: int = 5
+    lr: float = 0.01
+    lr_drop: float = 0.1  # applied after the first epoch
+    batch_size: int = 2
+    seed: int = 0
+    loss: str = "both"
+    weights: LossWeights = field(default_factory=LossWeights)
+    hidden: int = 64
+    blocks: int = 3
+    kind: str = "convnext"
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSS_MODES:
+            raise ValueError(f"--loss must be one of {', '.join(LOSS_MODES)}, got {self.loss!r}")
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
+            raise ValueError(f"invalid fit recipe: epochs {self.epochs}, batch_size {self.batch_size}, lr {self.lr}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class FeatureBatch:
+    """What fuse/loss/update_metric read from a batch when features are precomputed."""
+
+    scenes: list
+    record_len: torch.Tensor
+    lidar_pose: torch.Tensor
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.record_len.sum())
+
+
+def _batch(scenes: Sequence, idx: list[int]) -> FeatureBatch:
+    ss = [scenes[i] for i in idx]
+    return FeatureBatch(
+        scenes=ss,
+        record_len=torch.tensor([s.num_agents for s in ss], dtype=torch.long),
+        lidar_pose=torch.from_numpy(np.stack([a.lidar_pose for s in ss for a in s.agents])),
+    )
+
+
+def _freeze(model) -> None:
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+
+
+def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str) -> dict[str, torch.Tensor]:
+    f_ip = pair.adapter(f_local)
+    f_pi = pair.reverter(f_proto)
+    f_ii = pair.reverter(f_ip.detach())
+    terms = {}
+    if loss_mode in ("both", "feature"):
+        terms["feature_adapt"] = F.mse_loss(f_ip, f_proto)
+        terms["feature_revert"] = F.mse_loss(f_pi, f_local)
+        terms["feature_cycle"] = F.mse_loss(f_ii, f_local)
+    if loss_mode in ("both", "decision"):
+        terms["decision_adapt"] = protocol.loss(protocol.decode(protocol.fuse(f_ip, batch)), batch)[0]
+        terms["decision_revert"] = (
+            agent.loss(agent.decode(agent.fuse(f_pi, batch)), batch)[0]
+            + agent.loss(agent.decode(agent.fuse(f_ii, batch)), batch)[0]
+        )
+    return terms
+
+
+def _atomic_json(path: Path, data: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
+
+
+@torch.no_grad()
+def validate_pair(pair, agent, protocol, scenes, local: FeatureCache, proto: FeatureCache, batch_size: int = 4) -> dict:
+    """fit.json's validation measures on held-out scenes."""
+    pair.eval()
+    acc_p, acc_i = protocol.metric(), agent.metric()
+    se_a = se_r = n_a = n_r = 0.0
+    for i in range(0, len(local), batch_size):
+        idx = list(range(i, min(len(local), i + batch_size)))
+        batch = _batch(scenes, idx)
+        f_local = torch.cat([local[j] for j in idx])
+        f_proto = torch.cat([proto[j] for j in idx])
+        f_ip, f_pi = pair.adapter(f_local), pair.reverter(f_proto)
+        se_a += float(((f_ip - f_proto) ** 2).sum())
+        n_a += f_proto.numel()
+        se_r += float(((f_pi - f_local) ** 2).sum())
+        n_r += f_local.numel()
+        protocol.update_metric(acc_p, protocol.predict(protocol.decode(protocol.fuse(f_ip, batch))), batch)
+        agent.update_metric(acc_i, agent.predict(agent.decode(agent.fuse(f_pi, batch))), batch)
+    return {
+        "scenes": len(local),
+        "feature_mse_adapt": se_a / max(n_a, 1),
+        "feature_mse_revert": se_r / max(n_r, 1),
+        "protocol_metric_on_adapted": {protocol.main_metric: float(acc_p.compute()[protocol.main_metric])},
+        "local_metric_on_reverted": {agent.main_metric: float(acc_i.compute()[agent.main_metric])},
+    }
+
+
+def fit_pair(
+    agent,
+    protocol,
+    train_scenes: Sequence,
+    val_scenes: Sequence,
+    caches: dict[str, FeatureCache],
+    recipe: FitRecipe,
+    out_dir: str | Path,
+    identity: dict,
+    progress: Callable[[int, dict], None] | None = None,
+) -> dict:
+    """Fit and write ``pair.safetensors`` + ``fit.json`` into ``out_dir``; returns fit.json's content.
+
+    ``caches`` holds built FeatureCaches: ``local_train``, ``protocol_train``,
+    ``local_val``, ``protocol_val``. ``identity`` (agent and protocol names,
+    digests, protocol id/version) is recorded in fit.json as is.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / ".checkpoint"
+    _freeze(agent)
+    _freeze(protocol)
+    torch.manual_seed(recipe.seed)
+    pair = AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+    optimizer = torch.optim.Adam(pair.parameters(), lr=recipe.lr)
+
+    state = load_checkpoint(ckpt, pair, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
+    if state["recipe"] != json.loads(json.dumps(recipe.to_dict())):
+        raise ValueError(f"{ckpt}: an interrupted fit with another recipe is there; remove it or use another --out")
+    local, proto = caches["local_train"], caches["protocol_train"]
+    weights = asdict(recipe.weights)
+
+    def step(idx: list[int]) -> dict[str, float]:
+        batch = _batch(train_scenes, idx)
+        f_local = torch.cat([local[j] for j in idx])
+        f_proto = torch.cat([proto[j] for j in idx])
+        terms = _terms(pair, agent, protocol, f_local, f_proto, batch, recipe.loss)
+        total = sum(weights[k] * v for k, v in terms.items())
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+
+    lr_at = lambda epoch: recipe.lr * (recipe.lr_drop if epoch >= 1 else 1.0)  # noqa: E731
+    run_epochs(pair, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed, lr_at, step, progress)
+
+    t_val = time.perf_counter()
+    validation = validate_pair(pair, agent, protocol, val_scenes, caches["local_val"], caches["protocol_val"])
+    counts = pair.num_parameters()
+    fit = {
+        "schema_version": 1,
+        **identity,
+        "pair": pair.config(),
+        "num_parameters": counts,
+        "recipe": recipe.to_dict(),
+        "epochs": state["history"],
+        "wall_s": {
+            "fit": round(state["wall_s"], 2),
+            "validation": round(time.perf_counter() - t_val, 2),
+            "feature_cache_build": {k: round(c.build_seconds, 2) for k, c in caches.items()},
+        },
+        "feature_cache": {k: {"dir": str(c.dir), "reused": c.reused, "model_sha256": c.digest} for k, c in caches.items()},
+        "validation": validation,
+    }
+    save_weights(pair, out / "pair.safetensors")
+    _atomic_json(out / "fit.json", fit)
+    shutil.rmtree(ckpt, ignore_errors=True)
+    return fit

@@ -1,0 +1,106 @@
+"""``stamp fit-adapter``: everything around :func:`fit_pair` — resolving the
+agent and protocol, the paired data, the feature caches — checked before any
+training starts."""
+
+from __future__ import annotations
+
+import json
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Callable
+
+from ..models.resolve import resolve_agent
+from ..world.dataset import SceneShards, dataset_dir, default_root, generate_split
+from ..world.simulate import WorldConfig
+from ..zoo.registry import ZooError, load_card, load_model
+from .cache import FeatureCache, default_cache_root
+from .fit import FitRecipe, fit_pair
+from .translator import AdapterReverterPair
+
+__all__ = ["fit_adapter", "load_protocol", "load_pair"]
+
+
+def load_protocol(name: str, zoo=None):
+    """(card, model) of a zoo protocol; an agent card or unknown name is refused."""
+    card = load_card(name, zoo)
+    if card.kind != "protocol":
+        raise ZooError(f"{name!r} is a zoo {card.kind}, not a protocol; protocols: see `stamp zoo list`")
+    return card, load_model(card)
+
+
+def load_pair(fit_dir: str | Path) -> tuple[AdapterReverterPair, dict]:
+    """The fitted pair and fit.json of a ``stamp fit-adapter`` output folder."""
+    from ..models.train import load_weights
+
+    d = Path(fit_dir)
+    fit_json = d / "fit.json"
+    if not fit_json.exists():
+        raise FileNotFoundError(f"{fit_json}: no fit.json (not a finished `stamp fit-adapter` folder)")
+    fit = json.loads(fit_json.read_text())
+    pair = AdapterReverterPair.from_config(fit["pair"])
+    load_weights(pair, d / "pair.safetensors")
+    pair.eval()
+    return pair, fit
+
+
+def fit_adapter(
+    agent_ref: str,
+    protocol_name: str,
+    out_dir: str | Path,
+    recipe: FitRecipe = FitRecipe(),
+    train_samples: int = 200,
+    val_samples: int = 50,
+    root: str | Path | None = None,
+    seed: int = 0,
+    cache_root: str | Path | None = None,
+    zoo=None,
+    stage: Callable[[str, int], object] | None = None,
+) -> dict:
+    """Fit agent ``agent_ref``'s pair against ``protocol_name``; returns fit.json's content.
+
+    ``stage(description, total)`` may return a context manager yielding an
+    ``advance(n, info=None)`` callable (a progress bar) for each stage: data,
+    feature caches, and the fit itself (whose ``info`` carries the losses).
+    """
+    stage = stage or (lambda desc, total: nullcontext(lambda n=1, info=None: None))
+    proto_card, protocol = load_protocol(protocol_name, zoo)
+    agent = resolve_agent(agent_ref, zoo)
+    # refuse what cannot work before spending any time
+    agent.feature_spec.check_resizable_to(protocol.feature_spec)
+    AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+
+    data = dataset_dir(root or default_root(), WorldConfig(), seed)
+    with stage("simulating scenes", train_samples + val_samples) as advance:
+        generate_split(data, "train", train_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
+        generate_split(data, "val", val_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
+    train_scenes = SceneShards(data, "train")[:train_samples]
+    val_scenes = SceneShards(data, "val")[:val_samples]
+    world = json.loads((data / "world.json").read_text())
+    data_id = {"world_digest": world["digest"], "dataset_seed": world["seed"]}
+
+    agent_name = agent_ref.replace(":", ".")
+    cache_root = Path(cache_root) if cache_root else default_cache_root()
+    caches = {
+        "local_train": FeatureCache(cache_root, agent, agent_name, data_id, "train", len(train_scenes)),
+        "protocol_train": FeatureCache(cache_root, protocol, protocol_name, data_id, "train", len(train_scenes)),
+        "local_val": FeatureCache(cache_root, agent, agent_name, data_id, "val", len(val_scenes)),
+        "protocol_val": FeatureCache(cache_root, protocol, protocol_name, data_id, "val", len(val_scenes)),
+    }
+    for key, cache in caches.items():
+        scenes = train_scenes if key.endswith("train") else val_scenes
+        with stage(f"features {key.replace('_', ' ')}", len(scenes)) as advance:
+            cache.build(scenes, progress=advance)
+
+    identity = {
+        "agent": {"ref": agent_ref, "sha256": caches["local_train"].digest, "feature_spec": agent.feature_spec.to_dict(),
+                  "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
+        "protocol": {"name": protocol_name, **proto_card.protocol, "feature_spec": protocol.feature_spec.to_dict()},
+        "data": {**data_id, "train_samples": len(train_scenes), "val_samples": len(val_scenes)},
+    }
+    steps = recipe.epochs * ((len(train_scenes) + recipe.batch_size - 1) // recipe.batch_size)
+    with stage(f"fit {agent_ref} -> {protocol_name}", steps) as advance:
+        return fit_pair(
+            agent, protocol, train_scenes, val_scenes, caches, recipe, out_dir, identity,
+            progress=lambda k, parts: advance(k, " ".join(f"{n} {v:.3f}" for n, v in parts.items())),
+        )
+

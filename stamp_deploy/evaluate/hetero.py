@@ -1,0 +1,166 @@
+"""The paper's heterogeneous evaluation (its Table 3 setting).
+
+Every CAV of a scene runs one of the agent models: the ego runs the model
+being evaluated, the others run the remaining models in a rotation that
+depends on the scene. The ego is scored on its own task with its own metric
+in three settings:
+
+* ``non-collab``: the ego alone;
+* ``collab w/o CFA``: neighbours' raw features resized onto the ego's
+  FeatureSpec over channels and space (the reference code's identity adapter);
+* ``STAMP``: neighbour k's adapter maps its feature to the protocol space,
+  the ego's reverter maps it to the ego's local space.
+
+Collaboration groups restrict who talks to whom: a neighbour's feature reaches
+the ego only when both belong to a common group, through that group's pairs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from ..geometry.pose import PoseNoise
+from ..geometry.warp import resize_features
+from ..world.loader import collate_scenes
+from .runner import noisy_poses
+
+__all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "evaluate_hetero", "SETTINGS"]
+
+SETTINGS = ("non-collab", "collab w/o CFA", "STAMP")
+
+
+@dataclass(frozen=True)
+class Group:
+    """A collaboration group: a protocol and its members, each with its own pair."""
+
+    name: str
+    protocol: str
+    members: tuple[str, ...]
+
+
+@dataclass
+class HeteroSetting:
+    """The agents of the evaluation and, per group, their adapter/reverter pairs.
+
+    ``pairs[group][agent]`` is an AdapterReverterPair fitted against that
+    group's protocol. Without explicit groups, one group holds every agent.
+    """
+
+    agents: dict  # name -> agent model
+    pairs: dict  # group name -> {agent name -> pair}
+    groups: list[Group] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.groups:
+            self.groups = [Group(name, "", tuple(members)) for name, members in self.pairs.items()]
+        for g in self.groups:
+            for m in g.members:
+                if m not in self.agents:
+                    raise ValueError(f"group {g.name}: member {m!r} is not an agent of the evaluation")
+                if m not in self.pairs.get(g.name, {}):
+                    raise ValueError(f"group {g.name}: no adapter/reverter pair for member {m!r}")
+
+    def shared_group(self, a: str, b: str) -> Group | None:
+        for g in self.groups:
+            if a in g.members and b in g.members:
+                return g
+        return None
+
+
+def assign_types(names: Sequence[str], ego: str, num_agents: int, scene_index: int) -> list[str]:
+    """Model of each CAV of a scene: the ego's first, the others rotating with the scene."""
+    others = [n for n in names if n != ego]
+    return [ego] + [others[(k - 1 + scene_index) % len(others)] for k in range(1, num_agents)]
+
+
+def assemble(setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str) -> tuple[torch.Tensor, list[int]]:
+    """The features the ego fuses in ``mode`` (one of SETTINGS) and which CAVs they come from.
+
+    ``feats[name]`` holds every CAV's feature as computed by model ``name``;
+    CAV k runs model ``types[k]``.
+    """
+    own = feats[ego][0:1]
+    if mode == "non-collab":
+        return own, [0]
+    if mode not in SETTINGS:
+        raise ValueError(f"unknown setting {mode!r}; expected one of {SETTINGS}")
+    target = setting.agents[ego].feature_spec
+    rows, keep = [own], [0]
+    for k in range(1, len(types)):
+        t = types[k]
+        f = feats[t][k : k + 1]
+        if mode == "collab w/o CFA":
+            rows.append(resize_features(f, setting.agents[t].feature_spec, target))
+        else:
+            g = setting.shared_group(ego, t)
+            if g is None:
+                continue  # no common group: this neighbour's message is not for the ego
+            rows.append(setting.pairs[g.name][ego].reverter(setting.pairs[g.name][t].adapter(f)))
+        keep.append(k)
+    return torch.cat(rows), keep
+
+
+@torch.no_grad()
+def evaluate_hetero(
+    setting: HeteroSetting,
+    scenes: Sequence,
+    sigmas: Sequence[float] = (0.0, 0.2, 0.4),
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+    settings: Sequence[str] = SETTINGS,
+) -> dict:
+    """``{sigma: {setting: {agent: metrics}}}`` on ``scenes``."""
+    names = list(setting.agents)
+    for m in setting.agents.values():
+        m.eval()
+    accs = {s: {st: {n: setting.agents[n].metric() for n in names} for st in settings} for s in sigmas}
+    for g in setting.pairs.values():
+        for p in g.values():
+            p.eval()
+    for si in range(len(scenes)):
+        scene = scenes[si]
+        batch = collate_scenes([scene])
+        feats = {n: setting.agents[n].encode(batch) for n in names}  # every model on every CAV's sensors
+        poses = {s: noisy_poses(batch, PoseNoise(s, seed=seed)) for s in sigmas}
+        for ego in names:
+            model = setting.agents[ego]
+            types = assign_types(names, ego, scene.num_agents, si)
+            for st in settings:
+                x, keep = assemble(setting, feats, ego, types, st)
+                sub = _subset(batch, keep)
+                for s in sigmas:
+                    if st == "non-collab" and s != sigmas[0]:
+                        continue  # noise does not touch a lone ego
+                    p = poses[s][sub.keep]
+                    out = model.decode(model.fuse(x, sub, p))
+                    model.update_metric(accs[s][st][ego], model.predict(out), sub)
+        if progress:
+            progress(1)
+    result: dict = {}
+    for s in sigmas:
+        result[f"sigma={s}"] = {}
+        for st in settings:
+            src = accs[sigmas[0]][st] if st == "non-collab" else accs[s][st]
+            result[f"sigma={s}"][st] = {n: _clean(src[n].compute()) for n in names}
+    return result
+
+
+def _clean(d: dict) -> dict:
+    return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in d.items()}
+
+
+@dataclass
+class _Sub:
+    scenes: list
+    record_len: torch.Tensor
+    lidar_pose: torch.Tensor
+    keep: list
+
+
+def _subset(batch, keep: list[int]) -> _Sub:
+    return _Sub(batch.scenes, torch.tensor([len(keep)]), batch.lidar_pose[keep], keep)
+

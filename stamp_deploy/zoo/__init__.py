@@ -1,0 +1,1 @@
+"""The model zoo: definitions (data), cards, registry and training of zoo entries."""

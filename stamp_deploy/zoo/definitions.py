@@ -1,0 +1,69 @@
+"""What the zoo publishes, declared as data: architecture, FeatureSpec, task and
+training recipe of every entry. ``stamp zoo train NAME`` turns a definition
+into weights and a card with measured metrics; nothing here is a measurement.
+
+The four agents mirror the paper's task- and model-agnostic setting (its
+Table 3): (1) LiDAR, a second encoder family, attention fusion, detection;
+(2) camera, pyramid fusion, detection; (3) LiDAR PointPillars, pyramid
+fusion, static segmentation; (4) LiDAR PointPillars, pyramid fusion, dynamic
+segmentation. The protocol is a LiDAR PointPillars + pyramid + detection
+model whose BEV feature is the published protocol space.
+"""
+
+from __future__ import annotations
+
+HALF_EXTENT = 32.0
+
+DEFINITIONS: dict[str, dict] = {
+    "protocol": {
+        "kind": "protocol",
+        "modality": "lidar",
+        "task": "detection",
+        "description": "Published protocol model: PointPillars + pyramid fusion + centre-based detection.",
+        "protocol": {"id": "stamp-sim", "version": "1.0"},
+        "feature_spec": {"channels": 64, "cells": 64},
+        "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64]}},
+        "fusion": {"name": "pyramid", "args": {}},
+        "head": {"name": "detection", "args": {}},
+    },
+    "agent1-lidar-voxel-attn-det": {
+        "kind": "agent",
+        "modality": "lidar",
+        "task": "detection",
+        "description": "LiDAR, SECOND-style dense voxel encoder, per-location attention fusion, detection.",
+        "feature_spec": {"channels": 128, "cells": 32},
+        "encoder": {"name": "voxel", "args": {}},
+        "fusion": {"name": "attention", "args": {}},
+        "head": {"name": "detection", "args": {}},
+    },
+    "agent2-camera-lss-pyramid-det": {
+        "kind": "agent",
+        "modality": "camera",
+        "task": "detection",
+        "description": "Four cameras, Lift-Splat-Shoot encoder, pyramid fusion, detection.",
+        "feature_spec": {"channels": 32, "cells": 64},
+        "encoder": {"name": "liftsplat", "args": {}},
+        "fusion": {"name": "pyramid", "args": {}},
+        "head": {"name": "detection", "args": {}},
+    },
+    "agent3-lidar-pillars-pyramid-static": {
+        "kind": "agent",
+        "modality": "lidar",
+        "task": "static_seg",
+        "description": "LiDAR, PointPillars, pyramid fusion, static BEV segmentation (road, lane).",
+        "feature_spec": {"channels": 48, "cells": 64},
+        "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64]}},
+        "fusion": {"name": "pyramid", "args": {}},
+        "head": {"name": "static_seg", "args": {"label_scale": 2, "class_weights": [1.0, 1.0, 4.0]}},
+    },
+    "agent4-lidar-pillars-pyramid-dynamic": {
+        "kind": "agent",
+        "modality": "lidar",
+        "task": "dynamic_seg",
+        "description": "LiDAR, PointPillars, pyramid fusion, dynamic BEV segmentation (vehicle).",
+        "feature_spec": {"channels": 96, "cells": 32},
+        "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64], "pillar_factor": 2}},
+        "fusion": {"name": "pyramid", "args": {}},
+        "head": {"name": "dynamic_seg", "args": {"label_scale": 2, "class_weights": [1.0, 2.0]}},
+    },
+}

@@ -1,0 +1,149 @@
+"""Collaborative feature alignment end to end on a tiny zoo, with real files and caches."""
+
+import json
+
+import pytest
+import torch
+
+from stamp_deploy.cfa.cache import FeatureCache, model_digest
+from stamp_deploy.cfa.fit import FitRecipe
+from stamp_deploy.cfa.job import fit_adapter, load_pair
+from stamp_deploy.spec import FeatureSpecError
+from stamp_deploy.world.dataset import dataset_dir
+from stamp_deploy.world.simulate import WorldConfig
+from stamp_deploy.zoo.registry import ZooError, load_model
+
+USER = "tests.test_agent_models:make_user_model"
+
+
+def _fit(tiny_zoo, agent, out, **kw):
+    recipe = FitRecipe(**{"epochs": 2, "batch_size": 2, "hidden": 16, "blocks": 1, **kw})
+    return fit_adapter(agent, "protocol", out, recipe, train_samples=4, val_samples=2, root=tiny_zoo["root"],
+                       cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
+
+
+def test_user_model_gets_a_pair_and_only_the_pair_learns(tiny_zoo, tmp_path):
+    protocol = load_model("protocol", tiny_zoo["zoo"])
+    before = model_digest(protocol)
+    fit = _fit(tiny_zoo, USER, tmp_path / "fit")
+    assert (tmp_path / "fit" / "pair.safetensors").exists()
+    on_disk = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert on_disk == json.loads(json.dumps(fit))
+    assert [e["epoch"] for e in fit["epochs"]] == [1, 2]
+    assert fit["epochs"][0]["lr"] == 0.01 and fit["epochs"][1]["lr"] == pytest.approx(0.001)
+    for k in ("feature_adapt", "feature_revert", "feature_cycle", "decision_adapt", "decision_revert"):
+        assert k in fit["epochs"][0]
+    v = fit["validation"]
+    assert v["feature_mse_adapt"] >= 0 and v["feature_mse_revert"] >= 0
+    assert "ap@0.5" in v["protocol_metric_on_adapted"] and "iou/vehicle" in v["local_metric_on_reverted"]
+    assert fit["protocol"]["id"] == "stamp-sim" and fit["agent"]["feature_spec"]["channels"] == 16
+    assert model_digest(load_model("protocol", tiny_zoo["zoo"])) == before  # frozen parts untouched on disk
+    pair, fit2 = load_pair(tmp_path / "fit")
+    assert pair.adapter.src.channels == 16 and pair.adapter.dst.channels == 64
+
+    # second fit on the same data reuses every feature cache
+    again = _fit(tiny_zoo, USER, tmp_path / "fit-b")
+    assert all(c["reused"] for c in again["feature_cache"].values())
+    # same seed, same recipe, same caches: same result
+    assert again["epochs"] == fit["epochs"]
+
+
+def test_gradients_reach_only_what_each_term_trains(tiny_zoo):
+    from stamp_deploy.cfa.fit import _batch, _terms
+    from stamp_deploy.cfa.translator import AdapterReverterPair
+    from stamp_deploy.models.resolve import resolve_agent
+    from stamp_deploy.world.dataset import SceneShards
+    from stamp_deploy.world.loader import collate_scenes
+
+    agent = resolve_agent(USER)
+    protocol = load_model("protocol", tiny_zoo["zoo"])
+    for m in (agent, protocol):
+        m.eval()
+        m.requires_grad_(False)
+    scenes = SceneShards(dataset_dir(tiny_zoo["root"], WorldConfig(), 0), "train")[:2]
+    batch = _batch(scenes, [0, 1])
+    cb = collate_scenes(scenes)
+    f_local, f_proto = agent.encode(cb), protocol.encode(cb)
+    pair = AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=16, blocks=1)
+    terms = _terms(pair, agent, protocol, f_local, f_proto, batch, "both")
+    expect = {
+        "feature_adapt": ("adapter",),
+        "feature_revert": ("reverter",),
+        "feature_cycle": ("reverter",),
+        "decision_adapt": ("adapter",),
+        "decision_revert": ("reverter",),
+    }
+    for name, parts in expect.items():
+        pair.zero_grad(set_to_none=True)
+        terms[name].backward(retain_graph=True)
+        for part in ("adapter", "reverter"):
+            grads = [p.grad for p in getattr(pair, part).parameters()]
+            reached = any(g is not None and g.abs().sum() > 0 for g in grads)
+            assert reached == (part in parts), f"{name} -> {part}"
+    assert all(p.grad is None for p in protocol.parameters()) and all(p.grad is None for p in agent.parameters())
+
+
+def test_fit_resumes_after_an_interruption(tiny_zoo, tmp_path):
+    straight = _fit(tiny_zoo, USER, tmp_path / "a", epochs=3)
+    # interrupt: run one epoch, then the 3-epoch recipe continues from its checkpoint
+    from stamp_deploy.cfa import fit as fit_mod
+
+    calls = {"n": 0}
+    original = fit_mod.validate_pair
+
+    def die(*a, **k):
+        calls["n"] += 1
+        raise KeyboardInterrupt
+
+    fit_mod.validate_pair = die
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _fit(tiny_zoo, USER, tmp_path / "b", epochs=3)
+    finally:
+        fit_mod.validate_pair = original
+    assert (tmp_path / "b" / ".checkpoint" / "state.json").exists() and not (tmp_path / "b" / "fit.json").exists()
+    resumed = _fit(tiny_zoo, USER, tmp_path / "b", epochs=3)
+    assert resumed["epochs"] == straight["epochs"]
+    assert not (tmp_path / "b" / ".checkpoint").exists()
+
+
+def test_bad_input_is_refused_before_training(tiny_zoo, tmp_path):
+    with pytest.raises(ZooError, match="no zoo entry named 'nope'"):
+        fit_adapter(USER, "nope", tmp_path / "x", zoo=tiny_zoo["zoo"])
+    with pytest.raises(ZooError, match="not a protocol"):
+        fit_adapter(USER, "agent4-lidar-pillars-pyramid-dynamic", tmp_path / "x", zoo=tiny_zoo["zoo"])
+    with pytest.raises(ValueError, match="does not implement the agent-model interface"):
+        fit_adapter("tests.test_agent_models:not_a_model", "protocol", tmp_path / "x", zoo=tiny_zoo["zoo"])
+    with pytest.raises(FeatureSpecError, match="do not overlap"):
+        fit_adapter("tests.test_cfa:far_away_model", "protocol", tmp_path / "x", zoo=tiny_zoo["zoo"])
+    with pytest.raises(ValueError, match="--loss must be one of"):
+        FitRecipe(loss="everything")
+    assert not (tmp_path / "x").exists()
+
+
+def far_away_model():
+    from stamp_deploy.models.agent import AgentModel
+    from stamp_deploy.models.encoders import PointPillarsEncoder
+    from stamp_deploy.models.fusion import MaxFusion
+    from stamp_deploy.models.heads import DynamicSegmentationHead
+    from stamp_deploy.spec import FeatureSpec
+
+    spec = FeatureSpec(16, 32, 32, 100.0, 100.0, 164.0, 164.0)
+    return AgentModel("far", "lidar", "dynamic_seg", spec, PointPillarsEncoder(spec, backbone_channels=(16, 16)), MaxFusion(),
+                      DynamicSegmentationHead(spec))
+
+
+def test_stale_feature_cache_is_detected(tiny_zoo, tmp_path):
+    from stamp_deploy.models.resolve import resolve_agent
+    from stamp_deploy.world.dataset import SceneShards
+
+    scenes = SceneShards(dataset_dir(tiny_zoo["root"], WorldConfig(), 0), "val")[:2]
+    model = resolve_agent(USER)
+    cache = FeatureCache(tmp_path, model, "user", {"w": 1}, "val", 2).build(scenes)
+    assert FeatureCache(tmp_path, model, "user", {"w": 1}, "val", 2).is_complete()
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    changed = FeatureCache(tmp_path, model, "user", {"w": 1}, "val", 2)
+    assert changed.digest != cache.digest and not changed.is_complete()
+    assert changed.build(scenes).reused is False
+    assert FeatureCache(tmp_path, model, "user", {"w": 2}, "val", 2).is_complete() is False
