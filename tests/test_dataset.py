@@ -84,3 +84,14 @@ def test_torch_dataset_and_collate(tiny_dataset):
     assert agent_index.min() == 0 and agent_index.max() == sum(n) - 1
     first = batch.scenes[0].agents[0].lidar
     torch.testing.assert_close(batch.points[agent_index == 0, 1:], torch.from_numpy(first))
+
+
+def test_a_split_never_shrinks(tmp_path, small_world):
+    out = tmp_path / "ds"
+    generate_split(out, "val", 5, small_world, seed=1, shard_size=2)
+    before = {p.name: p.read_bytes() for p in (out / "val").glob("shard-*")}
+    done = []
+    generate_split(out, "val", 3, small_world, seed=1, shard_size=2, progress=done.append)  # another job wants fewer
+    assert sum(done) == 3
+    assert len(SceneShards(out, "val", verify=True)) == 5
+    assert {p.name: p.read_bytes() for p in (out / "val").glob("shard-*")} == before

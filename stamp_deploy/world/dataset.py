@@ -142,9 +142,12 @@ def generate_split(
     shard_size: int = SHARD_SIZE,
     progress: Callable[[int], None] | None = None,
 ) -> Path:
-    """Generate (or complete) one split; returns the split folder.
+    """Make sure the split holds at least its first ``num_samples`` samples; returns the split folder.
 
-    ``progress(n)`` is called with the number of newly finished samples.
+    A split never shrinks: asking for fewer samples than it already has leaves
+    it as it is (callers take the prefix they need), so concurrent jobs that
+    want different sizes of the same split never rewrite each other's data.
+    ``progress(n)`` is called with the number of requested samples finished.
     """
     if num_samples < 0:
         raise ValueError("num_samples must be >= 0")
@@ -160,6 +163,16 @@ def generate_split(
     else:
         _atomic_write_text(world_json, json.dumps(info, indent=2, sort_keys=True))
 
+    requested = num_samples
+    index_path = split_dir / "index.json"
+    if index_path.exists():
+        try:
+            existing = json.loads(index_path.read_text())
+        except json.JSONDecodeError:
+            existing = {}
+        if existing.get("digest") == cfg.digest() and existing.get("seed") == seed:
+            num_samples = max(num_samples, int(existing.get("num_samples", 0)))
+    counted = lambda idx: sum(1 for i in idx if i < requested)  # noqa: E731
     n_shards = (num_samples + shard_size - 1) // shard_size
     cfg_json = json.dumps(cfg.to_dict())
     todo: list[tuple[int, list[int]]] = []
@@ -169,7 +182,7 @@ def generate_split(
         meta = _shard_meta(path)
         if meta and meta.get("indices") == idx and meta.get("digest") == cfg.digest() and meta.get("seed") == seed:
             if progress:
-                progress(len(idx))
+                progress(counted(idx))
             continue
         todo.append((sh, idx))
 
@@ -192,16 +205,16 @@ def generate_split(
             for i in idx:
                 scenes.append(_simulate((sample_seed(seed, split, i), cfg_json)))
                 if progress:
-                    progress(1)
+                    progress(counted([i]))
             write(sh, idx, scenes)
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             for sh, idx in todo:
                 scenes = []
-                for s in pool.map(_simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx]):
+                for i, s in zip(idx, pool.map(_simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx])):
                     scenes.append(s)
                     if progress:
-                        progress(1)
+                        progress(counted([i]))
                 write(sh, idx, scenes)
 
     shards = []
@@ -209,7 +222,7 @@ def generate_split(
         path = split_dir / f"shard-{sh:05d}.safetensors"
         shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": _sha256(path)})
     index = {"format": FORMAT_VERSION, "split": split, "num_samples": num_samples, "digest": cfg.digest(), "seed": seed, "shards": shards}
-    _atomic_write_text(split_dir / "index.json", json.dumps(index, indent=2))
+    _atomic_write_text(index_path, json.dumps(index, indent=2))
     return split_dir
 
 
