@@ -15,8 +15,9 @@ import torch
 from torch import nn
 
 from ...spec import FeatureSpec
+from ..layers import conv_bn_relu
 
-__all__ = ["BevBackbone", "BevEncoder", "agent_points", "check_spec", "conv_bn_relu", "grid_cells", "num_agents"]
+__all__ = ["BevBackbone", "BevEncoder", "agent_points", "check_spec", "grid_cells", "num_agents"]
 
 
 def check_spec(spec: Any, encoder: str, multiple: int) -> FeatureSpec:
@@ -102,14 +103,6 @@ class BevEncoder(nn.Module):
     def feature_spec(self) -> FeatureSpec:
         """The FeatureSpec of the output (the agent-model interface's name for it)."""
         return self.spec
-
-
-def conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2, bias=False),
-        nn.BatchNorm2d(cout),
-        nn.ReLU(inplace=True),
-    )
 
 
 class BevBackbone(nn.Module):

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..layers import conv_bn_relu
 from .common import (
     as_record_len,
     downsample_mask,
@@ -30,14 +31,6 @@ from .common import (
 )
 
 __all__ = ["PyramidFusion", "occupancy_loss"]
-
-
-def _conv_bn_relu(c_in: int, c_out: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=kernel // 2, bias=False),
-        nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
-    )
 
 
 class _Residual(nn.Module):
@@ -95,7 +88,7 @@ class PyramidFusion(nn.Module):
         for lvl, (c, n) in enumerate(zip(self.level_channels, self.level_blocks)):
             stride = 1 if lvl == 0 else 2
             kernel = int(stem_kernel) if lvl == 0 else 3
-            blocks = [_conv_bn_relu(c_prev, c, stride, kernel)] + [_Residual(c) for _ in range(n - 1)]
+            blocks = [conv_bn_relu(c_prev, c, kernel=kernel, stride=stride)] + [_Residual(c) for _ in range(n - 1)]
             self.levels.append(nn.Sequential(*blocks))
             self.occupancy.append(nn.Conv2d(c, 1, 1))
             scale = 2**lvl

@@ -2,19 +2,9 @@
 
 from __future__ import annotations
 
-from torch import nn
-
 from ...spec import FeatureSpec
 
-__all__ = ["check_fused", "conv_bn_relu", "scaled_spec"]
-
-
-def conv_bn_relu(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
-        nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
-    )
+__all__ = ["check_fused", "scaled_spec"]
 
 
 def check_fused(fused, spec: FeatureSpec) -> None:

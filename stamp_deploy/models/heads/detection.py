@@ -40,7 +40,8 @@ from ...evaluate.metrics import DetectionAccumulator
 from ...geometry.boxes import rotated_nms
 from ...spec import FeatureSpec
 from ...world.labels import visible_boxes
-from .common import check_fused, conv_bn_relu, scaled_spec
+from ..layers import conv_bn_relu
+from .common import check_fused, scaled_spec
 
 __all__ = ["REG_CHANNELS", "DetectionHead"]
 
@@ -120,7 +121,7 @@ class DetectionHead(nn.Module):
         self.min_sigma = float(min_sigma)
         self.iou_thresholds = tuple(iou_thresholds)
 
-        self.shared = conv_bn_relu(spec.channels, hidden, self.stride)
+        self.shared = conv_bn_relu(spec.channels, hidden, stride=self.stride)
         self.heat_branch = nn.Sequential(conv_bn_relu(hidden, branch_channels), nn.Conv2d(branch_channels, 1, 1))
         self.reg_branch = nn.Sequential(conv_bn_relu(hidden, branch_channels), nn.Conv2d(branch_channels, len(REG_CHANNELS), 1))
         nn.init.constant_(self.heat_branch[-1].bias, -math.log((1 - 0.1) / 0.1))  # prior 0.1

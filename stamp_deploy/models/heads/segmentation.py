@@ -26,7 +26,8 @@ from torch import nn
 from ...evaluate.metrics import SegmentationAccumulator
 from ...spec import FeatureSpec
 from ...world.labels import DYNAMIC_CLASSES, STATIC_CLASSES, bev_dynamic, bev_static
-from .common import check_fused, conv_bn_relu, scaled_spec
+from ..layers import conv_bn_relu
+from .common import check_fused, scaled_spec
 
 __all__ = ["BevSegmentationHead", "DynamicSegmentationHead", "StaticSegmentationHead"]
 
