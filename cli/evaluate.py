@@ -34,12 +34,11 @@ def agent(
     and optionally with a different neighbour model whose features are not aligned."""
     from stamp_deploy.evaluate.runner import evaluate_model
     from stamp_deploy.models.resolve import resolve_agent
-    from stamp_deploy.world.dataset import SceneShards, dataset_dir, default_root
-    from stamp_deploy.world.simulate import WorldConfig
+    from stamp_deploy.world.dataset import SceneShards, default_dataset
 
     model = resolve_agent(ref)
     other = resolve_agent(neighbour) if neighbour else None
-    scenes = SceneShards(dataset_dir(root or default_root(), WorldConfig(), seed), split)
+    scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
     rows = {}
     with progress_bar(f"evaluating {ref}", len(scenes) * (1 + len(noise) * (2 if other else 1))) as advance:
@@ -81,8 +80,7 @@ def hetero(
     from stamp_deploy.cfa.job import load_pair
     from stamp_deploy.evaluate.hetero import HeteroSetting, evaluate_hetero
     from stamp_deploy.evaluate.report import hetero_markdown
-    from stamp_deploy.world.dataset import SceneShards, dataset_dir, default_root
-    from stamp_deploy.world.simulate import WorldConfig
+    from stamp_deploy.world.dataset import SceneShards, default_dataset
     from stamp_deploy.zoo.registry import list_cards, load_model
 
     if (fits is None) == (groups is None):
@@ -111,7 +109,7 @@ def hetero(
             group_list.append(Group(rule.name, rule.protocol, tuple(members)))
             console.print(f"group {rule.name} ({rule.protocol}): {', '.join(members) or 'nobody'} admitted")
         setting = HeteroSetting(models, pairs, group_list)
-    scenes = SceneShards(dataset_dir(root or default_root(), WorldConfig(), seed), split)
+    scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
         result = evaluate_hetero(setting, scenes, sigmas=noise, seed=seed, progress=advance)

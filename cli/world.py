@@ -13,6 +13,8 @@ from rich.table import Table
 
 from stamp_deploy.world import DEFAULT_HALF_EXTENT
 
+from stamp_deploy.world.dataset import default_dataset
+
 from .errors import clean_errors
 from .progress import progress_bar
 
@@ -21,13 +23,6 @@ console = Console()
 
 RootOpt = typer.Option(None, "--root", help="Dataset root (default $STAMP_DATA or ~/.cache/stamp/world).")
 SeedOpt = typer.Option(0, "--seed", help="Dataset seed: splits and every sample derive from it.")
-
-
-def _dataset(root: Optional[Path], seed: int) -> Path:
-    from stamp_deploy.world.dataset import dataset_dir, default_root
-    from stamp_deploy.world.simulate import WorldConfig
-
-    return dataset_dir(root or default_root(), WorldConfig(), seed)
 
 
 def _spec(half_extent: float, cells: int = 128):
@@ -50,7 +45,7 @@ def generate(
     from stamp_deploy.world.dataset import generate_split
     from stamp_deploy.world.simulate import WorldConfig
 
-    out = _dataset(root, seed)
+    out = default_dataset(root, seed)
     t0 = time.perf_counter()
     total = train + val + test
     with progress_bar("simulating scenes", total) as advance:
@@ -81,7 +76,7 @@ def preview(
     else:
         from stamp_deploy.world.dataset import SceneShards
 
-        scene = SceneShards(_dataset(root, dataset_seed), split)[index]
+        scene = SceneShards(default_dataset(root, dataset_seed), split)[index]
     path = save_figure(draw_scene(scene, _spec(extent)), out)
     console.print(f"wrote {path} (scene {scene.scene_id}: {scene.num_agents} CAVs, {len(scene.vehicles)} vehicles)")
 
@@ -100,7 +95,7 @@ def stats(
     from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.stats import coverage
 
-    scenes = SceneShards(_dataset(root, seed), split)
+    scenes = SceneShards(default_dataset(root, seed), split)
     with progress_bar(f"measuring {split}", len(scenes)) as advance:
         result = coverage(scenes, _spec(extent), min_points=min_points, progress=advance)
     result["split"] = split
@@ -132,7 +127,7 @@ def to_opv2v(
     from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.opv2v import write_scene
 
-    scenes = SceneShards(_dataset(root, seed), split)
+    scenes = SceneShards(default_dataset(root, seed), split)
     n = min(limit, len(scenes))
     with progress_bar("writing OPV2V", n) as advance:
         for i in range(n):

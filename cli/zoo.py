@@ -92,7 +92,7 @@ def train(
     """Train zoo models with homogeneous collaboration and publish their cards (resumable)."""
     from dataclasses import replace
 
-    from stamp_deploy.world.dataset import dataset_dir, default_root, generate_split
+    from stamp_deploy.world.dataset import default_dataset, generate_split
     from stamp_deploy.world.simulate import WorldConfig
     from stamp_deploy.zoo.definitions import DEFINITIONS
     from stamp_deploy.zoo.registry import zoo_dir
@@ -107,7 +107,7 @@ def train(
         if n not in DEFINITIONS:
             raise ValueError(f"no zoo definition named {n!r} (known: {', '.join(DEFINITIONS)})")
     recipe = ZOO_RECIPE if epochs is None else replace(ZOO_RECIPE, epochs=epochs, lr_step=max(1, min(ZOO_RECIPE.lr_step, epochs - 1)))
-    data = dataset_dir(root or default_root(), WorldConfig(), seed)
+    data = default_dataset(root, seed)
     with progress_bar("simulating scenes", train_samples + test_samples) as advance:
         generate_split(data, "train", train_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
         generate_split(data, "test", test_samples, WorldConfig(), seed=seed, workers=2, progress=advance)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Sequence
@@ -22,6 +21,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from ..atomic import atomic_path, write_json
 from ..world.loader import collate_scenes
 
 __all__ = ["model_digest", "FeatureCache", "default_cache_root"]
@@ -82,17 +82,6 @@ class FeatureCache:
             return False
         return all((self.dir / s["file"]).exists() for s in manifest["shards"])
 
-    def stale_reason(self) -> str | None:
-        """Why an existing cache in this folder cannot be used (None when it can or none exists)."""
-        if not self.manifest_path.exists():
-            return None
-        manifest = json.loads(self.manifest_path.read_text())
-        ident = manifest.get("identity", {})
-        for k, v in self.identity.items():
-            if ident.get(k) != v:
-                return f"{self.manifest_path}: {k} differs ({ident.get(k)!r} cached, {v!r} now)"
-        return None
-
     @torch.no_grad()
     def build(self, scenes: Sequence, progress: Callable[[int], None] | None = None) -> "FeatureCache":
         """Compute (or complete) the cache; a complete, matching one is reused as is."""
@@ -115,18 +104,13 @@ class FeatureCache:
                     tensors[str(i)] = feats.to(torch.float16).contiguous()
                     if progress:
                         progress(1)
-                fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=self.dir)
-                os.close(fd)
-                save_file(tensors, tmp, metadata={"indices": json.dumps(idx), "model_sha256": self.digest})
-                os.replace(tmp, path)
+                with atomic_path(path) as tmp:
+                    save_file(tensors, str(tmp), metadata={"indices": json.dumps(idx), "model_sha256": self.digest})
             elif progress:
                 progress(len(idx))
             shards.append({"file": path.name, "indices": [idx[0], idx[-1]]})
         self.build_seconds = time.perf_counter() - t0
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=self.dir)
-        with os.fdopen(fd, "w") as f:
-            json.dump({"identity": self.identity, "shards": shards, "build_seconds": round(self.build_seconds, 2)}, f, indent=2)
-        os.replace(tmp, self.manifest_path)
+        write_json(self.manifest_path, {"identity": self.identity, "shards": shards, "build_seconds": round(self.build_seconds, 2)})
         return self
 
     def _shard_ok(self, path: Path, idx: list[int]) -> bool:

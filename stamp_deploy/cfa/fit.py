@@ -19,23 +19,22 @@ epoch ends with an atomic checkpoint; a killed fit resumes where it stopped.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..atomic import write_json
+from ..models.agent import FeatureBatch
 from ..models.train import load_checkpoint, run_epochs, save_weights
 from .cache import FeatureCache
 from .translator import AdapterReverterPair
 
-__all__ = ["LossWeights", "FitRecipe", "FeatureBatch", "fit_pair", "validate_pair", "LOSS_MODES"]
+__all__ = ["LossWeights", "FitRecipe", "fit_pair", "validate_pair", "LOSS_MODES"]
 
 LOSS_MODES = ("both", "feature", "decision")
 
@@ -72,26 +71,8 @@ class FitRecipe:
         return asdict(self)
 
 
-@dataclass
-class FeatureBatch:
-    """What fuse/loss/update_metric read from a batch when features are precomputed."""
-
-    scenes: list
-    record_len: torch.Tensor
-    lidar_pose: torch.Tensor
-
-    @property
-    def num_agents(self) -> int:
-        return int(self.record_len.sum())
-
-
 def _batch(scenes: Sequence, idx: list[int]) -> FeatureBatch:
-    ss = [scenes[i] for i in idx]
-    return FeatureBatch(
-        scenes=ss,
-        record_len=torch.tensor([s.num_agents for s in ss], dtype=torch.long),
-        lidar_pose=torch.from_numpy(np.stack([a.lidar_pose for s in ss for a in s.agents])),
-    )
+    return FeatureBatch.of_scenes(scenes[i] for i in idx)
 
 
 def _freeze(model) -> None:
@@ -116,13 +97,6 @@ def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str) -> di
             + agent.loss(agent.decode(agent.fuse(f_ii, batch)), batch)[0]
         )
     return terms
-
-
-def _atomic_json(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
 
 
 @torch.no_grad()
@@ -217,6 +191,6 @@ def fit_pair(
         "validation": validation,
     }
     save_weights(pair, out / "pair.safetensors")
-    _atomic_json(out / "fit.json", fit)
+    write_json(out / "fit.json", fit)
     shutil.rmtree(ckpt, ignore_errors=True)
     return fit

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..models.resolve import resolve_agent
-from ..world.dataset import SceneShards, dataset_dir, default_root, generate_split
+from ..world.dataset import SceneShards, default_dataset, generate_split
 from ..world.simulate import WorldConfig
 from ..zoo.registry import ZooError, load_card, load_model
 from .cache import FeatureCache, default_cache_root
@@ -69,7 +69,7 @@ def fit_adapter(
     agent.feature_spec.check_resizable_to(protocol.feature_spec)
     AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
 
-    data = dataset_dir(root or default_root(), WorldConfig(), seed)
+    data = default_dataset(root, seed)
     with stage("simulating scenes", train_samples + val_samples) as advance:
         generate_split(data, "train", train_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
         generate_split(data, "val", val_samples, WorldConfig(), seed=seed, workers=2, progress=advance)

@@ -12,7 +12,8 @@ import torch  # noqa: E402
 from ..geometry.boxes import bev_corners  # noqa: E402
 from ..world.labels import bev_dynamic, bev_static, visible_boxes  # noqa: E402
 from ..world.loader import collate_scenes  # noqa: E402
-from .hetero import SETTINGS, HeteroSetting, _subset, assemble, assign_types  # noqa: E402
+from ..models.agent import FeatureBatch  # noqa: E402
+from .hetero import SETTINGS, HeteroSetting, assemble, assign_types  # noqa: E402
 
 __all__ = ["alignment_figure"]
 
@@ -82,7 +83,7 @@ def alignment_figure(setting: HeteroSetting, scene, scene_index: int = 0):
         outs, fused = [], []
         for mode in SETTINGS:
             x, keep = assemble(setting, feats, ego, types, mode)
-            f = model.fuse(x, _subset(batch, keep), poses[keep])
+            f = model.fuse(x, FeatureBatch.of_agents(batch, keep), poses[keep])
             fused.append(f)
             outs.append(model.decode(f))
         fused_raw, fused_stamp = fused[1], fused[2]

@@ -20,13 +20,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-import numpy as np
 import torch
 
 from ..geometry.pose import PoseNoise
 from ..geometry.warp import resize_features
 from ..world.loader import collate_scenes
-from .runner import noisy_poses
+from ..models.agent import FeatureBatch
+from .runner import noisy_poses, plain_metrics
 
 __all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "evaluate_hetero", "SETTINGS"]
 
@@ -131,11 +131,11 @@ def evaluate_hetero(
             types = assign_types(names, ego, scene.num_agents, si)
             for st in settings:
                 x, keep = assemble(setting, feats, ego, types, st)
-                sub = _subset(batch, keep)
+                sub = FeatureBatch.of_agents(batch, keep)
                 for s in sigmas:
                     if st == "non-collab" and s != sigmas[0]:
                         continue  # noise does not touch a lone ego
-                    p = poses[s][sub.keep]
+                    p = poses[s][keep]
                     out = model.decode(model.fuse(x, sub, p))
                     model.update_metric(accs[s][st][ego], model.predict(out), sub)
         if progress:
@@ -145,22 +145,5 @@ def evaluate_hetero(
         result[f"sigma={s}"] = {}
         for st in settings:
             src = accs[sigmas[0]][st] if st == "non-collab" else accs[s][st]
-            result[f"sigma={s}"][st] = {n: _clean(src[n].compute()) for n in names}
+            result[f"sigma={s}"][st] = {n: plain_metrics(src[n].compute()) for n in names}
     return result
-
-
-def _clean(d: dict) -> dict:
-    return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in d.items()}
-
-
-@dataclass
-class _Sub:
-    scenes: list
-    record_len: torch.Tensor
-    lidar_pose: torch.Tensor
-    keep: list
-
-
-def _subset(batch, keep: list[int]) -> _Sub:
-    return _Sub(batch.scenes, torch.tensor([len(keep)]), batch.lidar_pose[keep], keep)
-

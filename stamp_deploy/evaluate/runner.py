@@ -11,7 +11,7 @@ from ..geometry.pose import PoseNoise
 from ..geometry.warp import resize_features
 from ..world.loader import collate_scenes
 
-__all__ = ["noisy_poses", "evaluate_model", "scene_features"]
+__all__ = ["noisy_poses", "evaluate_model", "scene_features", "plain_metrics"]
 
 
 def scene_features(model, batch, neighbour_model=None) -> torch.Tensor:
@@ -75,5 +75,9 @@ def evaluate_model(
         model.update_metric(acc, model.predict(output), batch)
         if progress:
             progress(len(batch.scenes))
-    result = acc.compute()
-    return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in result.items()}
+    return plain_metrics(acc.compute())
+
+
+def plain_metrics(d: dict) -> dict:
+    """Metric values as plain floats (JSON-ready)."""
+    return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in d.items()}

@@ -18,7 +18,8 @@ that implements the same methods is usable everywhere a zoo model is:
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 import torch
@@ -27,7 +28,7 @@ from torch import nn
 from ..geometry.warp import warp_batch_to_egos
 from ..spec import FeatureSpec
 
-__all__ = ["AgentModelInterface", "AgentModel", "check_agent_model", "ego_only"]
+__all__ = ["AgentModelInterface", "AgentModel", "FeatureBatch", "check_agent_model", "ego_only"]
 
 REQUIRED = ("feature_spec", "encode", "fuse", "decode", "loss", "predict", "metric", "update_metric", "main_metric")
 
@@ -44,6 +45,36 @@ class AgentModelInterface(Protocol):
     def predict(self, output: dict) -> list: ...
     def metric(self): ...
     def update_metric(self, acc, predictions: list, batch) -> None: ...
+
+
+@dataclass
+class FeatureBatch:
+    """What ``fuse``, ``loss`` and ``update_metric`` read from a batch whose
+    features were computed elsewhere (cached, adapted, reverted)."""
+
+    scenes: list
+    record_len: torch.Tensor
+    lidar_pose: torch.Tensor
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.record_len.sum())
+
+    @classmethod
+    def of_scenes(cls, scenes: Sequence) -> "FeatureBatch":
+        ss = list(scenes)
+        return cls(
+            scenes=ss,
+            record_len=torch.tensor([s.num_agents for s in ss], dtype=torch.long),
+            lidar_pose=torch.from_numpy(np.stack([a.lidar_pose for s in ss for a in s.agents])),
+        )
+
+    @classmethod
+    def of_agents(cls, batch, keep: list[int]) -> "FeatureBatch":
+        """The agents ``keep`` (ego first) of a one-scene batch."""
+        if len(batch.scenes) != 1:
+            raise ValueError(f"of_agents selects within one scene; the batch has {len(batch.scenes)}")
+        return cls(batch.scenes, torch.tensor([len(keep)]), batch.lidar_pose[keep])
 
 
 def check_agent_model(model, where: str = "model") -> None:

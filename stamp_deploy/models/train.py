@@ -10,8 +10,6 @@ moments) plus a small JSON of counters, written atomically after every epoch.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,6 +18,7 @@ from typing import Callable, Sequence
 import torch
 from safetensors.torch import load_file, save_file
 
+from ..atomic import atomic_path, write_json
 from ..world.loader import collate_scenes
 
 __all__ = ["TrainRecipe", "train_model", "run_epochs", "save_weights", "load_weights", "save_checkpoint", "load_checkpoint"]
@@ -47,16 +46,9 @@ class TrainRecipe:
 def save_weights(module: torch.nn.Module, path: str | Path, metadata: dict | None = None) -> Path:
     """Write a state dict as safetensors, atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={k: str(v) for k, v in (metadata or {}).items()})
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={k: str(v) for k, v in (metadata or {}).items()})
     return path
 
 
@@ -73,13 +65,6 @@ def load_weights(module: torch.nn.Module, path: str | Path) -> None:
         )
 
 
-def _atomic_json(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
-
-
 def save_checkpoint(ckpt: Path, model, optimizer, state: dict) -> None:
     ckpt.mkdir(parents=True, exist_ok=True)
     save_weights(model, ckpt / "model.safetensors")
@@ -88,11 +73,9 @@ def save_checkpoint(ckpt: Path, model, optimizer, state: dict) -> None:
     for pid, st in opt_state["state"].items():
         for k, v in st.items():
             opt_tensors[f"{pid}.{k}"] = v.detach().clone().reshape(-1) if v.dim() == 0 else v.detach().clone()
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=ckpt)
-    os.close(fd)
-    save_file(opt_tensors, tmp)
-    os.replace(tmp, ckpt / "optimizer.safetensors")
-    _atomic_json(ckpt / "state.json", state)
+    with atomic_path(ckpt / "optimizer.safetensors") as tmp:
+        save_file(opt_tensors, str(tmp))
+    write_json(ckpt / "state.json", state)
 
 
 def load_checkpoint(ckpt: Path, model, optimizer) -> dict | None:

@@ -15,10 +15,8 @@ an interrupted ``stamp world generate`` resumes where it stopped.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -27,6 +25,7 @@ import numpy as np
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
+from ..atomic import atomic_path, sha256_file, write_text
 from .sample import AgentFrame, RoadMap, Scene
 from .simulate import WorldConfig, simulate_scene
 
@@ -36,6 +35,7 @@ __all__ = [
     "sample_seed",
     "default_root",
     "dataset_dir",
+    "default_dataset",
     "generate_split",
     "SceneShards",
 ]
@@ -56,6 +56,13 @@ def default_root() -> Path:
 
 def dataset_dir(root: str | Path, cfg: WorldConfig, seed: int) -> Path:
     return Path(root) / f"{cfg.digest()}-s{seed}"
+
+
+def default_dataset(root: str | Path | None = None, seed: int = 0) -> Path:
+    """The dataset folder of the default world configuration under ``root`` (default :func:`default_root`)."""
+    from .simulate import WorldConfig
+
+    return dataset_dir(root or default_root(), WorldConfig(), seed)
 
 
 def sample_seed(seed: int, split: str, index: int) -> int:
@@ -86,33 +93,8 @@ def _scene_tensors(i: int, s: Scene) -> dict[str, np.ndarray]:
 
 
 def _atomic_save(tensors: dict[str, np.ndarray], meta: dict[str, str], path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
 
 
 def _shard_meta(path: Path) -> dict | None:
@@ -161,7 +143,7 @@ def generate_split(
         if old.get("digest") != cfg.digest() or old.get("seed") != seed:
             raise DatasetError(f"{world_json}: dataset was made with another world config or seed; use another folder")
     else:
-        _atomic_write_text(world_json, json.dumps(info, indent=2, sort_keys=True))
+        write_text(world_json, json.dumps(info, indent=2, sort_keys=True))
 
     requested = num_samples
     index_path = split_dir / "index.json"
@@ -220,9 +202,9 @@ def generate_split(
     shards = []
     for sh in range(n_shards):
         path = split_dir / f"shard-{sh:05d}.safetensors"
-        shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": _sha256(path)})
+        shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": sha256_file(path)})
     index = {"format": FORMAT_VERSION, "split": split, "num_samples": num_samples, "digest": cfg.digest(), "seed": seed, "shards": shards}
-    _atomic_write_text(index_path, json.dumps(index, indent=2))
+    write_text(index_path, json.dumps(index, indent=2))
     return split_dir
 
 
@@ -245,7 +227,7 @@ class SceneShards(Sequence[Scene]):
             path = self.dir / sh["file"]
             if not path.exists():
                 raise DatasetError(f"{path}: shard listed in index.json is missing")
-            if verify and _sha256(path) != sh["sha256"]:
+            if verify and sha256_file(path) != sh["sha256"]:
                 raise DatasetError(f"{path}: sha256 does not match index.json (corrupted or edited)")
             self._where.extend((k, j) for j in range(sh["count"]))
         self._handles: dict[int, object] = {}

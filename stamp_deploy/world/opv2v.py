@@ -89,9 +89,7 @@ import io
 import logging
 import math
 import operator
-import os
 import re
-import secrets
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +99,7 @@ import numpy as np
 import yaml
 from PIL import Image
 
+from ..atomic import write_bytes
 from ..geometry.pose import transform_boxes, x_to_world
 from .sample import AgentFrame, RoadMap, Scene
 
@@ -189,22 +188,6 @@ def _dump_yaml(data: Mapping) -> bytes:
 
 
 # --------------------------------------------------------------------------- files
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 # --------------------------------------------------------------------------- PCD
@@ -407,7 +390,7 @@ def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
     ``data`` is ``"binary"`` (default, exact float32) or ``"ascii"`` (9
     significant digits, which also round-trips float32 exactly).
     """
-    _atomic_write(Path(path), _pcd_bytes(points, data))
+    write_bytes(Path(path), _pcd_bytes(points, data))
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -599,7 +582,7 @@ def write_scene(
     for agent in scene.agents:
         agent_dir = scenario_dir / str(agent.agent_id)
         agent_dir.mkdir(exist_ok=True)
-        _atomic_write(agent_dir / f"{ts}.pcd", _pcd_bytes(agent.lidar))
+        write_bytes(agent_dir / f"{ts}.pcd", _pcd_bytes(agent.lidar))
         pose = [float(v) for v in agent.lidar_pose]
         doc: dict[str, Any] = {
             "lidar_pose": pose,
@@ -608,7 +591,7 @@ def write_scene(
             "ego_speed": float((ego_speeds or {}).get(agent.agent_id, 0.0)),
         }
         for c in range(len(agent.camera_intrinsics)):
-            _atomic_write(agent_dir / f"{ts}_camera{c}.png", _png_bytes(agent.camera_images[c]))
+            write_bytes(agent_dir / f"{ts}_camera{c}.png", _png_bytes(agent.camera_images[c]))
             extrinsic_ue = agent.camera_extrinsics[c].astype(np.float64) @ _OPENCV_TO_UE4.T
             doc[f"camera{c}"] = {
                 "cords": _camera_cords(agent.lidar_pose, extrinsic_ue),
@@ -621,8 +604,8 @@ def write_scene(
         own = boxes.get(agent.agent_id)
         doc["stamp_ego_box"] = None if own is None else [float(v) for v in own]
         doc["stamp_lidar_hits"] = {vid: int(h) for vid, h in zip(vehicle_ids, agent.lidar_hits.tolist())}
-        _atomic_write(agent_dir / f"{ts}.yaml", _dump_yaml(doc))
-    _atomic_write(scenario_dir / MAP_FILE, _dump_yaml(_map_dict(scene.road_map)))
+        write_bytes(agent_dir / f"{ts}.yaml", _dump_yaml(doc))
+    write_bytes(scenario_dir / MAP_FILE, _dump_yaml(_map_dict(scene.road_map)))
     return scenario_dir
 
 

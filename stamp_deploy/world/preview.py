@@ -3,8 +3,6 @@ their LiDAR points, the ego's BEV label rasters, and every camera image."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -14,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
 
+from ..atomic import atomic_path  # noqa: E402
 from ..spec import FeatureSpec  # noqa: E402
 from .labels import bev_dynamic, bev_static  # noqa: E402
 from .sample import CAMERA_NAMES, Scene  # noqa: E402
@@ -32,18 +31,10 @@ def _corners(x, y, l, w, yaw):
 def save_figure(fig, out: str | Path, dpi: int = 110) -> Path:
     """Write a figure atomically (temp file in the target folder, then rename)."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=out.suffix or ".png", dir=out.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a figure is an ordinary file
-        os.replace(tmp, out)
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         plt.close(fig)
     return out
 

@@ -9,12 +9,12 @@ metrics measured on the test split. Loading a model checks the digest first.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..atomic import sha256_file
 from ..spec import FeatureSpec
 
 __all__ = ["ZooError", "ModelCard", "zoo_dir", "list_cards", "load_card", "load_model", "sha256_file", "CARD_SCHEMA_VERSION"]
@@ -37,14 +37,6 @@ def zoo_dir() -> Path:
     import stamp_zoo
 
     return Path(stamp_zoo.__file__).parent
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass

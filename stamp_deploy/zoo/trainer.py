@@ -6,7 +6,6 @@ import hashlib
 import json
 import os
 import platform
-import tempfile
 import re
 from pathlib import Path
 from typing import Callable
@@ -19,7 +18,8 @@ from ..models.train import TrainRecipe, save_weights, train_model
 from ..world.dataset import SceneShards
 from .build import build_model, spec_of
 from .definitions import DEFINITIONS
-from .registry import CARD_SCHEMA_VERSION, ModelCard, ZooError, sha256_file
+from ..atomic import sha256_file, write_json
+from .registry import CARD_SCHEMA_VERSION, ModelCard, ZooError
 
 __all__ = ["ZOO_RECIPE", "NOISE_LEVELS", "architecture_of", "train_entry", "measure"]
 
@@ -43,13 +43,6 @@ def measure(model, scenes, progress: Callable[[int], None] | None = None, seed: 
     for sigma in NOISE_LEVELS:
         out["collab"][f"sigma={sigma}"] = evaluate_model(model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=progress)
     return out
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def train_entry(
@@ -116,7 +109,7 @@ def train_entry(
         schema_version=CARD_SCHEMA_VERSION,
     )
     card_path = zoo_out / f"{name}.json"
-    _atomic_text(card_path, json.dumps(card.to_dict(), indent=2) + "\n")
+    write_json(card_path, card.to_dict())
     for old in zoo_out.glob(f"{name}-*.safetensors"):  # earlier weights of this entry
         if old != weights and re.fullmatch(re.escape(name) + r"-[0-9a-f]{8}\.safetensors", old.name):
             old.unlink()
