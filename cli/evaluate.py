@@ -10,6 +10,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from stamp_deploy.atomic import write_json, write_text
+
 from .errors import clean_errors
 from .progress import progress_bar
 
@@ -57,16 +59,18 @@ def agent(
         table.add_row(name, *[f"{r[k]:.3f}" for k in keys])
     console.print(table)
     if json_out:
-        json_out.write_text(json.dumps({"model": ref, "neighbour": neighbour, "split": split, "scenes": len(scenes), "main_metric": model.main_metric,
-                                        "results": rows}, indent=2))
+        write_json(json_out, {"model": ref, "neighbour": neighbour, "split": split, "scenes": len(scenes),
+                              "main_metric": model.main_metric, "results": rows})
 
 
 @app.command()
 @clean_errors
 def hetero(
-    fits: Optional[Path] = typer.Option(None, "--fits", help="Folder with one `stamp fit-adapter` output per agent: FITS/<agent>/fit.json."),
+    fits: Optional[Path] = typer.Option(None, "--fits", help="Folder with one `stamp fit-adapter` output per agent, FITS/<agent>/fit.json "
+                                        "(default exports/fits/protocol)."),
     groups: Optional[Path] = typer.Option(None, "--groups", help="Groups file: who collaborates with whom, through which pairs."),
-    agents: List[str] = typer.Option([], "--agent", help="Agents to evaluate (default: every zoo agent)."),
+    agents: List[str] = typer.Option([], "--agent", help="Agents to evaluate: zoo names or package.module:factory (default: every zoo agent)."),
+    setting: List[str] = typer.Option([], "--setting", help="Rows to compute: non-collab, 'collab w/o CFA', STAMP (default: all)."),
     split: str = typer.Option("test", help="Split to evaluate on."),
     samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
     noise: List[float] = typer.Option([0.0, 0.2, 0.4], "--noise", help="Pose-noise sigma(s)."),
@@ -77,53 +81,63 @@ def hetero(
     figure: Optional[Path] = typer.Option(None, "--figure", help="PNG of fused features and outputs before/after alignment for one scene."),
 ) -> None:
     """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
-    from stamp_deploy.cfa.job import load_pair
-    from stamp_deploy.evaluate.hetero import HeteroSetting, evaluate_hetero
+    from stamp_deploy.cfa.job import FITS_ROOT, fit_dir_name, load_pair
+    from stamp_deploy.evaluate.hetero import SETTINGS, Group, HeteroSetting, evaluate_hetero
     from stamp_deploy.evaluate.report import hetero_markdown
+    from stamp_deploy.models.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards, default_dataset
-    from stamp_deploy.zoo.registry import list_cards, load_model
+    from stamp_deploy.zoo.registry import list_cards, load_card
 
-    if (fits is None) == (groups is None):
-        raise ValueError("give --fits (one group of everyone) or --groups FILE")
-    names = agents or [c.name for c in list_cards() if c.kind == "agent"]
-    models = {n: load_model(n) for n in names}
+    if fits is not None and groups is not None:
+        raise ValueError("give --fits (one group of everyone) or --groups FILE, not both")
     if groups is None:
-        pairs, protocols = {}, set()
+        fits = fits or FITS_ROOT / "protocol"
+    unknown = [s for s in setting if s not in SETTINGS]
+    if unknown:
+        raise ValueError(f"--setting {unknown[0]!r}: expected one of {', '.join(SETTINGS)}")
+    rows = [s for s in SETTINGS if s in setting] if setting else list(SETTINGS)
+    names = agents or [c.name for c in list_cards() if c.kind == "agent"]
+    models = {n: resolve_agent(n) for n in names}
+    if groups is None:
+        pairs, protocols = {}, {}
         for n in names:
-            pair, fit = load_pair(fits / n)
-            pairs[n] = pair
-            protocols.add((fit["protocol"]["id"], fit["protocol"]["version"]))
+            fit_json = fits / fit_dir_name(n) / "fit.json"
+            if not fit_json.exists():
+                raise FileNotFoundError(f"{fit_json}: no fit for agent {n} (make it with `stamp fit-adapter {n} --out {fit_json.parent}`)")
+            name = json.loads(fit_json.read_text()).get("protocol", {}).get("name", "protocol")
+            protocols.setdefault(name, load_card(name))
+            pairs[n] = load_pair(fit_json.parent, models[n], protocols[name])[0]
         if len(protocols) != 1:
-            raise ValueError(f"the pairs in {fits} were fitted against different protocols {sorted(protocols)}; use --groups")
-        setting = HeteroSetting(models, {"all": pairs})
+            raise ValueError(f"the pairs in {fits} were fitted against different protocols ({', '.join(sorted(protocols))}); use --groups")
+        setting_ = HeteroSetting(models, {"all": pairs})
     else:
-        from stamp_deploy.evaluate.hetero import Group
-
         from .group import resolve_members
 
         gf, decisions = resolve_members(groups)
         pairs, group_list = {}, []
         for rule in gf.rules:
+            card = load_card(rule.protocol)
             members = [a for a, (ok, _, _) in decisions[rule.name].items() if ok and a in models]
-            pairs[rule.name] = {a: load_pair(decisions[rule.name][a][2])[0] for a in members}
+            pairs[rule.name] = {a: load_pair(decisions[rule.name][a][2], models[a], card)[0] for a in members}
             group_list.append(Group(rule.name, rule.protocol, tuple(members)))
             console.print(f"group {rule.name} ({rule.protocol}): {', '.join(members) or 'nobody'} admitted")
-        setting = HeteroSetting(models, pairs, group_list)
+        setting_ = HeteroSetting(models, pairs, group_list)
     scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
-        result = evaluate_hetero(setting, scenes, sigmas=noise, seed=seed, progress=advance)
+        result = evaluate_hetero(setting_, scenes, sigmas=noise, seed=seed, progress=advance, settings=rows)
     metrics = {n: m.main_metric for n, m in models.items()}
     text = hetero_markdown(result, metrics, title=f"Heterogeneous collaboration on {split} ({len(scenes)} scenes)")
     console.print(text)
     if markdown:
-        markdown.write_text(text + "\n")
+        write_text(markdown, text + "\n")
     if json_out:
-        json_out.write_text(json.dumps({"split": split, "scenes": len(scenes), "main_metrics": metrics, "results": result}, indent=2))
+        write_json(json_out, {"split": split, "scenes": len(scenes), "settings": rows, "main_metrics": metrics, "results": result,
+                              "fits": str(fits) if fits else None, "groups": str(groups) if groups else None})
     if figure:
         from stamp_deploy.evaluate.figures import alignment_figure
         from stamp_deploy.world.preview import save_figure
 
         pick = max(range(len(scenes)), key=lambda i: (min(scenes[i].num_agents, len(names)), -i))
-        save_figure(alignment_figure(setting, scenes[pick], pick), figure)
+        save_figure(alignment_figure(setting_, scenes[pick], pick), figure)
         console.print(f"wrote {figure} (scene index {pick})")

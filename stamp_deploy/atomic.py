@@ -27,6 +27,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp = path.parent / f".tmp-{path.name}.{os.getpid()}.{secrets.token_hex(4)}{path.suffix}"
     try:
         yield tmp
+        if tmp.is_file():  # writers that create the file themselves may use 0600: give it ordinary permissions
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

@@ -99,6 +99,24 @@ def test_admission_decides_from_fit_json_and_says_why(fitted, tmp_path):
         load_groups(f)
 
 
+def test_groups_file_forms_and_default_fit_folders(tmp_path):
+    from stamp_deploy.cfa.job import default_fit_dir
+
+    f = tmp_path / "g.json"
+    f.write_text(json.dumps({"groups": [
+        {"name": "core", "protocol": "protocol", "candidates": [A4, USER]},
+        {"name": "c16", "protocol": "protocol-c16", "candidates": {A4: "fits/a4"}},
+    ]}))
+    gf = load_groups(f)
+    assert gf.candidates["core"] == {A4: Path("exports/fits/protocol") / A4, USER: Path("exports/fits/protocol/tests.test_agent_models.make_user_model")}
+    assert gf.candidates["c16"] == {A4: tmp_path / "fits/a4"}
+    assert default_fit_dir(A4, "protocol", loss="feature") == Path("exports/fits/protocol-feature") / A4
+    assert default_fit_dir(A4, "protocol-c16", kind="conv1x1") == Path("exports/fits/protocol-c16-conv1x1") / A4
+    f.write_text(json.dumps({"groups": [{"name": "x", "protocol": "protocol", "candidates": 3}]}))
+    with pytest.raises(ValueError, match=r"groups\[0\]: candidates must map agent -> fit folder, or list agent names"):
+        load_groups(f)
+
+
 def test_group_admit_cli(fitted, tiny_zoo, tmp_path):
     f = tmp_path / "groups.json"
     f.write_text(json.dumps({"groups": [
@@ -122,3 +140,62 @@ def test_alignment_figure(fitted, tmp_path):
     setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
     path = save_figure(alignment_figure(setting, fitted["scenes"][0]), tmp_path / "align.png")
     assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size > 20_000
+
+
+USER_MODULE = '''
+"""An agent model that exists only in this test's folder: its own FeatureSpec, library parts."""
+import torch
+from stamp_deploy.models.agent import AgentModel
+from stamp_deploy.models.encoders import PointPillarsEncoder
+from stamp_deploy.models.fusion import MaxFusion
+from stamp_deploy.models.heads import DetectionHead
+from stamp_deploy.spec import FeatureSpec
+
+
+def make():
+    spec = FeatureSpec.square(24, 40, 32.0)
+    torch.manual_seed(1)
+    return AgentModel("my-lidar-det", "lidar", "detection", spec, PointPillarsEncoder(spec, backbone_channels=(16, 24)),
+                      MaxFusion(), DetectionHead(spec))
+'''
+
+
+def test_a_model_defined_in_a_test_is_fitted_and_evaluated_through_the_commands(tiny_zoo, tmp_path):
+    (tmp_path / "my_agent.py").write_text(USER_MODULE)
+    stamp = str(Path(sys.executable).with_name("stamp"))
+    env = {**os.environ, "STAMP_ZOO": str(tiny_zoo["zoo"]), "COLUMNS": "200"}
+    common = ["--root", str(tiny_zoo["root"])]
+    fits = tmp_path / "fits"
+    for ref in ("my_agent:make", A4):
+        r = subprocess.run([stamp, "fit-adapter", ref, "--protocol", "protocol", "--out", str(fits / ref.replace(":", ".")),
+                            "--epochs", "1", "--hidden", "16", "--blocks", "1", "--train-samples", "4", "--val-samples", "2",
+                            "--cache", str(tmp_path / "cache"), *common], capture_output=True, text=True, env=env, cwd=tmp_path)
+        assert r.returncode == 0, r.stdout + r.stderr
+    fit = json.loads((fits / "my_agent.make" / "fit.json").read_text())
+    assert fit["agent"]["feature_spec"]["channels"] == 24 and fit["agent"]["feature_spec"]["height"] == 40
+    assert fit["pair"]["local"]["height"] == 40 and fit["pair"]["protocol"]["height"] == 64
+    out = tmp_path / "hetero.json"
+    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", "my_agent:make", "--agent", A4,
+                        "--samples", "2", "--noise", "0", "--json", str(out), "--markdown", str(tmp_path / "t.md"), *common],
+                       capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = json.loads(out.read_text())
+    assert res["main_metrics"] == {"my_agent:make": "ap@0.5", A4: "iou/vehicle"}
+    block = res["results"]["sigma=0.0"]
+    assert set(block) == set(SETTINGS)
+    for st in SETTINGS:
+        assert 0.0 <= block[st][A4]["iou/vehicle"] <= 1.0
+        assert block[st]["my_agent:make"]["num_gt"] == block["non-collab"]["my_agent:make"]["num_gt"]
+    assert "my_agent:make (ap@0.5)" in (tmp_path / "t.md").read_text()
+
+
+def test_a_pair_fitted_for_other_weights_is_refused(fitted, tiny_zoo, tmp_path):
+    from stamp_deploy.zoo.registry import load_card
+
+    stale = resolve_agent(USER)
+    with torch.no_grad():
+        next(stale.parameters()).add_(1.0)  # the agent was retrained since its pair was fitted
+    with pytest.raises(ValueError, match="fitted for other weights.*refit with `stamp fit-adapter"):
+        load_pair(fitted["out"] / USER.replace(":", "."), stale, load_card("protocol", tiny_zoo["zoo"]))
+    pair, _ = load_pair(fitted["out"] / A4, fitted["agents"][A4], load_card("protocol", tiny_zoo["zoo"]))
+    assert pair.adapter.dst.channels == 64

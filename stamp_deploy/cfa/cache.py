@@ -64,7 +64,8 @@ class FeatureCache:
         self.dir = Path(root) / f"{model_name}-{split}-{num_scenes}-{key}"
         self.num_scenes = int(num_scenes)
         self._handles: dict[int, object] = {}
-        self.build_seconds = 0.0
+        self.build_seconds = 0.0  # spent building in this run (0 when reused)
+        self.pass_seconds = 0.0  # one encoder pass over the scenes, as measured when the cache was built
         self.reused = False
 
     @property
@@ -87,6 +88,7 @@ class FeatureCache:
         """Compute (or complete) the cache; a complete, matching one is reused as is."""
         if self.is_complete():
             self.reused = True
+            self.pass_seconds = float(json.loads(self.manifest_path.read_text()).get("build_seconds", 0.0))
             if progress:
                 progress(self.num_scenes)
             return self
@@ -109,7 +111,7 @@ class FeatureCache:
             elif progress:
                 progress(len(idx))
             shards.append({"file": path.name, "indices": [idx[0], idx[-1]]})
-        self.build_seconds = time.perf_counter() - t0
+        self.build_seconds = self.pass_seconds = time.perf_counter() - t0
         write_json(self.manifest_path, {"identity": self.identity, "shards": shards, "build_seconds": round(self.build_seconds, 2)})
         return self
 

@@ -186,6 +186,8 @@ def fit_pair(
             "fit": round(state["wall_s"], 2),
             "validation": round(time.perf_counter() - t_val, 2),
             "feature_cache_build": {k: round(c.build_seconds, 2) for k, c in caches.items()},
+            # without the cache, every epoch would run both frozen encoders over the training scenes again
+            "encoders_without_cache": round(recipe.epochs * (local.pass_seconds + proto.pass_seconds), 2),
         },
         "feature_cache": {k: {"dir": str(c.dir), "reused": c.reused, "model_sha256": c.digest} for k, c in caches.items()},
         "validation": validation,

@@ -15,7 +15,9 @@ Groups file (JSON)::
         ...
     ]}
 
-Candidate paths are relative to the groups file. Admission criteria:
+Candidate paths are relative to the groups file; a list of agent names
+instead of a mapping means their default fit folders
+(``exports/fits/<protocol>/<agent>``, where ``stamp fit-adapter`` writes). Admission criteria:
 ``min_protocol_metric`` (the protocol's main metric on the candidate's
 adapted features), ``min_local_metric`` (the candidate's own metric on
 reverted protocol features), ``max_feature_mse_adapt``.
@@ -26,6 +28,8 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .job import default_fit_dir
 
 __all__ = ["GroupRule", "GroupsFile", "admit", "load_groups", "CRITERIA"]
 
@@ -108,5 +112,11 @@ def load_groups(path: str | Path) -> GroupsFile:
         if g["name"] in candidates:
             raise ValueError(f"{where}: duplicate group name {g['name']!r}")
         rules.append(GroupRule(g["name"], g["protocol"], dict(g.get("admission", {}))))
-        candidates[g["name"]] = {agent: (path.parent / d) for agent, d in g["candidates"].items()}
+        cands = g["candidates"]
+        if isinstance(cands, list) and all(isinstance(a, str) for a in cands):
+            candidates[g["name"]] = {a: default_fit_dir(a, g["protocol"]) for a in cands}
+        elif isinstance(cands, dict) and all(isinstance(d, str) for d in cands.values()):
+            candidates[g["name"]] = {agent: (path.parent / d) for agent, d in cands.items()}
+        else:
+            raise ValueError(f"{where}: candidates must map agent -> fit folder, or list agent names")
     return GroupsFile(path, rules, candidates)

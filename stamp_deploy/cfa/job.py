@@ -17,7 +17,7 @@ from .cache import FeatureCache, default_cache_root
 from .fit import FitRecipe, fit_pair
 from .translator import AdapterReverterPair
 
-__all__ = ["fit_adapter", "load_protocol", "load_pair"]
+__all__ = ["FITS_ROOT", "default_fit_dir", "fit_adapter", "fit_dir_name", "load_protocol", "load_pair"]
 
 
 def load_protocol(name: str, zoo=None):
@@ -28,16 +28,51 @@ def load_protocol(name: str, zoo=None):
     return card, load_model(card)
 
 
-def load_pair(fit_dir: str | Path) -> tuple[AdapterReverterPair, dict]:
-    """The fitted pair and fit.json of a ``stamp fit-adapter`` output folder."""
+def fit_dir_name(agent_ref: str) -> str:
+    """The folder name of an agent's fit inside a fits folder (``FITS/<name>/fit.json``)."""
+    return agent_ref.replace(":", ".")
+
+
+FITS_ROOT = Path("exports") / "fits"
+
+
+def default_fit_dir(agent_ref: str, protocol: str, loss: str = "both", kind: str = "convnext") -> Path:
+    """Where ``stamp fit-adapter`` writes without ``--out``: ``exports/fits/<protocol>[-<loss>][-<kind>]/<agent>``.
+
+    The paper's recipe (both losses, ConvNeXt blocks) gets the plain protocol
+    folder; an ablation gets its own, so it never overwrites the real pair.
+    """
+    variant = protocol + ("" if loss == "both" else f"-{loss}") + ("" if kind == "convnext" else f"-{kind}")
+    return FITS_ROOT / variant / fit_dir_name(agent_ref)
+
+
+def load_pair(fit_dir: str | Path, agent=None, protocol_card=None) -> tuple[AdapterReverterPair, dict]:
+    """The fitted pair and fit.json of a ``stamp fit-adapter`` output folder.
+
+    With ``agent`` (the model the pair will serve) and ``protocol_card``, a fit
+    made for other weights (a retrained agent or protocol) is refused: its pair
+    would translate features that no longer exist.
+    """
     from ..models.train import load_weights
+    from .cache import model_digest
 
     d = Path(fit_dir)
     fit_json = d / "fit.json"
     if not fit_json.exists():
         raise FileNotFoundError(f"{fit_json}: no fit.json (not a finished `stamp fit-adapter` folder)")
-    fit = json.loads(fit_json.read_text())
-    pair = AdapterReverterPair.from_config(fit["pair"])
+    try:
+        fit = json.loads(fit_json.read_text())
+        config = fit["pair"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{fit_json}: not a fit.json written by `stamp fit-adapter` ({exc})") from None
+    redo = f"refit with `stamp fit-adapter {fit.get('agent', {}).get('ref', 'AGENT')} --out {d}`"
+    if agent is not None and fit["agent"]["sha256"] != model_digest(agent):
+        raise ValueError(f"{fit_json}: the pair was fitted for other weights of {fit['agent']['ref']} "
+                         f"(model digest {fit['agent']['sha256'][:12]}, now {model_digest(agent)[:12]}); {redo}")
+    if protocol_card is not None and fit["protocol"].get("weights_sha256") != protocol_card.protocol.get("weights_sha256"):
+        raise ValueError(f"{fit_json}: the pair was fitted against protocol weights {str(fit['protocol'].get('weights_sha256'))[:12]}, "
+                         f"the zoo's {protocol_card.name} is {str(protocol_card.protocol.get('weights_sha256'))[:12]}; {redo}")
+    pair = AdapterReverterPair.from_config(config)
     load_weights(pair, d / "pair.safetensors")
     pair.eval()
     return pair, fit
@@ -48,7 +83,7 @@ def fit_adapter(
     protocol_name: str,
     out_dir: str | Path,
     recipe: FitRecipe = FitRecipe(),
-    train_samples: int = 200,
+    train_samples: int = 100,
     val_samples: int = 50,
     root: str | Path | None = None,
     seed: int = 0,
@@ -78,7 +113,7 @@ def fit_adapter(
     world = json.loads((data / "world.json").read_text())
     data_id = {"world_digest": world["digest"], "dataset_seed": world["seed"]}
 
-    agent_name = agent_ref.replace(":", ".")
+    agent_name = fit_dir_name(agent_ref)
     cache_root = Path(cache_root) if cache_root else default_cache_root()
     caches = {
         "local_train": FeatureCache(cache_root, agent, agent_name, data_id, "train", len(train_scenes)),

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 
 from .agent import check_agent_model
 
@@ -17,6 +19,8 @@ def resolve_agent(ref: str, zoo=None):
     """
     if ":" in ref:
         module_name, _, attr = ref.partition(":")
+        if os.getcwd() not in sys.path:  # like `python -m`: a module beside the user is found
+            sys.path.append(os.getcwd())
         try:
             module = importlib.import_module(module_name)
         except ImportError as exc:

@@ -7,7 +7,10 @@ Table 3): (1) LiDAR, a second encoder family, attention fusion, detection;
 (2) camera, pyramid fusion, detection; (3) LiDAR PointPillars, pyramid
 fusion, static segmentation; (4) LiDAR PointPillars, pyramid fusion, dynamic
 segmentation. The protocol is a LiDAR PointPillars + pyramid + detection
-model whose BEV feature is the published protocol space.
+model whose BEV feature is the published protocol space. ``protocol-c16`` is
+the same model compressed to 16 channels (the paper's channel ablation): a
+second, cheaper protocol space (4x less to transmit), so that an agent can
+belong to two collaboration groups with one pair for each.
 """
 
 from __future__ import annotations
@@ -22,6 +25,17 @@ DEFINITIONS: dict[str, dict] = {
         "description": "Published protocol model: PointPillars + pyramid fusion + centre-based detection.",
         "protocol": {"id": "stamp-sim", "version": "1.0"},
         "feature_spec": {"channels": 64, "cells": 64},
+        "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64]}},
+        "fusion": {"name": "pyramid", "args": {}},
+        "head": {"name": "detection", "args": {}},
+    },
+    "protocol-c16": {
+        "kind": "protocol",
+        "modality": "lidar",
+        "task": "detection",
+        "description": "Compressed protocol: the protocol's architecture with a 16-channel BEV feature (4x less to send).",
+        "protocol": {"id": "stamp-sim-c16", "version": "1.0"},
+        "feature_spec": {"channels": 16, "cells": 64},
         "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64]}},
         "fusion": {"name": "pyramid", "args": {}},
         "head": {"name": "detection", "args": {}},
