@@ -16,7 +16,7 @@ err_console = Console(stderr=True)
 # Expected failures: bad input the user can fix (every input error of the
 # library is a ValueError subclass or DatasetError). Anything else is a bug
 # and keeps its traceback.
-EXPECTED = (ValueError, DatasetError, FileNotFoundError, PermissionError)
+EXPECTED = (ValueError, DatasetError, FileNotFoundError, FileExistsError, PermissionError)
 
 
 def clean_errors(fn):

@@ -6,7 +6,7 @@ import typer
 
 from stamp_deploy import __version__
 
-from . import evaluate, fit, group, world, zoo
+from . import bench, evaluate, fit, group, pack, world, zoo
 
 app = typer.Typer(
     help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
@@ -18,6 +18,10 @@ app.add_typer(zoo.app, name="zoo")
 app.add_typer(evaluate.app, name="eval")
 app.command("fit-adapter")(fit.fit_adapter)
 app.add_typer(group.app, name="group")
+app.command("export")(pack.export)
+app.command("verify")(pack.verify)
+app.add_typer(pack.keys_app, name="keys")
+app.add_typer(bench.app, name="bench")
 
 
 def _version(value: bool) -> None:

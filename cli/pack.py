@@ -1,0 +1,102 @@
+"""`stamp export`, `stamp verify`, `stamp keys`: packs for vehicles."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from .errors import clean_errors
+
+console = Console()
+keys_app = typer.Typer(help="Signing keys for packs (OpenSSF model signing, local elliptic-curve keys).", no_args_is_help=True)
+
+
+@clean_errors
+def export(
+    fit_dir: Path = typer.Argument(..., help="A `stamp fit-adapter` output folder (pair.safetensors + fit.json)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Pack folder (default exports/packs/NAME); replaced atomically."),
+    name: Optional[str] = typer.Option(None, "--name", help="Pack name (default GROUP--AGENT)."),
+    group: Optional[str] = typer.Option(None, "--group", help="Collaboration group the pack is for (default: the protocol)."),
+    fp16: bool = typer.Option(False, "--fp16", help="Add fp16-weight twins (checked: task metric within 0.005 of fp32)."),
+    fmt: str = typer.Option("onnx", "--format", help="onnx, or triton to also lay out a Triton model repository."),
+    sign_key: Optional[Path] = typer.Option(None, "--sign-key", help="Private key from `stamp keys generate`."),
+    golden: int = typer.Option(2, help="Golden samples (test-split scenes) recorded for `stamp verify`."),
+    task_scenes: int = typer.Option(20, help="Test scenes on which the fp16 twins' task metric is compared."),
+    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed."),
+) -> None:
+    """Export a fitted adapter/reverter pair as a pack: two ONNX files, golden samples and a manifest."""
+    from stamp_deploy.export.exporter import default_pack_name, export_pack
+
+    if fmt not in ("onnx", "triton"):
+        raise ValueError(f"--format {fmt!r}: expected onnx or triton")
+    if out is None:
+        fit = json.loads((fit_dir / "fit.json").read_text()) if (fit_dir / "fit.json").exists() else None
+        if fit is None:
+            raise FileNotFoundError(f"{fit_dir / 'fit.json'}: no fit.json (not a finished `stamp fit-adapter` folder)")
+        out = Path("exports") / "packs" / (name or default_pack_name(fit["agent"]["ref"], group or fit["protocol"]["name"]))
+    m = export_pack(fit_dir, out, name=name, group=group, fp16=fp16, triton=fmt == "triton", sign_key=sign_key,
+                    golden_samples=golden, task_scenes=task_scenes, root=root, seed=seed,
+                    stage=lambda msg: console.print(f"[dim]{msg}...[/]"))
+    sizes = {k: e.size_bytes for k, e in m.models.items()}
+    fp32 = sizes["adapter"] + sizes["reverter"]
+    line = f"pack {m.name} -> {out}: adapter + reverter {fp32:,} bytes ({fp32 / 2**20:.3f} MiB)"
+    if fp16:
+        h = sizes["adapter.fp16"] + sizes["reverter.fp16"]
+        line += f"; fp16 twins {h:,} bytes ({h / 2**20:.3f} MiB)"
+        line += "; fp16 task-metric difference " + ", ".join(f"{k} {v:.4f}" for k, v in m.fp16["task_metric"]["abs_difference"].items())
+    console.print(line, highlight=False)
+
+
+@clean_errors
+def verify(
+    pack_dir: Path = typer.Argument(..., help="Pack folder."),
+    trust: Optional[Path] = typer.Option(None, "--trust", help="Public key the pack must be signed with."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+) -> None:
+    """Check a pack's integrity (digests, files, ONNX graphs vs manifest, signature) and torch/ONNX parity."""
+    from stamp_deploy.pack.integrity import check_pack
+
+    manifest, problems = check_pack(pack_dir, trust)
+    report: dict = {"pack": str(pack_dir), "integrity": {"ok": not problems, "problems": problems}}
+    if manifest is not None and not problems:
+        from stamp_deploy.export.parity import parity_report
+
+        report["parity"] = parity_report(pack_dir, manifest)
+        if manifest.fp16:
+            report["fp16_task_metric"] = manifest.fp16["task_metric"]
+        report["signed"] = trust is not None
+    ok = not problems and report.get("parity", {}).get("ok", False)
+    report["ok"] = ok
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+    else:
+        for p in problems:
+            console.print(f"[red]FAIL[/] {p}", highlight=False)
+        if not problems:
+            console.print(f"[green]integrity ok[/]: {len(manifest.files)} files, digests match, no external data, default domain only, "
+                          f"graphs match the manifest" + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
+            for key, r in report["parity"]["models"].items():
+                for check, d in r["checks"].items():
+                    mark = "[green]ok[/]" if d["ok"] else "[red]FAIL[/]"
+                    console.print(f"{mark} {key:<14} {check:<32} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  "
+                                  f"({r['tolerance']})", highlight=False)
+            if manifest.fp16:
+                console.print("fp16 task metric difference (recorded at export): " + ", ".join(
+                    f"{k} {v:.4f}" for k, v in manifest.fp16["task_metric"]["abs_difference"].items()), highlight=False)
+    raise typer.Exit(0 if ok else 1)
+
+
+@keys_app.command("generate")
+@clean_errors
+def generate(out: Path = typer.Option(Path("keys"), "--out", help="Folder for NAME.pem (private) and NAME.pub."),
+             name: str = typer.Option("stamp-signing", "--name", help="Key file name stem.")) -> None:
+    """Generate a P-256 signing key pair for `stamp export --sign-key` / `stamp verify --trust`."""
+    from stamp_deploy.pack.signing import generate_keys
+
+    priv, pub = generate_keys(out, name)
+    console.print(f"wrote {priv} (private, keep it) and {pub} (give it to whoever verifies)")

@@ -1,0 +1,1 @@
+"""Export (torch side): fitted pair -> ONNX pack, and torch/ONNX parity for ``stamp verify``."""

@@ -1,0 +1,210 @@
+"""``stamp export``: a fitted pair -> a pack (see :mod:`stamp_deploy.pack.manifest`).
+
+The pack is assembled in a temporary folder beside its destination and
+renamed into place only when complete (and signed, if asked), so a failed or
+interrupted export leaves no half pack behind and an existing pack is
+replaced in one step.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import os
+import secrets
+import shutil
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+from safetensors.numpy import save_file
+
+from .. import __version__
+from ..atomic import sha256_file, write_bytes, write_text
+from ..cfa.job import fit_dir_name, load_pair, load_protocol
+from ..models.resolve import resolve_agent
+from ..pack.integrity import graph_io
+from ..pack.manifest import MANIFEST, PACK_NAME, Manifest, PackError
+from ..pack.triton import triton_files
+from ..world.dataset import SceneShards, default_dataset, generate_split
+from ..world.loader import collate_scenes
+from ..world.simulate import WorldConfig
+from .onnx_graph import OPSET, count_parameters, export_module, fp16_weights
+from .parity import TASK_TOLERANCE, task_metrics
+
+__all__ = ["export_pack", "default_pack_name"]
+
+GOLDEN_FILE = "golden.safetensors"
+SOURCE_FILE = "source/pair.safetensors"
+
+
+def default_pack_name(agent_ref: str, group: str) -> str:
+    return f"{group}--{fit_dir_name(agent_ref)}"
+
+
+def _entry(model: onnx.ModelProto, file: str, data: bytes, precision: str, in_spec, out_spec) -> dict:
+    (iname, idtype, ishape), (oname, odtype, oshape) = graph_io(model.graph.input[0]), graph_io(model.graph.output[0])
+    return {
+        "file": file, "sha256": _sha(data), "size_bytes": len(data), "opset": OPSET, "precision": precision,
+        "input": {"name": iname, "dtype": idtype, "shape": ishape},
+        "output": {"name": oname, "dtype": odtype, "shape": oshape},
+        "input_spec": in_spec.to_dict(), "output_spec": out_spec.to_dict(),
+        "num_parameters": count_parameters(model),
+    }
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+@torch.no_grad()
+def _golden(agent, protocol, pair, scenes) -> dict[str, np.ndarray]:
+    local, proto = [], []
+    for scene in scenes:
+        batch = collate_scenes([scene])
+        local.append(agent.encode(batch)[0:1])
+        proto.append(protocol.encode(batch)[0:1])
+    x_l, x_p = torch.cat(local), torch.cat(proto)
+    return {"adapter.input": x_l.numpy(), "adapter.output": pair.adapter(x_l).numpy(),
+            "reverter.input": x_p.numpy(), "reverter.output": pair.reverter(x_p).numpy()}
+
+
+def export_pack(
+    fit_dir: str | Path,
+    out_dir: str | Path,
+    name: str | None = None,
+    group: str | None = None,
+    fp16: bool = False,
+    triton: bool = False,
+    sign_key: str | Path | None = None,
+    golden_samples: int = 2,
+    task_scenes: int = 20,
+    root: str | Path | None = None,
+    seed: int = 0,
+    zoo=None,
+    stage: Callable[[str], None] | None = None,
+) -> Manifest:
+    """Export the pair in ``fit_dir`` as a pack in ``out_dir``; returns its manifest.
+
+    ``group`` names the collaboration group the pack is for (default: the
+    protocol's name). With ``fp16``, fp16-weight twins are added and their
+    task metric on ``task_scenes`` test scenes must be within 0.005 of the
+    fp32 pack's, or the export fails.
+    """
+    stage = stage or (lambda msg: None)
+    fit_dir, out_dir = Path(fit_dir), Path(out_dir)
+    fit_json = fit_dir / "fit.json"
+    if not fit_json.exists():
+        raise FileNotFoundError(f"{fit_json}: no fit.json (not a finished `stamp fit-adapter` folder)")
+    fit = json.loads(fit_json.read_text())
+    card, protocol = load_protocol(fit["protocol"]["name"], zoo)
+    agent = resolve_agent(fit["agent"]["ref"], zoo)
+    pair, fit = load_pair(fit_dir, agent, card)
+    group = group or card.name
+    name = name or default_pack_name(fit["agent"]["ref"], group)
+    if not PACK_NAME.match(name):
+        raise PackError(f"pack name {name!r}: use letters, digits, '_', '.', '-' (at most 128)")
+    if sign_key is not None and not Path(sign_key).is_file():
+        raise FileNotFoundError(f"{sign_key}: no such signing key (make one with `stamp keys generate`)")
+    for m in (agent, protocol, pair):
+        m.eval()
+
+    stage("golden samples from the test split")
+    data = default_dataset(root, seed)
+    n_test = max(golden_samples, task_scenes if fp16 else 0)
+    generate_split(data, "test", n_test, WorldConfig(), seed=seed, workers=2)
+    scenes = SceneShards(data, "test")[:n_test]
+    golden = _golden(agent, protocol, pair, scenes[:golden_samples])
+
+    stage("exporting adapter and reverter to ONNX")
+    graphs = {
+        "adapter": export_module(pair.adapter, torch.from_numpy(golden["adapter.input"]), "local_bev", "protocol_bev"),
+        "reverter": export_module(pair.reverter, torch.from_numpy(golden["reverter.input"]), "protocol_bev", "local_bev"),
+    }
+    specs = {"adapter": (pair.local, pair.protocol), "reverter": (pair.protocol, pair.local)}
+    blobs = {k: g.SerializeToString() for k, g in graphs.items()}
+    entries = {k: _entry(graphs[k], f"{k}.onnx", blobs[k], "fp32", *specs[k]) for k in graphs}
+    fp16_info = None
+    if fp16:
+        stage("fp16 twins and their task metric")
+        for k in list(graphs):
+            g16 = fp16_weights(graphs[k])
+            blobs[f"{k}.fp16"] = g16.SerializeToString()
+            entries[f"{k}.fp16"] = _entry(g16, f"{k}.fp16.onnx", blobs[f"{k}.fp16"], "fp16-weights", *specs[k])
+        test = scenes[:task_scenes]
+        m32 = task_metrics({"adapter": blobs["adapter"], "reverter": blobs["reverter"]}, agent, protocol, test)
+        m16 = task_metrics({"adapter": blobs["adapter.fp16"], "reverter": blobs["reverter.fp16"]}, agent, protocol, test)
+        deltas = {f"{side}/{k}": abs(m16[side][k] - m32[side][k]) for side in ("protocol_metric_on_adapted", "local_metric_on_reverted")
+                  for k in m32[side]}
+        fp16_info = {"mode": "fp16 weights cast to fp32 at load; inputs, outputs and compute fp32",
+                     "task_metric": {"split": "test", "scenes": len(test), "fp32": m32, "fp16": m16,
+                                     "abs_difference": deltas, "tolerance": TASK_TOLERANCE}}
+        worst = max(deltas.values())
+        if worst > TASK_TOLERANCE:
+            raise PackError(f"fp16 twins change the task metric by {worst:.4f} (> {TASK_TOLERANCE}) on {len(test)} test scenes: {deltas}")
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.parent / f".tmp-{out_dir.name}.{os.getpid()}.{secrets.token_hex(4)}"
+    tmp.mkdir()
+    try:
+        stage("writing the pack")
+        files: dict[str, str] = {}
+        for k, e in entries.items():
+            write_bytes(tmp / e["file"], blobs[k])
+            files[e["file"]] = e["sha256"]
+        save_file({k: np.ascontiguousarray(v) for k, v in golden.items()}, str(tmp / GOLDEN_FILE))
+        (tmp / "source").mkdir()
+        shutil.copyfile(fit_dir / "pair.safetensors", tmp / SOURCE_FILE)
+        for rel in (GOLDEN_FILE, SOURCE_FILE):
+            os.chmod(tmp / rel, 0o644)
+            files[rel] = sha256_file(tmp / rel)
+        manifest_data = {
+            "schema_version": 1,
+            "name": name,
+            "group": group,
+            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "protocol": {"name": card.name, "id": card.protocol["id"], "version": card.protocol["version"],
+                         "weights_sha256": card.protocol["weights_sha256"], "feature_spec": protocol.feature_spec.to_dict()},
+            "agent": {"ref": fit["agent"]["ref"], "model_sha256": fit["agent"]["sha256"], "feature_spec": agent.feature_spec.to_dict(),
+                      "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
+            "models": entries,
+            "files": files,
+            "golden": {"file": GOLDEN_FILE, "samples": golden_samples, "split": "test"},
+            "source": {"file": SOURCE_FILE, "pair": pair.config()},
+            "num_parameters": pair.num_parameters(),
+            "fit": {"recipe": fit["recipe"], "validation": fit["validation"], "wall_s": fit["wall_s"], "data": fit["data"]},
+            "fp16": fp16_info,
+            "tools": {"stamp": __version__, "torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__},
+        }
+        if triton:
+            manifest_for_triton = Manifest.model_validate(manifest_data)
+            for rel, (text, source) in triton_files(name, manifest_for_triton.models).items():
+                if text is not None:
+                    write_text(tmp / rel, text)
+                else:
+                    (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(tmp / source, tmp / rel)
+                    os.chmod(tmp / rel, 0o644)
+                files[rel] = sha256_file(tmp / rel)
+        manifest = Manifest.model_validate(manifest_data)  # validated on write
+        write_text(tmp / MANIFEST, manifest.to_json())
+        if sign_key is not None:
+            stage("signing")
+            from ..pack.signing import sign_pack
+
+            sign_pack(tmp, sign_key)
+        old = None
+        if out_dir.exists():
+            old = out_dir.parent / f".old-{out_dir.name}.{secrets.token_hex(4)}"
+            os.replace(out_dir, old)
+        os.replace(tmp, out_dir)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return manifest

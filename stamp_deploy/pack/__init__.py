@@ -1,0 +1,4 @@
+"""Packs: the manifest schema, integrity checks, signatures and the Triton layout.
+
+Torch-free: the vehicle runtime imports this, and so does ``stamp verify``.
+"""

@@ -1,0 +1,197 @@
+"""The pack manifest: the contract between a pack and whoever loads it (no torch).
+
+A pack is a folder::
+
+    manifest.json            this schema (validated on write and on every load)
+    adapter.onnx             input ``local_bev``    -> output ``protocol_bev``
+    reverter.onnx            input ``protocol_bev`` -> output ``local_bev``
+    adapter.fp16.onnx        optional fp16 twins (fp16 weights, fp32 I/O)
+    reverter.fp16.onnx
+    golden.safetensors       real input/output pairs from the test split
+    source/pair.safetensors  the fitted pair's weights, for torch/ONNX parity checks
+    triton/...               optional Triton model repository layout
+    pack.sig                 optional signature (OpenSSF model signing) over all of the above
+
+Every file but ``manifest.json`` and ``pack.sig`` is listed with its sha256 in
+``files``; a loader refuses anything unlisted, missing or changed. Shapes use
+``-1`` for the batch axis when it is dynamic.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = [
+    "SCHEMA_VERSION", "MANIFEST", "SIGNATURE", "PackError", "TensorInfo", "ModelEntry", "Manifest",
+    "load_manifest", "manifest_json_schema", "PACK_NAME",
+]
+
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+SIGNATURE = "pack.sig"
+MAX_MANIFEST_BYTES = 1 << 20
+PACK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
+ROLES = ("adapter", "reverter")
+
+
+class PackError(ValueError):
+    """A pack is broken, hostile or does not match what the loader expects."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Spec(_Strict):
+    channels: int = Field(gt=0)
+    height: int = Field(gt=0)
+    width: int = Field(gt=0)
+    x_min: float
+    y_min: float
+    x_max: float
+    y_max: float
+
+
+class TensorInfo(_Strict):
+    name: str
+    dtype: Literal["float32", "float16"]
+    shape: list[int]  # -1: dynamic batch axis
+
+    @field_validator("shape")
+    @classmethod
+    def _shape(cls, v: list[int]) -> list[int]:
+        if len(v) != 4 or any(d == 0 or d < -1 for d in v) or any(d == -1 for d in v[1:]):
+            raise ValueError(f"expected [batch, C, H, W] with batch -1 (dynamic) or > 0, got {v}")
+        return v
+
+
+class ModelEntry(_Strict):
+    file: str
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    size_bytes: int = Field(gt=0)
+    opset: int = Field(ge=17)
+    precision: Literal["fp32", "fp16-weights"]  # fp16-weights: fp16 initializers cast to fp32; I/O and compute fp32
+    input: TensorInfo
+    output: TensorInfo
+    input_spec: Spec
+    output_spec: Spec
+    num_parameters: int = Field(ge=0)
+
+
+class Identity(_Strict):
+    name: str
+    id: str
+    version: str
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    feature_spec: Spec
+
+
+class AgentIdentity(_Strict):
+    ref: str
+    model_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    feature_spec: Spec
+    task: Optional[str] = None
+    main_metric: str
+
+
+class Golden(_Strict):
+    file: str
+    samples: int = Field(gt=0)
+    split: str
+
+
+class Source(_Strict):
+    file: str
+    pair: dict  # AdapterReverterPair.config()
+
+
+class Manifest(_Strict):
+    schema_version: Literal[1]
+    name: str
+    group: str
+    created: str
+    protocol: Identity
+    agent: AgentIdentity
+    models: dict[str, ModelEntry]
+    files: dict[str, str]  # relative path -> sha256
+    golden: Golden
+    source: Source
+    num_parameters: dict[str, int]
+    fit: dict  # recipe, validation measures and wall times from fit.json
+    fp16: Optional[dict] = None  # how the twins were made and what they measured
+    tools: dict[str, str]
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not PACK_NAME.match(v):
+            raise ValueError(f"pack name {v!r}: use letters, digits, '_', '.', '-' (at most 128)")
+        return v
+
+    @field_validator("files")
+    @classmethod
+    def _files(cls, v: dict[str, str]) -> dict[str, str]:
+        for path, digest in v.items():
+            p = Path(path)
+            if p.is_absolute() or ".." in p.parts or "\\" in path or path in (MANIFEST, SIGNATURE) or not path:
+                raise ValueError(f"file entry {path!r}: must be a relative path inside the pack")
+            if not re.fullmatch(r"[0-9a-f]{64}", digest):
+                raise ValueError(f"file entry {path!r}: sha256 {digest!r} is not 64 hex digits")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Manifest":
+        for role in ROLES:
+            if role not in self.models:
+                raise ValueError(f"models: missing {role!r}")
+        for key, m in self.models.items():
+            role = key.split(".")[0]
+            if role not in ROLES:
+                raise ValueError(f"models: unknown entry {key!r} (expected adapter, reverter and their .fp16 twins)")
+            if self.files.get(m.file) != m.sha256:
+                raise ValueError(f"models.{key}: file {m.file!r} is not listed in files with the same sha256")
+            want = ("local_bev", "protocol_bev") if role == "adapter" else ("protocol_bev", "local_bev")
+            if (m.input.name, m.output.name) != want:
+                raise ValueError(f"models.{key}: input/output must be named {want[0]} -> {want[1]}")
+        for f in (self.golden.file, self.source.file):
+            if f not in self.files:
+                raise ValueError(f"{f!r} is not listed in files")
+        return self
+
+    def to_json(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), indent=2) + "\n"
+
+
+def manifest_json_schema() -> dict:
+    """The JSON Schema of ``manifest.json`` (for tools outside Python)."""
+    return Manifest.model_json_schema()
+
+
+def _first_error(exc: ValidationError) -> str:
+    e = exc.errors()[0]
+    where = ".".join(str(x) for x in e["loc"]) or "(top level)"
+    return f"{where}: {e['msg']}"
+
+
+def load_manifest(pack_dir: str | Path) -> Manifest:
+    """Read and validate ``manifest.json``; every problem is a PackError naming the pack and field."""
+    path = Path(pack_dir) / MANIFEST
+    if not path.is_file() or path.is_symlink():
+        raise PackError(f"{path}: missing (not a pack folder?)")
+    if path.stat().st_size > MAX_MANIFEST_BYTES:
+        raise PackError(f"{path}: {path.stat().st_size} bytes, over the {MAX_MANIFEST_BYTES} byte limit")
+    try:
+        data = json.loads(path.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise PackError(f"{path}: not JSON ({exc})") from None
+    if isinstance(data, dict) and data.get("schema_version") != SCHEMA_VERSION:
+        raise PackError(f"{path}: schema_version {data.get('schema_version')!r}, this stamp reads {SCHEMA_VERSION}")
+    try:
+        return Manifest.model_validate(data)
+    except ValidationError as exc:
+        raise PackError(f"{path}: {_first_error(exc)}") from None
