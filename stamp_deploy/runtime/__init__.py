@@ -1,0 +1,1 @@
+"""The vehicle runtime: onnxruntime engine, wire message and server (no torch)."""

@@ -1,0 +1,213 @@
+"""The vehicle engine: many group packs in one process, in onnxruntime (no torch).
+
+A vehicle belongs to one or more collaboration groups and holds one pack per
+group. For each group the engine turns the vehicle's local BEV feature into a
+broadcast message (adapter) and a received message back into a local feature
+in the ego's frame (reverter, then a warp by the relative pose over the
+FeatureSpec's metric extent).
+
+Packs are loaded only after the checks of :mod:`stamp_deploy.pack.integrity`
+(and a trusted signature, if a key is configured); the bytes handed to
+onnxruntime are the bytes whose digest was checked. All sessions share one
+global onnxruntime thread pool (set once, before the first session), and
+``InferenceSession.run`` is thread-safe, so one engine serves many threads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import onnxruntime as ort
+
+from ..geometry.grid import warp_features_np
+from ..geometry.pose import bev_affine_theta, relative_transform
+from ..pack.integrity import require_intact
+from ..pack.manifest import Manifest, ModelEntry, PackError
+from ..spec import FeatureSpec
+from .message import Message, MessageError, decode, encode
+
+__all__ = ["Engine", "LoadedPack", "EngineError"]
+
+_POOL_LOCK = threading.Lock()
+_POOL_THREADS: int | None = None
+
+
+class EngineError(ValueError):
+    """A request the engine refuses: unknown pack or group, or a message that does not fit."""
+
+
+def _global_pool(threads: int) -> int:
+    """Size onnxruntime's global thread pool once per process (later engines reuse it)."""
+    global _POOL_THREADS
+    with _POOL_LOCK:
+        if _POOL_THREADS is None:
+            ort.set_global_thread_pool_sizes(intra_op_num_threads=threads, inter_op_num_threads=1)
+            _POOL_THREADS = threads
+        return _POOL_THREADS
+
+
+@dataclass
+class LoadedPack:
+    manifest: Manifest
+    path: Path
+    sessions: dict[str, ort.InferenceSession]  # "adapter", "reverter" (fp32, or the fp16 twins when asked)
+    entries: dict[str, ModelEntry]
+
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def group(self) -> str:
+        return self.manifest.group
+
+    @property
+    def local_spec(self) -> FeatureSpec:
+        return FeatureSpec.from_dict(self.manifest.agent.feature_spec.model_dump())
+
+    @property
+    def protocol_spec(self) -> FeatureSpec:
+        return FeatureSpec.from_dict(self.manifest.protocol.feature_spec.model_dump())
+
+
+class Engine:
+    """Load, unload and run group packs. ``threads``: size of the shared intra-op pool."""
+
+    def __init__(self, threads: int = 2, trust: str | Path | None = None, fp16: bool = False,
+                 optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
+        self.threads = _global_pool(threads)
+        self.trust = Path(trust) if trust else None
+        self.fp16 = fp16
+        self.optimization = optimization
+        self._packs: dict[str, LoadedPack] = {}
+        self._lock = threading.RLock()
+
+    # -- loading ---------------------------------------------------------------------------
+    def _session(self, pack_dir: Path, entry: ModelEntry) -> ort.InferenceSession:
+        data = (pack_dir / entry.file).read_bytes()
+        if hashlib.sha256(data).hexdigest() != entry.sha256:  # the bytes we run are the bytes we checked
+            raise PackError(f"{pack_dir / entry.file}: changed while loading (sha256 mismatch)")
+        opts = ort.SessionOptions()
+        opts.use_per_session_threads = False
+        opts.graph_optimization_level = self.optimization
+        return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+
+    def load(self, pack_dir: str | Path, trust: str | Path | None = None) -> LoadedPack:
+        """Check and load a pack; replaces a loaded pack of the same name. One pack per group."""
+        pack_dir = Path(pack_dir)
+        manifest = require_intact(pack_dir, trust or self.trust)
+        suffix = ".fp16" if self.fp16 else ""
+        entries = {}
+        for role in ("adapter", "reverter"):
+            key = role + suffix
+            if key not in manifest.models:
+                raise PackError(f"{pack_dir}: no {key} model (export it with --fp16)")
+            entries[role] = manifest.models[key]
+        sessions = {role: self._session(pack_dir, e) for role, e in entries.items()}
+        pack = LoadedPack(manifest, pack_dir, sessions, entries)
+        with self._lock:
+            clash = next((p for p in self._packs.values() if p.group == pack.group and p.name != pack.name), None)
+            if clash is not None:
+                raise EngineError(f"{pack_dir}: group {pack.group!r} is already served by pack {clash.name!r}; unload it first")
+            self._packs[pack.name] = pack
+        return pack
+
+    def unload(self, name: str) -> None:
+        with self._lock:
+            if name not in self._packs:
+                raise EngineError(f"no pack named {name!r} is loaded (loaded: {', '.join(self._packs) or 'none'})")
+            del self._packs[name]
+
+    @property
+    def packs(self) -> dict[str, LoadedPack]:
+        with self._lock:
+            return dict(self._packs)
+
+    def pack(self, name: str) -> LoadedPack:
+        with self._lock:
+            if name not in self._packs:
+                raise EngineError(f"no pack named {name!r} is loaded (loaded: {', '.join(self._packs) or 'none'})")
+            return self._packs[name]
+
+    def for_group(self, group: str) -> LoadedPack:
+        with self._lock:
+            for p in self._packs.values():
+                if p.group == group:
+                    return p
+        raise EngineError(f"this vehicle holds no pack for group {group!r} (groups: {', '.join(sorted(self.groups)) or 'none'})")
+
+    @property
+    def groups(self) -> set[str]:
+        with self._lock:
+            return {p.group for p in self._packs.values()}
+
+    # -- running -----------------------------------------------------------------------------
+    def run(self, name: str, role: str, x: np.ndarray) -> np.ndarray:
+        """Run a pack's ``adapter`` or ``reverter`` on (N, C, H, W) input, checked against the manifest."""
+        pack = self.pack(name)
+        if role not in pack.sessions:
+            raise EngineError(f"pack {name!r} has no model {role!r} (adapter, reverter)")
+        entry = pack.entries[role]
+        want = entry.input
+        if not isinstance(x, np.ndarray) or x.dtype != np.dtype(want.dtype):
+            raise EngineError(f"{name}.{role}: input {want.name} must be {want.dtype}, got "
+                              f"{x.dtype if isinstance(x, np.ndarray) else type(x).__name__}")
+        if x.ndim != 4 or list(x.shape[1:]) != want.shape[1:] or (want.shape[0] != -1 and x.shape[0] != want.shape[0]) or x.shape[0] < 1:
+            raise EngineError(f"{name}.{role}: input {want.name} must have shape {want.shape} (-1: any batch), got {list(x.shape)}")
+        if not np.isfinite(x).all():
+            raise EngineError(f"{name}.{role}: input {want.name} has NaN or infinite values")
+        return pack.sessions[role].run(None, {want.name: x})[0]
+
+    def adapt(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
+              dtype: str = "float16") -> bytes:
+        """The broadcast message for ``local_bev`` (1, C, H, W) in ``group``'s protocol space."""
+        pack = self.for_group(group)
+        protocol_bev = self.run(pack.name, "adapter", np.asarray(local_bev, dtype=np.float32))
+        if protocol_bev.shape[0] != 1:
+            raise EngineError(f"adapt sends one feature map per message, got a batch of {protocol_bev.shape[0]}")
+        p = pack.manifest.protocol
+        msg = Message(p.id, p.version, group, str(sender), float(time.time() if timestamp is None else timestamp),
+                      tuple(float(v) for v in pose), protocol_bev.astype(dtype))
+        return encode(msg)
+
+    def check_message(self, msg: Message) -> LoadedPack:
+        pack = self.for_group(msg.group)
+        p = pack.manifest.protocol
+        if (msg.protocol_id, msg.protocol_version) != (p.id, p.version):
+            raise EngineError(f"message from {msg.sender}: protocol {msg.protocol_id} v{msg.protocol_version}, "
+                              f"group {msg.group!r} speaks {p.id} v{p.version}")
+        want = pack.entries["reverter"].input.shape[1:]
+        if list(msg.feature.shape[1:]) != want:
+            raise EngineError(f"message from {msg.sender}: feature shape {list(msg.feature.shape)}, group {msg.group!r} expects [1, {', '.join(map(str, want))}]")
+        return pack
+
+    def receive(self, message: bytes, ego_pose: Sequence[float]) -> np.ndarray:
+        """A received message as a local feature (1, C, H, W) in the ego's frame."""
+        return self.receive_many([message], ego_pose)
+
+    def receive_many(self, messages: Sequence[bytes], ego_pose: Sequence[float]) -> np.ndarray:
+        """Several messages of one group reverted in one batch and warped into the ego's frame: (N, C, H, W)."""
+        if not messages:
+            raise EngineError("no messages to receive")
+        try:
+            msgs = [decode(m) for m in messages]
+        except MessageError as exc:
+            raise EngineError(f"malformed message: {exc}") from None
+        packs = {self.check_message(m).name for m in msgs}
+        if len(packs) != 1:
+            raise EngineError(f"receive_many takes messages of one group, got groups {sorted({m.group for m in msgs})}")
+        pack = self.pack(packs.pop())
+        x = np.concatenate([m.feature.astype(np.float32) for m in msgs])
+        local = self.run(pack.name, "reverter", x)
+        spec = pack.local_spec
+        out = np.empty_like(local)
+        for k, m in enumerate(msgs):
+            theta = bev_affine_theta(relative_transform(np.asarray(m.pose), np.asarray(ego_pose, dtype=np.float64)), spec, spec)
+            out[k] = warp_features_np(local[k], theta, (spec.height, spec.width))
+        return out

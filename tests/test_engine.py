@@ -1,0 +1,153 @@
+"""The vehicle engine on real packs: adapt -> message -> receive, in onnxruntime, without torch."""
+
+import json
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from stamp_deploy.cfa.fit import FitRecipe
+from stamp_deploy.cfa.job import fit_adapter, load_pair
+from stamp_deploy.export.exporter import export_pack
+from stamp_deploy.geometry.pose import bev_affine_theta, relative_transform
+from stamp_deploy.geometry.warp import warp_features
+from stamp_deploy.pack.manifest import PackError
+from stamp_deploy.runtime.engine import Engine, EngineError
+from stamp_deploy.runtime.message import Message, decode, encode
+
+A4 = "agent4-lidar-pillars-pyramid-dynamic"
+
+
+@pytest.fixture(scope="module")
+def packs(tiny_zoo, tmp_path_factory):
+    base = tmp_path_factory.mktemp("engine")
+    fit_adapter(A4, "protocol", base / "fit", FitRecipe(epochs=1, hidden=16, blocks=1), train_samples=4, val_samples=2,
+                root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
+    kw = dict(root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+    export_pack(base / "fit", base / "p-main", fp16=True, task_scenes=2, **kw)
+    export_pack(base / "fit", base / "p-other", name="other--a4", group="other", **kw)
+    return {"main": base / "p-main", "other": base / "p-other", "fit": base / "fit"}
+
+
+def test_runtime_path_does_not_import_torch():
+    code = "import sys, stamp_deploy.runtime.engine, stamp_deploy.runtime.message; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"
+
+
+def test_adapt_and_receive_equal_torch(packs):
+    engine = Engine()
+    pack = engine.load(packs["main"])
+    assert engine.groups == {"protocol"}
+    pair, _ = load_pair(packs["fit"])
+    rng = np.random.default_rng(0)
+    local = rng.standard_normal((1, 96, 32, 32), dtype=np.float32)
+    sender_pose, ego_pose = [12.0, -4.0, 0.0, 0.0, 25.0, 0.0], [0.0, 1.0, 0.0, 0.0, -10.0, 0.0]
+    wire = engine.adapt("protocol", local, sender="cav-7", pose=sender_pose, timestamp=12.5, dtype="float32")
+    msg = decode(wire)
+    assert (msg.protocol_id, msg.group, msg.sender, msg.timestamp) == ("stamp-sim", "protocol", "cav-7", 12.5)
+    with torch.no_grad():
+        ref_proto = pair.adapter(torch.from_numpy(local))
+        assert np.abs(msg.feature - ref_proto.numpy()).max() < 1e-4
+        reverted = pair.reverter(ref_proto)
+        spec = pair.local
+        theta = bev_affine_theta(relative_transform(np.array(sender_pose), np.array(ego_pose)), spec, spec)
+        ref = warp_features(reverted, theta, (spec.height, spec.width)).numpy()
+    got = engine.receive(wire, ego_pose)
+    assert got.shape == (1, 96, 32, 32) and np.abs(got - ref).max() < 1e-4
+    # batched receive equals one by one; fp16 on the wire stays close
+    wire16 = engine.adapt("protocol", local, sender="cav-8", pose=ego_pose, timestamp=1.0)
+    both = engine.receive_many([wire, wire16], ego_pose)
+    assert np.abs(both[0] - got[0]).max() < 1e-5
+    assert np.abs(both[1] - engine.receive(wire16, ego_pose)[0]).max() < 1e-5
+    assert pack.name == "protocol--" + A4
+
+
+def test_messages_that_do_not_fit_are_refused(packs):
+    engine = Engine()
+    engine.load(packs["main"])
+    good = decode(engine.adapt("protocol", np.zeros((1, 96, 32, 32), np.float32), sender="a", pose=[0] * 6, timestamp=0.0))
+    f = good.feature
+
+    def wire(**change):
+        fields = dict(protocol_id=good.protocol_id, protocol_version=good.protocol_version, group=good.group, sender="a",
+                      timestamp=0.0, pose=(0.0,) * 6, feature=f)
+        fields.update(change)
+        return encode(Message(**fields))
+
+    cases = {
+        "protocol stamp-sim-c16 v1.0, group 'protocol' speaks stamp-sim v1.0": wire(protocol_id="stamp-sim-c16"),
+        "holds no pack for group 'nobody'": wire(group="nobody"),
+        "feature shape [1, 64, 32, 32], group 'protocol' expects [1, 64, 64, 64]": wire(feature=np.zeros((1, 64, 32, 32), np.float16)),
+    }
+    for message, data in cases.items():
+        with pytest.raises(EngineError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            engine.receive(data, [0] * 6)
+    with pytest.raises(EngineError, match="malformed message"):
+        engine.receive(b"\x00" * 40, [0] * 6)
+    with pytest.raises(EngineError, match="must be float32"):
+        engine.run(engine.for_group("protocol").name, "adapter", np.zeros((1, 96, 32, 32), np.float64))
+    with pytest.raises(EngineError, match=r"must have shape \[-1, 96, 32, 32\]"):
+        engine.run(engine.for_group("protocol").name, "adapter", np.zeros((1, 95, 32, 32), np.float32))
+    bad = np.zeros((1, 96, 32, 32), np.float32)
+    bad[0, 0, 0, 0] = np.nan
+    with pytest.raises(EngineError, match="NaN or infinite"):
+        engine.adapt("protocol", bad, sender="a", pose=[0] * 6)
+
+
+def test_many_packs_load_unload_and_threads(packs, tmp_path):
+    engine = Engine(fp16=True)
+    engine.load(packs["main"])
+    with pytest.raises(PackError, match="no adapter.fp16 model"):
+        engine.load(packs["other"])  # exported without --fp16
+    engine32 = Engine()
+    engine32.load(packs["main"])
+    engine32.load(packs["other"])
+    assert engine32.groups == {"protocol", "other"}
+    with pytest.raises(EngineError, match="already served by pack"):
+        import shutil
+
+        clash = tmp_path / "clash"
+        shutil.copytree(packs["other"], clash)
+        m = json.loads((clash / "manifest.json").read_text())
+        m["name"] = "other-b"
+        (clash / "manifest.json").write_text(json.dumps(m))
+        engine32.load(clash)
+    engine32.unload("other--a4")
+    assert engine32.groups == {"protocol"}
+    with pytest.raises(EngineError, match="no pack named 'other--a4'"):
+        engine32.unload("other--a4")
+    # one session per model, Run from many threads at once
+    name = engine32.for_group("protocol").name
+    x = np.random.default_rng(1).standard_normal((2, 96, 32, 32), dtype=np.float32)
+    ref = engine32.run(name, "adapter", x)
+    errors, outs = [], []
+
+    def worker():
+        try:
+            for _ in range(5):
+                outs.append(np.array_equal(engine32.run(name, "adapter", x), ref))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(outs) == 30 and all(outs)
+
+
+def test_a_tampered_pack_is_not_loaded(packs, tmp_path):
+    import shutil
+
+    p = tmp_path / "p"
+    shutil.copytree(packs["main"], p)
+    raw = bytearray((p / "reverter.onnx").read_bytes())
+    raw[100] ^= 1
+    (p / "reverter.onnx").write_bytes(bytes(raw))
+    with pytest.raises(PackError, match="reverter.onnx: sha256 does not match"):
+        Engine().load(p)
