@@ -63,6 +63,22 @@ def agent(
                               "main_metric": model.main_metric, "results": rows})
 
 
+def _fitted_pairs(fits: Path, names: list[str], models: dict):
+    """({agent: pair}, {protocol name: card}) from FITS/<agent>/, each checked against the current weights."""
+    from stamp_deploy.cfa.job import fit_dir_name, load_pair
+    from stamp_deploy.zoo.registry import load_card
+
+    pairs, protocols = {}, {}
+    for n in names:
+        fit_json = fits / fit_dir_name(n) / "fit.json"
+        if not fit_json.exists():
+            raise FileNotFoundError(f"{fit_json}: no fit for agent {n} (make it with `stamp fit-adapter {n} --out {fit_json.parent}`)")
+        name = json.loads(fit_json.read_text()).get("protocol", {}).get("name", "protocol")
+        protocols.setdefault(name, load_card(name))
+        pairs[n] = load_pair(fit_json.parent, models[n], protocols[name])[0]
+    return pairs, protocols
+
+
 @app.command()
 @clean_errors
 def hetero(
@@ -71,6 +87,8 @@ def hetero(
     groups: Optional[Path] = typer.Option(None, "--groups", help="Groups file: who collaborates with whom, through which pairs."),
     agents: List[str] = typer.Option([], "--agent", help="Agents to evaluate: zoo names or package.module:factory (default: every zoo agent)."),
     setting: List[str] = typer.Option([], "--setting", help="Rows to compute: non-collab, 'collab w/o CFA', STAMP (default: all)."),
+    variant: List[str] = typer.Option([], "--variant", help="LABEL=FITS: an extra row 'STAMP (LABEL)' with the pairs in FITS "
+                                      "(e.g. a loss ablation), evaluated in the same pass."),
     split: str = typer.Option("test", help="Split to evaluate on."),
     samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
     noise: List[float] = typer.Option([0.0, 0.2, 0.4], "--noise", help="Pose-noise sigma(s)."),
@@ -81,7 +99,7 @@ def hetero(
     figure: Optional[Path] = typer.Option(None, "--figure", help="PNG of fused features and outputs before/after alignment for one scene."),
 ) -> None:
     """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
-    from stamp_deploy.cfa.job import FITS_ROOT, fit_dir_name, load_pair
+    from stamp_deploy.cfa.job import FITS_ROOT, load_pair
     from stamp_deploy.evaluate.hetero import SETTINGS, Group, HeteroSetting, evaluate_hetero
     from stamp_deploy.evaluate.report import hetero_markdown
     from stamp_deploy.models.resolve import resolve_agent
@@ -99,14 +117,7 @@ def hetero(
     names = agents or [c.name for c in list_cards() if c.kind == "agent"]
     models = {n: resolve_agent(n) for n in names}
     if groups is None:
-        pairs, protocols = {}, {}
-        for n in names:
-            fit_json = fits / fit_dir_name(n) / "fit.json"
-            if not fit_json.exists():
-                raise FileNotFoundError(f"{fit_json}: no fit for agent {n} (make it with `stamp fit-adapter {n} --out {fit_json.parent}`)")
-            name = json.loads(fit_json.read_text()).get("protocol", {}).get("name", "protocol")
-            protocols.setdefault(name, load_card(name))
-            pairs[n] = load_pair(fit_json.parent, models[n], protocols[name])[0]
+        pairs, protocols = _fitted_pairs(fits, names, models)
         if len(protocols) != 1:
             raise ValueError(f"the pairs in {fits} were fitted against different protocols ({', '.join(sorted(protocols))}); use --groups")
         setting_ = HeteroSetting(models, {"all": pairs})
@@ -122,10 +133,16 @@ def hetero(
             group_list.append(Group(rule.name, rule.protocol, tuple(members)))
             console.print(f"group {rule.name} ({rule.protocol}): {', '.join(members) or 'nobody'} admitted")
         setting_ = HeteroSetting(models, pairs, group_list)
+    variants = {}
+    for v in variant:
+        label, sep, folder = v.partition("=")
+        if not sep or not label or not folder:
+            raise ValueError(f"--variant {v!r}: expected LABEL=FITS_FOLDER")
+        variants[label] = HeteroSetting(models, {"all": _fitted_pairs(Path(folder), names, models)[0]})
     scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
-        result = evaluate_hetero(setting_, scenes, sigmas=noise, seed=seed, progress=advance, settings=rows)
+        result = evaluate_hetero(setting_, scenes, sigmas=noise, seed=seed, progress=advance, settings=rows, variants=variants)
     metrics = {n: m.main_metric for n, m in models.items()}
     text = hetero_markdown(result, metrics, title=f"Heterogeneous collaboration on {split} ({len(scenes)} scenes)")
     console.print(text)
@@ -133,7 +150,8 @@ def hetero(
         write_text(markdown, text + "\n")
     if json_out:
         write_json(json_out, {"split": split, "scenes": len(scenes), "settings": rows, "main_metrics": metrics, "results": result,
-                              "fits": str(fits) if fits else None, "groups": str(groups) if groups else None})
+                              "fits": str(fits) if fits else None, "groups": str(groups) if groups else None,
+                              "variants": dict(v.partition("=")[::2] for v in variant)})
     if figure:
         from stamp_deploy.evaluate.figures import alignment_figure
         from stamp_deploy.world.preview import save_figure

@@ -26,6 +26,8 @@ def fit_adapter(
     hidden: int = typer.Option(64, help="Hidden width of adapter and reverter."),
     blocks: int = typer.Option(3, help="Feature-pattern blocks."),
     kind: str = typer.Option("convnext", help="Feature-pattern module: convnext, conv1x1 or attention."),
+    revert_context: str = typer.Option("protocol", help="Reverter's decision loss: protocol (every CAV reverted, the paper) "
+                                       "or ego (the ego keeps its own feature, as deployed)."),
     train_samples: int = typer.Option(100, help="Paired training scenes."),
     val_samples: int = typer.Option(50, help="Validation scenes for fit.json's measures."),
     seed: int = typer.Option(0, "--seed", help="Seed of the fit (and of the dataset)."),
@@ -38,7 +40,8 @@ def fit_adapter(
     from stamp_deploy.cfa.job import fit_adapter as run_fit
 
     out = out or default_fit_dir(agent, protocol, loss, kind)
-    recipe = FitRecipe(epochs=epochs, lr=lr, seed=seed, loss=loss, hidden=hidden, blocks=blocks, kind=kind)
+    recipe = FitRecipe(epochs=epochs, lr=lr, seed=seed, loss=loss, hidden=hidden, blocks=blocks, kind=kind,
+                       revert_context=revert_context)
     fit = run_fit(agent, protocol, out, recipe, train_samples, val_samples, root=root, seed=seed, cache_root=cache,
                   stage=progress_bar)
     v = fit["validation"]

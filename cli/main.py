@@ -6,7 +6,7 @@ import typer
 
 from stamp_deploy import __version__
 
-from . import bench, evaluate, fit, group, pack, world, zoo
+from . import bench, evaluate, fit, group, pack, serve, world, zoo
 
 app = typer.Typer(
     help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
@@ -22,6 +22,7 @@ app.command("export")(pack.export)
 app.command("verify")(pack.verify)
 app.add_typer(pack.keys_app, name="keys")
 app.add_typer(bench.app, name="bench")
+app.command("serve")(serve.serve)
 
 
 def _version(value: bool) -> None:

@@ -86,6 +86,23 @@ def test_gradients_reach_only_what_each_term_trains(tiny_zoo):
             assert reached == (part in parts), f"{name} -> {part}"
     assert all(p.grad is None for p in protocol.parameters()) and all(p.grad is None for p in agent.parameters())
 
+    # as deployed: the ego keeps its own feature, only the neighbours' are reverted
+    from stamp_deploy.cfa.fit import _with_own_ego
+
+    mixed = _with_own_ego(pair.reverter(f_proto), f_local, batch)
+    egos = [0, int(batch.record_len[0])]
+    assert torch.equal(mixed[egos], f_local[egos])
+    others = [i for i in range(len(f_local)) if i not in egos]
+    assert not torch.equal(mixed[others], f_local[others])
+    ego_terms = _terms(pair, agent, protocol, f_local, f_proto, batch, "decision", "ego")
+    assert set(ego_terms) == {"decision_adapt", "decision_revert"}
+    pair.zero_grad(set_to_none=True)
+    ego_terms["decision_revert"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pair.reverter.parameters())
+    assert all(p.grad is None for p in pair.adapter.parameters())
+    with pytest.raises(ValueError, match="--revert-context must be one of protocol, ego"):
+        FitRecipe(revert_context="sideways")
+
 
 def test_fit_resumes_after_an_interruption(tiny_zoo, tmp_path):
     straight = _fit(tiny_zoo, USER, tmp_path / "a", epochs=3)

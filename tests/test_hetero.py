@@ -69,6 +69,17 @@ def test_table_structure_and_what_each_setting_feeds(fitted):
     torch.testing.assert_close(stamp[1:2], expected)
 
 
+def test_variants_are_extra_stamp_rows_of_the_same_pass(fitted):
+    setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
+    same = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
+    res = evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,), settings=("non-collab", "STAMP"), variants={"again": same})
+    block = res["sigma=0.0"]
+    assert list(block) == ["non-collab", "STAMP", "STAMP (again)"]
+    assert block["STAMP (again)"] == block["STAMP"]
+    with pytest.raises(ValueError, match="variant 'x' has agents"):
+        evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,), variants={"x": HeteroSetting({A4: fitted["agents"][A4]}, {"all": {A4: fitted["pairs"][A4]}})})
+
+
 def test_without_a_common_group_stamp_is_the_ego_alone(fitted):
     apart = HeteroSetting(fitted["agents"], {"g1": {"user": fitted["pairs"]["user"]}, "g2": {A4: fitted["pairs"][A4]}},
                           [Group("g1", "protocol", ("user",)), Group("g2", "protocol", (A4,))])

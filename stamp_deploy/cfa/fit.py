@@ -37,6 +37,7 @@ from .translator import AdapterReverterPair
 __all__ = ["LossWeights", "FitRecipe", "fit_pair", "validate_pair", "LOSS_MODES"]
 
 LOSS_MODES = ("both", "feature", "decision")
+REVERT_CONTEXTS = ("protocol", "ego")
 
 
 @dataclass(frozen=True)
@@ -60,10 +61,16 @@ class FitRecipe:
     hidden: int = 64
     blocks: int = 3
     kind: str = "convnext"
+    # Decision-space loss of the reverter: "protocol" fuses every CAV's reverted
+    # protocol feature (the paper); "ego" lets the ego keep its own local feature
+    # and reverts only the neighbours', as at deployment.
+    revert_context: str = "protocol"
 
     def __post_init__(self) -> None:
         if self.loss not in LOSS_MODES:
             raise ValueError(f"--loss must be one of {', '.join(LOSS_MODES)}, got {self.loss!r}")
+        if self.revert_context not in REVERT_CONTEXTS:
+            raise ValueError(f"--revert-context must be one of {', '.join(REVERT_CONTEXTS)}, got {self.revert_context!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError(f"invalid fit recipe: epochs {self.epochs}, batch_size {self.batch_size}, lr {self.lr}")
 
@@ -81,10 +88,22 @@ def _freeze(model) -> None:
         p.requires_grad_(False)
 
 
-def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str) -> dict[str, torch.Tensor]:
+def _with_own_ego(reverted: torch.Tensor, f_local: torch.Tensor, batch) -> torch.Tensor:
+    """``reverted`` with each scene's ego row replaced by the ego's own local feature."""
+    egos = torch.cumsum(batch.record_len, 0) - batch.record_len
+    out = reverted.clone()
+    out[egos] = f_local[egos]
+    return out
+
+
+def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str, revert_context: str = "protocol") -> dict[str, torch.Tensor]:
     f_ip = pair.adapter(f_local)
     f_pi = pair.reverter(f_proto)
     f_ii = pair.reverter(f_ip.detach())
+    if revert_context == "ego":
+        ctx_pi, ctx_ii = _with_own_ego(f_pi, f_local, batch), _with_own_ego(f_ii, f_local, batch)
+    else:
+        ctx_pi, ctx_ii = f_pi, f_ii
     terms = {}
     if loss_mode in ("both", "feature"):
         terms["feature_adapt"] = F.mse_loss(f_ip, f_proto)
@@ -93,8 +112,8 @@ def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str) -> di
     if loss_mode in ("both", "decision"):
         terms["decision_adapt"] = protocol.loss(protocol.decode(protocol.fuse(f_ip, batch)), batch)[0]
         terms["decision_revert"] = (
-            agent.loss(agent.decode(agent.fuse(f_pi, batch)), batch)[0]
-            + agent.loss(agent.decode(agent.fuse(f_ii, batch)), batch)[0]
+            agent.loss(agent.decode(agent.fuse(ctx_pi, batch)), batch)[0]
+            + agent.loss(agent.decode(agent.fuse(ctx_ii, batch)), batch)[0]
         )
     return terms
 
@@ -162,7 +181,7 @@ def fit_pair(
         batch = _batch(train_scenes, idx)
         f_local = torch.cat([local[j] for j in idx])
         f_proto = torch.cat([proto[j] for j in idx])
-        terms = _terms(pair, agent, protocol, f_local, f_proto, batch, recipe.loss)
+        terms = _terms(pair, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
         total = sum(weights[k] * v for k, v in terms.items())
         optimizer.zero_grad(set_to_none=True)
         total.backward()

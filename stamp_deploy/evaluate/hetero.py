@@ -112,15 +112,27 @@ def evaluate_hetero(
     seed: int = 0,
     progress: Callable[[int], None] | None = None,
     settings: Sequence[str] = SETTINGS,
+    variants: dict[str, HeteroSetting] | None = None,
 ) -> dict:
-    """``{sigma: {setting: {agent: metrics}}}`` on ``scenes``."""
+    """``{sigma: {row: {agent: metrics}}}`` on ``scenes``.
+
+    Rows are ``settings``, then one ``STAMP (label)`` row per entry of
+    ``variants`` (other pairs for the same agents, e.g. a loss ablation); every
+    model encodes each scene once for all rows.
+    """
     names = list(setting.agents)
+    rows = [(st, setting, st) for st in settings]
+    for label, v in (variants or {}).items():
+        if list(v.agents) != names:
+            raise ValueError(f"variant {label!r} has agents {list(v.agents)}, the evaluation has {names}")
+        rows.append((f"STAMP ({label})", v, "STAMP"))
     for m in setting.agents.values():
         m.eval()
-    accs = {s: {st: {n: setting.agents[n].metric() for n in names} for st in settings} for s in sigmas}
-    for g in setting.pairs.values():
-        for p in g.values():
-            p.eval()
+    for _, st_setting, _ in rows:
+        for g in st_setting.pairs.values():
+            for p in g.values():
+                p.eval()
+    accs = {s: {row: {n: setting.agents[n].metric() for n in names} for row, _, _ in rows} for s in sigmas}
     for si in range(len(scenes)):
         scene = scenes[si]
         batch = collate_scenes([scene])
@@ -129,21 +141,21 @@ def evaluate_hetero(
         for ego in names:
             model = setting.agents[ego]
             types = assign_types(names, ego, scene.num_agents, si)
-            for st in settings:
-                x, keep = assemble(setting, feats, ego, types, st)
+            for row, st_setting, mode in rows:
+                x, keep = assemble(st_setting, feats, ego, types, mode)
                 sub = FeatureBatch.of_agents(batch, keep)
                 for s in sigmas:
-                    if st == "non-collab" and s != sigmas[0]:
+                    if mode == "non-collab" and s != sigmas[0]:
                         continue  # noise does not touch a lone ego
                     p = poses[s][keep]
                     out = model.decode(model.fuse(x, sub, p))
-                    model.update_metric(accs[s][st][ego], model.predict(out), sub)
+                    model.update_metric(accs[s][row][ego], model.predict(out), sub)
         if progress:
             progress(1)
     result: dict = {}
     for s in sigmas:
         result[f"sigma={s}"] = {}
-        for st in settings:
-            src = accs[sigmas[0]][st] if st == "non-collab" else accs[s][st]
-            result[f"sigma={s}"][st] = {n: plain_metrics(src[n].compute()) for n in names}
+        for row, _, mode in rows:
+            src = accs[sigmas[0]][row] if mode == "non-collab" else accs[s][row]
+            result[f"sigma={s}"][row] = {n: plain_metrics(src[n].compute()) for n in names}
     return result
