@@ -27,6 +27,11 @@ def _extent(spec):
     return (spec.y_max, spec.y_min, spec.x_min, spec.x_max)  # forward up, left on the left
 
 
+def _short(name: str) -> str:
+    """``agent1`` for ``agent1-lidar-voxel-attn-det``; a user's ``pkg.mod:factory`` keeps its factory name."""
+    return name.rsplit(":", 1)[-1].split("-")[0]
+
+
 def _bare(ax) -> None:
     ax.set_xticks([])
     ax.set_yticks([])
@@ -88,7 +93,7 @@ def alignment_figure(setting: HeteroSetting, scene, scene_index: int = 0):
             outs.append(model.decode(f))
         fused_raw, fused_stamp = fused[1], fused[2]
         _show(axes[r, 0], model, scene)
-        axes[r, 0].set_ylabel(f"{ego}\n({', '.join(types[1:])} around)", fontsize=7)
+        axes[r, 0].set_ylabel(f"{_short(ego)} ({model.task})\nneighbours: {', '.join(_short(t) for t in types[1:])}", fontsize=8)
         for c, out in enumerate(outs, start=1):
             _show(axes[r, c], model, scene, out)
         for c, fused in ((4, fused_raw), (5, fused_stamp)):
@@ -96,6 +101,7 @@ def alignment_figure(setting: HeteroSetting, scene, scene_index: int = 0):
             _bare(axes[r, c])
     for c, t in enumerate(titles):
         axes[0, c].set_title(t, fontsize=10)
-    fig.suptitle(f"scene {scene.scene_id}: {scene.num_agents} CAVs; each row one agent as ego (forward up)", fontsize=11)
+    fig.suptitle(f"scene {scene.scene_id}: {scene.num_agents} CAVs; each row one agent as ego (forward up); "
+                 "boxes: green ground truth, red predictions; feature maps: channel norm", fontsize=11)
     fig.tight_layout()
     return fig
