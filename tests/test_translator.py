@@ -160,7 +160,8 @@ def test_config_round_trip(kind):
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_onnx_export_matches_torch(kind, tmp_path):
-    ort = pytest.importorskip("onnxruntime")
+    from stamp_deploy.runtime.sessions import new_session
+
     pytest.importorskip("onnxscript")
     src, dst = FeatureSpec.square(32, 16, 51.2), FeatureSpec.square(16, 32, 51.2)
     t = FeatureTranslator(src, dst, hidden=16, blocks=1, kind=kind).eval()
@@ -171,10 +172,7 @@ def test_onnx_export_matches_torch(kind, tmp_path):
     path = tmp_path / f"{kind}.onnx"
     torch.onnx.export(t, (x,), str(path), dynamo=True, external_data=False, opset_version=20)
     assert not (tmp_path / f"{kind}.onnx.data").exists()
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    sess = new_session(path)
     (got,) = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})
     with torch.no_grad():
         expected = t(x).numpy()

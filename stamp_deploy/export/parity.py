@@ -28,6 +28,7 @@ from safetensors.numpy import load_file
 from ..cfa.translator import AdapterReverterPair
 from ..models.train import load_weights
 from ..pack.manifest import Manifest
+from ..runtime.sessions import new_session
 
 __all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "session", "difference", "parity_report", "task_metrics"]
 
@@ -37,11 +38,7 @@ TASK_TOLERANCE = 0.005
 
 
 def session(model: bytes | str | Path) -> ort.InferenceSession:
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    data = model if isinstance(model, bytes) else str(model)
-    return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+    return new_session(model, threads=1)
 
 
 def difference(ref: np.ndarray, out: np.ndarray) -> dict:

@@ -31,25 +31,13 @@ from ..pack.integrity import require_intact
 from ..pack.manifest import Manifest, ModelEntry, PackError
 from ..spec import FeatureSpec
 from .message import Message, MessageError, decode, encode
+from .sessions import new_session, use_global_pool
 
 __all__ = ["Engine", "LoadedPack", "EngineError"]
-
-_POOL_LOCK = threading.Lock()
-_POOL_THREADS: int | None = None
 
 
 class EngineError(ValueError):
     """A request the engine refuses: unknown pack or group, or a message that does not fit."""
-
-
-def _global_pool(threads: int) -> int:
-    """Size onnxruntime's global thread pool once per process (later engines reuse it)."""
-    global _POOL_THREADS
-    with _POOL_LOCK:
-        if _POOL_THREADS is None:
-            ort.set_global_thread_pool_sizes(intra_op_num_threads=threads, inter_op_num_threads=1)
-            _POOL_THREADS = threads
-        return _POOL_THREADS
 
 
 @dataclass
@@ -81,7 +69,7 @@ class Engine:
 
     def __init__(self, threads: int = 2, trust: str | Path | None = None, fp16: bool = False,
                  optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
-        self.threads = _global_pool(threads)
+        self.threads = use_global_pool(threads)
         self.trust = Path(trust) if trust else None
         self.fp16 = fp16
         self.optimization = optimization
@@ -93,10 +81,7 @@ class Engine:
         data = (pack_dir / entry.file).read_bytes()
         if hashlib.sha256(data).hexdigest() != entry.sha256:  # the bytes we run are the bytes we checked
             raise PackError(f"{pack_dir / entry.file}: changed while loading (sha256 mismatch)")
-        opts = ort.SessionOptions()
-        opts.use_per_session_threads = False
-        opts.graph_optimization_level = self.optimization
-        return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+        return new_session(data, optimization=self.optimization)
 
     def load(self, pack_dir: str | Path, trust: str | Path | None = None) -> LoadedPack:
         """Check and load a pack; replaces a loaded pack of the same name. One pack per group."""

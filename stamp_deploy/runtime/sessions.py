@@ -1,0 +1,49 @@
+"""onnxruntime sessions for the whole process (no torch).
+
+onnxruntime has one process-wide choice to make: either every session owns
+its threads, or all sessions share one global thread pool (what an engine with
+many packs wants: 100 sessions would otherwise start 300 threads). Once the
+global pool exists, a session asking for its own threads fails to load. Every
+session of stamp is therefore made here, and follows whichever mode the
+process is in.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import onnxruntime as ort
+
+__all__ = ["use_global_pool", "global_pool_threads", "new_session"]
+
+_LOCK = threading.Lock()
+_POOL_THREADS: int | None = None
+
+
+def use_global_pool(threads: int) -> int:
+    """Create the global intra-op pool once (later calls keep the first size); returns its size."""
+    global _POOL_THREADS
+    with _LOCK:
+        if _POOL_THREADS is None:
+            ort.set_global_thread_pool_sizes(intra_op_num_threads=int(threads), inter_op_num_threads=1)
+            _POOL_THREADS = int(threads)
+        return _POOL_THREADS
+
+
+def global_pool_threads() -> int | None:
+    return _POOL_THREADS
+
+
+def new_session(model: bytes | str | Path, threads: int = 1,
+                optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL) -> ort.InferenceSession:
+    """A CPU session on the global pool if there is one, else with ``threads`` of its own."""
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = optimization
+    if _POOL_THREADS is not None:
+        opts.use_per_session_threads = False
+    else:
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+    data = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
