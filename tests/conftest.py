@@ -44,3 +44,15 @@ def tiny_zoo(tmp_path_factory):
     return {"zoo": zoo, "root": base / "data", "base": base}
 
 
+
+
+@pytest.fixture(scope="session")
+def tiny_fit(tiny_zoo):
+    """A real (if weak) fitted pair of the tiny zoo's agent4 against its protocol: a fit folder."""
+    from stamp_deploy.cfa.fit import FitRecipe
+    from stamp_deploy.cfa.job import fit_adapter
+
+    out = tiny_zoo["base"] / "fits" / "agent4-lidar-pillars-pyramid-dynamic"
+    fit_adapter("agent4-lidar-pillars-pyramid-dynamic", "protocol", out, FitRecipe(epochs=1, hidden=16, blocks=1),
+                train_samples=4, val_samples=2, root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
+    return out

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from stamp_deploy.cfa.fit import FitRecipe
-from stamp_deploy.cfa.job import fit_adapter, load_pair
+from stamp_deploy.cfa.job import load_pair
 from stamp_deploy.export.exporter import export_pack
 from stamp_deploy.geometry.pose import bev_affine_theta, relative_transform
 from stamp_deploy.geometry.warp import warp_features
@@ -22,14 +21,12 @@ A4 = "agent4-lidar-pillars-pyramid-dynamic"
 
 
 @pytest.fixture(scope="module")
-def packs(tiny_zoo, tmp_path_factory):
+def packs(tiny_zoo, tiny_fit, tmp_path_factory):
     base = tmp_path_factory.mktemp("engine")
-    fit_adapter(A4, "protocol", base / "fit", FitRecipe(epochs=1, hidden=16, blocks=1), train_samples=4, val_samples=2,
-                root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
     kw = dict(root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
-    export_pack(base / "fit", base / "p-main", fp16=True, task_scenes=2, **kw)
-    export_pack(base / "fit", base / "p-other", name="other--a4", group="other", **kw)
-    return {"main": base / "p-main", "other": base / "p-other", "fit": base / "fit"}
+    export_pack(tiny_fit, base / "p-main", fp16=True, task_scenes=2, **kw)
+    export_pack(tiny_fit, base / "p-other", name="other--a4", group="other", **kw)
+    return {"main": base / "p-main", "other": base / "p-other", "fit": tiny_fit}
 
 
 def test_runtime_path_does_not_import_torch():

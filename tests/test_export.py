@@ -12,8 +12,6 @@ import onnx
 import pytest
 
 from stamp_deploy.atomic import sha256_file
-from stamp_deploy.cfa.fit import FitRecipe
-from stamp_deploy.cfa.job import fit_adapter
 from stamp_deploy.export.exporter import export_pack
 from stamp_deploy.export.parity import parity_report
 from stamp_deploy.pack.integrity import check_pack, require_intact
@@ -25,11 +23,8 @@ STAMP = str(Path(sys.executable).with_name("stamp"))
 
 
 @pytest.fixture(scope="module")
-def fit_dir(tiny_zoo, tmp_path_factory):
-    out = tmp_path_factory.mktemp("fit") / A4
-    fit_adapter(A4, "protocol", out, FitRecipe(epochs=1, hidden=16, blocks=1), train_samples=4, val_samples=2,
-                root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
-    return out
+def fit_dir(tiny_fit):
+    return tiny_fit
 
 
 @pytest.fixture(scope="module")

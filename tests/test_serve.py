@@ -15,8 +15,6 @@ from tritonclient.utils import InferenceServerException
 from typer.testing import CliRunner
 
 from cli.serve import serve
-from stamp_deploy.cfa.fit import FitRecipe
-from stamp_deploy.cfa.job import fit_adapter
 from stamp_deploy.export.exporter import export_pack
 from stamp_deploy.runtime.engine import Engine
 from stamp_deploy.runtime.server import StampServer
@@ -26,13 +24,11 @@ HDR = "Inference-Header-Content-Length"
 
 
 @pytest.fixture(scope="module")
-def packs(tiny_zoo, tmp_path_factory):
+def packs(tiny_zoo, tiny_fit, tmp_path_factory):
     base = tmp_path_factory.mktemp("serve")
-    fit_adapter(A4, "protocol", base / "fit", FitRecipe(epochs=1, hidden=16, blocks=1), train_samples=4, val_samples=2,
-                root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
     kw = {"root": tiny_zoo["root"], "zoo": tiny_zoo["zoo"]}
-    main = export_pack(base / "fit", base / "p-main", **kw)
-    other = export_pack(base / "fit", base / "p-other", name="other--a4", group="other", **kw)
+    main = export_pack(tiny_fit, base / "p-main", **kw)
+    other = export_pack(tiny_fit, base / "p-other", name="other--a4", group="other", **kw)
     return {"main": (main.name, base / "p-main"), "other": (other.name, base / "p-other")}
 
 
