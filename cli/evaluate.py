@@ -97,9 +97,13 @@ def hetero(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
     markdown: Optional[Path] = typer.Option(None, "--markdown", help="Write the table as markdown."),
     figure: Optional[Path] = typer.Option(None, "--figure", help="PNG of fused features and outputs before/after alignment for one scene."),
+    runtime: Optional[Path] = typer.Option(None, "--runtime", help="Also run STAMP through onnxruntime: packs in this folder "
+                                           "(GROUP--AGENT, exported from the pairs when missing or stale), one engine per agent, "
+                                           "real wire messages; adds the row 'STAMP (onnxruntime)'."),
+    wire: str = typer.Option("float32", "--wire", help="dtype of the wire messages with --runtime: float32 or float16."),
 ) -> None:
     """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
-    from stamp_deploy.cfa.job import FITS_ROOT, load_pair
+    from stamp_deploy.cfa.job import FITS_ROOT, fit_dir_name, load_pair
     from stamp_deploy.evaluate.hetero import SETTINGS, Group, HeteroSetting, evaluate_hetero
     from stamp_deploy.evaluate.report import hetero_markdown
     from stamp_deploy.models.resolve import resolve_agent
@@ -120,16 +124,18 @@ def hetero(
         pairs, protocols = _fitted_pairs(fits, names, models)
         if len(protocols) != 1:
             raise ValueError(f"the pairs in {fits} were fitted against different protocols ({', '.join(sorted(protocols))}); use --groups")
-        setting_ = HeteroSetting(models, {"all": pairs})
+        setting_ = HeteroSetting(models, {next(iter(protocols)): pairs})
+        fit_dirs = {next(iter(protocols)): {n: fits / fit_dir_name(n) for n in names}}
     else:
         from .group import resolve_members
 
         gf, decisions = resolve_members(groups)
-        pairs, group_list = {}, []
+        pairs, group_list, fit_dirs = {}, [], {}
         for rule in gf.rules:
             card = load_card(rule.protocol)
             members = [a for a, (ok, _, _) in decisions[rule.name].items() if ok and a in models]
             pairs[rule.name] = {a: load_pair(decisions[rule.name][a][2], models[a], card)[0] for a in members}
+            fit_dirs[rule.name] = {a: decisions[rule.name][a][2] for a in members}
             group_list.append(Group(rule.name, rule.protocol, tuple(members)))
             console.print(f"group {rule.name} ({rule.protocol}): {', '.join(members) or 'nobody'} admitted")
         setting_ = HeteroSetting(models, pairs, group_list)
@@ -139,6 +145,13 @@ def hetero(
         if not sep or not label or not folder:
             raise ValueError(f"--variant {v!r}: expected LABEL=FITS_FOLDER")
         variants[label] = HeteroSetting(models, {"all": _fitted_pairs(Path(folder), names, models)[0]})
+    if runtime is not None:
+        from stamp_deploy.evaluate.packs import engines_for
+
+        if wire not in ("float32", "float16"):
+            raise ValueError(f"--wire {wire!r}: expected float32 or float16")
+        engines = engines_for(fit_dirs, runtime, root=root, seed=seed, say=lambda m: console.print(m, highlight=False))
+        variants["onnxruntime"] = HeteroSetting(models, setting_.pairs, setting_.groups, engines=engines, wire_dtype=wire)
     scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:

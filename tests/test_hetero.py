@@ -55,7 +55,8 @@ def test_table_structure_and_what_each_setting_feeds(fitted):
 
     scene = fitted["scenes"][0]
     batch = collate_scenes([scene])
-    feats = {n: m.encode(batch) for n, m in fitted["agents"].items()}
+    with torch.no_grad():
+        feats = {n: m.encode(batch) for n, m in fitted["agents"].items()}
     types = assign_types(list(feats), A4, scene.num_agents, 0)
     solo, keep = assemble(setting, feats, A4, types, "non-collab")
     assert keep == [0] and torch.equal(solo, feats[A4][:1])
@@ -78,6 +79,51 @@ def test_variants_are_extra_stamp_rows_of_the_same_pass(fitted):
     assert block["STAMP (again)"] == block["STAMP"]
     with pytest.raises(ValueError, match="variant 'x' has agents"):
         evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,), variants={"x": HeteroSetting({A4: fitted["agents"][A4]}, {"all": {A4: fitted["pairs"][A4]}})})
+
+
+def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
+    """Packs exported from the same pairs, one engine per vehicle type, real wire messages:
+    the STAMP row through onnxruntime equals the torch row on every metric."""
+    from stamp_deploy.export.exporter import export_pack
+    from stamp_deploy.runtime.engine import Engine
+
+    engines = {}
+    for name in fitted["agents"]:
+        fit_dir = fitted["out"] / (USER.replace(":", ".") if name == "user" else name)
+        export_pack(fit_dir, tmp_path / name, group="all", name=f"all--{name}", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+        engines[name] = Engine()
+        engines[name].load(tmp_path / name)
+    torch_setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
+    runtime = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]}, engines=engines)
+    res = evaluate_hetero(torch_setting, fitted["scenes"], sigmas=(0.0, 0.4), settings=("STAMP",), variants={"onnxruntime": runtime})
+    for sigma, block in res.items():
+        for agent, metrics in block["STAMP"].items():
+            for k, v in metrics.items():
+                w = block["STAMP (onnxruntime)"][agent][k]
+                assert (v != v and w != w) or abs(v - w) <= 0.005, (sigma, agent, k, v, w)
+    # the tiny models score ~0, so compare what the ego decodes from: the fused features of both paths
+    from stamp_deploy.evaluate.hetero import assemble_runtime
+    from stamp_deploy.evaluate.runner import noisy_poses
+    from stamp_deploy.geometry.pose import PoseNoise
+    from stamp_deploy.models.agent import FeatureBatch
+    from stamp_deploy.world.loader import collate_scenes
+
+    scene = fitted["scenes"][0]
+    batch = collate_scenes([scene])
+    with torch.no_grad():
+        feats = {n: m.encode(batch) for n, m in fitted["agents"].items()}
+    poses = noisy_poses(batch, PoseNoise(0.4, seed=0))
+    names = list(fitted["agents"])
+    for ego in names:
+        model = fitted["agents"][ego]
+        types = assign_types(names, ego, scene.num_agents, 0)
+        with torch.no_grad():
+            x, keep = assemble(torch_setting, feats, ego, types, "STAMP")
+            ref = model.fuse(x, FeatureBatch.of_agents(batch, keep), poses[keep])
+            xr, keep_r, p = assemble_runtime(runtime, feats, ego, types, poses)
+            got = model.fuse(xr, FeatureBatch.of_agents(batch, keep_r), p)
+        assert keep_r == keep and len(keep) > 1
+        assert (got - ref).abs().max() <= 1e-3 * max(1.0, float(ref.abs().max())), ego
 
 
 def test_without_a_common_group_stamp_is_the_ego_alone(fitted):

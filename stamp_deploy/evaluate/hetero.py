@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+import numpy as np
 import torch
 
 from ..geometry.pose import PoseNoise
@@ -28,7 +29,7 @@ from ..world.loader import collate_scenes
 from ..models.agent import FeatureBatch
 from .runner import noisy_poses, plain_metrics
 
-__all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "evaluate_hetero", "SETTINGS"]
+__all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "assemble_runtime", "evaluate_hetero", "SETTINGS"]
 
 SETTINGS = ("non-collab", "collab w/o CFA", "STAMP")
 
@@ -53,6 +54,11 @@ class HeteroSetting:
     agents: dict  # name -> agent model
     pairs: dict  # group name -> {agent name -> pair}
     groups: list[Group] = field(default_factory=list)
+    # Optional: agent name -> runtime Engine holding that agent's packs. With
+    # engines, STAMP messages go through onnxruntime and the wire format:
+    # the sender's engine adapts, the ego's engine reverts and warps.
+    engines: dict | None = None
+    wire_dtype: str = "float32"
 
     def __post_init__(self) -> None:
         if not self.groups:
@@ -104,6 +110,28 @@ def assemble(setting: HeteroSetting, feats: dict, ego: str, types: list[str], mo
     return torch.cat(rows), keep
 
 
+def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[str], poses: np.ndarray):
+    """STAMP through the engines: (features already in the ego frame, CAVs, poses for ``fuse``).
+
+    Each neighbour's engine turns its feature into a wire message carrying its
+    (noisy) pose; the ego's engine reverts it and warps it into the ego's
+    frame. ``fuse`` then gets the ego's pose for those rows, so its own warp is
+    the identity.
+    """
+    rows, keep = [feats[ego][0:1]], [0]
+    for k in range(1, len(types)):
+        g = setting.shared_group(ego, types[k])
+        if g is None:
+            continue
+        wire = setting.engines[types[k]].adapt(g.name, feats[types[k]][k : k + 1].detach().numpy(), sender=f"cav-{k}",
+                                              pose=poses[k], timestamp=0.0, dtype=setting.wire_dtype)
+        rows.append(torch.from_numpy(setting.engines[ego].receive(wire, poses[0])))
+        keep.append(k)
+    p = poses[keep].copy()
+    p[1:] = poses[0]
+    return torch.cat(rows), keep, p
+
+
 @torch.no_grad()
 def evaluate_hetero(
     setting: HeteroSetting,
@@ -142,6 +170,12 @@ def evaluate_hetero(
             model = setting.agents[ego]
             types = assign_types(names, ego, scene.num_agents, si)
             for row, st_setting, mode in rows:
+                if mode == "STAMP" and st_setting.engines:
+                    for s in sigmas:  # the message carries the noisy pose: assemble per noise level
+                        x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s])
+                        sub = FeatureBatch.of_agents(batch, keep)
+                        model.update_metric(accs[s][row][ego], model.predict(model.decode(model.fuse(x, sub, p))), sub)
+                    continue
                 x, keep = assemble(st_setting, feats, ego, types, mode)
                 sub = FeatureBatch.of_agents(batch, keep)
                 for s in sigmas:
