@@ -6,13 +6,14 @@ import typer
 
 from stamp_deploy import __version__
 
-from . import bench, evaluate, fit, group, pack, serve, world, zoo
+from . import bench, demo, evaluate, fit, group, pack, serve, world, zoo
 
 app = typer.Typer(
     help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
     no_args_is_help=True,
     add_completion=False,
 )
+app.command("demo")(demo.demo)
 app.add_typer(world.app, name="world")
 app.add_typer(zoo.app, name="zoo")
 app.add_typer(evaluate.app, name="eval")

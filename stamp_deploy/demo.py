@@ -1,0 +1,154 @@
+"""``stamp demo``: the whole product on the embedded world, end to end, in minutes.
+
+1. fit an adapter/reverter pair for each zoo agent against the zoo protocol
+   (quick settings: few scenes and epochs; the real recipe is ``stamp fit-adapter``);
+2. export each pair as a pack and verify it (integrity and torch/ONNX parity);
+3. start one engine per agent (a vehicle holding its pack) and ``stamp serve``
+   on 127.0.0.1 for one of them, and check a real KServe v2 client against it;
+4. run the heterogeneous evaluation with STAMP through onnxruntime and real
+   wire messages next to the torch rows; write the table and the figure.
+
+Everything goes to ``out`` (default ``exports/demo``); nothing else is touched.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .atomic import write_json, write_text
+from .cfa.fit import FitRecipe
+from .cfa.job import fit_adapter, fit_dir_name, load_pair
+from .evaluate.hetero import HeteroSetting, evaluate_hetero
+from .evaluate.packs import engines_for
+from .evaluate.report import hetero_markdown
+from .export.parity import parity_report
+from .pack.integrity import require_intact
+from .world.dataset import SceneShards, default_dataset, generate_split
+from .world.simulate import WorldConfig
+from .zoo.registry import list_cards, load_card, load_model
+
+__all__ = ["run_demo"]
+
+
+def _client_check(engine, pack_name: str) -> dict:
+    """Serve one vehicle's engine on 127.0.0.1 and infer through a stock KServe v2 client when installed."""
+    from .runtime.server import StampServer
+
+    pack = engine.pack(pack_name)
+    entry = pack.entries["adapter"]
+    x = np.random.default_rng(0).standard_normal((1, *entry.input.shape[1:]), dtype=np.float32)
+    local = engine.run(pack_name, "adapter", x)
+    with StampServer(engine, host="127.0.0.1", port=0) as server:
+        server.start()
+        try:
+            import tritonclient.http as http
+        except ImportError:  # the demo needs no test dependency; fall back to the protocol by hand
+            import json
+            import urllib.request
+
+            body = json.dumps({"inputs": [{"name": entry.input.name, "shape": list(x.shape), "datatype": "FP32",
+                                           "data": x.ravel().tolist()}]}).encode()
+            req = urllib.request.Request(f"{server.url}/v2/models/{pack_name}.adapter/infer", data=body, method="POST",
+                                         headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(req, timeout=60) as r:
+                out = json.loads(r.read())["outputs"][0]
+            remote = np.asarray(out["data"], dtype=np.float32).reshape(out["shape"])
+            client = "urllib (JSON)"
+        else:
+            c = http.InferenceServerClient(url=server.url.split("://", 1)[1])
+            inp = http.InferInput(entry.input.name, list(x.shape), "FP32")
+            inp.set_data_from_numpy(x, binary_data=True)
+            remote = c.infer(f"{pack_name}.adapter", [inp]).as_numpy(entry.output.name)
+            client = "tritonclient.http (binary)"
+    return {"url": server.url, "model": f"{pack_name}.adapter", "client": client,
+            "max_abs_difference_to_in_process": float(np.abs(remote - local).max())}
+
+
+def run_demo(
+    out: str | Path = Path("exports") / "demo",
+    train_samples: int = 16,
+    val_samples: int = 8,
+    epochs: int = 2,
+    test_samples: int = 40,
+    sigmas=(0.0, 0.4),
+    root: str | Path | None = None,
+    seed: int = 0,
+    say: Callable[[str], None] | None = None,
+    stage: Callable | None = None,
+) -> dict:
+    """Run the demo; returns its summary (also written to ``out/demo.json``)."""
+    say = say or (lambda msg: None)
+    out = Path(out)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    protocol = "protocol"
+    load_card(protocol)  # a clear error now if the zoo is missing
+    agents = [c.name for c in list_cards() if c.kind == "agent"]
+    data = default_dataset(root, seed)
+    generate_split(data, "test", test_samples, WorldConfig(), seed=seed, workers=2)
+
+    say(f"1/4 fitting {len(agents)} pairs against {protocol} ({train_samples} scenes, {epochs} epochs each)")
+    recipe = FitRecipe(epochs=epochs, seed=seed)
+    fits = {}
+    for name in agents:
+        fits[name] = out / "fits" / fit_dir_name(name)
+        fit = fit_adapter(name, protocol, fits[name], recipe, train_samples, val_samples, root=root, seed=seed, stage=stage)
+        v = fit["validation"]
+        say(f"    {name}: fit {fit['wall_s']['fit']:.0f} s; protocol {v['protocol_metric_on_adapted']} on adapted, "
+            f"local {v['local_metric_on_reverted']} on reverted")
+    timings["fit"] = time.perf_counter() - t0
+
+    say("2/4 exporting and verifying the packs")
+    t = time.perf_counter()
+    engines = engines_for({protocol: fits}, out / "packs", root=root, seed=seed, say=lambda m: None)
+    verified = {}
+    for name, engine in engines.items():
+        pack = next(iter(engine.packs.values()))
+        manifest = require_intact(pack.path)
+        report = parity_report(pack.path, manifest)
+        worst = max(d["max_abs"] for m in report["models"].values() for d in m["checks"].values())
+        verified[pack.name] = {"ok": report["ok"], "max_abs_difference": worst,
+                               "bytes": {k: e.size_bytes for k, e in manifest.models.items()}}
+        say(f"    {pack.name}: {'verified' if report['ok'] else 'PARITY FAILED'}, max abs difference {worst:.1e}, "
+            f"adapter + reverter {manifest.models['adapter'].size_bytes + manifest.models['reverter'].size_bytes:,} bytes")
+        if not report["ok"]:
+            raise RuntimeError(f"{pack.path}: torch/ONNX parity failed: {report}")
+    timings["export_verify"] = time.perf_counter() - t
+
+    say("3/4 serving one vehicle's pack on 127.0.0.1 and calling it as a KServe v2 client")
+    first = agents[0]
+    served = _client_check(engines[first], next(iter(engines[first].packs)))
+    say(f"    {served['client']} -> {served['url']}/v2/models/{served['model']}: max abs difference to in-process "
+        f"{served['max_abs_difference_to_in_process']:.1e}")
+
+    say(f"4/4 heterogeneous evaluation on {test_samples} test scenes, STAMP through onnxruntime and wire messages")
+    t = time.perf_counter()
+    models = {n: load_model(n) for n in agents}
+    pairs = {n: load_pair(fits[n], models[n], load_card(protocol))[0] for n in agents}
+    setting = HeteroSetting(models, {protocol: pairs})
+    runtime = HeteroSetting(models, {protocol: pairs}, engines=engines, wire_dtype="float16")
+    scenes = SceneShards(data, "test")[:test_samples]
+    with (stage("heterogeneous evaluation", len(scenes)) if stage else nullcontext(None)) as advance:
+        result = evaluate_hetero(setting, scenes, sigmas=sigmas, seed=seed, progress=advance,
+                                 variants={"onnxruntime, fp16 wire": runtime})
+    timings["evaluate"] = time.perf_counter() - t
+    metrics = {n: m.main_metric for n, m in models.items()}
+    table = hetero_markdown(result, metrics, title=f"stamp demo: heterogeneous collaboration on {test_samples} test scenes "
+                                                  f"(quick pairs: {train_samples} scenes, {epochs} epochs)")
+    write_text(out / "hetero.md", table + "\n")
+    from .evaluate.figures import alignment_figure
+    from .world.preview import save_figure
+
+    pick = max(range(len(scenes)), key=lambda i: (min(scenes[i].num_agents, len(agents)), -i))
+    save_figure(alignment_figure(setting, scenes[pick], pick), out / "alignment.png")
+    timings["total"] = time.perf_counter() - t0
+    summary = {"out": str(out), "agents": agents, "protocol": protocol, "fits": {k: str(v) for k, v in fits.items()},
+               "packs": verified, "served": served, "results": result, "main_metrics": metrics,
+               "wall_s": {k: round(v, 1) for k, v in timings.items()}}
+    write_json(out / "demo.json", summary)
+    return {**summary, "table": table}

@@ -1,0 +1,29 @@
+"""`stamp demo` end to end with tiny settings: the README's main job must keep working."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+@pytest.mark.slow
+def test_demo_fits_exports_verifies_serves_and_evaluates(tmp_path):
+    stamp = str(Path(sys.executable).with_name("stamp"))
+    env = {**os.environ, "STAMP_DATA": str(tmp_path / "data"), "STAMP_CACHE": str(tmp_path / "cache"), "COLUMNS": "200"}
+    out = tmp_path / "demo"
+    r = subprocess.run([stamp, "demo", "--out", str(out), "--train-samples", "2", "--epochs", "1", "--test-samples", "2",
+                        "--noise", "0"], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    summary = json.loads((out / "demo.json").read_text())
+    assert len(summary["packs"]) == 4 and all(p["ok"] for p in summary["packs"].values())
+    assert summary["served"]["max_abs_difference_to_in_process"] == 0.0
+    block = summary["results"]["sigma=0.0"]
+    assert list(block) == ["non-collab", "collab w/o CFA", "STAMP", "STAMP (onnxruntime, fp16 wire)"]
+    assert set(block["STAMP"]) == set(summary["agents"])
+    assert (out / "alignment.png").read_bytes()[:4] == b"\x89PNG"
+    assert "STAMP (onnxruntime, fp16 wire)" in (out / "hetero.md").read_text()
+    for name in summary["packs"]:
+        assert (out / "packs" / name / "manifest.json").exists()
