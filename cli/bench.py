@@ -33,3 +33,29 @@ def pack(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the
     if json_out:
         write_json(json_out, r)
         console.print(f"wrote {json_out}")
+
+
+@app.command("serve")
+@clean_errors
+def serve_load(pack_dir: Path = typer.Argument(..., help="Pack to serve."),
+               clients: int = typer.Option(4, help="Concurrent KServe v2 clients."),
+               seconds: float = typer.Option(20.0, help="How long the clients keep sending."),
+               server_threads: int = typer.Option(1, help="onnxruntime threads of the server."),
+               json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON.")) -> None:
+    """Load test: `stamp serve PACK` in its own process, concurrent tritonclient.http clients from this one."""
+    try:
+        import tritonclient.http  # noqa: F401
+    except ImportError:
+        raise ValueError("stamp bench serve needs tritonclient: pip install 'tritonclient[http]'") from None
+    from stamp_deploy.runtime.loadtest import load_test
+
+    if clients < 1 or seconds <= 0:
+        raise ValueError(f"--clients must be >= 1 and --seconds > 0, got {clients} and {seconds}")
+    r = load_test(pack_dir, clients=clients, seconds=seconds, server_threads=server_threads)
+    console.print(f"{r['requests']} requests from {r['clients']} clients in {r['seconds']} s ({r['throughput_per_s']}/s), "
+                  f"{r['errors']} errors; latency ms {r['latency_ms']}; server RSS MiB {r['server_rss_mib']}", highlight=False)
+    if json_out:
+        write_json(json_out, r)
+        console.print(f"wrote {json_out}")
+    if r["errors"]:
+        raise typer.Exit(1)

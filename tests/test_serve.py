@@ -319,3 +319,13 @@ def test_cli_refuses_a_broken_pack_with_exit_status_2(tmp_path):
     (tmp_path / "empty").mkdir()
     r = CliRunner().invoke(app, [str(tmp_path / "empty"), "--port", "0"])
     assert r.exit_code == 2 and "manifest.json" in r.output and "Traceback" not in r.output
+
+
+def test_load_test_from_a_second_process(packs):
+    """`stamp serve` in its own process, concurrent tritonclient clients from this one: no errors, memory flat."""
+    from stamp_deploy.runtime.loadtest import load_test
+
+    r = load_test(packs["main"][1], clients=3, seconds=3.0)
+    assert r["errors"] == 0, r["first_errors"]
+    assert r["requests"] >= 3 and r["latency_ms"]["p50"] <= r["latency_ms"]["p99"]
+    assert r["server_rss_mib"]["second_half_max"] <= r["server_rss_mib"]["first_half_max"] + 16
