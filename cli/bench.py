@@ -59,3 +59,30 @@ def serve_load(pack_dir: Path = typer.Argument(..., help="Pack to serve."),
         console.print(f"wrote {json_out}")
     if r["errors"]:
         raise typer.Exit(1)
+
+
+@app.command("runtime")
+@clean_errors
+def runtime(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack for memory per pack, load time and HTTP round trip."),
+            threads: int = typer.Option(2, help="Threads for onnxruntime and torch."),
+            runs: int = typer.Option(10, help="Timed runs per measurement (median)."),
+            packs: int = typer.Option(32, help="Packs loaded for the memory and load-time measurement."),
+            json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON.")) -> None:
+    """Adapter/reverter latency at the paper's shapes: onnxruntime vs torch eager vs the compute floor, fp16 vs fp32;
+    memory per loaded pack, load time of many packs, HTTP round trip vs in-process."""
+    from stamp_deploy.export.bench import runtime_bench
+
+    r = runtime_bench(pack_dir, threads=threads, runs=runs, packs=packs)
+    console.print(f"fp32 matrix product: {r['matmul_gflops_fp32']} GFLOP/s with {threads} threads", highlight=False)
+    for role, m in r["models"].items():
+        console.print(f"{role} {m['input']}: {m['gflop']} GFLOP, floor {m['floor_ms']} ms; onnxruntime {m['onnxruntime_fp32_ms']} ms "
+                      f"({m['onnxruntime_over_floor']}x floor), fp16 weights {m['onnxruntime_fp16_weights_ms']} ms, torch eager "
+                      f"{m['torch_eager_ms']} ms ({m['torch_over_onnxruntime']}x onnxruntime)", highlight=False)
+    if "packs" in r:
+        p = r["packs"]
+        console.print(f"{p['loaded']} packs loaded in {p['load_s_total']} s; resident memory per additional pack "
+                      f"{p['rss_mib_per_additional_pack_loaded']} MiB loaded, {p['rss_mib_per_additional_pack_after_runs']} MiB after a run each; "
+                      f"in-process {p['in_process_ms']} ms, HTTP round trip {p['http_round_trip_ms']} ms", highlight=False)
+    if json_out:
+        write_json(json_out, r)
+        console.print(f"wrote {json_out}")

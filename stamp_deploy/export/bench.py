@@ -32,3 +32,151 @@ def pack_size(local: FeatureSpec = PAPER_LOCAL, protocol: FeatureSpec = PAPER_PR
     out["total"] = {"fp32_bytes": fp32, "fp16_bytes": fp16, "fp32_MiB": fp32 / MIB, "fp16_MiB": fp16 / MIB,
                     "fp32_over_raw_weights": fp32 / (4 * pair.num_parameters()["total"]), "fp16_over_fp32": fp16 / fp32}
     return out
+
+
+def _median_ms(fn, runs: int, warmup: int = 2) -> float:
+    import time
+
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(sorted(ts)[len(ts) // 2] * 1e3)
+
+
+def conv_flops(module: torch.nn.Module, x: torch.Tensor) -> int:
+    """2 x multiply-accumulates of every Conv2d for input ``x`` (the dominant cost; norms and GELU not counted)."""
+    total = 0
+
+    def hook(m, inp, out):
+        nonlocal total
+        k = m.kernel_size[0] * m.kernel_size[1]
+        total += 2 * out.numel() * (m.in_channels // m.groups) * k
+
+    handles = [m.register_forward_hook(hook) for m in module.modules() if isinstance(m, torch.nn.Conv2d)]
+    with torch.no_grad():
+        module(x)
+    for h in handles:
+        h.remove()
+    return total
+
+
+def matmul_gflops(threads: int, n: int = 1536, runs: int = 5) -> float:
+    """fp32 matrix-product rate of this machine, measured now (torch/MKL, ``threads`` threads)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    ms = _median_ms(lambda: torch.mm(a, b), runs)
+    return 2 * n**3 / (ms * 1e-3) / 1e9
+
+
+def _rss_mib() -> float:
+    import re
+    from pathlib import Path
+
+    m = re.search(r"^VmRSS:\s+(\d+) kB", Path("/proc/self/status").read_text(), re.M)
+    return int(m.group(1)) / 1024 if m else float("nan")
+
+
+def _pack_copies(pack_dir, out_dir, n: int) -> list:
+    """``n`` copies of a pack, each its own name and group (the manifest is not in its own file list)."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    out = []
+    for i in range(n):
+        dst = Path(out_dir) / f"copy{i:02d}"
+        shutil.copytree(pack_dir, dst)
+        (dst / "pack.sig").unlink(missing_ok=True)
+        shutil.rmtree(dst / "triton", ignore_errors=True)
+        m = json.loads((dst / "manifest.json").read_text())
+        m["name"], m["group"] = f"bench{i:02d}", f"g{i:02d}"
+        m["files"] = {k: v for k, v in m["files"].items() if not k.startswith("triton/")}
+        (dst / "manifest.json").write_text(json.dumps(m))
+        out.append(dst)
+    return out
+
+
+def runtime_bench(pack_dir=None, threads: int = 2, runs: int = 10, packs: int = 32) -> dict:
+    """Latency of adapter/reverter at the paper's shapes in onnxruntime vs torch eager, against the
+    compute floor measured in the same run; with a pack: memory per loaded pack, load time, HTTP round trip."""
+    import tempfile
+    import time
+
+    import numpy as np
+
+    from ..runtime.sessions import new_session, use_global_pool
+
+    use_global_pool(threads)
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    pair = AdapterReverterPair(PAPER_LOCAL, PAPER_PROTOCOL).eval()
+    rate = matmul_gflops(threads)
+    out: dict = {"threads": threads, "runs": runs, "matmul_gflops_fp32": round(rate, 1), "models": {}}
+    for role, module, spec in (("adapter", pair.adapter, PAPER_LOCAL), ("reverter", pair.reverter, PAPER_PROTOCOL)):
+        x = torch.randn(1, spec.channels, spec.height, spec.width)
+        g = export_module(module, x, "in", "out")
+        s32, s16 = new_session(g.SerializeToString()), new_session(fp16_weights(g).SerializeToString())
+        xn = x.numpy()
+        flops = conv_flops(module, x)
+        floor_ms = flops / (rate * 1e9) * 1e3
+        with torch.inference_mode():
+            eager = _median_ms(lambda: module(x), runs)
+        ort32 = _median_ms(lambda: s32.run(None, {"in": xn}), runs)
+        ort16 = _median_ms(lambda: s16.run(None, {"in": xn}), runs)
+        out["models"][role] = {
+            "input": list(x.shape), "gflop": round(flops / 1e9, 3), "floor_ms": round(floor_ms, 2),
+            "torch_eager_ms": round(eager, 2), "onnxruntime_fp32_ms": round(ort32, 2), "onnxruntime_fp16_weights_ms": round(ort16, 2),
+            "onnxruntime_over_floor": round(ort32 / floor_ms, 2), "torch_over_onnxruntime": round(eager / ort32, 2),
+            "fp16_over_fp32": round(ort16 / ort32, 2),
+        }
+    if pack_dir is None:
+        return out
+    from ..runtime.engine import Engine
+    from ..runtime.server import StampServer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        copies = _pack_copies(pack_dir, tmp, packs)
+        engine = Engine(threads=threads)
+        rss0 = _rss_mib()
+        t = time.perf_counter()
+        engine.load(copies[0])
+        rss1 = _rss_mib()
+        for c in copies[1:]:
+            engine.load(c)
+        load_s = time.perf_counter() - t
+        rss_n = _rss_mib()
+        first = engine.pack("bench00")
+        entry = first.entries["adapter"]
+        x = np.random.default_rng(0).standard_normal((1, *entry.input.shape[1:]), dtype=np.float32)
+        for name in engine.packs:  # first runs allocate arenas: count them in the resident memory too
+            engine.run(name, "adapter", x)
+            engine.run(name, "reverter", np.zeros((1, *first.entries["reverter"].input.shape[1:]), np.float32))
+        rss_run = _rss_mib()
+        inproc = _median_ms(lambda: engine.run("bench00", "adapter", x), runs)
+        http_ms = None
+        try:
+            import tritonclient.http as http
+        except ImportError:
+            pass
+        else:
+            with StampServer(engine, port=0) as server:
+                server.start()
+                c = http.InferenceServerClient(url=server.url.split("://", 1)[1])
+                inp = http.InferInput(entry.input.name, list(x.shape), "FP32")
+                inp.set_data_from_numpy(x, binary_data=True)
+                req = [http.InferRequestedOutput(entry.output.name, binary_data=True)]
+                http_ms = _median_ms(lambda: c.infer("bench00.adapter", [inp], outputs=req), runs)
+        out["packs"] = {
+            "pack": str(pack_dir), "loaded": packs, "shapes": {"adapter": entry.input.shape, "reverter": first.entries["reverter"].input.shape},
+            "load_s_total": round(load_s, 2), "load_ms_per_pack": round(load_s / packs * 1e3, 1),
+            "rss_mib": {"before": round(rss0, 1), "one_pack": round(rss1, 1), "all_loaded": round(rss_n, 1), "after_running_all": round(rss_run, 1)},
+            "rss_mib_per_additional_pack_loaded": round((rss_n - rss1) / (packs - 1), 2),
+            "rss_mib_per_additional_pack_after_runs": round((rss_run - rss1) / (packs - 1), 2),
+            "in_process_ms": round(inproc, 2), "http_round_trip_ms": None if http_ms is None else round(http_ms, 2),
+            "http_over_in_process": None if http_ms is None else round(http_ms / inproc, 2),
+        }
+    return out

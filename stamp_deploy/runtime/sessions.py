@@ -22,11 +22,19 @@ _POOL_THREADS: int | None = None
 
 
 def use_global_pool(threads: int) -> int:
-    """Create the global intra-op pool once (later calls keep the first size); returns its size."""
+    """Create the global intra-op pool once (later calls keep the first size); returns its size.
+
+    The same call registers one shared CPU arena allocator for the process:
+    sessions on the global pool allocate their activations from it instead of
+    each keeping an arena of its own (which costs ~15 MiB per pack at the
+    zoo's shapes once every model has run).
+    """
     global _POOL_THREADS
     with _LOCK:
         if _POOL_THREADS is None:
             ort.set_global_thread_pool_sizes(intra_op_num_threads=int(threads), inter_op_num_threads=1)
+            info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+            ort.create_and_register_allocator(info, ort.OrtArenaCfg({"arena_extend_strategy": 1}))
             _POOL_THREADS = int(threads)
         return _POOL_THREADS
 
@@ -42,6 +50,7 @@ def new_session(model: bytes | str | Path, threads: int = 1,
     opts.graph_optimization_level = optimization
     if _POOL_THREADS is not None:
         opts.use_per_session_threads = False
+        opts.add_session_config_entry("session.use_env_allocators", "1")
     else:
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
