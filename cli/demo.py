@@ -17,8 +17,8 @@ console = Console()
 @clean_errors
 def demo(
     out: Path = typer.Option(Path("exports") / "demo", "--out", help="Folder for the demo's fits, packs, table and figure."),
-    train_samples: int = typer.Option(16, help="Paired training scenes per pair (quick; `stamp fit-adapter` uses 100)."),
-    epochs: int = typer.Option(2, help="Epochs per pair (quick; the paper's recipe is 5)."),
+    train_samples: int = typer.Option(32, help="Paired training scenes per pair (quick; `stamp fit-adapter` uses 100)."),
+    epochs: int = typer.Option(3, help="Epochs per pair (quick; the paper's recipe is 5)."),
     test_samples: int = typer.Option(40, help="Test scenes of the heterogeneous evaluation."),
     noise: List[float] = typer.Option([0.0, 0.4], "--noise", help="Pose-noise sigma(s)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),

@@ -71,9 +71,9 @@ def _client_check(engine, pack_name: str) -> dict:
 
 def run_demo(
     out: str | Path = Path("exports") / "demo",
-    train_samples: int = 16,
+    train_samples: int = 32,
     val_samples: int = 8,
-    epochs: int = 2,
+    epochs: int = 3,
     test_samples: int = 40,
     sigmas=(0.0, 0.4),
     root: str | Path | None = None,

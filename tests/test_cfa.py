@@ -46,7 +46,8 @@ def test_user_model_gets_a_pair_and_only_the_pair_learns(tiny_zoo, tmp_path):
     assert all(c["reused"] for c in again["feature_cache"].values())
     assert sum(again["wall_s"]["feature_cache_build"].values()) == 0
     # what the cache saves: one measured pass of each frozen encoder per epoch
-    assert again["wall_s"]["encoders_without_cache"] == pytest.approx(fit["wall_s"]["encoders_without_cache"], rel=0.02)
+    # (the reused caches report the pass time their manifests recorded, rounded to 10 ms)
+    assert again["wall_s"]["encoders_without_cache"] == pytest.approx(fit["wall_s"]["encoders_without_cache"], abs=0.05)
     assert fit["wall_s"]["encoders_without_cache"] >= 2 * sum(fit["wall_s"]["feature_cache_build"][k] for k in ("local_train", "protocol_train")) - 0.02
     # same seed, same recipe, same caches: same result
     assert again["epochs"] == fit["epochs"]
