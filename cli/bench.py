@@ -17,6 +17,12 @@ app = typer.Typer(help="Benchmarks: sizes and speeds, written as JSON.", no_args
 console = Console()
 
 
+def _write(json_out: Optional[Path], r: dict) -> None:
+    if json_out:
+        write_json(json_out, r)
+        console.print(f"wrote {json_out}")
+
+
 @app.command("pack")
 @clean_errors
 def pack(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON."),
@@ -30,9 +36,7 @@ def pack(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the
     console.print(f"pair {r['pair_parameters']['total']:,} parameters; adapter + reverter ONNX: fp32 {t['fp32_bytes']:,} B "
                   f"({t['fp32_MiB']:.4f} MiB, {t['fp32_over_raw_weights']:.4f}x the raw fp32 weights), "
                   f"fp16 {t['fp16_bytes']:,} B ({t['fp16_MiB']:.4f} MiB, {t['fp16_over_fp32']:.3f}x fp32)", highlight=False)
-    if json_out:
-        write_json(json_out, r)
-        console.print(f"wrote {json_out}")
+    _write(json_out, r)
 
 
 @app.command("serve")
@@ -54,9 +58,7 @@ def serve_load(pack_dir: Path = typer.Argument(..., help="Pack to serve."),
     r = load_test(pack_dir, clients=clients, seconds=seconds, server_threads=server_threads)
     console.print(f"{r['requests']} requests from {r['clients']} clients in {r['seconds']} s ({r['throughput_per_s']}/s), "
                   f"{r['errors']} errors; latency ms {r['latency_ms']}; server RSS MiB {r['server_rss_mib']}", highlight=False)
-    if json_out:
-        write_json(json_out, r)
-        console.print(f"wrote {json_out}")
+    _write(json_out, r)
     if r["errors"]:
         raise typer.Exit(1)
 
@@ -83,6 +85,4 @@ def runtime(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack
         console.print(f"{p['loaded']} packs loaded in {p['load_s_total']} s; resident memory per additional pack "
                       f"{p['rss_mib_per_additional_pack_loaded']} MiB loaded, {p['rss_mib_per_additional_pack_after_runs']} MiB after a run each; "
                       f"in-process {p['in_process_ms']} ms, HTTP round trip {p['http_round_trip_ms']} ms", highlight=False)
-    if json_out:
-        write_json(json_out, r)
-        console.print(f"wrote {json_out}")
+    _write(json_out, r)

@@ -65,7 +65,8 @@ def load_pair(fit_dir: str | Path, agent=None, protocol_card=None) -> tuple[Adap
         config = fit["pair"]
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ValueError(f"{fit_json}: not a fit.json written by `stamp fit-adapter` ({exc})") from None
-    redo = f"refit with `stamp fit-adapter {fit.get('agent', {}).get('ref', 'AGENT')} --out {d}`"
+    redo = (f"refit with `stamp fit-adapter {fit.get('agent', {}).get('ref', 'AGENT')} "
+            f"--protocol {fit.get('protocol', {}).get('name', 'PROTOCOL')} --out {d}`")
     if agent is not None and fit["agent"]["sha256"] != model_digest(agent):
         raise ValueError(f"{fit_json}: the pair was fitted for other weights of {fit['agent']['ref']} "
                          f"(model digest {fit['agent']['sha256'][:12]}, now {model_digest(agent)[:12]}); {redo}")
