@@ -30,21 +30,16 @@ def export(
     seed: int = typer.Option(0, "--seed", help="Dataset seed."),
 ) -> None:
     """Export a fitted adapter/reverter pair as a pack: two ONNX files, golden samples and a manifest."""
-    from stamp_deploy.export.exporter import default_pack_name, export_pack
+    from stamp_deploy.export.exporter import PACKS_ROOT, export_pack
 
     if fmt not in ("onnx", "triton"):
         raise ValueError(f"--format {fmt!r}: expected onnx or triton")
-    if out is None:
-        fit = json.loads((fit_dir / "fit.json").read_text()) if (fit_dir / "fit.json").exists() else None
-        if fit is None:
-            raise FileNotFoundError(f"{fit_dir / 'fit.json'}: no fit.json (not a finished `stamp fit-adapter` folder)")
-        out = Path("exports") / "packs" / (name or default_pack_name(fit["agent"]["ref"], group or fit["protocol"]["name"]))
     m = export_pack(fit_dir, out, name=name, group=group, fp16=fp16, triton=fmt == "triton", sign_key=sign_key,
                     golden_samples=golden, task_scenes=task_scenes, root=root, seed=seed,
                     stage=lambda msg: console.print(f"[dim]{msg}...[/]"))
     sizes = {k: e.size_bytes for k, e in m.models.items()}
     fp32 = sizes["adapter"] + sizes["reverter"]
-    line = f"pack {m.name} -> {out}: adapter + reverter {fp32:,} bytes ({fp32 / 2**20:.3f} MiB)"
+    line = f"pack {m.name} -> {out or PACKS_ROOT / m.name}: adapter + reverter {fp32:,} bytes ({fp32 / 2**20:.3f} MiB)"
     if fp16:
         h = sizes["adapter.fp16"] + sizes["reverter.fp16"]
         line += f"; fp16 twins {h:,} bytes ({h / 2**20:.3f} MiB)"

@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_path", "write_bytes", "write_text", "write_json", "sha256_file"]
+__all__ = ["atomic_path", "write_bytes", "write_text", "write_json", "sha256_file", "sha256_bytes"]
 
 
 @contextmanager
@@ -51,6 +51,10 @@ def write_text(path: str | Path, text: str) -> Path:
 
 def write_json(path: str | Path, data, indent: int = 2) -> Path:
     return write_text(path, json.dumps(data, indent=indent) + "\n")
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
 
 
 def sha256_file(path: str | Path) -> str:

@@ -83,12 +83,15 @@ def assign_types(names: Sequence[str], ego: str, num_agents: int, scene_index: i
     return [ego] + [others[(k - 1 + scene_index) % len(others)] for k in range(1, num_agents)]
 
 
-def assemble(setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str) -> tuple[torch.Tensor, list[int]]:
+def assemble(setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str,
+             memo: dict | None = None) -> tuple[torch.Tensor, list[int]]:
     """The features the ego fuses in ``mode`` (one of SETTINGS) and which CAVs they come from.
 
     ``feats[name]`` holds every CAV's feature as computed by model ``name``;
-    CAV k runs model ``types[k]``.
+    CAV k runs model ``types[k]``. ``memo`` (one dict per scene and setting)
+    keeps each sender's adapted feature for the other egos of the scene.
     """
+    memo = {} if memo is None else memo
     own = feats[ego][0:1]
     if mode == "non-collab":
         return own, [0]
@@ -105,26 +108,35 @@ def assemble(setting: HeteroSetting, feats: dict, ego: str, types: list[str], mo
             g = setting.shared_group(ego, t)
             if g is None:
                 continue  # no common group: this neighbour's message is not for the ego
-            rows.append(setting.pairs[g.name][ego].reverter(setting.pairs[g.name][t].adapter(f)))
+            key = (g.name, t, k)
+            if key not in memo:
+                memo[key] = setting.pairs[g.name][t].adapter(f)
+            rows.append(setting.pairs[g.name][ego].reverter(memo[key]))
         keep.append(k)
     return torch.cat(rows), keep
 
 
-def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[str], poses: np.ndarray):
+def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[str], poses: np.ndarray,
+                     memo: dict | None = None):
     """STAMP through the engines: (features already in the ego frame, CAVs, poses for ``fuse``).
 
     Each neighbour's engine turns its feature into a wire message carrying its
     (noisy) pose; the ego's engine reverts it and warps it into the ego's
     frame. ``fuse`` then gets the ego's pose for those rows, so its own warp is
-    the identity.
+    the identity. ``memo`` (one dict per scene and setting) keeps each sent
+    message for the other egos of the scene.
     """
+    memo = {} if memo is None else memo
     rows, keep = [feats[ego][0:1]], [0]
     for k in range(1, len(types)):
         g = setting.shared_group(ego, types[k])
         if g is None:
             continue
-        wire = setting.engines[types[k]].adapt(g.name, feats[types[k]][k : k + 1].detach().numpy(), sender=f"cav-{k}",
-                                              pose=poses[k], timestamp=0.0, dtype=setting.wire_dtype)
+        key = (g.name, types[k], k, tuple(poses[k]))
+        if key not in memo:
+            memo[key] = setting.engines[types[k]].adapt(g.name, feats[types[k]][k : k + 1].detach().numpy(), sender=f"cav-{k}",
+                                                       pose=poses[k], timestamp=0.0, dtype=setting.wire_dtype)
+        wire = memo[key]
         rows.append(torch.from_numpy(setting.engines[ego].receive(wire, poses[0])))
         keep.append(k)
     p = poses[keep].copy()
@@ -166,17 +178,18 @@ def evaluate_hetero(
         batch = collate_scenes([scene])
         feats = {n: setting.agents[n].encode(batch) for n in names}  # every model on every CAV's sensors
         poses = {s: noisy_poses(batch, PoseNoise(s, seed=seed)) for s in sigmas}
+        memos = {row: {} for row, _, _ in rows}  # what each sender sent, for every ego of this scene
         for ego in names:
             model = setting.agents[ego]
             types = assign_types(names, ego, scene.num_agents, si)
             for row, st_setting, mode in rows:
                 if mode == "STAMP" and st_setting.engines:
                     for s in sigmas:  # the message carries the noisy pose: assemble per noise level
-                        x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s])
+                        x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s], memos[row])
                         sub = FeatureBatch.of_agents(batch, keep)
                         model.update_metric(accs[s][row][ego], model.predict(model.decode(model.fuse(x, sub, p))), sub)
                     continue
-                x, keep = assemble(st_setting, feats, ego, types, mode)
+                x, keep = assemble(st_setting, feats, ego, types, mode, memos[row])
                 sub = FeatureBatch.of_agents(batch, keep)
                 for s in sigmas:
                     if mode == "non-collab" and s != sigmas[0]:

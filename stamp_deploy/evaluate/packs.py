@@ -7,8 +7,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..atomic import sha256_file
-from ..cfa.job import fit_dir_name
-from ..export.exporter import export_pack
+from ..export.exporter import default_pack_name, export_pack
 from ..pack.manifest import PackError, load_manifest
 from ..runtime.engine import Engine
 
@@ -32,7 +31,7 @@ def engines_for(fit_dirs: dict[str, dict[str, Path]], packs_root: str | Path, ro
     engines: dict[str, Engine] = {}
     for group, members in fit_dirs.items():
         for agent, fit_dir in members.items():
-            name = f"{group}--{fit_dir_name(agent)}"
+            name = default_pack_name(agent, group)
             pack_dir = packs_root / name
             if not _current(pack_dir, Path(fit_dir)):
                 say(f"exporting {fit_dir} -> {pack_dir}")

@@ -73,11 +73,10 @@ def matmul_gflops(threads: int, n: int = 1536, runs: int = 5) -> float:
 
 
 def _rss_mib() -> float:
-    import re
-    from pathlib import Path
+    from ..runtime.loadtest import rss_kib
 
-    m = re.search(r"^VmRSS:\s+(\d+) kB", Path("/proc/self/status").read_text(), re.M)
-    return int(m.group(1)) / 1024 if m else float("nan")
+    kib = rss_kib()
+    return kib / 1024 if kib is not None else float("nan")
 
 
 def _pack_copies(pack_dir, out_dir, n: int) -> list:

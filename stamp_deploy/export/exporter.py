@@ -9,7 +9,6 @@ replaced in one step.
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import json
 import os
 import secrets
@@ -24,7 +23,7 @@ import torch
 from safetensors.numpy import save_file
 
 from .. import __version__
-from ..atomic import sha256_file, write_bytes, write_text
+from ..atomic import sha256_bytes, sha256_file, write_bytes, write_text
 from ..cfa.job import fit_dir_name, load_pair, load_protocol
 from ..models.resolve import resolve_agent
 from ..pack.integrity import graph_io
@@ -36,7 +35,9 @@ from ..world.simulate import WorldConfig
 from .onnx_graph import OPSET, count_parameters, export_module, fp16_weights
 from .parity import TASK_TOLERANCE, task_metrics
 
-__all__ = ["export_pack", "default_pack_name"]
+__all__ = ["export_pack", "default_pack_name", "PACKS_ROOT"]
+
+PACKS_ROOT = Path("exports") / "packs"
 
 GOLDEN_FILE = "golden.safetensors"
 SOURCE_FILE = "source/pair.safetensors"
@@ -49,16 +50,12 @@ def default_pack_name(agent_ref: str, group: str) -> str:
 def _entry(model: onnx.ModelProto, file: str, data: bytes, precision: str, in_spec, out_spec) -> dict:
     (iname, idtype, ishape), (oname, odtype, oshape) = graph_io(model.graph.input[0]), graph_io(model.graph.output[0])
     return {
-        "file": file, "sha256": _sha(data), "size_bytes": len(data), "opset": OPSET, "precision": precision,
+        "file": file, "sha256": sha256_bytes(data), "size_bytes": len(data), "opset": OPSET, "precision": precision,
         "input": {"name": iname, "dtype": idtype, "shape": ishape},
         "output": {"name": oname, "dtype": odtype, "shape": oshape},
         "input_spec": in_spec.to_dict(), "output_spec": out_spec.to_dict(),
         "num_parameters": count_parameters(model),
     }
-
-
-def _sha(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 @torch.no_grad()
@@ -75,7 +72,7 @@ def _golden(agent, protocol, pair, scenes) -> dict[str, np.ndarray]:
 
 def export_pack(
     fit_dir: str | Path,
-    out_dir: str | Path,
+    out_dir: str | Path | None = None,
     name: str | None = None,
     group: str | None = None,
     fp16: bool = False,
@@ -88,7 +85,7 @@ def export_pack(
     zoo=None,
     stage: Callable[[str], None] | None = None,
 ) -> Manifest:
-    """Export the pair in ``fit_dir`` as a pack in ``out_dir``; returns its manifest.
+    """Export the pair in ``fit_dir`` as a pack in ``out_dir`` (default ``exports/packs/NAME``); returns its manifest.
 
     ``group`` names the collaboration group the pack is for (default: the
     protocol's name). With ``fp16``, fp16-weight twins are added and their
@@ -96,7 +93,7 @@ def export_pack(
     fp32 pack's, or the export fails.
     """
     stage = stage or (lambda msg: None)
-    fit_dir, out_dir = Path(fit_dir), Path(out_dir)
+    fit_dir = Path(fit_dir)
     fit_json = fit_dir / "fit.json"
     if not fit_json.exists():
         raise FileNotFoundError(f"{fit_json}: no fit.json (not a finished `stamp fit-adapter` folder)")
@@ -108,6 +105,7 @@ def export_pack(
     name = name or default_pack_name(fit["agent"]["ref"], group)
     if not PACK_NAME.match(name):
         raise PackError(f"pack name {name!r}: use letters, digits, '_', '.', '-' (at most 128)")
+    out_dir = Path(out_dir) if out_dir is not None else PACKS_ROOT / name
     if sign_key is not None and not Path(sign_key).is_file():
         raise FileNotFoundError(f"{sign_key}: no such signing key (make one with `stamp keys generate`)")
     for m in (agent, protocol, pair):

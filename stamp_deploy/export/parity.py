@@ -21,7 +21,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import torch
 from safetensors.numpy import load_file
 
@@ -30,15 +29,11 @@ from ..models.train import load_weights
 from ..pack.manifest import Manifest
 from ..runtime.sessions import new_session
 
-__all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "session", "difference", "parity_report", "task_metrics"]
+__all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "difference", "parity_report", "task_metrics"]
 
 FP32_ATOL = 1e-4
 FP16_RTOL = 1e-2
 TASK_TOLERANCE = 0.005
-
-
-def session(model: bytes | str | Path) -> ort.InferenceSession:
-    return new_session(model, threads=1)
 
 
 def difference(ref: np.ndarray, out: np.ndarray) -> dict:
@@ -70,7 +65,7 @@ def parity_report(pack_dir: str | Path, manifest: Manifest, random_batches=(1, 2
     for key, entry in manifest.models.items():
         role = key.split(".")[0]
         module = pair.adapter if role == "adapter" else pair.reverter
-        sess = session(pack_dir / entry.file)
+        sess = new_session(pack_dir / entry.file)
         checks = {}
         x = golden[f"{role}.input"]
         out = sess.run(None, {entry.input.name: x})[0]
@@ -96,7 +91,7 @@ def task_metrics(models: dict[str, bytes | str | Path], agent, protocol, scenes)
     from ..models.agent import FeatureBatch
     from ..world.loader import collate_scenes
 
-    adapter, reverter = session(models["adapter"]), session(models["reverter"])
+    adapter, reverter = new_session(models["adapter"]), new_session(models["reverter"])
     acc_p, acc_a = protocol.metric(), agent.metric()
     for scene in scenes:
         batch = collate_scenes([scene])

@@ -15,7 +15,6 @@ global onnxruntime thread pool (set once, before the first session), and
 
 from __future__ import annotations
 
-import hashlib
 import threading
 import time
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from typing import Sequence
 import numpy as np
 import onnxruntime as ort
 
+from ..atomic import sha256_bytes
 from ..geometry.grid import warp_features_np
 from ..geometry.pose import bev_affine_theta, relative_transform
 from ..pack.integrity import require_intact
@@ -79,7 +79,7 @@ class Engine:
     # -- loading ---------------------------------------------------------------------------
     def _session(self, pack_dir: Path, entry: ModelEntry) -> ort.InferenceSession:
         data = (pack_dir / entry.file).read_bytes()
-        if hashlib.sha256(data).hexdigest() != entry.sha256:  # the bytes we run are the bytes we checked
+        if sha256_bytes(data) != entry.sha256:  # the bytes we run are the bytes we checked
             raise PackError(f"{pack_dir / entry.file}: changed while loading (sha256 mismatch)")
         return new_session(data, optimization=self.optimization)
 

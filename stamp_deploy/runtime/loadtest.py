@@ -22,10 +22,12 @@ import numpy as np
 
 from ..pack.manifest import load_manifest
 
-__all__ = ["load_test"]
+__all__ = ["load_test", "rss_kib"]
 
 
-def _rss_kib(pid: int) -> int | None:
+def rss_kib(pid: int | None = None) -> int | None:
+    """Resident memory of a process (default: this one) in KiB, from /proc; None where unavailable."""
+    pid = os.getpid() if pid is None else pid
     try:
         text = Path(f"/proc/{pid}/status").read_text()
     except OSError:
@@ -94,14 +96,14 @@ def load_test(pack_dir: str | Path, clients: int = 4, seconds: float = 20.0, ser
     try:
         with urllib.request.urlopen(f"{url}/v2/health/ready", timeout=30):
             pass
-        rss.append((0.0, _rss_kib(proc.pid) or 0))
+        rss.append((0.0, rss_kib(proc.pid) or 0))
         t0 = time.perf_counter()
         workers = [threading.Thread(target=client) for _ in range(clients)]
         for w in workers:
             w.start()
         while any(w.is_alive() for w in workers):
             time.sleep(1.0)
-            rss.append((time.perf_counter() - t0, _rss_kib(proc.pid) or 0))
+            rss.append((time.perf_counter() - t0, rss_kib(proc.pid) or 0))
         for w in workers:
             w.join()
         wall = time.perf_counter() - t0
