@@ -100,6 +100,9 @@ def hetero(
     runtime: Optional[Path] = typer.Option(None, "--runtime", help="Also run STAMP through onnxruntime: packs in this folder "
                                            "(GROUP--AGENT, exported from the pairs when missing or stale), one engine per agent, "
                                            "real wire messages; adds the row 'STAMP (onnxruntime)'."),
+    agent_packs: Path = typer.Option(Path("exports/agents"), "--agent-packs", help="With --runtime: the zoo agents' fusion + "
+                                     "decoder packs (exported here when missing or stale), so their fusion and decoders run "
+                                     "in onnxruntime too."),
     wire: str = typer.Option("float32", "--wire", help="dtype of the wire messages with --runtime: float32 or float16."),
 ) -> None:
     """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
@@ -150,7 +153,8 @@ def hetero(
 
         if wire not in ("float32", "float16"):
             raise ValueError(f"--wire {wire!r}: expected float32 or float16")
-        engines = engines_for(fit_dirs, runtime, root=root, seed=seed, say=lambda m: console.print(m, highlight=False))
+        engines = engines_for(fit_dirs, runtime, root=root, seed=seed, say=lambda m: console.print(m, highlight=False),
+                              agents=models, agents_root=agent_packs)
         variants["onnxruntime"] = HeteroSetting(models, setting_.pairs, setting_.groups, engines=engines, wire_dtype=wire)
     scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
@@ -159,6 +163,12 @@ def hetero(
     metrics = {n: m.main_metric for n, m in models.items()}
     text = hetero_markdown(result, metrics, title=f"Heterogeneous collaboration on {split} ({len(scenes)} scenes)")
     console.print(text)
+    if runtime is not None and "STAMP" in rows:
+        from stamp_deploy.evaluate.report import row_difference
+
+        d = row_difference(result, "STAMP", "STAMP (onnxruntime)")
+        console.print(f"STAMP through onnxruntime vs torch: largest metric difference {d['max_abs_difference']:.4f} ({d['where']})",
+                      highlight=False)
     if markdown:
         write_text(markdown, text + "\n")
     if json_out:

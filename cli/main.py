@@ -6,7 +6,7 @@ import typer
 
 from stamp_deploy import __version__
 
-from . import bench, demo, evaluate, fit, group, pack, serve, world, zoo
+from . import agent_pack, bench, demo, evaluate, fit, group, pack, serve, world, zoo
 
 app = typer.Typer(
     help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
@@ -20,6 +20,7 @@ app.add_typer(evaluate.app, name="eval")
 app.command("fit-adapter")(fit.fit_adapter)
 app.add_typer(group.app, name="group")
 app.command("export")(pack.export)
+app.command("export-agent")(agent_pack.export_agent)
 app.command("verify")(pack.verify)
 app.add_typer(pack.keys_app, name="keys")
 app.add_typer(bench.app, name="bench")

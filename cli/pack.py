@@ -53,8 +53,20 @@ def verify(
     trust: Optional[Path] = typer.Option(None, "--trust", help="Public key the pack must be signed with."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
-    """Check a pack's integrity (digests, files, ONNX graphs vs manifest, signature) and torch/ONNX parity."""
+    """Check a pack's integrity (digests, files, ONNX graphs vs manifest, signature) and torch/ONNX parity.
+
+    Works on group packs (`stamp export`) and agent packs (`stamp export-agent`)."""
     from stamp_deploy.pack.integrity import check_pack
+    from stamp_deploy.pack.manifest import PackError, pack_kind
+
+    try:
+        kind = pack_kind(pack_dir)
+    except PackError:
+        kind = "pair"  # check_pack reports what is wrong with the manifest
+    if kind == "agent":
+        from .agent_pack import verify_agent
+
+        return verify_agent(pack_dir, trust, as_json)
 
     manifest, problems = check_pack(pack_dir, trust)
     report: dict = {"pack": str(pack_dir), "integrity": {"ok": not problems, "problems": problems}}

@@ -2,11 +2,14 @@
 
 1. fit an adapter/reverter pair for each zoo agent against the zoo protocol
    (quick settings: few scenes and epochs; the real recipe is ``stamp fit-adapter``);
-2. export each pair as a pack and verify it (integrity and torch/ONNX parity);
+2. export each pair as a pack, and each agent's fusion + decoder as an agent
+   pack, and verify them (integrity and torch/ONNX parity);
 3. start one engine per agent (a vehicle holding its pack) and ``stamp serve``
    on 127.0.0.1 for one of them, and check a real KServe v2 client against it;
-4. run the heterogeneous evaluation with STAMP through onnxruntime and real
-   wire messages next to the torch rows; write the table and the figure.
+4. run the heterogeneous evaluation with STAMP through onnxruntime (adapters,
+   real wire messages, reverters, the agents' fusion and decoders; only the
+   sensor encoders and the decoding of boxes and maps stay in torch) next to
+   the torch rows; write the table and the figure.
 
 Everything goes to ``out`` (default ``exports/demo``); nothing else is touched.
 """
@@ -25,14 +28,17 @@ from .cfa.fit import FitRecipe
 from .cfa.job import fit_adapter, fit_dir_name, load_pair
 from .evaluate.hetero import HeteroSetting, evaluate_hetero
 from .evaluate.packs import engines_for
-from .evaluate.report import hetero_markdown
+from .evaluate.report import hetero_markdown, row_difference
+from .export.agent_pack import agent_parity_report
 from .export.parity import parity_report
 from .pack.integrity import require_intact
 from .world.dataset import SceneShards, default_dataset, generate_split
 from .world.simulate import WorldConfig
 from .zoo.registry import list_cards, load_card, load_model
 
-__all__ = ["run_demo"]
+__all__ = ["run_demo", "RUNTIME_ROW"]
+
+RUNTIME_ROW = "onnxruntime, fp16 wire"  # packs, wire messages and the agents' fusion + decoders in onnxruntime
 
 
 def _client_check(engine, pack_name: str) -> dict:
@@ -105,7 +111,9 @@ def run_demo(
 
     say("2/4 exporting and verifying the packs")
     t = time.perf_counter()
-    engines = engines_for({protocol: fits}, out / "packs", root=root, seed=seed, say=lambda m: None)
+    models = {n: load_model(n) for n in agents}
+    engines = engines_for({protocol: fits}, out / "packs", root=root, seed=seed, say=lambda m: None,
+                          agents=models, agents_root=out / "agents")
     verified = {}
     for name, engine in engines.items():
         pack = next(iter(engine.packs.values()))
@@ -118,6 +126,14 @@ def run_demo(
             f"adapter + reverter {manifest.models['adapter'].size_bytes + manifest.models['reverter'].size_bytes:,} bytes")
         if not report["ok"]:
             raise RuntimeError(f"{pack.path}: torch/ONNX parity failed: {report}")
+        agent = engine.agent
+        report = agent_parity_report(agent.path, agent.manifest)
+        worst = max(d["max_abs"] for d in report["checks"].values())
+        verified[agent.name] = {"ok": report["ok"], "max_abs_difference": worst, "bytes": {"fusion_decoder": agent.manifest.model.size_bytes}}
+        say(f"    {agent.name} (agent pack: fusion + decoder): {'verified' if report['ok'] else 'PARITY FAILED'}, "
+            f"max abs difference {worst:.1e}, {agent.manifest.model.size_bytes:,} bytes")
+        if not report["ok"]:
+            raise RuntimeError(f"{agent.path}: torch/ONNX parity failed: {report}")
     timings["export_verify"] = time.perf_counter() - t
 
     say("3/4 serving one vehicle's pack on 127.0.0.1 and calling it as a KServe v2 client")
@@ -128,15 +144,17 @@ def run_demo(
 
     say(f"4/4 heterogeneous evaluation on {test_samples} test scenes, STAMP through onnxruntime and wire messages")
     t = time.perf_counter()
-    models = {n: load_model(n) for n in agents}
     pairs = {n: load_pair(fits[n], models[n], load_card(protocol))[0] for n in agents}
     setting = HeteroSetting(models, {protocol: pairs})
     runtime = HeteroSetting(models, {protocol: pairs}, engines=engines, wire_dtype="float16")
     scenes = SceneShards(data, "test")[:test_samples]
     with (stage("heterogeneous evaluation", len(scenes)) if stage else nullcontext(None)) as advance:
         result = evaluate_hetero(setting, scenes, sigmas=sigmas, seed=seed, progress=advance,
-                                 variants={"onnxruntime, fp16 wire": runtime})
+                                 variants={RUNTIME_ROW: runtime})
     timings["evaluate"] = time.perf_counter() - t
+    runtime_vs_torch = row_difference(result, "STAMP", f"STAMP ({RUNTIME_ROW})")
+    say(f"    STAMP through onnxruntime vs torch: largest metric difference {runtime_vs_torch['max_abs_difference']:.4f} "
+        f"({runtime_vs_torch['where']})")
     metrics = {n: m.main_metric for n, m in models.items()}
     table = hetero_markdown(result, metrics, title=f"stamp demo: heterogeneous collaboration on {test_samples} test scenes "
                                                   f"(quick pairs: {train_samples} scenes, {epochs} epochs)")
@@ -148,7 +166,7 @@ def run_demo(
     save_figure(alignment_figure(setting, scenes[pick], pick), out / "alignment.png")
     timings["total"] = time.perf_counter() - t0
     summary = {"out": str(out), "agents": agents, "protocol": protocol, "fits": {k: str(v) for k, v in fits.items()},
-               "packs": verified, "served": served, "results": result, "main_metrics": metrics,
+               "packs": verified, "served": served, "runtime_vs_torch": runtime_vs_torch, "results": result, "main_metrics": metrics,
                "wall_s": {k: round(v, 1) for k, v in timings.items()}}
     write_json(out / "demo.json", summary)
     return {**summary, "table": table}

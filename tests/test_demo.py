@@ -18,7 +18,7 @@ def test_demo_fits_exports_verifies_serves_and_evaluates(tmp_path):
                         "--noise", "0"], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     summary = json.loads((out / "demo.json").read_text())
-    assert len(summary["packs"]) == 4 and all(p["ok"] for p in summary["packs"].values())
+    assert len(summary["packs"]) == 8 and all(p["ok"] for p in summary["packs"].values())  # 4 group packs, 4 agent packs
     assert summary["served"]["max_abs_difference_to_in_process"] == 0.0
     block = summary["results"]["sigma=0.0"]
     assert list(block) == ["non-collab", "collab w/o CFA", "STAMP", "STAMP (onnxruntime, fp16 wire)"]
@@ -26,4 +26,5 @@ def test_demo_fits_exports_verifies_serves_and_evaluates(tmp_path):
     assert (out / "alignment.png").read_bytes()[:4] == b"\x89PNG"
     assert "STAMP (onnxruntime, fp16 wire)" in (out / "hetero.md").read_text()
     for name in summary["packs"]:
-        assert (out / "packs" / name / "manifest.json").exists()
+        assert (out / ("packs" if "--" in name else "agents") / name / "manifest.json").exists()
+    assert summary["runtime_vs_torch"]["max_abs_difference"] <= 0.005

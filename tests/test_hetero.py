@@ -82,8 +82,10 @@ def test_variants_are_extra_stamp_rows_of_the_same_pass(fitted):
 
 
 def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
-    """Packs exported from the same pairs, one engine per vehicle type, real wire messages:
-    the STAMP row through onnxruntime equals the torch row on every metric."""
+    """Packs exported from the same pairs, one engine per vehicle type, real wire messages, and
+    the zoo agent's own fusion + decoder from its agent pack: the STAMP row through onnxruntime
+    equals the torch row on every metric."""
+    from stamp_deploy.export.agent_pack import export_agent_pack
     from stamp_deploy.export.exporter import export_pack
     from stamp_deploy.runtime.engine import Engine
 
@@ -93,6 +95,8 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
         export_pack(fit_dir, tmp_path / name, group="all", name=f"all--{name}", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
         engines[name] = Engine()
         engines[name].load(tmp_path / name)
+    export_agent_pack(A4, tmp_path / "agent-A4", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+    engines[A4].load_agent(tmp_path / "agent-A4")  # the user's model keeps its own fusion in torch
     torch_setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
     runtime = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]}, engines=engines)
     res = evaluate_hetero(torch_setting, fitted["scenes"], sigmas=(0.0, 0.4), settings=("STAMP",), variants={"onnxruntime": runtime})
@@ -102,7 +106,7 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
                 w = block["STAMP (onnxruntime)"][agent][k]
                 assert (v != v and w != w) or abs(v - w) <= 0.005, (sigma, agent, k, v, w)
     # the tiny models score ~0, so compare what the ego decodes from: the fused features of both paths
-    from stamp_deploy.evaluate.hetero import assemble_runtime
+    from stamp_deploy.evaluate.hetero import assemble_runtime, fuse_decode_runtime
     from stamp_deploy.evaluate.runner import noisy_poses
     from stamp_deploy.geometry.pose import PoseNoise
     from stamp_deploy.models.agent import FeatureBatch
@@ -122,8 +126,12 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
             ref = model.fuse(x, FeatureBatch.of_agents(batch, keep), poses[keep])
             xr, keep_r, p = assemble_runtime(runtime, feats, ego, types, poses)
             got = model.fuse(xr, FeatureBatch.of_agents(batch, keep_r), p)
+            decoded_ref = model.decode(ref)
+            decoded = fuse_decode_runtime(model, engines[ego], xr, FeatureBatch.of_agents(batch, keep_r), p)
         assert keep_r == keep and len(keep) > 1
         assert (got - ref).abs().max() <= 1e-3 * max(1.0, float(ref.abs().max())), ego
+        for k, v in decoded_ref.items():
+            assert (decoded[k] - v).abs().max() <= 1e-3 * max(1.0, float(v.abs().max())), (ego, k)
 
 
 def test_without_a_common_group_stamp_is_the_ego_alone(fitted):

@@ -29,7 +29,8 @@ from ..world.loader import collate_scenes
 from ..models.agent import FeatureBatch
 from .runner import noisy_poses, plain_metrics
 
-__all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "assemble_runtime", "evaluate_hetero", "SETTINGS"]
+__all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "assemble_runtime", "evaluate_hetero", "fuse_decode_runtime",
+           "SETTINGS"]
 
 SETTINGS = ("non-collab", "collab w/o CFA", "STAMP")
 
@@ -144,6 +145,17 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
     return torch.cat(rows), keep, p
 
 
+def fuse_decode_runtime(model, engine, x: torch.Tensor, sub: FeatureBatch, poses: np.ndarray) -> dict:
+    """The ego's fusion + decoder on features already in its frame: in onnxruntime when its engine
+    holds an agent pack (CAVs beyond the communication range left out, as ``fuse`` zeroes them),
+    else the torch model's own ``fuse`` and ``decode``."""
+    if engine.agent is None:
+        return model.decode(model.fuse(x, sub, poses))
+    keep = model.in_range(sub.lidar_pose.numpy(), sub.record_len)
+    out = engine.fuse_decode(np.ascontiguousarray(x[keep].numpy(), dtype=np.float32))
+    return {k: torch.from_numpy(v) for k, v in out.items()}
+
+
 @torch.no_grad()
 def evaluate_hetero(
     setting: HeteroSetting,
@@ -187,7 +199,8 @@ def evaluate_hetero(
                     for s in sigmas:  # the message carries the noisy pose: assemble per noise level
                         x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s], memos[row])
                         sub = FeatureBatch.of_agents(batch, keep)
-                        model.update_metric(accs[s][row][ego], model.predict(model.decode(model.fuse(x, sub, p))), sub)
+                        out = fuse_decode_runtime(model, st_setting.engines[ego], x, sub, p)
+                        model.update_metric(accs[s][row][ego], model.predict(out), sub)
                     continue
                 x, keep = assemble(st_setting, feats, ego, types, mode, memos[row])
                 sub = FeatureBatch.of_agents(batch, keep)

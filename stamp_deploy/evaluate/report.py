@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["hetero_markdown"]
+__all__ = ["hetero_markdown", "row_difference"]
 
 
 def hetero_markdown(result: dict, main_metrics: dict[str, str], title: str = "Heterogeneous collaboration") -> str:
@@ -18,3 +18,19 @@ def hetero_markdown(result: dict, main_metrics: dict[str, str], title: str = "He
             lines.append(f"| {setting} | " + " | ".join(f"{per_agent[n][main_metrics[n]]:.3f}" for n in names) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def row_difference(result: dict, row_a: str, row_b: str) -> dict:
+    """The largest absolute difference between two rows over every metric of every agent and noise level."""
+    worst, where = 0.0, "no metric"
+    for sigma, block in result.items():
+        for agent, metrics in block[row_a].items():
+            for k, v in metrics.items():
+                w = block[row_b][agent][k]
+                if v != v or w != w:  # NaN (e.g. AP with no ground truth): equal only if both are
+                    if (v != v) != (w != w):
+                        return {"max_abs_difference": float("inf"), "where": f"{sigma} {agent} {k}: {v} vs {w}"}
+                    continue
+                if abs(v - w) > worst or where == "no metric":
+                    worst, where = max(worst, abs(v - w)), f"{sigma} {agent} {k}: {v:.4f} vs {w:.4f}"
+    return {"max_abs_difference": worst, "where": where}

@@ -15,6 +15,7 @@ import inspect
 import io
 import logging
 import warnings
+from typing import Sequence
 
 import onnx
 import torch
@@ -56,19 +57,24 @@ def _slim(model: onnx.ModelProto) -> onnx.ModelProto:
     return model
 
 
-def export_module(module: torch.nn.Module, example: torch.Tensor, input_name: str, output_name: str,
-                  dynamic_batch: bool = True) -> onnx.ModelProto:
-    """Export ``module(x)`` to an in-memory ONNX model at opset :data:`OPSET`."""
+def export_module(module: torch.nn.Module, example: torch.Tensor, input_name: str, output_name: str | Sequence[str],
+                  dynamic_batch: bool = True, axis: str = "batch", max_axis: int = 1024) -> onnx.ModelProto:
+    """Export ``module(x)`` to an in-memory ONNX model at opset :data:`OPSET`.
+
+    ``output_name``: one name, or one per output when ``module`` returns a
+    tuple. ``axis`` names the dynamic leading axis (``"agents"`` for a fusion
+    layer's stack of agents)."""
     module = module.eval()
     if dynamic_batch and example.shape[0] < 2:
         example = example.expand(2, *example.shape[1:]).contiguous()
     arg = next(iter(inspect.signature(module.forward).parameters))
-    dynamic = {arg: {0: torch.export.Dim("batch", min=1, max=1024)}} if dynamic_batch else None
+    dynamic = {arg: {0: torch.export.Dim(axis, min=1, max=max_axis)}} if dynamic_batch else None
+    outputs = [output_name] if isinstance(output_name, str) else list(output_name)
     quiet = io.StringIO()
     logging.getLogger("torch.onnx").setLevel(logging.ERROR)
     with warnings.catch_warnings(), contextlib.redirect_stdout(quiet), torch.no_grad():
         warnings.simplefilter("ignore")
-        program = torch.onnx.export(module, (example,), input_names=[input_name], output_names=[output_name],
+        program = torch.onnx.export(module, (example,), input_names=[input_name], output_names=outputs,
                                     dynamic_shapes=dynamic, opset_version=OPSET, external_data=False, dynamo=True,
                                     verbose=False)
     model = _slim(program.model_proto)

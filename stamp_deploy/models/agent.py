@@ -155,11 +155,16 @@ class AgentModel(nn.Module):
             start += n
         return torch.from_numpy(keep)
 
-    def fuse(self, features: torch.Tensor, batch, poses=None) -> torch.Tensor:
+    def to_ego(self, features: torch.Tensor, batch, poses=None) -> torch.Tensor:
+        """Every agent's feature warped into its scene's ego frame (with ``poses``, possibly noisy),
+        agents beyond the communication range zeroed: what the fusion layer receives."""
         poses = batch.lidar_pose.numpy() if poses is None else np.asarray(poses, dtype=np.float64)
         warped = warp_batch_to_egos(features, poses, batch.record_len, self.feature_spec)
         mask = self.in_range(batch.lidar_pose.numpy(), batch.record_len).to(warped.dtype)
-        return self.fusion(warped * mask[:, None, None, None], batch.record_len)
+        return warped * mask[:, None, None, None]
+
+    def fuse(self, features: torch.Tensor, batch, poses=None) -> torch.Tensor:
+        return self.fusion(self.to_ego(features, batch, poses), batch.record_len)
 
     def decode(self, fused: torch.Tensor) -> dict:
         return self.head(fused)

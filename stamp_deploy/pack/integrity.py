@@ -16,7 +16,8 @@ from pathlib import Path
 from ..atomic import sha256_file
 from .manifest import MANIFEST, SIGNATURE, Manifest, ModelEntry, PackError, load_manifest
 
-__all__ = ["file_problems", "onnx_problems", "graph_io", "check_pack", "require_intact", "ALLOWED_SUFFIXES"]
+__all__ = ["file_problems", "onnx_problems", "graph_problems", "graph_io", "check_pack", "check_agent_pack", "require_intact",
+           "ALLOWED_SUFFIXES"]
 
 ALLOWED_SUFFIXES = (".onnx", ".safetensors", ".pbtxt")
 DEFAULT_DOMAINS = ("", "ai.onnx")
@@ -91,10 +92,14 @@ def graph_io(value_info) -> tuple[str, str | None, list[int]]:
 
 
 def onnx_problems(path: Path, entry: ModelEntry, key: str) -> list[str]:
-    """Inspect one ONNX file as data; never creates a session."""
+    """Inspect one group-pack ONNX file as data; never creates a session."""
+    return graph_problems(path, f"{entry.file} ({key})", entry.opset, [entry.input], [entry.output])
+
+
+def graph_problems(path: Path, where: str, opset: int, inputs: list, outputs: list) -> list[str]:
+    """Inspect an ONNX file as data against the declared opset and input/output TensorInfos; never creates a session."""
     import onnx
 
-    where = f"{entry.file} ({key})"
     try:
         model = onnx.load_model_from_string(path.read_bytes())
     except Exception as exc:  # protobuf decode errors have no common public type
@@ -115,23 +120,24 @@ def onnx_problems(path: Path, entry: ModelEntry, key: str) -> list[str]:
         problems.append(f"{where}: defines {len(model.functions)} local function(s); packs use plain graphs only")
     if problems:
         return problems  # do not hand a hostile model to the checker
-    opset = next((o.version for o in model.opset_import if o.domain in DEFAULT_DOMAINS), None)
-    if opset != entry.opset:
-        problems.append(f"{where}: opset {opset}, manifest says {entry.opset}")
+    have_opset = next((o.version for o in model.opset_import if o.domain in DEFAULT_DOMAINS), None)
+    if have_opset != opset:
+        problems.append(f"{where}: opset {have_opset}, manifest says {opset}")
     try:
         onnx.checker.check_model(model, full_check=True)
     except Exception as exc:
         problems.append(f"{where}: fails onnx.checker ({str(exc).splitlines()[0][:200]})")
-    for kind, graph_side, declared in (("input", model.graph.input, entry.input), ("output", model.graph.output, entry.output)):
-        if len(graph_side) != 1:
-            problems.append(f"{where}: has {len(graph_side)} {kind}s, expected 1")
+    for kind, graph_side, declared in (("input", model.graph.input, inputs), ("output", model.graph.output, outputs)):
+        if len(graph_side) != len(declared):
+            problems.append(f"{where}: has {len(graph_side)} {kind}s, expected {len(declared)}")
             continue
-        name, dtype, shape = graph_io(graph_side[0])
-        have = {"name": name, "dtype": dtype, "shape": shape}
-        want = declared.model_dump()
-        for field in ("name", "dtype", "shape"):
-            if have[field] != want[field]:
-                problems.append(f"{where}: {kind} {field} is {have[field]!r} in the graph, {want[field]!r} in the manifest")
+        for value_info, want_info in zip(graph_side, declared):
+            name, dtype, shape = graph_io(value_info)
+            have = {"name": name, "dtype": dtype, "shape": shape}
+            want = want_info.model_dump()
+            for field in ("name", "dtype", "shape"):
+                if have[field] != want[field]:
+                    problems.append(f"{where}: {kind} {field} is {have[field]!r} in the graph, {want[field]!r} in the manifest")
     return problems
 
 
@@ -144,21 +150,27 @@ def _spec_problems(key: str, entry: ModelEntry) -> list[str]:
     return out
 
 
-def check_pack(pack_dir: str | Path, trust: str | Path | None = None) -> tuple[Manifest | None, list[str]]:
-    """(manifest, problems): every integrity problem of the pack, in the order they were found."""
-    pack_dir = Path(pack_dir)
+def _manifest_and_files(pack_dir: Path, trust, schema=None):
+    """(manifest or None, problems, files whose presence or digest is wrong)."""
     try:
-        manifest = load_manifest(pack_dir)
+        manifest = load_manifest(pack_dir, schema)
     except PackError as exc:
-        return None, [str(exc)]
+        return None, [str(exc)], set()
     problems = []
     if trust is not None:
         from .signing import signature_problems
 
         problems += signature_problems(pack_dir, trust)
     files = file_problems(pack_dir, manifest)
-    problems += files
-    bad = {line.split(":")[0] for line in files}
+    return manifest, problems + files, {line.split(":")[0] for line in files}
+
+
+def check_pack(pack_dir: str | Path, trust: str | Path | None = None) -> tuple[Manifest | None, list[str]]:
+    """(manifest, problems): every integrity problem of a group pack, in the order they were found."""
+    pack_dir = Path(pack_dir)
+    manifest, problems, bad = _manifest_and_files(pack_dir, trust)
+    if manifest is None:
+        return None, problems
     for key, entry in manifest.models.items():
         problems += _spec_problems(key, entry)
         if entry.file in bad:
@@ -167,9 +179,21 @@ def check_pack(pack_dir: str | Path, trust: str | Path | None = None) -> tuple[M
     return manifest, problems
 
 
-def require_intact(pack_dir: str | Path, trust: str | Path | None = None) -> Manifest:
-    """The manifest of an intact pack; otherwise a PackError listing every problem."""
-    manifest, problems = check_pack(pack_dir, trust)
+def check_agent_pack(pack_dir: str | Path, trust: str | Path | None = None):
+    """(AgentManifest, problems) of an agent pack (fusion + decoder), with the same checks as a group pack."""
+    from .agent_manifest import AgentManifest
+
+    pack_dir = Path(pack_dir)
+    manifest, problems, bad = _manifest_and_files(pack_dir, trust, AgentManifest)
+    if manifest is not None and manifest.model.file not in bad:
+        m = manifest.model
+        problems += graph_problems(pack_dir / m.file, m.file, m.opset, [m.input], m.outputs)
+    return manifest, problems
+
+
+def require_intact(pack_dir: str | Path, trust: str | Path | None = None, agent: bool = False):
+    """The manifest of an intact pack (an agent pack with ``agent``); otherwise a PackError listing every problem."""
+    manifest, problems = (check_agent_pack if agent else check_pack)(pack_dir, trust)
     if problems:
         raise PackError(f"{pack_dir}: refused:\n  " + "\n  ".join(problems))
     return manifest

@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 __all__ = [
     "SCHEMA_VERSION", "MANIFEST", "SIGNATURE", "PackError", "TensorInfo", "ModelEntry", "Manifest",
-    "load_manifest", "manifest_json_schema", "PACK_NAME",
+    "load_manifest", "manifest_json_schema", "PACK_NAME", "pack_kind", "read_manifest_json",
 ]
 
 SCHEMA_VERSION = 1
@@ -110,6 +110,17 @@ class Source(_Strict):
     pair: dict  # AdapterReverterPair.config()
 
 
+def check_file_entries(v: dict[str, str]) -> dict[str, str]:
+    """``files`` of a manifest: relative paths inside the pack, each with a sha256."""
+    for path, digest in v.items():
+        p = Path(path)
+        if p.is_absolute() or ".." in p.parts or "\\" in path or path in (MANIFEST, SIGNATURE) or not path:
+            raise ValueError(f"file entry {path!r}: must be a relative path inside the pack")
+        if not re.fullmatch(r"[0-9a-f]{64}", digest):
+            raise ValueError(f"file entry {path!r}: sha256 {digest!r} is not 64 hex digits")
+    return v
+
+
 class Manifest(_Strict):
     schema_version: Literal[1]
     name: str
@@ -136,13 +147,7 @@ class Manifest(_Strict):
     @field_validator("files")
     @classmethod
     def _files(cls, v: dict[str, str]) -> dict[str, str]:
-        for path, digest in v.items():
-            p = Path(path)
-            if p.is_absolute() or ".." in p.parts or "\\" in path or path in (MANIFEST, SIGNATURE) or not path:
-                raise ValueError(f"file entry {path!r}: must be a relative path inside the pack")
-            if not re.fullmatch(r"[0-9a-f]{64}", digest):
-                raise ValueError(f"file entry {path!r}: sha256 {digest!r} is not 64 hex digits")
-        return v
+        return check_file_entries(v)
 
     @model_validator(mode="after")
     def _consistent(self) -> "Manifest":
@@ -178,8 +183,8 @@ def _first_error(exc: ValidationError) -> str:
     return f"{where}: {e['msg']}"
 
 
-def load_manifest(pack_dir: str | Path) -> Manifest:
-    """Read and validate ``manifest.json``; every problem is a PackError naming the pack and field."""
+def read_manifest_json(pack_dir: str | Path) -> dict:
+    """``manifest.json`` as a dict, bounded and checked to be a JSON object of this schema version."""
     path = Path(pack_dir) / MANIFEST
     if not path.is_file() or path.is_symlink():
         raise PackError(f"{path}: missing (not a pack folder?)")
@@ -191,7 +196,24 @@ def load_manifest(pack_dir: str | Path) -> Manifest:
         raise PackError(f"{path}: not JSON ({exc})") from None
     if isinstance(data, dict) and data.get("schema_version") != SCHEMA_VERSION:
         raise PackError(f"{path}: schema_version {data.get('schema_version')!r}, this stamp reads {SCHEMA_VERSION}")
+    if not isinstance(data, dict):
+        raise PackError(f"{path}: not a JSON object")
+    return data
+
+
+def pack_kind(pack_dir: str | Path) -> str:
+    """``"pair"`` (a group pack: adapter + reverter) or ``"agent"`` (an agent's own fusion + decoder)."""
+    kind = read_manifest_json(pack_dir).get("kind", "pair")
+    if kind not in ("pair", "agent"):
+        raise PackError(f"{Path(pack_dir) / MANIFEST}: kind {kind!r}, expected 'pair' or 'agent'")
+    return kind
+
+
+def load_manifest(pack_dir: str | Path, schema: type[BaseModel] | None = None):
+    """Read and validate ``manifest.json`` against ``schema`` (default :class:`Manifest`, a group pack);
+    every problem is a PackError naming the pack and field."""
+    data = read_manifest_json(pack_dir)
     try:
-        return Manifest.model_validate(data)
+        return (schema or Manifest).model_validate(data)
     except ValidationError as exc:
-        raise PackError(f"{path}: {_first_error(exc)}") from None
+        raise PackError(f"{Path(pack_dir) / MANIFEST}: {_first_error(exc)}") from None

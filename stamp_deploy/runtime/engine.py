@@ -31,6 +31,7 @@ from ..pack.integrity import require_intact
 from ..pack.manifest import Manifest, ModelEntry, PackError
 from ..spec import FeatureSpec
 from .message import Message, MessageError, decode, encode
+from .fusion import FusionDecoderSession
 from .sessions import new_session, use_global_pool
 
 __all__ = ["Engine", "LoadedPack", "EngineError"]
@@ -74,6 +75,7 @@ class Engine:
         self.fp16 = fp16
         self.optimization = optimization
         self._packs: dict[str, LoadedPack] = {}
+        self._agent: FusionDecoderSession | None = None  # the vehicle's own fusion + decoder, if loaded
         self._lock = threading.RLock()
 
     # -- loading ---------------------------------------------------------------------------
@@ -196,3 +198,24 @@ class Engine:
             theta = bev_affine_theta(relative_transform(np.asarray(m.pose), np.asarray(ego_pose, dtype=np.float64)), spec, spec)
             out[k] = warp_features_np(local[k], theta, (spec.height, spec.width))
         return out
+
+    # -- the vehicle's own fusion and decoder ----------------------------------------------
+    def load_agent(self, pack_dir: str | Path, trust: str | Path | None = None) -> FusionDecoderSession:
+        """Check and load the vehicle's agent pack (its fusion layer + decoder); replaces a loaded one."""
+        agent = FusionDecoderSession(pack_dir, trust or self.trust, self.optimization)
+        with self._lock:
+            self._agent = agent
+        return agent
+
+    @property
+    def agent(self) -> FusionDecoderSession | None:
+        return self._agent
+
+    def fuse_decode(self, features: np.ndarray) -> dict[str, np.ndarray]:
+        """Fuse one scene (ego first, then what :meth:`receive` returned) and decode, in onnxruntime."""
+        if self._agent is None:
+            raise EngineError("no agent pack loaded (Engine.load_agent, from `stamp export-agent`)")
+        try:
+            return self._agent.run(features)
+        except ValueError as exc:
+            raise EngineError(str(exc)) from None

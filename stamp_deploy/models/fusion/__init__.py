@@ -1,5 +1,7 @@
 """Fusion layers U: ``forward(x (A, C, H, W), record_len (B,)) -> (B, C, H, W)``.
 
+``record_len=None``: ``x`` is one scene, ego first (the form exported to ONNX).
+
 ``x`` holds, scene after scene, every agent's feature already warped into its
 scene's ego frame (ego first). All-zero feature vectors (a neighbour's
 uncovered area after warping, or an agent dropped by the caller) are treated

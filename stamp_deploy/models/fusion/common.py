@@ -8,6 +8,10 @@ after warping (zero padding of ``grid_sample``) and agents dropped by the
 caller (e.g. beyond the communication range, zeroed) are all-zero feature
 vectors; the layers treat them as *absent* rather than as a zero observation,
 so they never dilute the ego.
+
+``record_len=None`` means ``x`` is one scene (ego first). That form has no
+data-dependent control flow, so a fusion layer called with it exports to ONNX
+with a dynamic number of agents.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ def as_record_len(record_len, num_agents: int) -> torch.Tensor:
 
 def ego_indices(record_len, num_agents: int) -> torch.Tensor:
     """``(B,)`` int64 row of each scene's ego in the stacked ``(A, ...)`` tensor."""
+    if record_len is None:
+        return torch.zeros(1, dtype=torch.long)
     rl = as_record_len(record_len, num_agents)
     return torch.cumsum(rl, 0) - rl
 
@@ -41,7 +47,10 @@ def group_by_scene(x: torch.Tensor, record_len) -> tuple[torch.Tensor, torch.Ten
 
     Returns ``(grouped, present)`` where ``present`` is a ``(B, L)`` bool mask of
     the real agents; padded slots hold zeros. Slot 0 of every scene is its ego.
+    With ``record_len=None`` ``x`` is one scene: ``(x[None], all True)``.
     """
+    if record_len is None:
+        return x[None], torch.ones((1, x.shape[0]), dtype=torch.bool, device=x.device)
     rl = as_record_len(record_len, x.shape[0])
     b, l = rl.numel(), int(rl.max())
     starts = torch.cumsum(rl, 0) - rl

@@ -118,7 +118,7 @@ class PyramidFusion(nn.Module):
         div = 2 ** (self.num_levels - 1)
         if h % div or w % div:
             raise ValueError(f"PyramidFusion with {self.num_levels} levels needs H, W divisible by {div}; got {h}x{w}")
-        rl = as_record_len(record_len, x.shape[0])
+        rl = None if record_len is None else as_record_len(record_len, x.shape[0])
         valid0 = nonzero_mask(x)  # (A, 1, H, W)
         feat = x
         occupancies, valids, weights_all, ups = [], [], [], []
