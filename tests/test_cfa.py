@@ -169,3 +169,60 @@ def test_stale_feature_cache_is_detected(tiny_zoo, tmp_path):
     assert changed.digest != cache.digest and not changed.is_complete()
     assert changed.build(scenes).reused is False
     assert FeatureCache(tmp_path, model, "user", {"w": 2}, "val", 2).is_complete() is False
+
+
+def test_fit_from_an_opv2v_folder_written_by_the_simulator(tiny_zoo, tmp_path):
+    import os
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from stamp_deploy.cfa.job import fit_status, load_protocol
+    from stamp_deploy.cfa.paired_data import data_identity
+    from stamp_deploy.models.resolve import resolve_agent
+    from stamp_deploy.world.dataset import SceneShards
+    from stamp_deploy.world.loader import collate_scenes
+    from stamp_deploy.world.opv2v import OPV2VDataset, OPV2VFormatError
+
+    opv = tmp_path / "opv2v"
+    for split, n in (("train", 4), ("val", 2)):
+        r = CliRunner().invoke(app, ["world", "to-opv2v", "--root", str(tiny_zoo["root"]), "--split", split, "--limit", str(n),
+                                     "--out", str(opv)])
+        assert r.exit_code == 0, r.output
+    recipe = FitRecipe(epochs=1, hidden=16, blocks=1)
+    kw = dict(cache_root=tmp_path / "cache", zoo=tiny_zoo["zoo"], opv2v=opv)
+    fit = fit_adapter(USER, "protocol", tmp_path / "fit", recipe, train_samples=100, val_samples=2, **kw)
+    d = fit["data"]
+    assert (d["source"], d["train_split"], d["val_split"], d["train_samples"], d["val_samples"]) == ("opv2v", "train", "val", 4, 2)
+    assert fit["validation"]["scenes"] == 2 and (tmp_path / "fit" / "pair.safetensors").exists()
+
+    # the OPV2V frames are the simulator's scenes: the cached features are theirs, bit for bit
+    # (the reader lists a frame's agents by id, so its ego is the lowest id, as OpenCOOD's is)
+    model = resolve_agent(USER).eval()
+    sim = {s.scene_id: s for s in SceneShards(dataset_dir(tiny_zoo["root"], WorldConfig(), 0), "train")[:4]}
+    cached = load_file(str(Path(fit["feature_cache"]["local_train"]["dir"]) / "shard-00000.safetensors"))
+    frames = OPV2VDataset(opv, "train", load_images=False)
+    with torch.no_grad():
+        for i in range(4):
+            scene = sim[frames[i].scene_id]
+            row = {a.agent_id: k for k, a in enumerate(scene.agents)}
+            want = model.encode(collate_scenes([scene])).to(torch.float16)[[row[a.agent_id] for a in frames[i].agents]]
+            assert torch.equal(cached[str(i)], want)
+
+    # an edited frame makes the fit and its training caches stale: detected, refitted, not silently reused
+    card, _ = load_protocol("protocol", tiny_zoo["zoo"])
+    assert fit_status(tmp_path / "fit", model, card, recipe, data_identity(opv, 0, 100, 2)) is None
+    edited = min((opv / "train").glob("*/*/*.yaml"))
+    st = edited.stat()
+    os.utime(edited, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert fit_status(tmp_path / "fit", model, card, recipe, data_identity(opv, 0, 100, 2)) == "fitted on other data: refitting"
+    notes = []
+    again = fit_adapter(USER, "protocol", tmp_path / "fit", recipe, train_samples=100, val_samples=2, notice=notes.append, **kw)
+    assert not again["feature_cache"]["local_train"]["reused"] and again["feature_cache"]["local_val"]["reused"]
+    assert any("made from other data" in n for n in notes), notes
+
+    (tmp_path / "only-train" / "train").mkdir(parents=True)
+    with pytest.raises(OPV2VFormatError, match="fitting reads the OPV2V splits train/ and validate/"):
+        fit_adapter(USER, "protocol", tmp_path / "x", recipe, **{**kw, "opv2v": tmp_path / "only-train"})

@@ -5,11 +5,21 @@ A cache holds, for every scene of a split prefix, the BEV features of all its
 agents from one model's ``encode``: sharded safetensors (fp16) plus a
 manifest recording which model (sha256 of its state), which FeatureSpec and
 which data produced it. A manifest that disagrees with the current model or
-data marks the cache stale; it is rebuilt, never silently reused.
+data marks the cache stale; it is rebuilt, never silently reused, and a cache
+of the same model name, split and size left by other weights or other data is
+reported (:meth:`FeatureCache.stale`).
+
+One cache serves every fit that uses the same model on the same data (an
+agent's cache for all its protocols, a protocol's for all its agents) and
+every rank of a torchrun job: ranks encode shards round-robin and hand them
+to rank 0, which alone writes shards and manifest; then all ranks read it.
+:class:`EncoderFeatures` is the uncached baseline (the encoder runs at every
+access), for measuring what the cache saves.
 """
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
@@ -23,11 +33,14 @@ from safetensors.torch import save_file
 
 from ..atomic import atomic_path, write_json
 from ..world.loader import collate_scenes
+from .distributed import Ranks
 
-__all__ = ["model_digest", "FeatureCache", "default_cache_root"]
+__all__ = ["model_digest", "FeatureCache", "EncoderFeatures", "default_cache_root"]
 
 SHARD_SCENES = 25
 CACHE_FORMAT = 1
+_WHAT = {"model_sha256": "other weights of the model", "data": "other data", "feature_spec": "another feature spec",
+         "format": "another cache format", "dtype": "another dtype"}
 
 
 def default_cache_root() -> Path:
@@ -62,6 +75,7 @@ class FeatureCache:
         }
         key = hashlib.sha256(json.dumps(self.identity, sort_keys=True).encode()).hexdigest()[:12]
         self.dir = Path(root) / f"{model_name}-{split}-{num_scenes}-{key}"
+        self.model_name, self.split = model_name, split
         self.num_scenes = int(num_scenes)
         self._handles: dict[int, object] = {}
         self.build_seconds = 0.0  # spent building in this run (0 when reused)
@@ -81,39 +95,89 @@ class FeatureCache:
             return False
         if manifest.get("identity") != self.identity:
             return False
-        return all((self.dir / s["file"]).exists() for s in manifest["shards"])
+        for s in manifest["shards"]:
+            path = self.dir / s["file"]
+            if not path.exists() or ("bytes" in s and path.stat().st_size != s["bytes"]):
+                return False
+        return True
+
+    def stale(self) -> list[str]:
+        """Why each other cache of this model name, split and size does not serve this fit (empty: none there).
+
+        Those caches were made by other weights of the model (retrained) or from
+        other data; they are left alone (another job may still use them) and
+        never read.
+        """
+        reasons = []
+        for d in sorted(self.dir.parent.glob(glob.escape(f"{self.model_name}-{self.split}-{self.num_scenes}-") + "*")):
+            if d == self.dir or not (d / "manifest.json").exists():
+                continue
+            try:
+                other = json.loads((d / "manifest.json").read_text()).get("identity", {})
+            except json.JSONDecodeError:
+                other = {}
+            differs = [_WHAT.get(k, k) for k in self.identity if other.get(k) != self.identity[k]]
+            reasons.append(f"{d}: made from {', '.join(differs) or 'another identity'}; not used")
+        return reasons
 
     @torch.no_grad()
-    def build(self, scenes: Sequence, progress: Callable[[int], None] | None = None) -> "FeatureCache":
-        """Compute (or complete) the cache; a complete, matching one is reused as is."""
-        if self.is_complete():
+    def build(self, scenes: Sequence, progress: Callable[[int], None] | None = None, ranks: Ranks | None = None) -> "FeatureCache":
+        """Compute (or complete) the cache; a complete, matching one is reused as is.
+
+        With the ``ranks`` of a torchrun job, rank r encodes shards r, r + W, ...
+        (W ranks) and rank 0 writes them as they arrive, then the manifest; every
+        rank returns once the cache is complete.
+        """
+        ranks = ranks or Ranks()
+        if ranks.broadcast(self.is_complete()):
             self.reused = True
             self.pass_seconds = float(json.loads(self.manifest_path.read_text()).get("build_seconds", 0.0))
             if progress:
                 progress(self.num_scenes)
             return self
-        self.dir.mkdir(parents=True, exist_ok=True)
+        if ranks.is_main:
+            self.dir.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         self.model.eval()
-        shards = []
-        for sh, start in enumerate(range(0, self.num_scenes, SHARD_SCENES)):
-            idx = list(range(start, min(self.num_scenes, start + SHARD_SCENES)))
-            path = self.dir / f"shard-{sh:05d}.safetensors"
-            if not self._shard_ok(path, idx):
+        starts = list(range(0, self.num_scenes, SHARD_SCENES))
+        shard_idx = [list(range(s, min(self.num_scenes, s + SHARD_SCENES))) for s in starts]
+        for first in range(0, len(starts), ranks.world_size):  # one round: a shard per rank
+            mine = first + ranks.rank
+            tensors = None
+            if mine < len(starts) and not self._shard_ok(self._shard_path(mine), shard_idx[mine]):
                 tensors = {}
-                for i in idx:
+                for i in shard_idx[mine]:
                     feats = self.model.encode(collate_scenes([scenes[i]]))
-                    tensors[str(i)] = feats.to(torch.float16).contiguous()
-                    if progress:
+                    tensors[str(i)] = feats.to(torch.float16).cpu().contiguous()
+                    if progress and not ranks.distributed:
                         progress(1)
-                with atomic_path(path) as tmp:
-                    save_file(tensors, str(tmp), metadata={"indices": json.dumps(idx), "model_sha256": self.digest})
-            elif progress:
-                progress(len(idx))
-            shards.append({"file": path.name, "indices": [idx[0], idx[-1]]})
+            elif progress and not ranks.distributed and mine < len(starts):
+                progress(len(shard_idx[mine]))
+            arrived = ranks.gather(tensors) if ranks.distributed else [tensors]
+            if not ranks.is_main:
+                continue
+            for r, shard in enumerate(arrived):
+                sh = first + r
+                if shard is not None:
+                    with atomic_path(self._shard_path(sh)) as tmp:
+                        save_file(shard, str(tmp), metadata={"indices": json.dumps(shard_idx[sh]), "model_sha256": self.digest})
+                if progress and ranks.distributed and sh < len(starts):
+                    progress(len(shard_idx[sh]))
         self.build_seconds = self.pass_seconds = time.perf_counter() - t0
-        write_json(self.manifest_path, {"identity": self.identity, "shards": shards, "build_seconds": round(self.build_seconds, 2)})
+        if ranks.is_main:
+            shards = [{"file": self._shard_path(sh).name, "indices": [idx[0], idx[-1]], "bytes": self._shard_path(sh).stat().st_size}
+                      for sh, idx in enumerate(shard_idx)]
+            write_json(self.manifest_path, {"identity": self.identity, "shards": shards, "build_seconds": round(self.build_seconds, 2),
+                                            "built_by_processes": ranks.world_size})
+        ranks.barrier()
         return self
+
+    def _shard_path(self, sh: int) -> Path:
+        return self.dir / f"shard-{sh:05d}.safetensors"
+
+    def describe(self) -> dict:
+        """fit.json's record of this cache."""
+        return {"dir": str(self.dir), "reused": self.reused, "model_sha256": self.digest}
 
     def _shard_ok(self, path: Path, idx: list[int]) -> bool:
         if not path.exists():
@@ -136,3 +200,36 @@ class FeatureCache:
         if sh not in self._handles:
             self._handles[sh] = safe_open(str(self.dir / f"shard-{sh:05d}.safetensors"), framework="pt")
         return self._handles[sh].get_tensor(str(i)).to(torch.float32)
+
+
+class EncoderFeatures:
+    """The uncached baseline: the frozen encoder runs at every access (float32, no rounding to fp16).
+
+    Same interface as a built :class:`FeatureCache`; for data seen once, or to
+    measure what the cache saves (``stamp fit-adapter --no-feature-cache``).
+    """
+
+    reused = False
+    build_seconds = 0.0
+    pass_seconds = 0.0  # nothing saved: the encoder passes are inside the fit's own time
+
+    def __init__(self, model, scenes: Sequence):
+        self.model = model
+        self.scenes = scenes
+        self.digest = model_digest(model)
+
+    def build(self, scenes: Sequence | None = None, progress=None, ranks: Ranks | None = None) -> "EncoderFeatures":
+        if progress:
+            progress(len(self.scenes))
+        return self
+
+    def describe(self) -> dict:
+        return {"dir": None, "reused": False, "model_sha256": self.digest}
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    @torch.no_grad()
+    def __getitem__(self, i: int) -> torch.Tensor:
+        self.model.eval()
+        return self.model.encode(collate_scenes([self.scenes[i]])).to(torch.float32)

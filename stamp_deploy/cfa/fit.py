@@ -14,6 +14,12 @@ models) with the paper's losses:
 The encoders' outputs come from :class:`~stamp_deploy.cfa.cache.FeatureCache`.
 Adam, lr 0.01 then x0.1 after the first epoch, 5 epochs by default. Each
 epoch ends with an atomic checkpoint; a killed fit resumes where it stopped.
+
+Under ``torchrun`` (:mod:`stamp_deploy.cfa.distributed`) the same fit runs
+data-parallel: the pair's translations are one :class:`CFAForward` call
+wrapped in DistributedDataParallel, every rank takes its share of the same
+global batches, and rank 0 alone writes the checkpoint, ``pair.safetensors``
+and ``fit.json``.
 """
 
 from __future__ import annotations
@@ -27,14 +33,17 @@ from typing import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 
 from ..atomic import write_json
 from ..models.agent import FeatureBatch
-from ..models.train import load_checkpoint, run_epochs, save_weights
+from ..models.train import load_checkpoint, run_epochs, save_checkpoint, save_weights
 from .cache import FeatureCache
+from .distributed import Ranks, run_epochs_distributed
 from .translator import AdapterReverterPair
 
-__all__ = ["LossWeights", "FitRecipe", "fit_pair", "validate_pair", "LOSS_MODES"]
+__all__ = ["LossWeights", "FitRecipe", "CFAForward", "fit_pair", "validate_pair", "LOSS_MODES"]
 
 LOSS_MODES = ("both", "feature", "decision")
 REVERT_CONTEXTS = ("protocol", "ego")
@@ -96,10 +105,26 @@ def _with_own_ego(reverted: torch.Tensor, f_local: torch.Tensor, batch) -> torch
     return out
 
 
+class CFAForward(nn.Module):
+    """The pair's three translations of one fitting step as a single module call
+    (what DistributedDataParallel wraps: it syncs gradients of what its forward ran).
+
+    Returns ``adapter(F_i)``, ``reverter(F_P)`` and ``reverter(adapter(F_i).detach())``.
+    """
+
+    def __init__(self, pair: AdapterReverterPair) -> None:
+        super().__init__()
+        self.pair = pair
+
+    def forward(self, f_local: torch.Tensor, f_proto: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f_ip = self.pair.adapter(f_local)
+        return f_ip, self.pair.reverter(f_proto), self.pair.reverter(f_ip.detach())
+
+
 def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str, revert_context: str = "protocol") -> dict[str, torch.Tensor]:
-    f_ip = pair.adapter(f_local)
-    f_pi = pair.reverter(f_proto)
-    f_ii = pair.reverter(f_ip.detach())
+    """The loss terms of one step; ``pair`` is an AdapterReverterPair or a (wrapped) :class:`CFAForward`."""
+    net = CFAForward(pair) if isinstance(pair, AdapterReverterPair) else pair
+    f_ip, f_pi, f_ii = net(f_local, f_proto)
     if revert_context == "ego":
         ctx_pi, ctx_ii = _with_own_ego(f_pi, f_local, batch), _with_own_ego(f_ii, f_local, batch)
     else:
@@ -122,13 +147,14 @@ def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str, rever
 def validate_pair(pair, agent, protocol, scenes, local: FeatureCache, proto: FeatureCache, batch_size: int = 4) -> dict:
     """fit.json's validation measures on held-out scenes."""
     pair.eval()
+    device = next(pair.parameters()).device
     acc_p, acc_i = protocol.metric(), agent.metric()
     se_a = se_r = n_a = n_r = 0.0
     for i in range(0, len(local), batch_size):
         idx = list(range(i, min(len(local), i + batch_size)))
         batch = _batch(scenes, idx)
-        f_local = torch.cat([local[j] for j in idx])
-        f_proto = torch.cat([proto[j] for j in idx])
+        f_local = torch.cat([local[j] for j in idx]).to(device)
+        f_proto = torch.cat([proto[j] for j in idx]).to(device)
         f_ip, f_pi = pair.adapter(f_local), pair.reverter(f_proto)
         se_a += float(((f_ip - f_proto) ** 2).sum())
         n_a += f_proto.numel()
@@ -155,20 +181,29 @@ def fit_pair(
     out_dir: str | Path,
     identity: dict,
     progress: Callable[[int, dict], None] | None = None,
+    ranks: Ranks | None = None,
 ) -> dict:
     """Fit and write ``pair.safetensors`` + ``fit.json`` into ``out_dir``; returns fit.json's content.
 
     ``caches`` holds built FeatureCaches: ``local_train``, ``protocol_train``,
     ``local_val``, ``protocol_val``. ``identity`` (agent and protocol names,
-    digests, protocol id/version) is recorded in fit.json as is.
+    digests, protocol id/version) is recorded in fit.json as is. With
+    ``ranks`` of a torchrun job the fit is data-parallel (module docstring);
+    every rank returns rank 0's fit.json content.
     """
+    ranks = ranks or Ranks()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if ranks.is_main:
+        out.mkdir(parents=True, exist_ok=True)
     ckpt = out / ".checkpoint"
     _freeze(agent)
     _freeze(protocol)
+    if ranks.device.type != "cpu":
+        agent.to(ranks.device)
+        protocol.to(ranks.device)
     torch.manual_seed(recipe.seed)
     pair = AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+    pair.to(ranks.device)
     optimizer = torch.optim.Adam(pair.parameters(), lr=recipe.lr)
 
     state = load_checkpoint(ckpt, pair, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
@@ -176,21 +211,51 @@ def fit_pair(
         raise ValueError(f"{ckpt}: an interrupted fit with another recipe is there; remove it or use another --out")
     local, proto = caches["local_train"], caches["protocol_train"]
     weights = asdict(recipe.weights)
-
-    def step(idx: list[int]) -> dict[str, float]:
-        batch = _batch(train_scenes, idx)
-        f_local = torch.cat([local[j] for j in idx])
-        f_proto = torch.cat([proto[j] for j in idx])
-        terms = _terms(pair, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
-        total = sum(weights[k] * v for k, v in terms.items())
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
-
     lr_at = lambda epoch: recipe.lr * (recipe.lr_drop if epoch >= 1 else 1.0)  # noqa: E731
-    run_epochs(pair, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed, lr_at, step, progress)
 
+    if not ranks.distributed:
+        def step(idx: list[int]) -> dict[str, float]:
+            batch = _batch(train_scenes, idx)
+            f_local = torch.cat([local[j] for j in idx])
+            f_proto = torch.cat([proto[j] for j in idx])
+            terms = _terms(pair, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
+            total = sum(weights[k] * v for k, v in terms.items())
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+
+        run_epochs(pair, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed, lr_at, step, progress)
+    else:
+        net = DistributedDataParallel(CFAForward(pair), device_ids=[ranks.local_rank] if ranks.device.type == "cuda" else None)
+
+        def step(idx: list[int]) -> dict[str, float]:  # this rank's share of a global batch
+            batch = _batch(train_scenes, idx)
+            f_local = torch.cat([local[j] for j in idx]).to(ranks.device)
+            f_proto = torch.cat([proto[j] for j in idx]).to(ranks.device)
+            terms = _terms(net, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
+            # The feature terms are means over this rank's agents (scenes have 2-5); weighted by the rank's share
+            # of the global batch's agents, DDP's gradient average is the gradient of the global batch's mean.
+            share = ranks.world_size * batch.num_agents / ranks.sum([batch.num_agents])[0]
+            terms = {k: v * share if k.startswith("feature") else v for k, v in terms.items()}
+            total = sum(weights[k] * v for k, v in terms.items())
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            return ranks.mean({"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}})
+
+        run_epochs_distributed(net, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed,
+                               lr_at, step, ranks, save=lambda c, s: save_checkpoint(c, pair, optimizer, s), progress=progress)
+
+    fit = None
+    if ranks.is_main:
+        fit = _finish(pair, agent, protocol, val_scenes, caches, recipe, out, identity, state, ranks)
+    return ranks.broadcast(fit)
+
+
+def _finish(pair, agent, protocol, val_scenes, caches, recipe, out: Path, identity: dict, state: dict, ranks: Ranks) -> dict:
+    """Validate and write the results (rank 0)."""
+    local, proto = caches["local_train"], caches["protocol_train"]
     t_val = time.perf_counter()
     validation = validate_pair(pair, agent, protocol, val_scenes, caches["local_val"], caches["protocol_val"])
     counts = pair.num_parameters()
@@ -208,10 +273,12 @@ def fit_pair(
             # without the cache, every epoch would run both frozen encoders over the training scenes again
             "encoders_without_cache": round(recipe.epochs * (local.pass_seconds + proto.pass_seconds), 2),
         },
-        "feature_cache": {k: {"dir": str(c.dir), "reused": c.reused, "model_sha256": c.digest} for k, c in caches.items()},
+        "feature_cache": {k: c.describe() for k, c in caches.items()},
+        "data_parallel": ranks.describe(),
         "validation": validation,
     }
+    pair.cpu()
     save_weights(pair, out / "pair.safetensors")
     write_json(out / "fit.json", fit)
-    shutil.rmtree(ckpt, ignore_errors=True)
+    shutil.rmtree(out / ".checkpoint", ignore_errors=True)
     return fit

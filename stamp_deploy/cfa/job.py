@@ -1,6 +1,6 @@
 """``stamp fit-adapter``: everything around :func:`fit_pair` — resolving the
 agent and protocol, the paired data, the feature caches — checked before any
-training starts."""
+training starts; and what "a finished, valid fit" means (:func:`fit_status`)."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ from pathlib import Path
 from typing import Callable
 
 from ..models.resolve import resolve_agent
-from ..world.dataset import SceneShards, default_dataset, generate_split
-from ..world.simulate import WorldConfig
 from ..zoo.registry import ZooError, load_card, load_model
-from .cache import FeatureCache, default_cache_root
+from .cache import EncoderFeatures, FeatureCache, default_cache_root
+from .distributed import Ranks, check_batch_size, steps_per_epoch
 from .fit import FitRecipe, fit_pair
+from .paired_data import load_paired_data
 from .translator import AdapterReverterPair
 
-__all__ = ["FITS_ROOT", "default_fit_dir", "fit_adapter", "fit_dir_name", "load_protocol", "load_pair"]
+__all__ = ["FITS_ROOT", "default_fit_dir", "fit_adapter", "fit_dir_name", "fit_status", "load_protocol", "load_pair"]
 
 
 def load_protocol(name: str, zoo=None):
@@ -79,6 +79,30 @@ def load_pair(fit_dir: str | Path, agent=None, protocol_card=None) -> tuple[Adap
     return pair, fit
 
 
+def fit_status(fit_dir: str | Path, agent, protocol_card, recipe: FitRecipe, data: dict) -> str | None:
+    """None when ``fit_dir`` holds a finished fit that is still valid (:func:`load_pair` accepts it for
+    these weights) and was made with this recipe on this data; else why it must be (re)fitted."""
+    d = Path(fit_dir)
+    if not (d / "fit.json").exists():
+        state = d / ".checkpoint" / "state.json"
+        if state.exists():
+            try:
+                return f"interrupted after epoch {json.loads(state.read_text())['epoch']}: resuming"
+            except (json.JSONDecodeError, KeyError, TypeError):
+                return "interrupted: resuming"
+        return "not fitted yet"
+    try:
+        _, fit = load_pair(d, agent, protocol_card)
+    except (ValueError, FileNotFoundError) as exc:
+        return f"stale, refitting ({str(exc).split('; refit')[0]})"
+    if fit.get("recipe") != json.loads(json.dumps(recipe.to_dict())):
+        return "fitted with another recipe: refitting"
+    content = lambda d: {k: v for k, v in (d or {}).items() if k != "root"}  # noqa: E731  (a moved OPV2V folder is the same data)
+    if content(fit.get("data")) != content(data):
+        return "fitted on other data: refitting"
+    return None
+
+
 def fit_adapter(
     agent_ref: str,
     protocol_name: str,
@@ -91,52 +115,63 @@ def fit_adapter(
     cache_root: str | Path | None = None,
     zoo=None,
     stage: Callable[[str, int], object] | None = None,
+    opv2v: str | Path | None = None,
+    feature_cache: bool = True,
+    ranks: Ranks | None = None,
+    notice: Callable[[str], None] | None = None,
 ) -> dict:
     """Fit agent ``agent_ref``'s pair against ``protocol_name``; returns fit.json's content.
 
     ``stage(description, total)`` may return a context manager yielding an
     ``advance(n, info=None)`` callable (a progress bar) for each stage: data,
     feature caches, and the fit itself (whose ``info`` carries the losses).
+    ``opv2v``: fit on an OPV2V-layout folder instead of the simulated world.
+    ``feature_cache=False`` runs the frozen encoders at every step instead
+    (the baseline the cache is measured against). ``ranks``: this process's
+    place in a torchrun job (:func:`~stamp_deploy.cfa.distributed.init_from_env`).
+    ``notice(text)`` hears about stale feature caches that are not used.
     """
+    ranks = ranks or Ranks()
     stage = stage or (lambda desc, total: nullcontext(lambda n=1, info=None: None))
     proto_card, protocol = load_protocol(protocol_name, zoo)
     agent = resolve_agent(agent_ref, zoo)
     # refuse what cannot work before spending any time
     agent.feature_spec.check_resizable_to(protocol.feature_spec)
     AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+    check_batch_size(recipe.batch_size, ranks)
 
-    data = default_dataset(root, seed)
-    with stage("simulating scenes", train_samples + val_samples) as advance:
-        generate_split(data, "train", train_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
-        generate_split(data, "val", val_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
-    train_scenes = SceneShards(data, "train")[:train_samples]
-    val_scenes = SceneShards(data, "val")[:val_samples]
-    world = json.loads((data / "world.json").read_text())
-    data_id = {"world_digest": world["digest"], "dataset_seed": world["seed"]}
+    data = load_paired_data(opv2v, root, seed, train_samples, val_samples, ranks, stage)
+    if ranks.device.type != "cpu":
+        agent.to(ranks.device)
+        protocol.to(ranks.device)
 
     agent_name = fit_dir_name(agent_ref)
     cache_root = Path(cache_root) if cache_root else default_cache_root()
-    caches = {
-        "local_train": FeatureCache(cache_root, agent, agent_name, data_id, "train", len(train_scenes)),
-        "protocol_train": FeatureCache(cache_root, protocol, protocol_name, data_id, "train", len(train_scenes)),
-        "local_val": FeatureCache(cache_root, agent, agent_name, data_id, "val", len(val_scenes)),
-        "protocol_val": FeatureCache(cache_root, protocol, protocol_name, data_id, "val", len(val_scenes)),
-    }
+    splits = {"train": data.train, "val": data.val}
+    caches = {}
+    for who, model, name in (("local", agent, agent_name), ("protocol", protocol, protocol_name)):
+        for split, scenes in splits.items():
+            caches[f"{who}_{split}"] = (FeatureCache(cache_root, model, name, data.cache_ids[split], split, len(scenes))
+                                        if feature_cache else EncoderFeatures(model, scenes))
+    caches = {k: caches[k] for k in ("local_train", "protocol_train", "local_val", "protocol_val")}
     for key, cache in caches.items():
-        scenes = train_scenes if key.endswith("train") else val_scenes
+        if notice and ranks.is_main and feature_cache:
+            for reason in cache.stale():
+                notice(f"stale feature cache {reason}")
+        scenes = splits[key.split("_")[1]]
         with stage(f"features {key.replace('_', ' ')}", len(scenes)) as advance:
-            cache.build(scenes, progress=advance)
+            cache.build(scenes, progress=advance, ranks=ranks)
 
     identity = {
         "agent": {"ref": agent_ref, "sha256": caches["local_train"].digest, "feature_spec": agent.feature_spec.to_dict(),
                   "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
         "protocol": {"name": protocol_name, **proto_card.protocol, "feature_spec": protocol.feature_spec.to_dict()},
-        "data": {**data_id, "train_samples": len(train_scenes), "val_samples": len(val_scenes)},
+        "data": data.identity,
     }
-    steps = recipe.epochs * ((len(train_scenes) + recipe.batch_size - 1) // recipe.batch_size)
+    steps = recipe.epochs * steps_per_epoch(len(data.train), recipe.batch_size, ranks)
     with stage(f"fit {agent_ref} -> {protocol_name}", steps) as advance:
         return fit_pair(
-            agent, protocol, train_scenes, val_scenes, caches, recipe, out_dir, identity,
+            agent, protocol, data.train_labels, data.val_labels, caches, recipe, out_dir, identity,
             progress=lambda k, parts: advance(k, " ".join(f"{n} {v:.3f}" for n, v in parts.items())),
+            ranks=ranks,
         )
-

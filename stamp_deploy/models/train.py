@@ -21,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from ..atomic import atomic_path, write_json
 from ..world.loader import collate_scenes
 
-__all__ = ["TrainRecipe", "train_model", "run_epochs", "save_weights", "load_weights", "save_checkpoint", "load_checkpoint"]
+__all__ = ["TrainRecipe", "train_model", "train_module", "run_epochs", "save_weights", "load_weights", "save_checkpoint", "load_checkpoint"]
 
 
 @dataclass(frozen=True)
@@ -96,14 +96,18 @@ def load_checkpoint(ckpt: Path, model, optimizer) -> dict | None:
 
 
 def run_epochs(module, optimizer, ckpt: Path, state: dict, epochs: int, n: int, batch_size: int, seed: int,
-               lr_at: Callable[[int], float], step: Callable[[list[int]], dict], progress=None) -> dict:
-    """The epoch loop shared by model training and adapter fitting.
+               lr_at: Callable[[int], float], step: Callable[[list[int]], dict], progress=None,
+               batches: Callable[[int, int, int, int], list[list[int]]] | None = None,
+               save: Callable[[Path, dict], None] | None = None) -> dict:
+    """The epoch loop shared by model training and adapter fitting (one process or one rank of many).
 
     Epoch e visits the ``n`` samples in an order drawn from (seed, e) alone, in
     batches of ``batch_size`` indices handed to ``step`` (which does the update
     and returns its losses); after every epoch the mean losses go into
     ``state["history"]`` and an atomic checkpoint is written, so a killed run
     resumes at the next epoch exactly as if it had not stopped.
+    ``batches(n, batch_size, seed, epoch)`` replaces the batches (a rank's share
+    of them), ``save(ckpt, state)`` the checkpoint writer.
     """
     for epoch in range(state["epoch"], epochs):
         lr = lr_at(epoch)
@@ -111,11 +115,10 @@ def run_epochs(module, optimizer, ckpt: Path, state: dict, epochs: int, n: int, 
             group["lr"] = lr
         t0 = time.perf_counter()
         module.train()
-        order = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1000 + epoch)).tolist()
         sums: dict[str, float] = {}
         steps = 0
-        for i in range(0, n, batch_size):
-            parts = step(order[i : i + batch_size])
+        for idx in (batches or _shuffled_batches)(n, batch_size, seed, epoch):
+            parts = step(idx)
             steps += 1
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v
@@ -124,7 +127,57 @@ def run_epochs(module, optimizer, ckpt: Path, state: dict, epochs: int, n: int, 
         state["history"].append({"epoch": epoch + 1, "lr": lr, **{k: v / max(steps, 1) for k, v in sums.items()}})
         state["wall_s"] += time.perf_counter() - t0
         state["epoch"] = epoch + 1
-        save_checkpoint(ckpt, module, optimizer, state)
+        if save is None:
+            save_checkpoint(ckpt, module, optimizer, state)
+        else:
+            save(ckpt, state)
+    return state
+
+
+def _shuffled_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[int]]:
+    """The ``n`` sample indices in an order drawn from (seed, epoch) alone, in batches of ``batch_size``."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1000 + epoch)).tolist()
+    return [order[i : i + batch_size] for i in range(0, n, batch_size)]
+
+
+def train_module(
+    module: torch.nn.Module,
+    loss_of: Callable[[object, int], tuple[torch.Tensor, dict]],
+    scenes: Sequence,
+    recipe: TrainRecipe,
+    checkpoint_dir: str | Path,
+    progress: Callable[[int, dict], None] | None = None,
+) -> dict:
+    """Train the parameters of ``module`` that require gradients against ``loss_of(batch, epoch)``; resumable.
+
+    The loop behind :func:`train_model` and the paper's baselines
+    (:mod:`stamp_deploy.baselines`): Adam with the recipe's step schedule and
+    gradient clipping, batches of collated scenes, an atomic checkpoint of
+    ``module`` after every epoch. Whatever ``loss_of`` uses outside ``module``
+    (a frozen decoder) is neither updated nor checkpointed. Returns the state:
+    per-epoch mean losses and the wall time of the epochs (this call plus any
+    before an interruption).
+    """
+    ckpt = Path(checkpoint_dir)
+    torch.manual_seed(recipe.seed)
+    params = [p for p in module.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
+    state = load_checkpoint(ckpt, module, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
+    if state["recipe"] != recipe.to_dict():
+        raise ValueError(f"{ckpt}: checkpoint was made with another recipe {state['recipe']}; use another folder")
+
+    def step(idx: list[int]) -> dict[str, float]:
+        batch = collate_scenes([scenes[j] for j in idx])
+        total, parts = loss_of(batch, state["epoch"])
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(params, recipe.grad_clip)
+        optimizer.step()
+        return {"loss": float(total.detach()), **{k: float(v) for k, v in parts.items()}}
+
+    lr_at = lambda epoch: recipe.lr * recipe.lr_gamma ** (epoch // recipe.lr_step)  # noqa: E731
+    run_epochs(module, optimizer, ckpt, state, recipe.epochs, len(scenes), recipe.batch_size, recipe.seed, lr_at, step, progress)
+    module.eval()
     return state
 
 
@@ -141,24 +194,4 @@ def train_model(
     history: per-epoch mean losses and the wall time spent in this call plus
     before any interruption.
     """
-    ckpt = Path(checkpoint_dir)
-    torch.manual_seed(recipe.seed)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
-    state = load_checkpoint(ckpt, model, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
-    if state["recipe"] != recipe.to_dict():
-        raise ValueError(f"{ckpt}: checkpoint was made with another recipe {state['recipe']}; use another folder")
-
-    def step(idx: list[int]) -> dict[str, float]:
-        batch = collate_scenes([scenes[j] for j in idx])
-        total, parts = model.loss(model(batch), batch)
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(params, recipe.grad_clip)
-        optimizer.step()
-        return {"loss": float(total.detach()), **{k: float(v) for k, v in parts.items()}}
-
-    lr_at = lambda epoch: recipe.lr * recipe.lr_gamma ** (epoch // recipe.lr_step)  # noqa: E731
-    run_epochs(model, optimizer, ckpt, state, recipe.epochs, len(scenes), recipe.batch_size, recipe.seed, lr_at, step, progress)
-    model.eval()
-    return state
+    return train_module(model, lambda batch, epoch: model.loss(model(batch), batch), scenes, recipe, checkpoint_dir, progress)

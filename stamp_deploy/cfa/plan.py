@@ -1,0 +1,209 @@
+"""Fitting a fleet: many (agent, protocol) pairs from one plan file, resumable.
+
+``stamp fit-adapter --plan PLAN`` fits the plan's pairs in order and skips
+every pair whose fit folder already holds a finished, valid fit for the same
+weights, recipe and data (:func:`~stamp_deploy.cfa.job.fit_status`), so an
+interrupted fleet job resumes where it stopped: finished pairs are not fitted
+again, the pair that was running continues from its last epoch's checkpoint.
+Pairs that share an agent (or a protocol) and data share its feature caches.
+
+Plan file, JSON (or TOML when the name ends in ``.toml``)::
+
+    {"defaults": {"protocol": "protocol", "train_samples": 100, "val_samples": 50,
+                  "recipe": {"epochs": 5}},
+     "pairs": [
+        {"agent": "agent1-lidar-voxel-attn-det"},
+        {"agent": "agent2-camera-lss-pyramid-det", "loss": "feature"},
+        {"agent": "mypkg.models:build", "out": "fits/mine", "recipe": {"epochs": 3, "lr": 0.005}}
+     ]}
+
+Pair keys (``defaults`` takes the same ones but ``agent`` and ``out``):
+``agent`` (required: zoo name or ``package.module:factory``), ``protocol``,
+``loss``, ``out`` (relative to the plan file; default
+``exports/fits/PROTOCOL[-LOSS][-KIND]/AGENT`` as for one fit), ``recipe``
+(fields of :class:`~stamp_deploy.cfa.fit.FitRecipe`: epochs, lr, lr_drop,
+batch_size, seed, hidden, blocks, kind, revert_context, weights),
+``train_samples``, ``val_samples``, ``opv2v`` (an OPV2V folder, relative to
+the plan file). What a pair does not set comes from ``defaults``, then from
+the command line's options.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Callable, Mapping
+
+from ..models.resolve import resolve_agent
+from .distributed import Ranks
+from .fit import FitRecipe, LossWeights
+from .job import default_fit_dir, fit_adapter, fit_status, load_protocol
+from .paired_data import data_identity
+
+__all__ = ["PlannedPair", "load_plan", "fit_plan", "PAIR_KEYS", "RECIPE_KEYS"]
+
+PAIR_KEYS = ("agent", "protocol", "loss", "out", "recipe", "train_samples", "val_samples", "opv2v")
+RECIPE_KEYS = tuple(f.name for f in fields(FitRecipe) if f.name != "loss")
+_INT_FIELDS = {"epochs", "batch_size", "seed", "hidden", "blocks"}
+_FLOAT_FIELDS = {"lr", "lr_drop"}
+
+
+@dataclass(frozen=True)
+class PlannedPair:
+    agent: str
+    protocol: str
+    out: Path
+    recipe: FitRecipe
+    train_samples: int
+    val_samples: int
+    opv2v: Path | None = None
+
+    @property
+    def label(self) -> str:
+        variant = [v for v in (self.recipe.loss if self.recipe.loss != "both" else "", self.recipe.kind if self.recipe.kind != "convnext" else "") if v]
+        return f"{self.agent} -> {self.protocol}" + (f" ({', '.join(variant)})" if variant else "")
+
+
+def _read(path: Path) -> dict:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such plan file") from None
+    if path.suffix == ".toml":
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            raise ValueError(f"{path}: TOML plans need Python 3.11 or later; write the plan as JSON") from None
+        try:
+            return tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: malformed TOML plan ({exc})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: malformed JSON plan ({exc})") from None
+
+
+def _recipe(where: str, values: Mapping) -> FitRecipe:
+    kw = dict(values)
+    for k, v in kw.items():
+        if k in _INT_FIELDS and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ValueError(f"{where}: recipe {k} must be an integer, got {v!r}")
+        if k in _FLOAT_FIELDS and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ValueError(f"{where}: recipe {k} must be a number, got {v!r}")
+    if "weights" in kw:
+        w = kw["weights"]
+        known = [f.name for f in fields(LossWeights)]
+        if not isinstance(w, dict) or any(k not in known for k in w) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in w.values()):
+            raise ValueError(f"{where}: recipe weights must map some of {', '.join(known)} to numbers, got {w!r}")
+        kw["weights"] = LossWeights(**w)
+    try:
+        return FitRecipe(**kw)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def _entry(where: str, raw, allowed: tuple[str, ...]) -> dict:
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: expected an object, got {type(raw).__name__}")
+    unknown = [k for k in raw if k not in allowed]
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}; known: {', '.join(allowed)}")
+    recipe = raw.get("recipe", {})
+    if not isinstance(recipe, dict) or any(k not in RECIPE_KEYS for k in recipe):
+        bad = list(recipe) if isinstance(recipe, dict) else recipe
+        raise ValueError(f"{where}: recipe must be an object with some of {', '.join(RECIPE_KEYS)}; got {bad!r}")
+    for k in ("agent", "protocol", "loss", "out", "opv2v"):
+        if k in raw and (not isinstance(raw[k], str) or not raw[k]):
+            raise ValueError(f"{where}: {k} must be a non-empty string, got {raw[k]!r}")
+    for k in ("train_samples", "val_samples"):
+        if k in raw and (isinstance(raw[k], bool) or not isinstance(raw[k], int) or raw[k] < 1):
+            raise ValueError(f"{where}: {k} must be a positive integer, got {raw[k]!r}")
+    return raw
+
+
+def load_plan(path: str | Path, defaults: Mapping) -> list[PlannedPair]:
+    """The plan's pairs, fully resolved and checked (nothing is loaded or fitted).
+
+    ``defaults``: the command line's values of the pair keys (``protocol``,
+    ``loss``, ``recipe``, ``train_samples``, ``val_samples``, ``opv2v``).
+    """
+    path = Path(path)
+    data = _read(path)
+    if not isinstance(data, dict) or not isinstance(data.get("pairs"), list) or not data["pairs"]:
+        raise ValueError(f"{path}: expected {{\"pairs\": [...]}} with at least one pair (and optional \"defaults\")")
+    unknown = [k for k in data if k not in ("pairs", "defaults")]
+    if unknown:
+        raise ValueError(f"{path}: unknown top-level key(s) {', '.join(unknown)}; known: pairs, defaults")
+    plan_defaults = _entry(f"{path}: defaults", data.get("defaults", {}), tuple(k for k in PAIR_KEYS if k not in ("agent", "out")))
+    pairs, seen = [], {}
+    for k, raw in enumerate(data["pairs"]):
+        where = f"{path}: pairs[{k}]"
+        entry = _entry(where, raw, PAIR_KEYS)
+        if "agent" not in entry:
+            raise ValueError(f"{where}: needs an agent")
+        merged = {**defaults, **plan_defaults, **entry}
+        merged["recipe"] = {**defaults.get("recipe", {}), **plan_defaults.get("recipe", {}), **entry.get("recipe", {}), "loss": merged["loss"]}
+        recipe = _recipe(where, merged["recipe"])
+        out = (path.parent / entry["out"]) if "out" in entry else default_fit_dir(entry["agent"], merged["protocol"], recipe.loss, recipe.kind)
+        opv2v = merged.get("opv2v")
+        if opv2v is not None and ("opv2v" in entry or "opv2v" in plan_defaults):
+            opv2v = path.parent / opv2v
+        key = Path(out).resolve()
+        if key in seen:
+            raise ValueError(f"{where}: writes the same folder {out} as pairs[{seen[key]}]; give one of them another out")
+        seen[key] = k
+        pairs.append(PlannedPair(entry["agent"], merged["protocol"], Path(out), recipe, int(merged["train_samples"]),
+                                 int(merged["val_samples"]), None if opv2v is None else Path(opv2v)))
+    return pairs
+
+
+def fit_plan(
+    pairs: list[PlannedPair],
+    *,
+    root=None,
+    seed: int = 0,
+    cache_root=None,
+    zoo=None,
+    feature_cache: bool = True,
+    ranks: Ranks | None = None,
+    stage=None,
+    notice: Callable[[str], None] | None = None,
+    report: Callable[[int, PlannedPair, str, object], None] | None = None,
+) -> list[dict]:
+    """Fit the pairs in order, skipping those already fitted and valid; returns one summary per pair.
+
+    Every pair's agent and protocol are resolved and checked before the first
+    fit starts. ``report(k, pair, event, detail)`` hears ``"skip"`` (detail:
+    None), ``"fit"`` (detail: why it is fitted) and ``"done"`` (detail: its
+    fit.json content) -- on rank 0 only in a torchrun job.
+    """
+    ranks = ranks or Ranks()
+    report = report if ranks.is_main and report else (lambda *a: None)
+    todo = []
+    for p in pairs:  # everything that can be refused is refused now, on every rank alike
+        card, _ = load_protocol(p.protocol, zoo)
+        agent = resolve_agent(p.agent, zoo)
+        agent.feature_spec.check_resizable_to(card.feature_spec)
+        todo.append(fit_status(p.out, agent, card, p.recipe, data_identity(p.opv2v, seed, p.train_samples, p.val_samples))
+                    if ranks.is_main else None)
+    todo = ranks.broadcast(todo)
+    summary = []
+    for k, (p, why) in enumerate(zip(pairs, todo)):
+        if why is None:
+            if ranks.is_main:  # a job killed between writing fit.json and removing the checkpoint leaves it behind
+                shutil.rmtree(p.out / ".checkpoint", ignore_errors=True)
+            report(k, p, "skip", None)
+            summary.append({"pair": p.label, "out": str(p.out), "status": "skipped"})
+            continue
+        report(k, p, "fit", why)
+        t0 = time.perf_counter()
+        fit = fit_adapter(p.agent, p.protocol, p.out, p.recipe, p.train_samples, p.val_samples, root=root, seed=seed,
+                          cache_root=cache_root, zoo=zoo, stage=stage, opv2v=p.opv2v, feature_cache=feature_cache,
+                          ranks=ranks, notice=notice)
+        report(k, p, "done", fit)
+        summary.append({"pair": p.label, "out": str(p.out), "status": "fitted", "wall_s": round(time.perf_counter() - t0, 2)})
+    return summary
