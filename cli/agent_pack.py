@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
@@ -39,26 +38,23 @@ def verify_agent(pack_dir: Path, trust: Optional[Path], as_json: bool) -> None:
     from stamp_deploy.export.agent_pack import agent_parity_report
     from stamp_deploy.pack.integrity import check_agent_pack
 
+    from .pack import finish_report
+
     manifest, problems = check_agent_pack(pack_dir, trust)
     report: dict = {"pack": str(pack_dir), "kind": "agent", "integrity": {"ok": not problems, "problems": problems}}
     if manifest is not None and not problems:
         report["parity"] = agent_parity_report(pack_dir, manifest)
         report["signed"] = trust is not None
-    ok = not problems and report.get("parity", {}).get("ok", False)
-    report["ok"] = ok
-    if as_json:
-        typer.echo(json.dumps(report, indent=2))
-    else:
-        for p in problems:
-            console.print(f"[red]FAIL[/] {p}", highlight=False)
-        if not problems:
-            console.print(f"[green]integrity ok[/]: agent pack {manifest.name}, {len(manifest.files)} files, digests match, "
-                          "no external data, default domain only, graph matches the manifest"
-                          + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
-            par = report["parity"]
-            for check, d in par["checks"].items():
-                mark = "[green]ok[/]" if d["ok"] else "[red]FAIL[/]"
-                console.print(f"{mark} {check:<40} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  ({par['tolerance']})",
-                              highlight=False)
-            console.print(f"torch side: {par['torch']}", highlight=False)
-    raise typer.Exit(0 if ok else 1)
+
+    def details() -> None:
+        console.print(f"[green]integrity ok[/]: agent pack {manifest.name}, {len(manifest.files)} files, digests match, "
+                      "no external data, default domain only, graph matches the manifest"
+                      + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
+        par = report["parity"]
+        for check, d in par["checks"].items():
+            mark = "[green]ok[/]" if d["ok"] else "[red]FAIL[/]"
+            console.print(f"{mark} {check:<40} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  ({par['tolerance']})",
+                          highlight=False)
+        console.print(f"torch side: {par['torch']}", highlight=False)
+
+    finish_report(report, problems, not problems and report.get("parity", {}).get("ok", False), as_json, details)

@@ -103,7 +103,10 @@ def hetero(
     agent_packs: Path = typer.Option(Path("exports/agents"), "--agent-packs", help="With --runtime: the zoo agents' fusion + "
                                      "decoder packs (exported here when missing or stale), so their fusion and decoders run "
                                      "in onnxruntime too."),
-    wire: str = typer.Option("float32", "--wire", help="dtype of the wire messages with --runtime: float32 or float16."),
+    wire: str = typer.Option("fp32", "--wire", help="Codec of the wire messages with --runtime: fp32, fp16, int8, sparse-fp16, "
+                             "sparse-int8, sparse-fp32 or auto (float32/float16 are fp32/fp16)."),
+    budget_kb: Optional[float] = typer.Option(None, "--budget-kb", help="With --runtime: bytes per message at most (KB of 1000 bytes); "
+                                              "each sender's engine sends the densest encoding of --wire that fits."),
 ) -> None:
     """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
     from stamp_deploy.cfa.job import FITS_ROOT, fit_dir_name, load_pair
@@ -111,7 +114,7 @@ def hetero(
     from stamp_deploy.evaluate.report import hetero_markdown
     from stamp_deploy.models.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards, default_dataset
-    from stamp_deploy.zoo.registry import list_cards, load_card
+    from stamp_deploy.zoo.registry import load_card, setting_agents
 
     if fits is not None and groups is not None:
         raise ValueError("give --fits (one group of everyone) or --groups FILE, not both")
@@ -121,7 +124,7 @@ def hetero(
     if unknown:
         raise ValueError(f"--setting {unknown[0]!r}: expected one of {', '.join(SETTINGS)}")
     rows = [s for s in SETTINGS if s in setting] if setting else list(SETTINGS)
-    names = agents or [c.name for c in list_cards() if c.kind == "agent"]
+    names = agents or setting_agents()
     models = {n: resolve_agent(n) for n in names}
     if groups is None:
         pairs, protocols = _fitted_pairs(fits, names, models)
@@ -148,14 +151,22 @@ def hetero(
         if not sep or not label or not folder:
             raise ValueError(f"--variant {v!r}: expected LABEL=FITS_FOLDER")
         variants[label] = HeteroSetting(models, {"all": _fitted_pairs(Path(folder), names, models)[0]})
+    wire_log: list = []  # how each wire message was encoded (with --runtime)
     if runtime is not None:
         from stamp_deploy.evaluate.packs import engines_for
+        from stamp_deploy.runtime.compress import CHOICES
 
-        if wire not in ("float32", "float16"):
-            raise ValueError(f"--wire {wire!r}: expected float32 or float16")
+        wire = {"float32": "fp32", "float16": "fp16"}.get(wire, wire)
+        if wire not in CHOICES:
+            raise ValueError(f"--wire {wire!r}: expected one of {', '.join(CHOICES)} (or float32, float16)")
+        if budget_kb is not None and not budget_kb > 0:
+            raise ValueError(f"--budget-kb must be positive, got {budget_kb}")
+        if (wire == "auto" or wire.startswith("sparse-")) and budget_kb is None:
+            raise ValueError(f"--wire {wire} needs --budget-kb (how many bytes each message may have)")
         engines = engines_for(fit_dirs, runtime, root=root, seed=seed, say=lambda m: console.print(m, highlight=False),
                               agents=models, agents_root=agent_packs)
-        variants["onnxruntime"] = HeteroSetting(models, setting_.pairs, setting_.groups, engines=engines, wire_dtype=wire)
+        variants["onnxruntime"] = HeteroSetting(models, setting_.pairs, setting_.groups, engines=engines, codec=wire,
+                                                budget_bytes=None if budget_kb is None else int(budget_kb * 1000), wire_log=wire_log)
     scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
@@ -169,6 +180,13 @@ def hetero(
         d = row_difference(result, "STAMP", "STAMP (onnxruntime)")
         console.print(f"STAMP through onnxruntime vs torch: largest metric difference {d['max_abs_difference']:.4f} ({d['where']})",
                       highlight=False)
+    if runtime is not None and wire_log:
+        from collections import Counter
+
+        chosen = ", ".join(f"{c} x{n}" for c, n in Counter(e.codec for e in wire_log).items())
+        console.print(f"wire messages ({wire}" + (f", budget {budget_kb:g} KB" if budget_kb else "") + f"): {len(wire_log)} sent as {chosen}; "
+                      f"{sum(e.bytes for e in wire_log) / len(wire_log):,.0f} bytes and {100 * sum(e.density for e in wire_log) / len(wire_log):.1f} % "
+                      "of the cells per message on average", highlight=False)
     if markdown:
         write_text(markdown, text + "\n")
     if json_out:

@@ -22,10 +22,13 @@ def export(
     name: Optional[str] = typer.Option(None, "--name", help="Pack name (default GROUP--AGENT)."),
     group: Optional[str] = typer.Option(None, "--group", help="Collaboration group the pack is for (default: the protocol)."),
     fp16: bool = typer.Option(False, "--fp16", help="Add fp16-weight twins (checked: task metric within 0.005 of fp32)."),
+    int8: bool = typer.Option(False, "--int8", help="Add int8 twins: onnxruntime static quantization (QDQ, per-channel int8 "
+                              "weights) calibrated on real training-split features (checked: task metric within 0.01 of fp32)."),
+    calib_scenes: int = typer.Option(32, "--calib-scenes", help="Training scenes whose features calibrate the int8 twins."),
     fmt: str = typer.Option("onnx", "--format", help="onnx, or triton to also lay out a Triton model repository."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help="Private key from `stamp keys generate`."),
     golden: int = typer.Option(2, help="Golden samples (test-split scenes) recorded for `stamp verify`."),
-    task_scenes: int = typer.Option(20, help="Test scenes on which the fp16 twins' task metric is compared."),
+    task_scenes: int = typer.Option(20, help="Test scenes on which the fp16/int8 twins' task metric is compared."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed."),
 ) -> None:
@@ -34,7 +37,8 @@ def export(
 
     if fmt not in ("onnx", "triton"):
         raise ValueError(f"--format {fmt!r}: expected onnx or triton")
-    m = export_pack(fit_dir, out, name=name, group=group, fp16=fp16, triton=fmt == "triton", sign_key=sign_key,
+    m = export_pack(fit_dir, out, name=name, group=group, fp16=fp16, int8=int8, calib_scenes=calib_scenes,
+                    triton=fmt == "triton", sign_key=sign_key,
                     golden_samples=golden, task_scenes=task_scenes, root=root, seed=seed,
                     stage=lambda msg: console.print(f"[dim]{msg}...[/]"))
     sizes = {k: e.size_bytes for k, e in m.models.items()}
@@ -44,6 +48,10 @@ def export(
         h = sizes["adapter.fp16"] + sizes["reverter.fp16"]
         line += f"; fp16 twins {h:,} bytes ({h / 2**20:.3f} MiB)"
         line += "; fp16 task-metric difference " + ", ".join(f"{k} {v:.4f}" for k, v in m.fp16["task_metric"]["abs_difference"].items())
+    if int8:
+        q = sizes["adapter.int8"] + sizes["reverter.int8"]
+        line += f"; int8 twins {q:,} bytes ({q / 2**20:.3f} MiB, {q / fp32:.2f}x fp32)"
+        line += "; int8 task-metric difference " + ", ".join(f"{k} {v:.4f}" for k, v in m.int8["task_metric"]["abs_difference"].items())
     console.print(line, highlight=False)
 
 
@@ -52,8 +60,14 @@ def verify(
     pack_dir: Path = typer.Argument(..., help="Pack folder."),
     trust: Optional[Path] = typer.Option(None, "--trust", help="Public key the pack must be signed with."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+    task_scenes: int = typer.Option(20, "--task-scenes", help="Test scenes for the int8 twins' task metric (measured now)."),
+    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (for the int8 task metric)."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed (for the int8 task metric)."),
 ) -> None:
     """Check a pack's integrity (digests, files, ONNX graphs vs manifest, signature) and torch/ONNX parity.
+
+    int8 twins are judged by the downstream task metric (within 0.01 of the fp32 models, measured now on
+    test scenes); their elementwise differences are reported too.
 
     Works on group packs (`stamp export`) and agent packs (`stamp export-agent`)."""
     from stamp_deploy.pack.integrity import check_pack
@@ -76,8 +90,36 @@ def verify(
         report["parity"] = parity_report(pack_dir, manifest)
         if manifest.fp16:
             report["fp16_task_metric"] = manifest.fp16["task_metric"]
+        if "adapter.int8" in manifest.models:
+            from stamp_deploy.export.parity import int8_task_report
+
+            report["int8_task_metric"] = int8_task_report(pack_dir, manifest, scenes=task_scenes, root=root, seed=seed)
         report["signed"] = trust is not None
-    ok = not problems and report.get("parity", {}).get("ok", False)
+    ok = not problems and report.get("parity", {}).get("ok", False) and report.get("int8_task_metric", {}).get("ok", True)
+
+    def details() -> None:
+        console.print(f"[green]integrity ok[/]: {len(manifest.files)} files, digests match, no external data, default domain only, "
+                      f"graphs match the manifest" + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
+        for key, r in report["parity"]["models"].items():
+            for check, d in r["checks"].items():
+                mark = "[dim]info[/]" if d["ok"] is None else "[green]ok[/]" if d["ok"] else "[red]FAIL[/]"
+                console.print(f"{mark} {key:<14} {check:<32} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  "
+                              f"({r['tolerance']})", highlight=False)
+        if manifest.fp16:
+            console.print("fp16 task metric difference (recorded at export): " + ", ".join(
+                f"{k} {v:.4f}" for k, v in manifest.fp16["task_metric"]["abs_difference"].items()), highlight=False)
+        if "int8_task_metric" in report:
+            t = report["int8_task_metric"]
+            mark = "[green]ok[/]" if t["ok"] else "[red]FAIL[/]"
+            console.print(f"{mark} int8 task metric on {t['scenes']} test scenes, fp32 -> int8 (within {t['tolerance']}): " + "; ".join(
+                f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
+                for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in t["fp32"][side]), highlight=False)
+
+    finish_report(report, problems, ok, as_json, details)
+
+
+def finish_report(report: dict, problems: list[str], ok: bool, as_json: bool, details) -> None:
+    """End of `stamp verify`: the report as JSON, or its problems (and ``details()`` when there are none); exit 0 or 1."""
     report["ok"] = ok
     if as_json:
         typer.echo(json.dumps(report, indent=2))
@@ -85,16 +127,7 @@ def verify(
         for p in problems:
             console.print(f"[red]FAIL[/] {p}", highlight=False)
         if not problems:
-            console.print(f"[green]integrity ok[/]: {len(manifest.files)} files, digests match, no external data, default domain only, "
-                          f"graphs match the manifest" + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
-            for key, r in report["parity"]["models"].items():
-                for check, d in r["checks"].items():
-                    mark = "[green]ok[/]" if d["ok"] else "[red]FAIL[/]"
-                    console.print(f"{mark} {key:<14} {check:<32} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  "
-                                  f"({r['tolerance']})", highlight=False)
-            if manifest.fp16:
-                console.print("fp16 task metric difference (recorded at export): " + ", ".join(
-                    f"{k} {v:.4f}" for k, v in manifest.fp16["task_metric"]["abs_difference"].items()), highlight=False)
+            details()
     raise typer.Exit(0 if ok else 1)
 
 

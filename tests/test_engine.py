@@ -148,3 +148,36 @@ def test_a_tampered_pack_is_not_loaded(packs, tmp_path):
     (p / "reverter.onnx").write_bytes(bytes(raw))
     with pytest.raises(PackError, match="reverter.onnx: sha256 does not match"):
         Engine().load(p)
+
+
+def test_broadcast_codecs_and_byte_budgets(packs):
+    engine = Engine()
+    engine.load(packs["main"])
+    local = np.random.default_rng(3).standard_normal((1, 96, 32, 32), dtype=np.float32)
+    ego = [1.0, 0.0, 0.0, 0.0, 5.0, 0.0]
+    kw = dict(sender="cav-1", pose=[0.0] * 6, timestamp=1.0)
+    ref = engine.receive(engine.adapt("protocol", local, dtype="float32", **kw), ego)
+    assert engine.adapt("protocol", local, dtype="float16", **kw) == engine.adapt("protocol", local, codec="fp16", **kw)
+    assert engine.adapt("protocol", local, **kw) == engine.adapt("protocol", local, codec="fp16", **kw)  # the default
+    sizes = {}
+    for codec, tol in (("fp32", 0.0), ("fp16", 1e-2), ("int8", 5e-2)):
+        b = engine.broadcast("protocol", local, codec=codec, **kw)
+        assert (b.encoding.codec, b.encoding.cells, b.encoding.bytes) == (codec, 64 * 64, len(b.wire))
+        got = engine.receive(b.wire, ego)
+        assert np.abs(got - ref).max() <= tol * max(1.0, np.abs(ref).max())
+        sizes[codec] = len(b.wire)
+    assert sizes["fp32"] > 1.9 * sizes["fp16"] > 3.6 * sizes["int8"]
+    cells = []
+    for budget in (sizes["int8"], 60_000, 20_000):
+        b = engine.broadcast("protocol", local, codec="sparse-int8", budget_bytes=budget, **kw)
+        assert len(b.wire) <= budget and engine.receive(b.wire, ego).shape == ref.shape
+        cells.append(b.encoding.cells)
+    assert cells[0] == 4096 and 4096 > cells[1] > cells[2] > 0  # raising the threshold until it fits
+    b = engine.broadcast("protocol", local, codec="auto", budget_bytes=60_000, **kw)
+    assert b.encoding.codec == "sparse-int8" and "budget 60,000" in b.encoding.describe()
+    with pytest.raises(EngineError, match="smaller than the smallest sparse-int8 message"):
+        engine.broadcast("protocol", local, codec="sparse-int8", budget_bytes=500, **kw)
+    with pytest.raises(EngineError, match="contradicts"):
+        engine.adapt("protocol", local, dtype="float16", codec="int8", **kw)
+    with pytest.raises(EngineError, match="unknown codec 'zstd'"):
+        engine.broadcast("protocol", local, codec="zstd", **kw)

@@ -301,7 +301,8 @@ BEV = "protocol_bev"
         (_set([META, "version"], "2"), "unknown message version '2'"),
         (_set([META, "version"], "1.0"), "unknown message version '1.0'"),
         (_delete([META, "codec"]), "metadata has no 'codec'"),
-        (_set([META, "codec"], "int8"), "unknown codec 'int8'"),
+        (_set([META, "codec"], "zstd"), "unknown codec 'zstd'"),
+        (_set([META, "codec"], "int8"), r"metadata keys are wrong: missing \['scale', 'zero_point'\]"),
         (_delete([META, "sender"]), r"metadata keys are wrong: missing \['sender'\]"),
         (_set([META, "priority"], "high"), r"metadata keys are wrong: unexpected \['priority'\]"),
         (_set([META, "sender"], ""), "metadata 'sender' must not be empty"),
@@ -461,7 +462,13 @@ def test_random_length_prefixed_header_only_raises_message_error(header, payload
     decodes_or_refuses(assemble(b"{" + header + b"}", payload))
 
 
-BASES = st.sampled_from([VALID16, VALID32])
+# the fuzzers below also run over the other codecs (int8, sparse, sparse int8; tests/test_codecs.py has their own)
+VALID_CODECS = [
+    encode(make_message("float32", seed=2), "int8"),
+    encode(make_message("float16", seed=3), "sparse-fp16", cells=[0, 9, 17, 40, 63]),
+    encode(make_message("float32", seed=4), "sparse-int8", cells=[2, 3, 50]),
+]
+BASES = st.sampled_from([VALID16, VALID32, *VALID_CODECS])
 JSON = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12),
     lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=12), children, max_size=5),

@@ -59,7 +59,12 @@ class HeteroSetting:
     # engines, STAMP messages go through onnxruntime and the wire format:
     # the sender's engine adapts, the ego's engine reverts and warps.
     engines: dict | None = None
-    wire_dtype: str = "float32"
+    wire_dtype: str = "float32"  # the raw codec of this dtype, unless ``codec`` is set
+    # With engines: the message codec (runtime.compress.CHOICES) and byte budget per
+    # message; every message's Encoding is appended to ``wire_log`` when it is a list.
+    codec: str | None = None
+    budget_bytes: int | None = None
+    wire_log: list | None = None
 
     def __post_init__(self) -> None:
         if not self.groups:
@@ -122,7 +127,7 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
     """STAMP through the engines: (features already in the ego frame, CAVs, poses for ``fuse``).
 
     Each neighbour's engine turns its feature into a wire message carrying its
-    (noisy) pose; the ego's engine reverts it and warps it into the ego's
+    (noisy) pose, in the setting's codec and byte budget; the ego's engine reverts it and warps it into the ego's
     frame. ``fuse`` then gets the ego's pose for those rows, so its own warp is
     the identity. ``memo`` (one dict per scene and setting) keeps each sent
     message for the other egos of the scene.
@@ -135,8 +140,12 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
             continue
         key = (g.name, types[k], k, tuple(poses[k]))
         if key not in memo:
-            memo[key] = setting.engines[types[k]].adapt(g.name, feats[types[k]][k : k + 1].detach().numpy(), sender=f"cav-{k}",
-                                                       pose=poses[k], timestamp=0.0, dtype=setting.wire_dtype)
+            codec = setting.codec or {"float32": "fp32", "float16": "fp16"}[setting.wire_dtype]
+            sent = setting.engines[types[k]].broadcast(g.name, feats[types[k]][k : k + 1].detach().numpy(), sender=f"cav-{k}",
+                                                       pose=poses[k], timestamp=0.0, codec=codec, budget_bytes=setting.budget_bytes)
+            if setting.wire_log is not None:
+                setting.wire_log.append(sent.encoding)
+            memo[key] = sent.wire
         wire = memo[key]
         rows.append(torch.from_numpy(setting.engines[ego].receive(wire, poses[0])))
         keep.append(k)

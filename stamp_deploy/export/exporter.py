@@ -11,7 +11,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
-import secrets
 import shutil
 from pathlib import Path
 from typing import Callable
@@ -23,7 +22,7 @@ import torch
 from safetensors.numpy import save_file
 
 from .. import __version__
-from ..atomic import sha256_bytes, sha256_file, write_bytes, write_text
+from ..atomic import atomic_dir, sha256_bytes, sha256_file, write_bytes, write_text
 from ..cfa.job import fit_dir_name, load_pair, load_protocol
 from ..models.resolve import resolve_agent
 from ..pack.integrity import graph_io
@@ -33,7 +32,8 @@ from ..world.dataset import SceneShards, default_dataset, generate_split
 from ..world.loader import collate_scenes
 from ..world.simulate import WorldConfig
 from .onnx_graph import OPSET, count_parameters, export_module, fp16_weights
-from .parity import TASK_TOLERANCE, task_metrics
+from .parity import TASK_TOLERANCE, task_comparison, task_metrics
+from .quantize import INT8_RECIPE, INT8_TASK_TOLERANCE, calibration_features, count_stored_values, quantize_int8
 
 __all__ = ["export_pack", "default_pack_name", "PACKS_ROOT"]
 
@@ -76,6 +76,8 @@ def export_pack(
     name: str | None = None,
     group: str | None = None,
     fp16: bool = False,
+    int8: bool = False,
+    calib_scenes: int = 32,
     triton: bool = False,
     sign_key: str | Path | None = None,
     golden_samples: int = 2,
@@ -90,7 +92,9 @@ def export_pack(
     ``group`` names the collaboration group the pack is for (default: the
     protocol's name). With ``fp16``, fp16-weight twins are added and their
     task metric on ``task_scenes`` test scenes must be within 0.005 of the
-    fp32 pack's, or the export fails.
+    fp32 pack's, or the export fails. With ``int8``, int8 QDQ twins are added
+    (:mod:`.quantize`), calibrated on ``calib_scenes`` training scenes; their
+    task metric must be within 0.01 of the fp32 pack's.
     """
     stage = stage or (lambda msg: None)
     fit_dir = Path(fit_dir)
@@ -113,7 +117,9 @@ def export_pack(
 
     stage("golden samples from the test split")
     data = default_dataset(root, seed)
-    n_test = max(golden_samples, task_scenes if fp16 else 0)
+    if int8 and calib_scenes < 1:
+        raise ValueError(f"calib_scenes must be >= 1, got {calib_scenes}")
+    n_test = max(golden_samples, task_scenes if fp16 or int8 else 0)
     generate_split(data, "test", n_test, WorldConfig(), seed=seed, workers=2)
     scenes = SceneShards(data, "test")[:n_test]
     golden = _golden(agent, protocol, pair, scenes[:golden_samples])
@@ -144,11 +150,28 @@ def export_pack(
         worst = max(deltas.values())
         if worst > TASK_TOLERANCE:
             raise PackError(f"fp16 twins change the task metric by {worst:.4f} (> {TASK_TOLERANCE}) on {len(test)} test scenes: {deltas}")
+    int8_info = None
+    if int8:
+        stage(f"int8 twins: calibrating on {calib_scenes} training scenes")
+        generate_split(data, "train", calib_scenes, WorldConfig(), seed=seed, workers=2)
+        calib = calibration_features(agent, protocol, SceneShards(data, "train")[:calib_scenes])
+        for k in list(graphs):
+            g8 = quantize_int8(graphs[k], calib[k])
+            blobs[f"{k}.int8"] = g8.SerializeToString()
+            entries[f"{k}.int8"] = {**_entry(g8, f"{k}.int8.onnx", blobs[f"{k}.int8"], "int8-qdq", *specs[k]),
+                                    "num_parameters": count_stored_values(g8)}
+        stage("int8 task metric against fp32")
+        test = scenes[:task_scenes]
+        cmp = task_comparison({"adapter": blobs["adapter"], "reverter": blobs["reverter"]},
+                              {"adapter": blobs["adapter.int8"], "reverter": blobs["reverter.int8"]},
+                              agent, protocol, test, INT8_TASK_TOLERANCE, "int8")
+        int8_info = {**INT8_RECIPE, "calibration_data": {"split": "train", "scenes": calib_scenes},
+                     "task_metric": {k: v for k, v in cmp.items() if k != "ok"}}
+        if not cmp["ok"]:
+            raise PackError(f"int8 twins change the task metric by {max(cmp['abs_difference'].values()):.4f} "
+                            f"(> {INT8_TASK_TOLERANCE}) on {len(test)} test scenes: {cmp['abs_difference']}")
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".tmp-{out_dir.name}.{os.getpid()}.{secrets.token_hex(4)}"
-    tmp.mkdir()
-    try:
+    with atomic_dir(out_dir) as tmp:  # the pack appears whole or not at all
         stage("writing the pack")
         files: dict[str, str] = {}
         for k, e in entries.items():
@@ -176,6 +199,7 @@ def export_pack(
             "num_parameters": pair.num_parameters(),
             "fit": {"recipe": fit["recipe"], "validation": fit["validation"], "wall_s": fit["wall_s"], "data": fit["data"]},
             "fp16": fp16_info,
+            "int8": int8_info,
             "tools": {"stamp": __version__, "torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__},
         }
         if triton:
@@ -195,14 +219,4 @@ def export_pack(
             from ..pack.signing import sign_pack
 
             sign_pack(tmp, sign_key)
-        old = None
-        if out_dir.exists():
-            old = out_dir.parent / f".old-{out_dir.name}.{secrets.token_hex(4)}"
-            os.replace(out_dir, old)
-        os.replace(tmp, out_dir)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return manifest

@@ -4,7 +4,12 @@
 * rebuilt torch modules (from the pack's source weights) against onnxruntime
   on the golden inputs and on seeded random inputs at batch 1 and 2;
 * the fp16 twins against the fp32 torch modules, within :data:`FP16_RTOL`;
-* the downstream task metric of the fp16 twins against the fp32 pack.
+* the downstream task metric of the fp16 twins against the fp32 pack;
+* int8 twins: the elementwise differences are reported but not judged (an
+  int8 activation is off by up to half a quantization step by design); they
+  are judged by the downstream task metric, within
+  :data:`~stamp_deploy.export.quantize.INT8_TASK_TOLERANCE` (0.01) of the fp32
+  pack on test scenes (:func:`int8_task_report`).
 
 Tolerances. fp32: max abs difference <= 1e-4 (reordered float sums in the
 convolutions differ by ~1e-6 here). fp16-weight twins: rounding a weight to
@@ -29,7 +34,8 @@ from ..models.train import load_weights
 from ..pack.manifest import Manifest
 from ..runtime.sessions import new_session
 
-__all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "difference", "parity_report", "task_metrics"]
+__all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "difference", "parity_report", "task_metrics", "task_comparison",
+           "int8_task_report"]
 
 FP32_ATOL = 1e-4
 FP16_RTOL = 1e-2
@@ -50,8 +56,17 @@ def rebuild_pair(pack_dir: Path, manifest: Manifest) -> AdapterReverterPair:
     return pair.eval()
 
 
-def _holds(diff: dict, precision: str) -> bool:
+def _holds(diff: dict, precision: str) -> bool | None:
+    """Elementwise verdict; None for int8 twins (judged by the task metric instead)."""
+    if precision == "int8-qdq":
+        return None
     return diff["max_abs"] <= FP32_ATOL if precision == "fp32" else diff["max_rel"] <= FP16_RTOL
+
+
+def _tolerance(precision: str) -> str:
+    if precision == "int8-qdq":
+        return "reported only: judged by the task metric"
+    return f"max_abs <= {FP32_ATOL}" if precision == "fp32" else f"max_rel <= {FP16_RTOL}"
 
 
 @torch.no_grad()
@@ -77,9 +92,8 @@ def parity_report(pack_dir: str | Path, manifest: Manifest, random_batches=(1, 2
             checks[f"random batch {b}"] = difference(module(torch.from_numpy(r)).numpy(), sess.run(None, {entry.input.name: r})[0])
         for d in checks.values():
             d["ok"] = _holds(d, entry.precision)
-            report["ok"] &= d["ok"]
-        report["models"][key] = {"precision": entry.precision, "tolerance": (f"max_abs <= {FP32_ATOL}" if entry.precision == "fp32"
-                                                                             else f"max_rel <= {FP16_RTOL}"), "checks": checks}
+            report["ok"] &= d["ok"] is not False
+        report["models"][key] = {"precision": entry.precision, "tolerance": _tolerance(entry.precision), "checks": checks}
     return report
 
 
@@ -105,3 +119,45 @@ def task_metrics(models: dict[str, bytes | str | Path], agent, protocol, scenes)
     return {"scenes": len(scenes),
             "protocol_metric_on_adapted": {protocol.main_metric: float(acc_p.compute()[protocol.main_metric])},
             "local_metric_on_reverted": {agent.main_metric: float(acc_a.compute()[agent.main_metric])}}
+
+
+def task_comparison(reference: dict, twin: dict, agent, protocol, scenes, tolerance: float, label: str,
+                    ref_metrics: dict | None = None) -> dict:
+    """Task metrics of a twin pair of models against the reference pair on ``scenes``:
+    ``{split, scenes, fp32, LABEL, abs_difference, tolerance, ok}``."""
+    m_ref = ref_metrics or task_metrics(reference, agent, protocol, scenes)
+    m_twin = task_metrics(twin, agent, protocol, scenes)
+    deltas = {f"{side}/{k}": abs(m_twin[side][k] - m_ref[side][k])
+              for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in m_ref[side]}
+    return {"split": "test", "scenes": len(scenes), "fp32": m_ref, label: m_twin, "abs_difference": deltas,
+            "tolerance": tolerance, "ok": max(deltas.values()) <= tolerance}
+
+
+def int8_task_report(pack_dir: str | Path, manifest: Manifest, scenes: int = 20, root=None, seed: int = 0, zoo=None) -> dict:
+    """The int8 twins' task metrics against the fp32 models of the same (intact) pack, measured now on
+    ``scenes`` test scenes with the zoo's agent and protocol (refused if they are not the pack's weights)."""
+    from ..cfa.cache import model_digest
+    from ..cfa.job import load_protocol
+    from ..models.resolve import resolve_agent
+    from ..pack.manifest import PackError
+    from ..world.dataset import SceneShards, default_dataset, generate_split
+    from ..world.simulate import WorldConfig
+    from .quantize import INT8_TASK_TOLERANCE
+
+    pack_dir = Path(pack_dir)
+    if "adapter.int8" not in manifest.models:
+        raise PackError(f"{pack_dir}: no int8 twins (export with --int8)")
+    card, protocol = load_protocol(manifest.protocol.name, zoo)
+    if card.protocol["weights_sha256"] != manifest.protocol.weights_sha256:
+        raise PackError(f"{pack_dir}: exported for other weights of protocol {manifest.protocol.name}; cannot measure its task metric")
+    agent = resolve_agent(manifest.agent.ref, zoo)
+    if model_digest(agent) != manifest.agent.model_sha256:
+        raise PackError(f"{pack_dir}: exported for other weights of agent {manifest.agent.ref}; cannot measure its task metric")
+    agent.eval(), protocol.eval()
+    data = default_dataset(root, seed)
+    generate_split(data, "test", scenes, WorldConfig(), seed=seed, workers=2)
+    test = SceneShards(data, "test")[:scenes]
+    files = {k: (pack_dir / manifest.models[k].file).read_bytes() for k in ("adapter", "reverter", "adapter.int8", "reverter.int8")}
+    return task_comparison({"adapter": files["adapter"], "reverter": files["reverter"]},
+                           {"adapter": files["adapter.int8"], "reverter": files["reverter.int8"]},
+                           agent, protocol, test, INT8_TASK_TOLERANCE, "int8")

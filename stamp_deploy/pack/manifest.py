@@ -7,6 +7,8 @@ A pack is a folder::
     reverter.onnx            input ``protocol_bev`` -> output ``local_bev``
     adapter.fp16.onnx        optional fp16 twins (fp16 weights, fp32 I/O)
     reverter.fp16.onnx
+    adapter.int8.onnx        optional int8 twins (QDQ, per-channel int8 weights, uint8 activations; fp32 I/O)
+    reverter.int8.onnx
     golden.safetensors       real input/output pairs from the test split
     source/pair.safetensors  the fitted pair's weights, for torch/ONNX parity checks
     triton/...               optional Triton model repository layout
@@ -75,7 +77,9 @@ class ModelEntry(_Strict):
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     size_bytes: int = Field(gt=0)
     opset: int = Field(ge=17)
-    precision: Literal["fp32", "fp16-weights"]  # fp16-weights: fp16 initializers cast to fp32; I/O and compute fp32
+    # fp16-weights: fp16 initializers cast to fp32; I/O and compute fp32. int8-qdq: onnxruntime static
+    # quantization (QuantizeLinear/DequantizeLinear around int8 operators); I/O fp32
+    precision: Literal["fp32", "fp16-weights", "int8-qdq"]
     input: TensorInfo
     output: TensorInfo
     input_spec: Spec
@@ -135,6 +139,7 @@ class Manifest(_Strict):
     num_parameters: dict[str, int]
     fit: dict  # recipe, validation measures and wall times from fit.json
     fp16: Optional[dict] = None  # how the twins were made and what they measured
+    int8: Optional[dict] = None  # quantization recipe, calibration data, task metric against fp32
     tools: dict[str, str]
 
     @field_validator("name")
@@ -157,7 +162,7 @@ class Manifest(_Strict):
         for key, m in self.models.items():
             role = key.split(".")[0]
             if role not in ROLES:
-                raise ValueError(f"models: unknown entry {key!r} (expected adapter, reverter and their .fp16 twins)")
+                raise ValueError(f"models: unknown entry {key!r} (expected adapter, reverter and their .fp16/.int8 twins)")
             if self.files.get(m.file) != m.sha256:
                 raise ValueError(f"models.{key}: file {m.file!r} is not listed in files with the same sha256")
             want = ("local_bev", "protocol_bev") if role == "adapter" else ("protocol_bev", "local_bev")

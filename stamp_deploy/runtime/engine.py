@@ -6,6 +6,11 @@ broadcast message (adapter) and a received message back into a local feature
 in the ego's frame (reverter, then a warp by the relative pose over the
 FeatureSpec's metric extent).
 
+Messages are encoded by the codec the sender asks for, under an optional byte
+budget per message (:mod:`stamp_deploy.runtime.compress` picks the densest
+encoding that fits); :meth:`Engine.broadcast` says what it chose. A receiver
+decodes every codec it knows and refuses the others.
+
 Packs are loaded only after the checks of :mod:`stamp_deploy.pack.integrity`
 (and a trusted signature, if a key is configured); the bytes handed to
 onnxruntime are the bytes whose digest was checked. All sessions share one
@@ -30,11 +35,22 @@ from ..geometry.pose import bev_affine_theta, relative_transform
 from ..pack.integrity import require_intact
 from ..pack.manifest import Manifest, ModelEntry, PackError
 from ..spec import FeatureSpec
-from .message import Message, MessageError, decode, encode
+from .compress import Encoding, compress
+from .message import Message, MessageError, decode
 from .fusion import FusionDecoderSession
 from .sessions import new_session, use_global_pool
 
-__all__ = ["Engine", "LoadedPack", "EngineError"]
+__all__ = ["Engine", "LoadedPack", "EngineError", "Broadcast", "PRECISIONS"]
+
+PRECISIONS = {"fp32": "", "fp16": ".fp16", "int8": ".int8"}  # which models of a pack an engine runs
+
+
+@dataclass(frozen=True)
+class Broadcast:
+    """A message to broadcast and how it was encoded."""
+
+    wire: bytes
+    encoding: Encoding
 
 
 class EngineError(ValueError):
@@ -45,7 +61,7 @@ class EngineError(ValueError):
 class LoadedPack:
     manifest: Manifest
     path: Path
-    sessions: dict[str, ort.InferenceSession]  # "adapter", "reverter" (fp32, or the fp16 twins when asked)
+    sessions: dict[str, ort.InferenceSession]  # "adapter", "reverter" (fp32, or the fp16/int8 twins when asked)
     entries: dict[str, ModelEntry]
 
     @property
@@ -66,13 +82,23 @@ class LoadedPack:
 
 
 class Engine:
-    """Load, unload and run group packs. ``threads``: size of the shared intra-op pool."""
+    """Load, unload and run group packs. ``threads``: size of the shared intra-op pool.
+
+    ``precision`` picks the models run from each pack: ``fp32``, or the
+    ``fp16`` or ``int8`` twins (``fp16=True`` is the same as ``precision="fp16"``).
+    """
 
     def __init__(self, threads: int = 2, trust: str | Path | None = None, fp16: bool = False,
-                 optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
+                 optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+                 precision: str | None = None):
+        if precision is not None and precision not in PRECISIONS:
+            raise EngineError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+        if fp16 and precision not in (None, "fp16"):
+            raise EngineError(f"fp16=True contradicts precision={precision!r}")
+        self.precision = precision or ("fp16" if fp16 else "fp32")
         self.threads = use_global_pool(threads)
         self.trust = Path(trust) if trust else None
-        self.fp16 = fp16
+        self.fp16 = self.precision == "fp16"
         self.optimization = optimization
         self._packs: dict[str, LoadedPack] = {}
         self._agent: FusionDecoderSession | None = None  # the vehicle's own fusion + decoder, if loaded
@@ -89,12 +115,12 @@ class Engine:
         """Check and load a pack; replaces a loaded pack of the same name. One pack per group."""
         pack_dir = Path(pack_dir)
         manifest = require_intact(pack_dir, trust or self.trust)
-        suffix = ".fp16" if self.fp16 else ""
+        suffix = PRECISIONS[self.precision]
         entries = {}
         for role in ("adapter", "reverter"):
             key = role + suffix
             if key not in manifest.models:
-                raise PackError(f"{pack_dir}: no {key} model (export it with --fp16)")
+                raise PackError(f"{pack_dir}: no {key} model (export it with --{self.precision})")
             entries[role] = manifest.models[key]
         sessions = {role: self._session(pack_dir, e) for role, e in entries.items()}
         pack = LoadedPack(manifest, pack_dir, sessions, entries)
@@ -151,17 +177,42 @@ class Engine:
             raise EngineError(f"{name}.{role}: input {want.name} has NaN or infinite values")
         return pack.sessions[role].run(None, {want.name: x})[0]
 
-    def adapt(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
-              dtype: str = "float16") -> bytes:
-        """The broadcast message for ``local_bev`` (1, C, H, W) in ``group``'s protocol space."""
+    def broadcast(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
+                  codec: str = "fp16", budget_bytes: int | None = None, threshold: float | None = None,
+                  confidence: np.ndarray | None = None) -> Broadcast:
+        """The broadcast message for ``local_bev`` (1, C, H, W) in ``group``'s protocol space, and how it was encoded.
+
+        ``codec``: fp32, fp16, int8, sparse-fp32, sparse-fp16, sparse-int8 or
+        auto; ``budget_bytes``: the most bytes the message may have (the
+        densest encoding that fits is sent); ``threshold``: for sparse codecs,
+        send the cells whose saliency exceeds it; ``confidence``: the sender's
+        (H, W) confidence map as saliency instead of the feature's deviation
+        from its background (see :mod:`stamp_deploy.runtime.compress`).
+        """
         pack = self.for_group(group)
         protocol_bev = self.run(pack.name, "adapter", np.asarray(local_bev, dtype=np.float32))
         if protocol_bev.shape[0] != 1:
             raise EngineError(f"adapt sends one feature map per message, got a batch of {protocol_bev.shape[0]}")
         p = pack.manifest.protocol
         msg = Message(p.id, p.version, group, str(sender), float(time.time() if timestamp is None else timestamp),
-                      tuple(float(v) for v in pose), protocol_bev.astype(dtype))
-        return encode(msg)
+                      tuple(float(v) for v in pose), protocol_bev)
+        try:
+            wire, encoding = compress(msg, codec, budget_bytes, threshold, confidence)
+        except MessageError as exc:
+            raise EngineError(f"cannot encode the message for group {group!r}: {exc}") from None
+        return Broadcast(wire, encoding)
+
+    def adapt(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
+              dtype: str | None = None, codec: str | None = None, budget_bytes: int | None = None) -> bytes:
+        """The broadcast message's bytes (see :meth:`broadcast`); ``dtype`` float32/float16 is the raw codec of that dtype
+        (the default: fp16)."""
+        if dtype is not None:
+            if dtype not in ("float32", "float16"):
+                raise EngineError(f"dtype {dtype!r}: expected float32 or float16 (other codecs: codec=...)")
+            if codec is not None and codec != {"float32": "fp32", "float16": "fp16"}[dtype]:
+                raise EngineError(f"dtype={dtype!r} contradicts codec={codec!r}")
+            codec = {"float32": "fp32", "float16": "fp16"}[dtype]
+        return self.broadcast(group, local_bev, sender, pose, timestamp, codec or "fp16", budget_bytes).wire
 
     def check_message(self, msg: Message) -> LoadedPack:
         pack = self.for_group(msg.group)

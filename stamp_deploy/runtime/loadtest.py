@@ -8,7 +8,6 @@ resident memory (``/proc/PID/status``) while it runs.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import subprocess

@@ -2,7 +2,7 @@
 
 A vehicle broadcasts its bird's-eye-view *protocol* feature map to its peers as
 one self-describing byte string. The layout is that of a safetensors file with
-exactly one tensor, so any safetensors reader can open a message (for
+one tensor (two for the sparse codecs), so any safetensors reader can open a message (for
 debugging, or to replay recorded traffic), while this module reads and writes
 it with the standard library and numpy only: it sits on the vehicle runtime
 path, where neither torch nor the safetensors package is installed.
@@ -17,7 +17,9 @@ All multi-byte integers and all tensor elements are little-endian::
     8         N     the header: a UTF-8 JSON object, optionally right-padded
                     with ASCII spaces (0x20)
     8 + N     B     the tensor bytes, B = C * H * W * itemsize, C order
-                    (row-major: W varies fastest)
+                    (row-major: W varies fastest), for the ``raw`` codec;
+                    the other codecs' tensors are laid out in
+                    :mod:`stamp_deploy.runtime.codecs`
 
 The message is exactly ``8 + N + B`` bytes long: nothing may follow the tensor.
 
@@ -27,9 +29,12 @@ Header
 * The header bytes, less trailing spaces, start with ``{`` and end with ``}``
   and are valid UTF-8 forming strict JSON (RFC 8259): no ``NaN``/``Infinity``
   literals, no duplicate keys in any object.
-* The top-level object has exactly two keys, in any order:
+* The top-level object has exactly the keys ``"__metadata__"`` and the
+  codec's tensors (``"protocol_bev"``, and ``"cell_index"`` for sparse codecs),
+  in any order:
 
-  ``"protocol_bev"``: an object with exactly the keys
+  ``"protocol_bev"``: an object with exactly the keys (this is the ``raw``
+  codec; the others are specified in :mod:`stamp_deploy.runtime.codecs`)
 
   - ``"dtype"``: ``"F16"`` (IEEE 754 binary16) or ``"F32"`` (binary32);
   - ``"shape"``: ``[1, C, H, W]``, four JSON integers, each
@@ -38,15 +43,17 @@ Header
     relative to the end of the header).
 
   ``"__metadata__"``: an object whose values are all JSON strings (as
-  safetensors requires), with exactly these keys:
+  safetensors requires), with exactly these keys (plus the codec's own):
 
   ====================  =========================================================
   ``format``            ``"stamp-message"``
   ``version``           ``"1"``: the format version (:data:`MESSAGE_VERSION`);
                         a reader refuses versions it does not know
-  ``codec``             ``"raw"``: the tensor bytes are the feature map itself.
-                        Later versions may add codecs (int8, sparse...); a
-                        reader refuses codecs it does not know
+  ``codec``             ``"raw"``: the tensor bytes are the feature map itself;
+                        ``"int8"``, ``"sparse"``, ``"sparse-int8"``: see
+                        :mod:`stamp_deploy.runtime.codecs`, which also lists
+                        the metadata keys each codec adds. A reader refuses
+                        codecs it does not know
   ``protocol_id``       the protocol the feature map is expressed in
   ``protocol_version``  that protocol's version
   ``group``             the collaboration group
@@ -67,9 +74,9 @@ Header
 Tensor
 ------
 Every element of the decoded tensor is finite (no NaN, no infinity); its byte
-count B must not exceed the reader's payload limit (:data:`MAX_PAYLOAD_BYTES`,
-64 MiB, unless the caller sets another), checked from the header *before*
-anything is allocated.
+count B, and that of the decoded feature, must not exceed the reader's payload
+limit (:data:`MAX_PAYLOAD_BYTES`, 64 MiB, unless the caller sets another),
+checked from the header *before* anything is allocated.
 
 Writer conventions
 ------------------
@@ -86,8 +93,9 @@ Reading
 :func:`decode` checks everything above, in roughly this order: length prefix,
 header length, UTF-8 and JSON, metadata (format, then version, then codec,
 then the exact key set, so that a future version or codec is reported as such),
-top-level keys, dtype and shape, payload limit, data offsets, payload length,
-expected shape/dtype, finiteness, and the metadata values. Any failure, whatever
+top-level keys, dtype and shape, payload limit, data offsets, the codec's
+metadata (counts, scales, zero points, fill), expected shape/dtype, payload
+length, cell indices, finiteness, and the metadata values. Any failure, whatever
 the input bytes, raises :class:`MessageError` naming the problem.
 """
 
@@ -102,6 +110,9 @@ from typing import Any
 
 import numpy as np
 
+from .codecs import TAGS, Codec, build_feature, encode_payload, get_codec, read_layout
+from .wire import MAX_DIM, MessageError, check_finite, check_shape, exact_keys, json_type, show, strict_json
+
 __all__ = [
     "MESSAGE_VERSION",
     "MAX_HEADER_BYTES",
@@ -114,31 +125,25 @@ __all__ = [
     "MessageError",
     "Message",
     "encode",
+    "Encoder",
     "decode",
+    "header_of",
 ]
 
 MESSAGE_VERSION = 1
 MAX_HEADER_BYTES = 64 * 1024
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
-MAX_DIM = 4096
 MAX_STRING_CHARS = 256
 FORMAT = "stamp-message"
 TENSOR_KEY = "protocol_bev"
-CODECS = ("raw",)
+CODECS = TAGS  # wire tags a reader knows: raw, int8, sparse, sparse-int8
 
 _PREFIX = 8  # bytes of the header-length prefix
 _ALIGN = 8  # encode() pads the header so the tensor starts at a multiple of this
-_WIRE_DTYPES = {"F16": np.dtype("<f2"), "F32": np.dtype("<f4")}
 _DTYPE_TAGS = {"float16": "F16", "float32": "F32"}
 _STRING_FIELDS = ("protocol_id", "protocol_version", "group", "sender")
 _METADATA_KEYS = ("format", "version", "codec", *_STRING_FIELDS, "timestamp", "pose")
-_TOP_KEYS = ("__metadata__", TENSOR_KEY)
-_TENSOR_KEYS = ("dtype", "shape", "data_offsets")
 _NUMBER = re.compile(r"-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?")  # JSON number grammar, ASCII digits
-
-
-class MessageError(ValueError):
-    """A message (or a :class:`Message` to encode) breaks the format; the text says what and where."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,46 +205,53 @@ def _same_bits(a: Any, b: Any) -> bool:
 # --------------------------------------------------------------------------- encode
 
 
-def encode(msg: Message) -> bytes:
-    """The wire bytes of ``msg`` (see the module docstring); raises :class:`MessageError` if it is invalid."""
-    if not isinstance(msg, Message):
-        raise MessageError(f"encode() expects a Message, got {type(msg).__name__}")
-    for name in _STRING_FIELDS:
-        _check_text(f"Message.{name}", getattr(msg, name))
-    timestamp = _real("Message.timestamp", msg.timestamp)
-    pose = _encode_pose(msg.pose)
-    feature = _encode_feature(msg.feature)
-    metadata = {
-        "format": FORMAT,
-        "version": str(MESSAGE_VERSION),
-        "codec": "raw",
-        **{name: getattr(msg, name) for name in _STRING_FIELDS},
-        "timestamp": repr(timestamp),  # shortest round-trip decimal, e.g. "1712345678.25"
-        "pose": json.dumps(pose, separators=(",", ":"), allow_nan=False),
-    }
-    header = {
-        "__metadata__": metadata,
-        TENSOR_KEY: {
-            "dtype": _DTYPE_TAGS[feature.dtype.name],
-            "shape": [int(d) for d in feature.shape],
-            "data_offsets": [0, int(feature.nbytes)],
-        },
-    }
-    text = json.dumps(header, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode("utf-8")
-    text += b" " * (-(_PREFIX + len(text)) % _ALIGN)
-    if len(text) > MAX_HEADER_BYTES:
-        raise MessageError(f"header would be {len(text)} bytes, more than MAX_HEADER_BYTES ({MAX_HEADER_BYTES})")
-    return b"".join((len(text).to_bytes(_PREFIX, "little"), text, feature.data))
+def encode(msg: Message, codec: str | Codec | None = None, cells: Any = None, fill: Any = None) -> bytes:
+    """The wire bytes of ``msg`` (see the module docstring); raises :class:`MessageError` if it is invalid.
+
+    ``codec`` (see :mod:`stamp_deploy.runtime.codecs`): ``None`` sends the
+    feature as it is (``raw``, its own dtype); ``fp32``, ``fp16``, ``int8``,
+    ``sparse-fp32``, ``sparse-fp16`` or ``sparse-int8`` convert it. Sparse
+    codecs send only ``cells`` (flat indices ``h*W + w`` or an (H, W) boolean
+    mask); every other cell decodes to ``fill`` (default: each channel's median).
+    """
+    return Encoder(msg).encode(codec, cells, fill)
 
 
-def _encode_pose(pose: Any) -> list[float]:
-    try:
-        items = list(pose)
-    except TypeError:
-        raise MessageError(f"Message.pose must be a sequence of 6 numbers, got {type(pose).__name__}") from None
-    if len(items) != 6:
-        raise MessageError(f"Message.pose must have 6 numbers (x, y, z, roll, yaw, pitch), got {len(items)}")
-    return [_real(f"Message.pose[{i}]", v) for i, v in enumerate(items)]
+class Encoder:
+    """``msg`` validated once, to be encoded in several ways (what a sender under a byte budget does)."""
+
+    def __init__(self, msg: Message):
+        if not isinstance(msg, Message):
+            raise MessageError(f"encode() expects a Message, got {type(msg).__name__}")
+        for name in _STRING_FIELDS:
+            _check_text(f"Message.{name}", getattr(msg, name))
+        timestamp = _real("Message.timestamp", msg.timestamp)
+        pose = _encode_pose(msg.pose)
+        self.feature = _encode_feature(msg.feature)
+        self._base = {
+            "format": FORMAT,
+            "version": str(MESSAGE_VERSION),
+            "codec": "",
+            **{name: getattr(msg, name) for name in _STRING_FIELDS},
+            "timestamp": repr(timestamp),  # shortest round-trip decimal, e.g. "1712345678.25"
+            "pose": json.dumps(pose, separators=(",", ":"), allow_nan=False),
+        }
+
+    def encode(self, codec: str | Codec | None = None, cells: Any = None, fill: Any = None) -> bytes:
+        if codec is None:
+            codec = "fp16" if self.feature.dtype.name == "float16" else "fp32"
+        chosen = codec if isinstance(codec, Codec) else get_codec(codec)
+        extra, tensors = encode_payload(self.feature, chosen, cells, fill)
+        header: dict = {"__metadata__": {**self._base, "codec": chosen.tag, **extra}}
+        offset = 0
+        for key, tag, shape, data in tensors:
+            header[key] = {"dtype": tag, "shape": shape, "data_offsets": [offset, offset + len(data)]}
+            offset += len(data)
+        text = json.dumps(header, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode("utf-8")
+        text += b" " * (-(_PREFIX + len(text)) % _ALIGN)
+        if len(text) > MAX_HEADER_BYTES:
+            raise MessageError(f"header would be {len(text)} bytes, more than MAX_HEADER_BYTES ({MAX_HEADER_BYTES})")
+        return b"".join((len(text).to_bytes(_PREFIX, "little"), text, *(t[3] for t in tensors)))
 
 
 def _encode_feature(feature: Any) -> np.ndarray:
@@ -248,10 +260,10 @@ def _encode_feature(feature: Any) -> np.ndarray:
         raise MessageError(f"Message.feature must be a numpy array, got {type(feature).__name__}")
     if feature.dtype.name not in _DTYPE_TAGS:
         raise MessageError(f"Message.feature dtype must be float16 or float32, got {feature.dtype}")
-    _check_shape("Message.feature shape", list(feature.shape))
+    check_shape("Message.feature shape", list(feature.shape))
     if feature.nbytes > MAX_PAYLOAD_BYTES:
         raise MessageError(f"Message.feature is {feature.nbytes} bytes, more than MAX_PAYLOAD_BYTES ({MAX_PAYLOAD_BYTES})")
-    _check_finite("Message.feature", feature)
+    check_finite("Message.feature", feature)
     return np.ascontiguousarray(feature, dtype=feature.dtype.newbyteorder("<"))
 
 
@@ -267,51 +279,36 @@ def decode(
     """The message in ``data``, checked strictly against the format (see the module docstring).
 
     ``expect_shape`` (e.g. ``(1, 64, 100, 352)``) and ``expect_dtype``
-    (``"float16"`` or ``"float32"``) refuse a well-formed message that does not
-    fit the receiver's protocol; ``max_payload`` bounds the tensor bytes, checked
-    from the header before anything is allocated.
+    (``"float16"`` or ``"float32"``, of the decoded feature) refuse a
+    well-formed message that does not fit the receiver's protocol;
+    ``max_payload`` bounds the tensor bytes and the decoded feature's bytes,
+    checked from the header before anything is allocated.
 
     Any problem with ``data``, whatever its bytes, raises :class:`MessageError`
     and nothing else. (Invalid *arguments* -- an ``expect_dtype`` that is no
     float dtype name, a negative ``max_payload`` -- are programming errors and
     raise ``TypeError``/``ValueError`` before ``data`` is looked at.)
 
-    The feature is read-only. When ``data`` is a read-only buffer (``bytes``, a
-    read-only memoryview) it is a zero-copy view of it, which keeps the buffer
-    alive; a writable buffer (``bytearray``...) is copied, so that changing it
-    later cannot change a validated message.
+    The feature is read-only. For a ``raw`` message in a read-only buffer
+    (``bytes``, a read-only memoryview) it is a zero-copy view of it, which
+    keeps the buffer alive; a writable buffer (``bytearray``...) is copied, so
+    that changing it later cannot change a validated message. Other codecs
+    decode into a new array.
     """
     want_shape, want_dtype = _check_expectations(expect_shape, expect_dtype, max_payload)
     view = _byte_view(data)
-    total = len(view)
-    if total < _PREFIX:
-        raise MessageError(f"message is {total} bytes, too short for the {_PREFIX}-byte header length")
-    n = int.from_bytes(view[:_PREFIX], "little")
-    if n > MAX_HEADER_BYTES:
-        raise MessageError(f"header length {n} exceeds MAX_HEADER_BYTES ({MAX_HEADER_BYTES})")
-    if n > total - _PREFIX:
-        raise MessageError(f"header length {n} is larger than the {total - _PREFIX} bytes after the length prefix")
-    header = _parse_header(bytes(view[_PREFIX : _PREFIX + n]))
-    meta = _check_metadata(header)
-    dtype, shape, nbytes = _check_tensor_entry(header, max_payload)
-
-    if want_shape is not None and tuple(shape) != want_shape:
-        raise MessageError(f"feature shape {tuple(shape)} does not match the expected {want_shape}")
-    if want_dtype is not None and dtype.name != want_dtype:
-        raise MessageError(f"feature dtype {dtype.name} does not match the expected {want_dtype}")
-    available = total - _PREFIX - n
-    if available < nbytes:
-        raise MessageError(f"payload is short: {available} bytes after the header, the tensor needs {nbytes}")
-    if available > nbytes:
-        raise MessageError(f"{available - nbytes} trailing bytes after the {nbytes}-byte tensor")
-
-    feature = np.frombuffer(view, dtype=dtype, count=nbytes // dtype.itemsize, offset=_PREFIX + n).reshape(shape)
-    if not view.readonly:
-        feature = feature.copy()  # never alias memory the caller may still change
-    if not feature.dtype.isnative:  # big-endian hosts
-        feature = feature.astype(feature.dtype.newbyteorder("="))
-    feature.flags.writeable = False
-    _check_finite("feature", feature)
+    n, header, meta, layout = _read_header(view, max_payload)
+    if want_shape is not None and layout.shape != want_shape:
+        raise MessageError(f"feature shape {layout.shape} does not match the expected {want_shape}")
+    if want_dtype is not None and layout.codec.out_dtype.name != want_dtype:
+        raise MessageError(f"feature dtype {layout.codec.out_dtype.name} does not match the expected {want_dtype}")
+    available = len(view) - _PREFIX - n
+    if available < layout.nbytes:
+        raise MessageError(f"payload is short: {available} bytes after the header, the tensor needs {layout.nbytes}")
+    if available > layout.nbytes:
+        raise MessageError(f"{available - layout.nbytes} trailing bytes after the {layout.nbytes}-byte tensor")
+    feature = build_feature(view, _PREFIX + n, layout)
+    check_finite("feature", feature)
 
     for name in _STRING_FIELDS:
         _check_text(f"metadata {name!r}", meta[name])
@@ -324,6 +321,41 @@ def decode(
         pose=_parse_pose(meta["pose"]),
         feature=feature,
     )
+
+
+def header_of(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAYLOAD_BYTES) -> dict:
+    """What a message's checked header says, without decoding its payload: codec name and wire tag,
+    decoded shape, cells sent (sparse codecs), tensor and total bytes."""
+    view = _byte_view(data)
+    n, header, meta, layout = _read_header(view, max_payload)
+    total = layout.shape[2] * layout.shape[3]
+    cells = total if layout.cells is None else layout.cells
+    return {"codec": layout.codec.name, "wire_codec": layout.codec.tag, "shape": list(layout.shape), "cells": cells,
+            "total_cells": total, "header_bytes": _PREFIX + n, "tensor_bytes": layout.nbytes, "bytes": len(view)}
+
+
+def _read_header(view: memoryview, max_payload: int):
+    total = len(view)
+    if total < _PREFIX:
+        raise MessageError(f"message is {total} bytes, too short for the {_PREFIX}-byte header length")
+    n = int.from_bytes(view[:_PREFIX], "little")
+    if n > MAX_HEADER_BYTES:
+        raise MessageError(f"header length {n} exceeds MAX_HEADER_BYTES ({MAX_HEADER_BYTES})")
+    if n > total - _PREFIX:
+        raise MessageError(f"header length {n} is larger than the {total - _PREFIX} bytes after the length prefix")
+    header = _parse_header(bytes(view[_PREFIX : _PREFIX + n]))
+    meta = _check_metadata(header)
+    return n, header, meta, read_layout(header, meta, max_payload)
+
+
+def _encode_pose(pose: Any) -> list[float]:
+    try:
+        items = list(pose)
+    except TypeError:
+        raise MessageError(f"Message.pose must be a sequence of 6 numbers, got {type(pose).__name__}") from None
+    if len(items) != 6:
+        raise MessageError(f"Message.pose must have 6 numbers (x, y, z, roll, yaw, pitch), got {len(items)}")
+    return [_real(f"Message.pose[{i}]", v) for i, v in enumerate(items)]
 
 
 def _check_expectations(expect_shape: Any, expect_dtype: Any, max_payload: Any):
@@ -359,14 +391,14 @@ def _parse_header(raw: bytes) -> dict:
         raise MessageError("header is empty (header length 0)")
     text = raw.rstrip(b" ")
     if not text.startswith(b"{"):
-        raise MessageError(f"header is not a JSON object: it must start with '{{', got {_show(raw[:16])}")
+        raise MessageError(f"header is not a JSON object: it must start with '{{', got {show(raw[:16])}")
     if not text.endswith(b"}"):
-        raise MessageError(f"header is not a JSON object: it must end with '}}' (only spaces may follow), got {_show(text[-16:])}")
+        raise MessageError(f"header is not a JSON object: it must end with '}}' (only spaces may follow), got {show(text[-16:])}")
     try:
         decoded = text.decode("utf-8")
     except UnicodeDecodeError as e:
         raise MessageError(f"header is not valid UTF-8: {e}") from None
-    header = _strict_json(decoded, "header")
+    header = strict_json(decoded, "header")
     if not isinstance(header, dict):  # cannot happen after the brace checks; kept for clarity
         raise MessageError(f"header must be a JSON object, got {type(header).__name__}")
     return header
@@ -374,70 +406,50 @@ def _parse_header(raw: bytes) -> dict:
 
 def _check_metadata(header: dict) -> dict:
     if "__metadata__" not in header:
-        raise MessageError(f"header has no '__metadata__' (not a stamp message?); keys: {_show(sorted(header))}")
+        raise MessageError(f"header has no '__metadata__' (not a stamp message?); keys: {show(sorted(header))}")
     meta = header["__metadata__"]
     if not isinstance(meta, dict):
-        raise MessageError(f"'__metadata__' must be a JSON object, got {_json_type(meta)}")
+        raise MessageError(f"'__metadata__' must be a JSON object, got {json_type(meta)}")
     for key, value in meta.items():
         if not isinstance(value, str):
-            raise MessageError(f"metadata {_show(key)} must be a string, got {_json_type(value)}")
+            raise MessageError(f"metadata {show(key)} must be a string, got {json_type(value)}")
     if "format" not in meta:
-        raise MessageError(f"metadata has no 'format' (not a stamp message?); keys: {_show(sorted(meta))}")
+        raise MessageError(f"metadata has no 'format' (not a stamp message?); keys: {show(sorted(meta))}")
     if meta["format"] != FORMAT:
-        raise MessageError(f"metadata 'format' must be {FORMAT!r}, got {_show(meta['format'])}")
+        raise MessageError(f"metadata 'format' must be {FORMAT!r}, got {show(meta['format'])}")
     if "version" not in meta:
         raise MessageError("metadata has no 'version'")
     if meta["version"] != str(MESSAGE_VERSION):
-        raise MessageError(f"unknown message version {_show(meta['version'])} (this reader knows {str(MESSAGE_VERSION)!r})")
+        raise MessageError(f"unknown message version {show(meta['version'])} (this reader knows {str(MESSAGE_VERSION)!r})")
     if "codec" not in meta:
         raise MessageError("metadata has no 'codec'")
     if meta["codec"] not in CODECS:
-        raise MessageError(f"unknown codec {_show(meta['codec'])} (this reader knows {', '.join(CODECS)})")
-    _exact_keys("metadata", meta, _METADATA_KEYS)
-    _exact_keys("header", header, _TOP_KEYS)
+        raise MessageError(f"unknown codec {show(meta['codec'])} (this reader knows {', '.join(CODECS)})")
+    tag = meta["codec"]
+    codec = get_codec({"raw": "fp32", "int8": "int8", "sparse": "sparse-fp32", "sparse-int8": "sparse-int8"}[tag])
+    exact_keys("metadata", meta, _METADATA_KEYS + codec.metadata_keys)
+    exact_keys("header", header, ("__metadata__", *codec.tensor_keys))
     return meta
-
-
-def _check_tensor_entry(header: dict, max_payload: int) -> tuple[np.dtype, list[int], int]:
-    """The wire dtype, shape and byte count of the tensor, from the header alone."""
-    entry = header[TENSOR_KEY]
-    if not isinstance(entry, dict):
-        raise MessageError(f"{TENSOR_KEY!r} must be a JSON object, got {_json_type(entry)}")
-    _exact_keys(repr(TENSOR_KEY), entry, _TENSOR_KEYS)
-    tag = entry["dtype"]
-    if not isinstance(tag, str) or tag not in _WIRE_DTYPES:
-        raise MessageError(f"{TENSOR_KEY!r} dtype must be 'F16' or 'F32', got {_show(tag)}")
-    dtype = _WIRE_DTYPES[tag]
-    shape = entry["shape"]
-    _check_shape(f"{TENSOR_KEY!r} shape", shape)
-    nbytes = math.prod(shape) * dtype.itemsize  # Python ints: no overflow, nothing allocated
-    if nbytes > max_payload:
-        raise MessageError(f"tensor {shape} {tag} would need {nbytes} bytes, more than max_payload ({max_payload})")
-    offsets = entry["data_offsets"]
-    well_typed = isinstance(offsets, list) and all(type(o) is int for o in offsets)
-    if not well_typed or offsets != [0, nbytes]:
-        raise MessageError(f"{TENSOR_KEY!r} data_offsets must be [0, {nbytes}] for {shape} {tag}, got {_show(offsets)}")
-    return dtype, shape, nbytes
 
 
 def _parse_timestamp(text: str) -> float:
     if not _NUMBER.fullmatch(text):
-        raise MessageError(f"metadata 'timestamp' must be a decimal number, got {_show(text)}")
+        raise MessageError(f"metadata 'timestamp' must be a decimal number, got {show(text)}")
     value = float(text)
     if not math.isfinite(value):
-        raise MessageError(f"metadata 'timestamp' is not finite: {_show(text)}")
+        raise MessageError(f"metadata 'timestamp' is not finite: {show(text)}")
     return value
 
 
 def _parse_pose(text: str) -> tuple[float, float, float, float, float, float]:
-    pose = _strict_json(text, "metadata 'pose'", parse_int=float)  # every number a float: no int overflow
+    pose = strict_json(text, "metadata 'pose'", parse_int=float)  # every number a float: no int overflow
     if not isinstance(pose, list):
-        raise MessageError(f"metadata 'pose' must be a JSON array of 6 numbers, got {_json_type(pose)}")
+        raise MessageError(f"metadata 'pose' must be a JSON array of 6 numbers, got {json_type(pose)}")
     if len(pose) != 6:
         raise MessageError(f"metadata 'pose' must have 6 numbers (x, y, z, roll, yaw, pitch), got {len(pose)}")
     for i, v in enumerate(pose):
         if not isinstance(v, float):
-            raise MessageError(f"metadata 'pose'[{i}] must be a number, got {_json_type(v)}")
+            raise MessageError(f"metadata 'pose'[{i}] must be a number, got {json_type(v)}")
         if not math.isfinite(v):
             raise MessageError(f"metadata 'pose'[{i}] is not finite: {v}")
     return tuple(pose)  # type: ignore[return-value]
@@ -456,30 +468,7 @@ def _check_text(where: str, value: Any) -> None:
     try:
         value.encode("utf-8")
     except UnicodeEncodeError:
-        raise MessageError(f"{where} is not valid Unicode (lone surrogate): {_show(value)}") from None
-
-
-def _check_shape(where: str, shape: Any) -> None:
-    if not isinstance(shape, list):
-        raise MessageError(f"{where} must be a list [1, C, H, W], got {_json_type(shape)}")
-    if len(shape) != 4:
-        raise MessageError(f"{where} must have 4 dimensions [1, C, H, W], got {len(shape)}: {_show(shape)}")
-    for d in shape:
-        if type(d) is not int:
-            raise MessageError(f"{where} dimensions must be integers, got {_show(d)} in {_show(shape)}")
-    if any(d <= 0 for d in shape):
-        raise MessageError(f"{where} dimensions must be positive, got {_show(shape)}")
-    if shape[0] != 1:
-        raise MessageError(f"{where} batch dimension must be 1, got {_show(shape[0])}")
-    if any(d > MAX_DIM for d in shape):
-        raise MessageError(f"{where} dimensions must be at most {MAX_DIM}, got {_show(shape)}")
-
-
-def _check_finite(where: str, feature: np.ndarray) -> None:
-    if not np.isfinite(feature).all():
-        nan = int(np.isnan(feature).sum())
-        inf = int(np.isinf(feature).sum())
-        raise MessageError(f"{where} has non-finite values: {nan} NaN, {inf} inf")
+        raise MessageError(f"{where} is not valid Unicode (lone surrogate): {show(value)}") from None
 
 
 def _real(where: str, value: Any) -> float:
@@ -488,56 +477,7 @@ def _real(where: str, value: Any) -> float:
     try:
         out = float(value)
     except (OverflowError, ValueError, TypeError):
-        raise MessageError(f"{where} is not representable as a float: {_show(value)}") from None
+        raise MessageError(f"{where} is not representable as a float: {show(value)}") from None
     if not math.isfinite(out):
         raise MessageError(f"{where} is not finite: {out}")
     return out
-
-
-def _exact_keys(where: str, obj: dict, expected: tuple[str, ...]) -> None:
-    missing = [k for k in expected if k not in obj]
-    extra = sorted(k for k in obj if k not in expected)
-    if missing or extra:
-        parts = ([f"missing {missing}"] if missing else []) + ([f"unexpected {_show(extra)}"] if extra else [])
-        raise MessageError(f"{where} keys are wrong: {', '.join(parts)} (expected exactly {list(expected)})")
-
-
-def _strict_json(text: str, where: str, **kw: Any) -> Any:
-    """``json.loads`` refusing NaN/Infinity literals and duplicate keys; every failure a MessageError."""
-    try:
-        return json.loads(text, object_pairs_hook=_no_duplicate_keys, parse_constant=_no_constant, **kw)
-    except _JsonRefused as e:
-        raise MessageError(f"{where} is not strict JSON: {e}") from None
-    except (ValueError, RecursionError) as e:  # JSONDecodeError, int digit limit, nesting too deep
-        raise MessageError(f"{where} is not valid JSON: {e}") from None
-
-
-class _JsonRefused(Exception):
-    pass
-
-
-def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict:
-    out: dict = {}
-    for key, value in pairs:
-        if key in out:
-            raise _JsonRefused(f"duplicate key {_show(key)}")
-        out[key] = value
-    return out
-
-
-def _no_constant(name: str) -> Any:
-    raise _JsonRefused(f"{name} is not a JSON value")
-
-
-def _json_type(value: Any) -> str:
-    names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", type(None): "null"}
-    return names.get(type(value), "a number" if isinstance(value, (int, float)) else type(value).__name__)
-
-
-def _show(value: Any, limit: int = 80) -> str:
-    """A short repr for error messages (input may be large or deeply nested)."""
-    try:
-        text = repr(value)
-    except (RecursionError, ValueError):
-        return f"<{type(value).__name__}>"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
