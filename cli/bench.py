@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 from rich.console import Console
@@ -86,3 +85,93 @@ def runtime(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack
                       f"{p['rss_mib_per_additional_pack_loaded']} MiB loaded, {p['rss_mib_per_additional_pack_after_runs']} MiB after a run each; "
                       f"in-process {p['in_process_ms']} ms, HTTP round trip {p['http_round_trip_ms']} ms", highlight=False)
     _write(json_out, r)
+
+
+@app.command("int8")
+@clean_errors
+def int8(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack exported with --int8: its own models on real input, "
+                                                  "and the task metrics recorded at export."),
+         threads: int = typer.Option(2, help="onnxruntime threads."),
+         runs: int = typer.Option(20, help="Timed runs per measurement (median)."),
+         json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON.")) -> None:
+    """int8 twins against fp32 in the same run: bytes and onnxruntime latency of adapter and reverter at the paper's
+    shapes (and of a pack's own models with --pack)."""
+    from stamp_deploy.export.quantize import int8_bench
+
+    r = int8_bench(pack_dir, threads=threads, runs=runs)
+    console.print(f"VNNI: {r['vnni']}, {threads} threads, median of {runs} runs", highlight=False)
+    blocks = [("paper shapes", r["paper_shapes"])] + ([("pack", r["pack"]["models"])] if "pack" in r else [])
+    for title, models in blocks:
+        for role, m in models.items():
+            console.print(f"{title} {role} {m['input']}: fp32 {m['fp32_bytes']:,} B {m['fp32_ms']} ms; int8 {m['int8_bytes']:,} B "
+                          f"({m['int8_over_fp32_bytes']}x) {m['int8_ms']} ms ({m['int8_speedup']}x faster)", highlight=False)
+    if "pack" in r:
+        t = r["pack"]["task_metric"]
+        console.print(f"task metric on {t['scenes']} test scenes, fp32 -> int8: " + "; ".join(
+            f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
+            for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in t["fp32"][side]), highlight=False)
+    _write(json_out, r)
+
+
+@app.command("bandwidth")
+@clean_errors
+def bandwidth(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the table as JSON."),
+              plot: Optional[Path] = typer.Option(None, "--plot", help="Write the curve (task metric vs bytes per message) as PNG."),
+              samples: int = typer.Option(50, help="Test scenes (the first N; 200 take about four times as long)."),
+              budget_kb: List[float] = typer.Option([250.0, 125.0, 62.5], "--budget-kb",
+                                                    help="Budgets per message at the paper's 64x128x128 protocol, KB of 1000 bytes "
+                                                         "(scaled by the cell-count ratio at the zoo's shape)."),
+              noise: float = typer.Option(0.0, "--noise", help="Pose-noise sigma."),
+              fits: Path = typer.Option(Path("exports/fits"), "--fits", help="Fits root: FITS/PROTOCOL/AGENT/fit.json."),
+              packs: Path = typer.Option(Path("exports/packs"), "--packs", help="Packs folder (GROUP--AGENT, exported when missing)."),
+              compressed: str = typer.Option("protocol-c16", "--compressed", help="Compressed-protocol zoo entry to compare ('' for none)."),
+              agents: List[str] = typer.Option([], "--agent", help="Agents (zoo names or package.module:factory; default: every zoo "
+                                               "agent with pairs for the zoo and the compressed protocol)."),
+              int8_packs: Optional[Path] = typer.Option(None, "--int8-packs", help="Also rows through the int8 twins of the zoo "
+                                                        "protocol's packs, kept in this folder (exported with --int8 when missing)."),
+              root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
+              seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise).")) -> None:
+    """Task metric of every agent in the heterogeneous evaluation against bytes per message: fp32, fp16, int8, sparse
+    codecs under byte budgets and the compressed protocol, STAMP through the runtime engines and real wire messages."""
+    from rich.table import Table
+
+    from stamp_deploy.evaluate.bandwidth import bandwidth_bench, bandwidth_plot, default_rows
+
+    from .progress import progress_bar
+
+    if samples < 1:
+        raise ValueError(f"--samples must be >= 1, got {samples}")
+    if any(not b > 0 for b in budget_kb):
+        raise ValueError(f"--budget-kb must be positive, got {budget_kb}")
+    rows = default_rows(sorted(set(budget_kb), reverse=True), compressed or None, int8_packs=int8_packs is not None)
+    with progress_bar("bandwidth evaluation", samples) as advance:
+        r = bandwidth_bench(scenes=samples, rows=rows, sigma=noise, fits_root=fits, packs_root=packs, int8_packs_root=int8_packs,
+                            agents=agents or None,
+                            root=root, seed=seed,
+                            progress=advance, say=lambda m: console.print(m, highlight=False))
+    names = r["agents"]
+    table = Table(title=f"STAMP through the runtime on {r['scenes']} {r['split']} scenes, pose noise {r['sigma']}: "
+                        f"task metric (change vs {r['reference']}) against bytes per message")
+    for col in ("encoding", "sent as", "cells", "bytes (zoo 64x64)", "bytes (paper 128x128)"):
+        table.add_column(col, justify="left" if col in ("encoding", "sent as") else "right")
+    for n in names:
+        table.add_column(f"{n.split('-')[0]} {r['main_metrics'][n]}", justify="right")
+    table.add_column(f"|change| <= {r['tolerance']}")
+    table.add_column("worst change", justify="right")
+    for row in r["rows"]:
+        if row["protocol"] is None:
+            table.add_row(row["label"], "-", "-", "0", "0", *[f"{row['metrics'][n]:.3f}" for n in names], "", "")
+            continue
+        table.add_row(row["label"], ", ".join(row["chosen"]), f"{100 * row['density_mean']:.1f} %", f"{row['bytes_zoo_mean']:,.0f}",
+                      f"{row['bytes_paper_mean']:,.0f}",
+                      *[f"{row['metrics'][n]:.3f} ({row['delta_vs_fp32'][n]:+.3f})" for n in names],
+                      "yes" if row["within_tolerance"] else f"no ({row['max_abs_delta']:.3f})", f"{row['worst_change']:+.3f}")
+    console.print(table)
+    console.print(f"smallest message within {r['tolerance']} of fp32 for every agent: {r['smallest_within_tolerance'] or 'none'}; "
+                  f"smallest that costs no agent more than {r['tolerance']}: {r['smallest_without_loss'] or 'none'}", highlight=False)
+    _write(json_out, r)
+    if plot:
+        bandwidth_plot(r, plot)
+        console.print(f"wrote {plot}")
+
+from .bench_baselines import register as _register_baselines; _register_baselines(app)  # noqa: E402,E702  (accuracy, efficiency)

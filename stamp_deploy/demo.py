@@ -34,7 +34,7 @@ from .export.parity import parity_report
 from .pack.integrity import require_intact
 from .world.dataset import SceneShards, default_dataset, generate_split
 from .world.simulate import WorldConfig
-from .zoo.registry import list_cards, load_card, load_model
+from .zoo.registry import load_card, load_model, setting_agents
 
 __all__ = ["run_demo", "RUNTIME_ROW"]
 
@@ -94,7 +94,7 @@ def run_demo(
     timings: dict[str, float] = {}
     protocol = "protocol"
     load_card(protocol)  # a clear error now if the zoo is missing
-    agents = [c.name for c in list_cards() if c.kind == "agent"]
+    agents = setting_agents()
     data = default_dataset(root, seed)
     generate_split(data, "test", test_samples, WorldConfig(), seed=seed, workers=2)
 

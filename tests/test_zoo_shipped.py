@@ -19,7 +19,7 @@ CARDS = list_cards()
 def test_every_definition_is_published():
     assert {c.name for c in CARDS} == set(DEFINITIONS)
     kinds = {c.name: c.kind for c in CARDS}
-    assert kinds["protocol"] == "protocol" and sum(k == "agent" for k in kinds.values()) == 4
+    assert kinds["protocol"] == "protocol" and sum(k == "agent" for k in kinds.values()) == 5
 
 
 @pytest.mark.parametrize("card", CARDS, ids=lambda c: c.name)

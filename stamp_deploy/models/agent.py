@@ -28,7 +28,7 @@ from torch import nn
 from ..geometry.warp import warp_batch_to_egos
 from ..spec import FeatureSpec
 
-__all__ = ["AgentModelInterface", "AgentModel", "FeatureBatch", "check_agent_model", "ego_only"]
+__all__ = ["AgentModelInterface", "AgentModel", "FeatureBatch", "check_agent_model", "ego_only", "select_agents"]
 
 REQUIRED = ("feature_spec", "encode", "fuse", "decode", "loss", "predict", "metric", "update_metric", "main_metric")
 
@@ -89,28 +89,36 @@ def check_agent_model(model, where: str = "model") -> None:
         raise TypeError(f"{where}: {', '.join(not_callable)} must be callable")
 
 
-def ego_only(batch):
-    """The same batch with only each scene's ego (non-collaborative view)."""
+def select_agents(batch, keep: Sequence[int], record_len: torch.Tensor | None = None):
+    """The agents ``keep`` of a SceneBatch (sensor data, calibration and poses, in that order).
+
+    ``record_len`` groups them into scenes (default: every agent alone, which
+    is all an encoder needs; ``scenes`` is carried over unchanged).
+    """
     from ..world.loader import SceneBatch
 
-    starts = torch.cumsum(batch.record_len, 0) - batch.record_len
-    keep = starts.tolist()
-    index = torch.tensor(keep, dtype=torch.long)
+    index = torch.as_tensor(list(keep), dtype=torch.long)
     agent_col = batch.points[:, 0].long()
     remap = torch.full((batch.num_agents,), -1, dtype=torch.long)
-    remap[index] = torch.arange(len(keep))
+    remap[index] = torch.arange(len(index))
     sel = remap[agent_col] >= 0
     points = batch.points[sel].clone()
     points[:, 0] = remap[agent_col[sel]].to(points.dtype)
     return SceneBatch(
         scenes=batch.scenes,
-        record_len=torch.ones_like(batch.record_len),
+        record_len=torch.ones(len(index), dtype=torch.long) if record_len is None else record_len,
         lidar_pose=batch.lidar_pose[index],
         points=points,
         images=batch.images[index],
         intrinsics=batch.intrinsics[index],
         extrinsics=batch.extrinsics[index],
     )
+
+
+def ego_only(batch):
+    """The same batch with only each scene's ego (non-collaborative view)."""
+    starts = torch.cumsum(batch.record_len, 0) - batch.record_len
+    return select_agents(batch, starts.tolist(), torch.ones_like(batch.record_len))
 
 
 class AgentModel(nn.Module):
@@ -160,7 +168,7 @@ class AgentModel(nn.Module):
         agents beyond the communication range zeroed: what the fusion layer receives."""
         poses = batch.lidar_pose.numpy() if poses is None else np.asarray(poses, dtype=np.float64)
         warped = warp_batch_to_egos(features, poses, batch.record_len, self.feature_spec)
-        mask = self.in_range(batch.lidar_pose.numpy(), batch.record_len).to(warped.dtype)
+        mask = self.in_range(batch.lidar_pose.numpy(), batch.record_len).to(device=warped.device, dtype=warped.dtype)
         return warped * mask[:, None, None, None]
 
     def fuse(self, features: torch.Tensor, batch, poses=None) -> torch.Tensor:

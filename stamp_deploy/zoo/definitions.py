@@ -11,11 +11,23 @@ model whose BEV feature is the published protocol space. ``protocol-c16`` is
 the same model compressed to 16 channels (the paper's channel ablation): a
 second, cheaper protocol space (4x less to transmit), so that an agent can
 belong to two collaboration groups with one pair for each.
+
+``agent5-camera-lss-small-det`` is a second camera detector of another size
+(a narrower Lift-Splat-Shoot, a quarter of agent 2's encoder parameters, a
+16x32x32 feature): with the protocol (LiDAR PointPillars), agent 1 (LiDAR
+voxels) and agent 2 (camera) it makes the paper's detection-only comparison
+of its Table 2 (:mod:`stamp_deploy.baselines`): two LiDAR agents of
+different encoder families, two camera agents of different sizes.
 """
 
 from __future__ import annotations
 
 HALF_EXTENT = 32.0
+
+# Zoo entries that exist only for the detection comparison (``stamp bench accuracy``): left out of
+# the default heterogeneous setting of ``stamp demo`` and ``stamp eval hetero`` (the paper's Table 3:
+# agents 1-4, four tasks and modalities).
+COMPARISON_ONLY = ("agent5-camera-lss-small-det",)
 
 DEFINITIONS: dict[str, dict] = {
     "protocol": {
@@ -79,5 +91,16 @@ DEFINITIONS: dict[str, dict] = {
         "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64], "pillar_factor": 2}},
         "fusion": {"name": "pyramid", "args": {}},
         "head": {"name": "dynamic_seg", "args": {"label_scale": 2, "class_weights": [1.0, 2.0]}},
+    },
+    "agent5-camera-lss-small-det": {
+        "kind": "agent",
+        "modality": "camera",
+        "task": "detection",
+        "description": "Four cameras, a small Lift-Splat-Shoot encoder (narrow image and BEV nets), pyramid fusion, detection.",
+        "feature_spec": {"channels": 16, "cells": 32},
+        "encoder": {"name": "liftsplat", "args": {"depth_bins": 24, "context_channels": 16, "image_channels": [8, 16, 32],
+                                                  "bev_channels": [16, 32]}},
+        "fusion": {"name": "pyramid", "args": {}},
+        "head": {"name": "detection", "args": {}},
     },
 }

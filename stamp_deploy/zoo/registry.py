@@ -17,7 +17,7 @@ from pathlib import Path
 from ..atomic import sha256_file
 from ..spec import FeatureSpec
 
-__all__ = ["ZooError", "ModelCard", "zoo_dir", "list_cards", "load_card", "load_model", "sha256_file", "CARD_SCHEMA_VERSION"]
+__all__ = ["ZooError", "ModelCard", "zoo_dir", "list_cards", "setting_agents", "load_card", "load_model", "sha256_file", "CARD_SCHEMA_VERSION"]
 
 CARD_SCHEMA_VERSION = 1
 KINDS = ("protocol", "agent")
@@ -117,6 +117,14 @@ def list_cards(directory: str | Path | None = None) -> list[ModelCard]:
     for path in sorted(d.glob("*.json")):
         cards.append(_read(path))
     return sorted(cards, key=lambda c: (c.kind != "protocol", c.name))
+
+
+def setting_agents(directory: str | Path | None = None) -> list[str]:
+    """The agents of the default heterogeneous setting: every agent card of the zoo except the shipped
+    entries that exist only for the detection comparison (:data:`~stamp_deploy.zoo.definitions.COMPARISON_ONLY`)."""
+    from .definitions import COMPARISON_ONLY
+
+    return [c.name for c in list_cards(directory) if c.kind == "agent" and c.name not in COMPARISON_ONLY]
 
 
 def _read(path: Path) -> ModelCard:
