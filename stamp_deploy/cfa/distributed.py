@@ -166,7 +166,7 @@ def steps_per_epoch(n: int, batch_size: int, ranks: Ranks) -> int:
 def run_epochs_distributed(module, optimizer, ckpt: Path, state: dict, epochs: int, n: int, batch_size: int, seed: int,
                            lr_at: Callable[[int], float], step: Callable[[list[int]], dict], ranks: Ranks,
                            save: Callable[[Path, dict], None], progress=None) -> dict:
-    """The epoch loop of :func:`~stamp_deploy.models.train.run_epochs` for one rank of a data-parallel fit.
+    """The epoch loop of :func:`~stamp_deploy.models.train.run_epochs` for one rank of a data-parallel fit (or the only process).
 
     ``step(indices)`` gets this rank's share of a global batch and returns the
     step's losses averaged over the ranks; the epoch means go into

@@ -38,7 +38,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from ..atomic import write_json
 from ..models.agent import FeatureBatch
-from ..models.train import load_checkpoint, run_epochs, save_checkpoint, save_weights
+from ..models.train import load_checkpoint, save_checkpoint, save_weights
 from .cache import FeatureCache
 from .distributed import Ranks, run_epochs_distributed
 from .translator import AdapterReverterPair
@@ -213,39 +213,28 @@ def fit_pair(
     weights = asdict(recipe.weights)
     lr_at = lambda epoch: recipe.lr * (recipe.lr_drop if epoch >= 1 else 1.0)  # noqa: E731
 
-    if not ranks.distributed:
-        def step(idx: list[int]) -> dict[str, float]:
-            batch = _batch(train_scenes, idx)
-            f_local = torch.cat([local[j] for j in idx])
-            f_proto = torch.cat([proto[j] for j in idx])
-            terms = _terms(pair, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
-            total = sum(weights[k] * v for k, v in terms.items())
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
-            return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+    net = CFAForward(pair)
+    if ranks.distributed:
+        net = DistributedDataParallel(net, device_ids=[ranks.local_rank] if ranks.device.type == "cuda" else None)
 
-        run_epochs(pair, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed, lr_at, step, progress)
-    else:
-        net = DistributedDataParallel(CFAForward(pair), device_ids=[ranks.local_rank] if ranks.device.type == "cuda" else None)
+    def step(idx: list[int]) -> dict[str, float]:  # this rank's share of a global batch (all of it in one process)
+        batch = _batch(train_scenes, idx)
+        f_local = torch.cat([local[j] for j in idx]).to(ranks.device)
+        f_proto = torch.cat([proto[j] for j in idx]).to(ranks.device)
+        terms = _terms(net, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
+        # The feature terms are means over this rank's agents (scenes have 2-5); weighted by the rank's share
+        # of the global batch's agents, DDP's gradient average is the gradient of the global batch's mean
+        # (the share is exactly 1 in one process).
+        share = ranks.world_size * batch.num_agents / ranks.sum([batch.num_agents])[0]
+        terms = {k: v * share if k.startswith("feature") else v for k, v in terms.items()}
+        total = sum(weights[k] * v for k, v in terms.items())
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        return ranks.mean({"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}})
 
-        def step(idx: list[int]) -> dict[str, float]:  # this rank's share of a global batch
-            batch = _batch(train_scenes, idx)
-            f_local = torch.cat([local[j] for j in idx]).to(ranks.device)
-            f_proto = torch.cat([proto[j] for j in idx]).to(ranks.device)
-            terms = _terms(net, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
-            # The feature terms are means over this rank's agents (scenes have 2-5); weighted by the rank's share
-            # of the global batch's agents, DDP's gradient average is the gradient of the global batch's mean.
-            share = ranks.world_size * batch.num_agents / ranks.sum([batch.num_agents])[0]
-            terms = {k: v * share if k.startswith("feature") else v for k, v in terms.items()}
-            total = sum(weights[k] * v for k, v in terms.items())
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
-            return ranks.mean({"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}})
-
-        run_epochs_distributed(net, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed,
-                               lr_at, step, ranks, save=lambda c, s: save_checkpoint(c, pair, optimizer, s), progress=progress)
+    run_epochs_distributed(net, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed,
+                           lr_at, step, ranks, save=lambda c, s: save_checkpoint(c, pair, optimizer, s), progress=progress)
 
     fit = None
     if ranks.is_main:

@@ -20,9 +20,9 @@ from __future__ import annotations
 import json
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 
-from .manifest import PACK_NAME, AgentIdentity, Golden, TensorInfo, _Strict, check_file_entries
+from .manifest import AgentIdentity, Golden, PackName, TensorInfo, _Strict, check_file_entries
 
 __all__ = ["AGENT_MODEL", "AGENT_INPUT", "DecoderEntry", "AgentManifest"]
 
@@ -44,7 +44,7 @@ class DecoderEntry(_Strict):
 class AgentManifest(_Strict):
     schema_version: Literal[1]
     kind: Literal["agent"]
-    name: str
+    name: PackName
     created: str
     agent: AgentIdentity
     model: DecoderEntry
@@ -52,13 +52,6 @@ class AgentManifest(_Strict):
     golden: Golden
     parity: dict  # what the export measured (onnxruntime against torch on the golden samples)
     tools: dict[str, str]
-
-    @field_validator("name")
-    @classmethod
-    def _name(cls, v: str) -> str:
-        if not PACK_NAME.match(v):
-            raise ValueError(f"pack name {v!r}: use letters, digits, '_', '.', '-' (at most 128)")
-        return v
 
     @model_validator(mode="after")
     def _consistent(self) -> "AgentManifest":

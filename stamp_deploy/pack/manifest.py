@@ -24,9 +24,9 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 __all__ = [
     "SCHEMA_VERSION", "MANIFEST", "SIGNATURE", "PackError", "TensorInfo", "ModelEntry", "Manifest",
@@ -38,6 +38,15 @@ MANIFEST = "manifest.json"
 SIGNATURE = "pack.sig"
 MAX_MANIFEST_BYTES = 1 << 20
 PACK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
+
+
+def _pack_name(v: str) -> str:
+    if not PACK_NAME.match(v):
+        raise ValueError(f"pack name {v!r}: use letters, digits, '_', '.', '-' (at most 128)")
+    return v
+
+
+PackName = Annotated[str, AfterValidator(_pack_name)]  # the name field of every manifest kind
 ROLES = ("adapter", "reverter")
 
 
@@ -127,7 +136,7 @@ def check_file_entries(v: dict[str, str]) -> dict[str, str]:
 
 class Manifest(_Strict):
     schema_version: Literal[1]
-    name: str
+    name: PackName
     group: str
     created: str
     protocol: Identity
@@ -141,13 +150,6 @@ class Manifest(_Strict):
     fp16: Optional[dict] = None  # how the twins were made and what they measured
     int8: Optional[dict] = None  # quantization recipe, calibration data, task metric against fp32
     tools: dict[str, str]
-
-    @field_validator("name")
-    @classmethod
-    def _name(cls, v: str) -> str:
-        if not PACK_NAME.match(v):
-            raise ValueError(f"pack name {v!r}: use letters, digits, '_', '.', '-' (at most 128)")
-        return v
 
     @field_validator("files")
     @classmethod
