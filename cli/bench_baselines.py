@@ -101,6 +101,8 @@ def accuracy(
 def efficiency(
     agents: int = typer.Option(8, "--agents", help="Heterogeneous agents A1..AN of the roster (the four of the accuracy table, "
                                "then size variants; at most 8)."),
+    width: int = typer.Option(1, "--width", help="Channel-width multiplier of every roster encoder (1: the zoo's sizes; 4: about "
+                              "15x their FLOPs, the paper's order of encoder parameters). The pairs keep the paper's size."),
     scenes: int = typer.Option(8, help="Training scenes every method's training runs on (the same for all)."),
     model_epochs: int = typer.Option(30, help="Epochs of a model (protocol, HEAL base, HEAL encoder); end-to-end gets this times n."),
     pair_epochs: int = typer.Option(5, help="Epochs of a STAMP pair."),
@@ -124,9 +126,11 @@ def efficiency(
     from stamp_deploy.world.dataset import SceneShards, default_dataset, generate_split
     from stamp_deploy.world.simulate import WorldConfig
 
-    archs = roster_architectures(agents)
     if agents < 2:
         raise ValueError(f"--agents must be at least 2, got {agents}")
+    if width < 1:
+        raise ValueError(f"--width must be a positive integer, got {width}")
+    archs = roster_architectures(agents, width=width)
     cost = CostRecipe(model_epochs, pair_epochs, scenes, epochs_run, fit=FitRecipe(hidden=fit_hidden, blocks=fit_blocks))
     data = default_dataset(root, seed)
     generate_split(data, "train", scenes, WorldConfig(), seed=seed, workers=2)
@@ -137,6 +141,7 @@ def efficiency(
         world = json.loads((Path(data) / "world.json").read_text())
         r = measure_training_costs(archs, train, val, cost, scratch, data_id={"world_digest": world["digest"], "dataset_seed": seed},
                                    progress=lambda m: console.print(m, highlight=False))
+        r["encoder_width"] = width
     finally:
         if work is None:
             shutil.rmtree(scratch, ignore_errors=True)

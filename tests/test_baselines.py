@@ -163,3 +163,19 @@ def test_bench_refuses_bad_input(tmp_path):
     assert r.returncode == 2 and "roster has 8 agents" in r.stderr
     r = subprocess.run([STAMP, "bench", "accuracy", "--agent", A1, "--samples", "0"], capture_output=True, text=True)
     assert r.returncode == 2 and "--samples" in r.stderr
+
+
+def test_efficiency_roster_widens_every_encoder_and_keeps_the_feature_spec():
+    from stamp_deploy.baselines.roster import roster_architectures, variant, widened
+
+    base, wide = roster_architectures(3), roster_architectures(3, width=2)
+    assert list(wide) == [f"{n}x2" for n in base]
+    lidar = widened(variant(LIDAR), 2)["encoder"]["args"]  # the zoo entry gives no arguments: the defaults are doubled
+    assert lidar["conv3d_channels"] == [32, 64] and lidar["backbone_channels"] == [128, 256]
+    assert widened(variant(CAMERA), 3)["encoder"]["args"]["image_channels"] == [24, 48, 96]
+    for (name, a), b in zip(wide.items(), base.values()):
+        assert a["feature_spec"] == b["feature_spec"]  # the same protocol-facing feature: the pairs are unchanged
+        small, big = build_model(name, b), build_model(name, a)
+        assert sum(p.numel() for p in big.encoder.parameters()) > 3 * sum(p.numel() for p in small.encoder.parameters())
+    with pytest.raises(ValueError, match="width must be a positive integer"):
+        widened(variant(A1), 0)
