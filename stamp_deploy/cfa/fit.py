@@ -203,7 +203,9 @@ def fit_pair(
         protocol.to(ranks.device)
     torch.manual_seed(recipe.seed)
     pair = AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
-    pair.to(ranks.device)
+    # NHWC: the ConvNeXt blocks' depthwise and 1x1 convolutions train ~1.5x faster on CPU than in NCHW
+    # (same values up to float rounding; saved weights are written contiguous, as always)
+    pair.to(ranks.device, memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(pair.parameters(), lr=recipe.lr)
 
     state = load_checkpoint(ckpt, pair, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}

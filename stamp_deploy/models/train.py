@@ -72,7 +72,7 @@ def save_checkpoint(ckpt: Path, model, optimizer, state: dict) -> None:
     opt_state = optimizer.state_dict()
     for pid, st in opt_state["state"].items():
         for k, v in st.items():
-            opt_tensors[f"{pid}.{k}"] = v.detach().clone().reshape(-1) if v.dim() == 0 else v.detach().clone()
+            opt_tensors[f"{pid}.{k}"] = v.detach().reshape(-1).clone() if v.dim() == 0 else v.detach().contiguous().clone()
     with atomic_path(ckpt / "optimizer.safetensors") as tmp:
         save_file(opt_tensors, str(tmp))
     write_json(ckpt / "state.json", state)
