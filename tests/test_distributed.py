@@ -186,7 +186,8 @@ def _cache_worker(zoo: str, data: str, cache: str) -> None:
     scenes = SceneShards(data, "train")[:4]
     c = cache_mod.FeatureCache(cache, model, AGENT, {"w": 1}, "train", 4).build(scenes, ranks=ranks)
     assert c.is_complete()  # every rank sees the finished cache
-    print(f"ENCODED {ranks.rank} {json.dumps(encoded, separators=(',', ':'))} {c.dir}", flush=True)
+    # one write(2) of the whole line: the two ranks share torchrun's stdout, and print() writes the text and the newline apart
+    os.write(1, f"ENCODED {ranks.rank} {json.dumps(encoded, separators=(',', ':'))} {c.dir}\n".encode())
     shutdown(ranks)
 
 
