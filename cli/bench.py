@@ -98,6 +98,8 @@ def int8(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack ex
     shapes (and of a pack's own models with --pack)."""
     from stamp_deploy.export.quantize import int8_bench
 
+    from .pack import int8_metric_changes
+
     r = int8_bench(pack_dir, threads=threads, runs=runs)
     console.print(f"VNNI: {r['vnni']}, {threads} threads, median of {runs} runs", highlight=False)
     blocks = [("paper shapes", r["paper_shapes"])] + ([("pack", r["pack"]["models"])] if "pack" in r else [])
@@ -107,9 +109,7 @@ def int8(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack ex
                           f"({m['int8_over_fp32_bytes']}x) {m['int8_ms']} ms ({m['int8_speedup']}x faster)", highlight=False)
     if "pack" in r:
         t = r["pack"]["task_metric"]
-        console.print(f"task metric on {t['scenes']} test scenes, fp32 -> int8: " + "; ".join(
-            f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
-            for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in t["fp32"][side]), highlight=False)
+        console.print(f"task metric on {t['scenes']} test scenes, fp32 -> int8: " + int8_metric_changes(t), highlight=False)
     _write(json_out, r)
 
 

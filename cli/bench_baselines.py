@@ -17,10 +17,6 @@ from .progress import progress_bar
 console = Console()
 
 
-def _stage(desc: str, total: int):
-    return progress_bar(desc, total)
-
-
 @clean_errors
 def accuracy(
     agents: List[str] = typer.Option([], "--agent", help="A1, A2, ... in joining order (zoo names or package.module:factory; "
@@ -63,7 +59,7 @@ def accuracy(
         raise ValueError(f"--samples must be >= 1 and --noise non-negative, got {samples} and {noise}")
     recipe = ComparisonRecipe(train_samples, val_samples, epochs, FitRecipe(epochs=fit_epochs, hidden=fit_hidden, blocks=fit_blocks))
     names = agents or list(COMPARISON_AGENTS)
-    cmp = prepare_comparison(names, protocol, recipe, fits, baselines, root=root, seed=seed, stage=_stage,
+    cmp = prepare_comparison(names, protocol, recipe, fits, baselines, root=root, seed=seed, stage=progress_bar,
                              say=lambda m: console.print(m, highlight=False))
     data = default_dataset(root, seed)
     with progress_bar("simulating test scenes", samples) as advance:
@@ -87,7 +83,7 @@ def accuracy(
         console.print(f"wrote {markdown}")
     if json_out:
         write_json(json_out, {"split": "test", "scenes": len(scenes), "agents": names, "protocol": protocol,
-                              "columns": {f"A{i + 1}": n for i, n in enumerate(names)}, "recipe": json.loads(json.dumps(recipe.to_dict())),
+                              "columns": {f"A{i + 1}": n for i, n in enumerate(names)}, "recipe": recipe.to_dict(),
                               "training": t, "results": result, "checks": checks})
         console.print(f"wrote {json_out}")
     if plot:

@@ -154,9 +154,10 @@ def hetero(
     wire_log: list = []  # how each wire message was encoded (with --runtime)
     if runtime is not None:
         from stamp_deploy.evaluate.packs import engines_for
+        from stamp_deploy.runtime.codecs import DTYPE_CODECS
         from stamp_deploy.runtime.compress import CHOICES
 
-        wire = {"float32": "fp32", "float16": "fp16"}.get(wire, wire)
+        wire = DTYPE_CODECS.get(wire, wire)
         if wire not in CHOICES:
             raise ValueError(f"--wire {wire!r}: expected one of {', '.join(CHOICES)} (or float32, float16)")
         if budget_kb is not None and not budget_kb > 0:

@@ -111,11 +111,16 @@ def verify(
         if "int8_task_metric" in report:
             t = report["int8_task_metric"]
             mark = "[green]ok[/]" if t["ok"] else "[red]FAIL[/]"
-            console.print(f"{mark} int8 task metric on {t['scenes']} test scenes, fp32 -> int8 (within {t['tolerance']}): " + "; ".join(
-                f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
-                for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in t["fp32"][side]), highlight=False)
+            console.print(f"{mark} int8 task metric on {t['scenes']} test scenes, fp32 -> int8 (within {t['tolerance']}): "
+                          + int8_metric_changes(t), highlight=False)
 
     finish_report(report, problems, ok, as_json, details)
+
+
+def int8_metric_changes(t: dict) -> str:
+    """``protocol METRIC a -> b; local METRIC c -> d``: the fp32 -> int8 task metrics of a task comparison ``t``."""
+    return "; ".join(f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
+                     for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in t["fp32"][side])
 
 
 def finish_report(report: dict, problems: list[str], ok: bool, as_json: bool, details) -> None:

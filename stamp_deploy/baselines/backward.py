@@ -14,18 +14,15 @@ fused by the base's fusion layer like the base's own.
 
 from __future__ import annotations
 
-import hashlib
-import json
-import shutil
 from pathlib import Path
 from typing import Callable, Sequence
 
 import torch
 
-from ..models.train import TrainRecipe, train_module
-from .shared import AlignedEncoder, freeze, load_trained, model_digest, num_trainable, save_trained, trained_status
+from ..models.train import TrainRecipe
+from .shared import AlignedEncoder, model_digest, train_or_load
 
-__all__ = ["individual_loss", "backward_identity", "train_backward", "load_backward"]
+__all__ = ["individual_loss", "backward_identity", "train_backward"]
 
 
 def individual_loss(base, features: torch.Tensor, batch) -> tuple[torch.Tensor, dict]:
@@ -47,38 +44,20 @@ def backward_identity(base, agent, agent_ref: str, recipe: TrainRecipe, data: di
             "base_sha256": model_digest(base), "recipe": recipe.to_dict(), "data": data}
 
 
-def _checkpoint(folder: Path, identity: dict) -> Path:
-    return folder / f".checkpoint-{hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]}"
-
-
 def train_backward(base, agent, agent_ref: str, scenes: Sequence, recipe: TrainRecipe, folder: str | Path, data: dict,
-                   progress: Callable[[int, dict], None] | None = None) -> tuple[AlignedEncoder, dict]:
+                   progress: Callable[[int, dict], None] | None = None, stage: Callable | None = None,
+                   description: str | None = None, on_status: Callable[[str | None], None] | None = None) -> tuple[AlignedEncoder, dict]:
     """Align ``agent``'s encoder to ``base`` (frozen) on ``scenes``; resumable; writes ``folder``.
 
     Returns the trained encoder and its ``train.json``. A finished folder with
-    the same identity is loaded instead of retrained.
+    the same identity is loaded instead of retrained. ``stage``, ``description``
+    and ``on_status`` as in :func:`~stamp_deploy.baselines.shared.train_or_load`.
     """
-    folder = Path(folder)
     identity = backward_identity(base, agent, agent_ref, recipe, data)
     encoder = AlignedEncoder.of(agent, base.feature_spec)
-    if trained_status(folder, identity) is None:
-        return encoder, load_trained(folder, encoder)
-    freeze(base)
-    ckpt = _checkpoint(folder, identity)
-    state = train_module(encoder, lambda batch, epoch: individual_loss(base, encoder(batch), batch), scenes, recipe, ckpt, progress)
-    record = {"schema_version": 1, "identity": identity, "trained_parameters": num_trainable(encoder),
-              "frozen_parameters": sum(p.numel() for p in base.fusion.parameters()) + sum(p.numel() for p in base.head.parameters()),
-              "wall_s": round(state["wall_s"], 2), "epochs": state["history"]}
-    save_trained(folder, encoder, record)
-    shutil.rmtree(ckpt, ignore_errors=True)
+    frozen = sum(p.numel() for p in base.fusion.parameters()) + sum(p.numel() for p in base.head.parameters())
+    record = train_or_load(folder, encoder, identity, lambda batch, epoch: individual_loss(base, encoder(batch), batch), scenes, recipe,
+                           {"frozen_parameters": frozen}, progress, stage,
+                           description or f"HEAL-style: align {agent_ref} to {getattr(base, 'name', 'base')}", frozen=(base,),
+                           on_status=on_status)
     return encoder, record
-
-
-def load_backward(base, agent, agent_ref: str, recipe: TrainRecipe, folder: str | Path, data: dict) -> tuple[AlignedEncoder, dict]:
-    """A finished alignment from ``folder``; a missing or stale one is an error naming why."""
-    identity = backward_identity(base, agent, agent_ref, recipe, data)
-    why = trained_status(folder, identity)
-    if why is not None:
-        raise ValueError(f"{folder}: {why}")
-    encoder = AlignedEncoder.of(agent, base.feature_spec)
-    return encoder, load_trained(folder, encoder)

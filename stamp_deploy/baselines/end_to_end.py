@@ -17,9 +17,6 @@ pretrained encoders and from A1's fusion layer and decoder (see
 
 from __future__ import annotations
 
-import hashlib
-import json
-import shutil
 from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -28,8 +25,8 @@ import torch
 from torch import nn
 
 from ..models.agent import AgentModel
-from ..models.train import TrainRecipe, train_module
-from .shared import AlignedEncoder, clone_module, encode_by_type, load_trained, model_digest, num_trainable, save_trained, trained_status
+from ..models.train import TrainRecipe
+from .shared import AlignedEncoder, clone_module, encode_by_type, model_digest, train_or_load
 
 __all__ = ["EndToEndModel", "end_to_end_identity", "end_to_end_recipe", "rotation_types", "train_end_to_end", "build_end_to_end"]
 
@@ -86,25 +83,15 @@ def end_to_end_identity(names: Sequence[str], refs: Sequence[str], agents: dict,
 
 
 def train_end_to_end(names: Sequence[str], agents: dict, scenes: Sequence, recipe: TrainRecipe, folder: str | Path, data: dict,
-                     refs: Sequence[str] | None = None, progress: Callable[[int, dict], None] | None = None,
-                     load_only: bool = False) -> tuple[EndToEndModel, dict]:
+                     progress: Callable[[int, dict], None] | None = None, stage: Callable | None = None,
+                     description: str | None = None,
+                     on_status: Callable[[str | None], None] | None = None) -> tuple[EndToEndModel, dict]:
     """Train (or load, when ``folder`` holds this very training) the joint model; ``recipe`` is already ``N``-scaled.
 
-    ``load_only``: a missing or stale folder is an error instead of a training run.
+    ``stage``, ``description`` and ``on_status`` as in :func:`~stamp_deploy.baselines.shared.train_or_load`.
     """
-    folder = Path(folder)
-    refs = list(refs or names)
-    identity = end_to_end_identity(names, refs, agents, recipe, data)
+    identity = end_to_end_identity(names, names, agents, recipe, data)
     model = build_end_to_end(names, agents)
-    why = trained_status(folder, identity)
-    if why is None:
-        return model, load_trained(folder, model)
-    if load_only:
-        raise ValueError(f"{folder}: {why}")
-    ckpt = folder / f".checkpoint-{hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]}"
-    state = train_module(model, model.loss_of, scenes, recipe, ckpt, progress)
-    record = {"schema_version": 1, "identity": identity, "trained_parameters": num_trainable(model),
-              "wall_s": round(state["wall_s"], 2), "epochs": state["history"]}
-    save_trained(folder, model, record)
-    shutil.rmtree(ckpt, ignore_errors=True)
+    record = train_or_load(folder, model, identity, model.loss_of, scenes, recipe, None, progress, stage,
+                           description or f"end-to-end: {len(names)} agents, {recipe.epochs} epochs", on_status=on_status)
     return model, record

@@ -18,21 +18,31 @@ folder still matches what would be trained now.
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
+import shutil
+from contextlib import nullcontext
 from pathlib import Path
+from typing import Callable, Sequence
 
 import torch
 from torch import nn
 
 from ..atomic import write_json
 from ..cfa.cache import model_digest
+from ..cfa.fit import freeze
 from ..cfa.translator import FeatureTranslator
 from ..models.agent import select_agents
-from ..models.train import load_weights, save_weights
+from ..models.train import TrainRecipe, load_weights, save_weights, train_module
 from ..spec import FeatureSpec
 
 __all__ = ["AlignedEncoder", "clone_module", "encode_by_type", "freeze", "num_trainable", "save_trained", "load_trained", "trained_status",
-           "model_digest"]
+           "checkpoint_dir", "train_or_load", "no_stage", "model_digest"]
+
+
+def no_stage(description: str, total: int):
+    """The progress-bar factory that shows nothing: its ``advance(n=1, info=None)`` does nothing."""
+    return nullcontext(lambda n=1, info=None: None)
 
 
 class AlignedEncoder(nn.Module):
@@ -80,13 +90,6 @@ def encode_by_type(encoders, batch, types: list[str]) -> torch.Tensor:
     return out
 
 
-def freeze(module: nn.Module) -> nn.Module:
-    module.eval()
-    for p in module.parameters():
-        p.requires_grad_(False)
-    return module
-
-
 def num_trainable(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
@@ -114,7 +117,7 @@ def trained_status(folder: str | Path, identity: dict) -> str | None:
     else why it must be (re)trained."""
     d = Path(folder)
     if not (d / "train.json").exists() or not (d / "weights.safetensors").exists():
-        return "not trained yet" if not (d / ".checkpoint" / "state.json").exists() else "interrupted: resuming"
+        return "not trained yet" if not (checkpoint_dir(d, identity) / "state.json").exists() else "interrupted: resuming"
     try:
         record = json.loads((d / "train.json").read_text())
     except json.JSONDecodeError:
@@ -122,3 +125,56 @@ def trained_status(folder: str | Path, identity: dict) -> str | None:
     if record.get("identity") != json.loads(json.dumps(identity)):
         return "trained from other models, recipe or data: retraining"
     return None
+
+
+def checkpoint_dir(folder: str | Path, identity: dict) -> Path:
+    """Where the training of ``identity`` into ``folder`` keeps its checkpoint until it is finished."""
+    return Path(folder) / f".checkpoint-{hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]}"
+
+
+def train_or_load(
+    folder: str | Path,
+    module: nn.Module,
+    identity: dict,
+    loss_of: Callable[[object, int], tuple[torch.Tensor, dict]],
+    scenes: Sequence,
+    recipe: TrainRecipe,
+    record: dict | None = None,
+    progress: Callable[[int, dict], None] | None = None,
+    stage: Callable | None = None,
+    description: str = "training",
+    frozen: Sequence[nn.Module] = (),
+    on_status: Callable[[str | None], None] | None = None,
+) -> dict:
+    """Load ``module`` from ``folder`` when it holds this very training (``identity``), else train and save it; resumable.
+
+    ``on_status`` hears :func:`trained_status`'s verdict first. Training freezes
+    ``frozen`` (what ``loss_of`` reads but must not update), trains ``module``
+    with :func:`~stamp_deploy.models.train.train_module` in the identity's
+    checkpoint folder under a ``stage(description, total)`` progress bar
+    (:func:`~stamp_deploy.cfa.job.fit_adapter`'s factory), writes
+    ``weights.safetensors`` and ``train.json`` (``record``'s entries after the
+    trained parameters) and removes the checkpoint. Returns ``train.json``.
+    """
+    folder = Path(folder)
+    why = trained_status(folder, identity)
+    if on_status is not None:
+        on_status(why)
+    if why is None:
+        return load_trained(folder, module)
+    for m in frozen:
+        freeze(m)
+    ckpt = checkpoint_dir(folder, identity)
+    steps = recipe.epochs * -(-len(scenes) // recipe.batch_size)
+    with (stage or no_stage)(description, steps) as advance:
+        def step_done(k: int, parts: dict) -> None:
+            advance(k, f"loss {parts['loss']:.3f}")
+            if progress is not None:
+                progress(k, parts)
+
+        state = train_module(module, loss_of, scenes, recipe, ckpt, step_done)
+    out = {"schema_version": 1, "identity": identity, "trained_parameters": num_trainable(module), **(record or {}),
+           "wall_s": round(state["wall_s"], 2), "epochs": state["history"]}
+    save_trained(folder, module, out)
+    shutil.rmtree(ckpt, ignore_errors=True)
+    return out

@@ -87,19 +87,23 @@ class FeatureCache:
         return self.dir / "manifest.json"
 
     def is_complete(self) -> bool:
+        return self._complete_manifest() is not None
+
+    def _complete_manifest(self) -> dict | None:
+        """The manifest of a complete cache of this identity (None: missing, foreign or incomplete)."""
         if not self.manifest_path.exists():
-            return False
+            return None
         try:
             manifest = json.loads(self.manifest_path.read_text())
         except json.JSONDecodeError:
-            return False
+            return None
         if manifest.get("identity") != self.identity:
-            return False
+            return None
         for s in manifest["shards"]:
             path = self.dir / s["file"]
             if not path.exists() or ("bytes" in s and path.stat().st_size != s["bytes"]):
-                return False
-        return True
+                return None
+        return manifest
 
     def stale(self) -> list[str]:
         """Why each other cache of this model name, split and size does not serve this fit (empty: none there).
@@ -129,9 +133,12 @@ class FeatureCache:
         rank returns once the cache is complete.
         """
         ranks = ranks or Ranks()
-        if ranks.broadcast(self.is_complete()):
+        manifest = self._complete_manifest()
+        if ranks.broadcast(manifest is not None):
             self.reused = True
-            self.pass_seconds = float(json.loads(self.manifest_path.read_text()).get("build_seconds", 0.0))
+            if manifest is None:  # rank 0 found it complete where this rank did not: read it as rank 0 did
+                manifest = json.loads(self.manifest_path.read_text())
+            self.pass_seconds = float(manifest.get("build_seconds", 0.0))
             if progress:
                 progress(self.num_scenes)
             return self
@@ -153,7 +160,7 @@ class FeatureCache:
                         progress(1)
             elif progress and not ranks.distributed and mine < len(starts):
                 progress(len(shard_idx[mine]))
-            arrived = ranks.gather(tensors) if ranks.distributed else [tensors]
+            arrived = ranks.gather(tensors)  # [tensors] in a single process; None on ranks other than 0
             if not ranks.is_main:
                 continue
             for r, shard in enumerate(arrived):
@@ -198,7 +205,7 @@ class FeatureCache:
             raise IndexError(f"scene {i} not in the cache of {self.num_scenes}")
         sh = i // SHARD_SCENES
         if sh not in self._handles:
-            self._handles[sh] = safe_open(str(self.dir / f"shard-{sh:05d}.safetensors"), framework="pt")
+            self._handles[sh] = safe_open(str(self._shard_path(sh)), framework="pt")
         return self._handles[sh].get_tensor(str(i)).to(torch.float32)
 
 
@@ -222,6 +229,10 @@ class EncoderFeatures:
         if progress:
             progress(len(self.scenes))
         return self
+
+    def stale(self) -> list[str]:
+        """No other caches to report: nothing is cached."""
+        return []
 
     def describe(self) -> dict:
         return {"dir": None, "reused": False, "model_sha256": self.digest}

@@ -91,10 +91,12 @@ def _batch(scenes: Sequence, idx: list[int]) -> FeatureBatch:
     return FeatureBatch.of_scenes(scenes[i] for i in idx)
 
 
-def _freeze(model) -> None:
+def freeze(model: nn.Module) -> nn.Module:
+    """``model`` in eval mode with every parameter excluded from gradients (a frozen encoder, fusion layer, decoder)."""
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
+    return model
 
 
 def _with_own_ego(reverted: torch.Tensor, f_local: torch.Tensor, batch) -> torch.Tensor:
@@ -196,8 +198,8 @@ def fit_pair(
     if ranks.is_main:
         out.mkdir(parents=True, exist_ok=True)
     ckpt = out / ".checkpoint"
-    _freeze(agent)
-    _freeze(protocol)
+    freeze(agent)
+    freeze(protocol)
     if ranks.device.type != "cpu":
         agent.to(ranks.device)
         protocol.to(ranks.device)

@@ -148,14 +148,13 @@ def fit_adapter(
     agent_name = fit_dir_name(agent_ref)
     cache_root = Path(cache_root) if cache_root else default_cache_root()
     splits = {"train": data.train, "val": data.val}
-    caches = {}
-    for who, model, name in (("local", agent, agent_name), ("protocol", protocol, protocol_name)):
-        for split, scenes in splits.items():
+    caches = {}  # local_train, protocol_train, local_val, protocol_val: the order fit.json's feature_cache records
+    for split, scenes in splits.items():
+        for who, model, name in (("local", agent, agent_name), ("protocol", protocol, protocol_name)):
             caches[f"{who}_{split}"] = (FeatureCache(cache_root, model, name, data.cache_ids[split], split, len(scenes))
                                         if feature_cache else EncoderFeatures(model, scenes))
-    caches = {k: caches[k] for k in ("local_train", "protocol_train", "local_val", "protocol_val")}
     for key, cache in caches.items():
-        if notice and ranks.is_main and feature_cache:
+        if notice and ranks.is_main:
             for reason in cache.stale():
                 notice(f"stale feature cache {reason}")
         scenes = splits[key.split("_")[1]]

@@ -88,8 +88,8 @@ def _frames_sha256(root: Path, split: str, frames: list[tuple[str, str]]) -> str
     return h.hexdigest()
 
 
-def _opv2v(path: str | Path, train_samples: int, val_samples: int) -> tuple[dict, dict, dict]:
-    """(fit.json identity, cache ids, datasets) of an OPV2V folder."""
+def _opv2v(path: str | Path, train_samples: int, val_samples: int, with_datasets: bool = False) -> tuple[dict, dict, dict]:
+    """(fit.json identity, cache ids, datasets) of an OPV2V folder; datasets is empty unless ``with_datasets``."""
     root = Path(path)
     splits = _opv2v_splits(root)
     identity = {"source": "opv2v", "root": str(root.resolve())}
@@ -102,7 +102,8 @@ def _opv2v(path: str | Path, train_samples: int, val_samples: int) -> tuple[dict
         digest = _frames_sha256(root, split, ds.frames[:n])
         identity.update({f"{key}_split": split, f"{key}_samples": n, f"{key}_sha256": digest})
         cache_ids[key] = {"source": "opv2v", "split": split, "frames_sha256": digest}
-        datasets[key] = (ds, OPV2VDataset(root, split, load_images=False), n)
+        if with_datasets:
+            datasets[key] = (ds, OPV2VDataset(root, split, load_images=False), n)
     return identity, cache_ids, datasets
 
 
@@ -118,7 +119,7 @@ def load_paired_data(opv2v: str | Path | None, root, seed: int, train_samples: i
     """The fit's scenes; simulated ones are generated first when missing (rank 0 writes, the others wait)."""
     ranks = ranks or Ranks()
     if opv2v is not None:
-        identity, cache_ids, ds = _opv2v(opv2v, train_samples, val_samples)
+        identity, cache_ids, ds = _opv2v(opv2v, train_samples, val_samples, with_datasets=True)
         (tr, tr_labels, n_tr), (va, va_labels, n_va) = ds["train"], ds["val"]
         return PairedData(_Prefix(tr, n_tr), _Prefix(va, n_va), _Prefix(tr_labels, n_tr), _Prefix(va_labels, n_va),
                           identity, cache_ids)

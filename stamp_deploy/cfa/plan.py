@@ -184,12 +184,26 @@ def fit_plan(
     ranks = ranks or Ranks()
     report = report if ranks.is_main and report else (lambda *a: None)
     todo = []
-    for p in pairs:  # everything that can be refused is refused now, on every rank alike
-        card, _ = load_protocol(p.protocol, zoo)
-        agent = resolve_agent(p.agent, zoo)
+    # each distinct protocol, agent and data is loaded once; an agent is let go after its last pair
+    cards, agents, data_ids = {}, {}, {}
+    last_use = {p.agent: k for k, p in enumerate(pairs)}
+    for k, p in enumerate(pairs):  # everything that can be refused is refused now, on every rank alike
+        if p.protocol not in cards:
+            cards[p.protocol] = load_protocol(p.protocol, zoo)[0]
+        card = cards[p.protocol]
+        if p.agent not in agents:
+            agents[p.agent] = resolve_agent(p.agent, zoo)
+        agent = agents[p.agent]
         agent.feature_spec.check_resizable_to(card.feature_spec)
-        todo.append(fit_status(p.out, agent, card, p.recipe, data_identity(p.opv2v, seed, p.train_samples, p.val_samples))
-                    if ranks.is_main else None)
+        if ranks.is_main:
+            data_key = (p.opv2v, p.train_samples, p.val_samples)
+            if data_key not in data_ids:
+                data_ids[data_key] = data_identity(p.opv2v, seed, p.train_samples, p.val_samples)
+            todo.append(fit_status(p.out, agent, card, p.recipe, data_ids[data_key]))
+        else:
+            todo.append(None)
+        if last_use[p.agent] == k:
+            del agents[p.agent]
     todo = ranks.broadcast(todo)
     summary = []
     for k, (p, why) in enumerate(zip(pairs, todo)):

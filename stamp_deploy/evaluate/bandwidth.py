@@ -30,9 +30,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..cfa.job import FITS_ROOT, fit_dir_name, load_pair
-from ..atomic import sha256_file
-from ..export.exporter import PACKS_ROOT, default_pack_name, export_pack
-from ..pack.manifest import PackError, load_manifest
+from ..export.bench import PAPER_PROTOCOL
+from ..export.exporter import PACKS_ROOT
 from ..runtime.engine import Engine
 from ..runtime.codecs import get_codec, message_size
 from ..world.dataset import SceneShards, default_dataset
@@ -43,7 +42,7 @@ from .packs import engines_for
 
 __all__ = ["PAPER_CELLS", "DEFAULT_BUDGETS_KB", "RowSpec", "default_rows", "paper_bytes", "bandwidth_bench", "bandwidth_plot"]
 
-PAPER_CELLS = 128 * 128  # the paper's protocol grid (64 x 128 x 128)
+PAPER_CELLS = PAPER_PROTOCOL.height * PAPER_PROTOCOL.width  # the paper's protocol grid (64 x 128 x 128)
 KB = 1000  # budgets are in kilobytes of 1000 bytes (250 KB = 250,000 bytes)
 DEFAULT_BUDGETS_KB = (250.0, 125.0, 62.5)
 TOLERANCE = 0.01
@@ -78,32 +77,12 @@ def default_rows(budgets_kb: Sequence[float] = DEFAULT_BUDGETS_KB, compressed: s
     return rows
 
 
-def paper_bytes(encoding, channels: int, header_bytes: int, paper_cells: int = PAPER_CELLS) -> int:
+def paper_bytes(encoding, channels: int, header_bytes: int) -> int:
     """Bytes of the same encoding at the paper's grid: the same codec, the same fraction of cells,
     the same header (same channels, so the same per-channel numbers)."""
     codec = get_codec(encoding.codec)
-    side = int(round(paper_cells ** 0.5))
-    cells = None if not codec.sparse else int(round(encoding.density * paper_cells))
-    return message_size(codec, (1, channels, side, side), cells=cells, header=header_bytes)
-
-
-def _int8_engines(dirs: dict[str, Path], protocol: str, packs_root: Path, root, seed, say) -> dict[str, Engine]:
-    """One int8 engine per agent from ``packs_root/PROTOCOL--AGENT``, exported with int8 twins when missing or stale."""
-    engines = {}
-    for agent, fit_dir in dirs.items():
-        name = default_pack_name(agent, protocol)
-        pack = packs_root / name
-        try:
-            m = load_manifest(pack)
-            current = "adapter.int8" in m.models and m.files.get(m.source.file) == sha256_file(fit_dir / "pair.safetensors")
-        except PackError:
-            current = False
-        if not current:
-            say(f"exporting {fit_dir} with int8 twins -> {pack}")
-            export_pack(fit_dir, pack, name=name, group=protocol, int8=True, root=root, seed=seed)
-        engines[agent] = Engine(precision="int8")
-        engines[agent].load(pack)
-    return engines
+    cells = None if not codec.sparse else int(round(encoding.density * PAPER_CELLS))
+    return message_size(codec, (1, channels, PAPER_PROTOCOL.height, PAPER_PROTOCOL.width), cells=cells, header=header_bytes)
 
 
 def _setting(protocol: str, names: list[str], models: dict, fits_root: Path, packs_root: Path, root, seed, say, zoo,
@@ -114,16 +93,13 @@ def _setting(protocol: str, names: list[str], models: dict, fits_root: Path, pac
         raise FileNotFoundError(f"{fits_root / protocol}: no fitted pairs (make them with `stamp fit-adapter AGENT --protocol {protocol}`)")
     dirs = {n: fits_root / protocol / fit_dir_name(n) for n in members}
     pairs = {n: load_pair(dirs[n], models[n], card)[0] for n in members}
-    if precision == "int8":
-        engines = _int8_engines(dirs, protocol, packs_root, root, seed, say)
-    else:
-        engines = engines_for({protocol: dirs}, packs_root, root=root, seed=seed, say=say)
+    engines = engines_for({protocol: dirs}, packs_root, root=root, seed=seed, say=say, precision=precision)
     for n in names:  # outside this group: sends and receives nothing, fuses its own feature alone
         engines.setdefault(n, Engine())
     return card, [Group(protocol, protocol, tuple(members))], {protocol: pairs}, engines
 
 
-def bandwidth_bench(scenes: int = 50, budgets_kb: Sequence[float] = DEFAULT_BUDGETS_KB, rows: list[RowSpec] | None = None,
+def bandwidth_bench(scenes: int = 50, rows: list[RowSpec] | None = None,
                     sigma: float = 0.0, fits_root: str | Path = FITS_ROOT, packs_root: str | Path = PACKS_ROOT,
                     int8_packs_root: str | Path | None = None,
                     agents: Sequence[str] | None = None, root=None, seed: int = 0, split: str = "test",
@@ -137,7 +113,7 @@ def bandwidth_bench(scenes: int = 50, budgets_kb: Sequence[float] = DEFAULT_BUDG
     """
     say = say or (lambda msg: None)
     fits_root, packs_root = Path(fits_root), Path(packs_root)
-    rows = rows if rows is not None else default_rows(budgets_kb)
+    rows = rows if rows is not None else default_rows()
     if not rows or rows[0].label != "fp32":
         raise ValueError("the first row must be the reference: the zoo protocol's fp32 messages")
     protocols = list(dict.fromkeys(r.protocol for r in rows))
@@ -148,7 +124,10 @@ def bandwidth_bench(scenes: int = 50, budgets_kb: Sequence[float] = DEFAULT_BUDG
         names = []
         for name in setting_agents(zoo):
             missing = [p for p in protocols if not (fits_root / p / fit_dir_name(name) / "fit.json").exists()]
-            (left_out.__setitem__(name, missing) if missing else names.append(name))
+            if missing:
+                left_out[name] = missing
+            else:
+                names.append(name)
         for n, missing in left_out.items():
             say(f"{n}: left out (no pair for {', '.join(missing)})")
     if len(names) < 2:
@@ -172,7 +151,7 @@ def bandwidth_bench(scenes: int = 50, budgets_kb: Sequence[float] = DEFAULT_BUDG
         logs[r.label] = []
         variants[r.label] = HeteroSetting(models, pairs, groups, engines=engines, codec=r.codec, budget_bytes=budget,
                                           wire_log=logs[r.label])
-        r.zoo_budget, r.channels, r.zoo_cells = budget, fs.channels, zoo_cells
+        r.zoo_budget, r.channels = budget, fs.channels
     test = SceneShards(default_dataset(root, seed), split)
     test = test[: min(scenes, len(test))]
     result = evaluate_hetero(base, test, sigmas=(sigma,), seed=seed, progress=progress, settings=("non-collab",), variants=variants)

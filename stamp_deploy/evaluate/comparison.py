@@ -38,10 +38,10 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
-from ..baselines.backward import backward_identity, train_backward
-from ..baselines.end_to_end import end_to_end_identity, end_to_end_recipe, train_end_to_end
+from ..baselines.backward import train_backward
+from ..baselines.end_to_end import end_to_end_recipe, train_end_to_end
 from ..baselines.late import late_fusion, single_agent_predictions
-from ..baselines.shared import model_digest, trained_status
+from ..baselines.shared import model_digest, no_stage
 from ..cfa.fit import FitRecipe
 from ..cfa.job import fit_adapter, fit_dir_name, fit_status, load_pair, load_protocol
 from ..cfa.paired_data import data_identity
@@ -146,12 +146,6 @@ def _pair_status(folder: Path, agent, card, recipe: FitRecipe, data: dict) -> st
     return None if {**defaults, **stored} == wanted else why
 
 
-def _stage_default(desc, total):
-    from contextlib import nullcontext
-
-    return nullcontext(lambda n=1, info=None: None)
-
-
 def prepare_comparison(
     names: Sequence[str],
     protocol: str = "protocol",
@@ -169,7 +163,7 @@ def prepare_comparison(
     ``stage(description, total)`` is the progress-bar factory of
     :func:`~stamp_deploy.cfa.job.fit_adapter`; ``say`` hears what is reused and what is trained.
     """
-    stage = stage or _stage_default
+    stage = stage or no_stage
     say = say or (lambda m: None)
     names = list(names)
     if len(names) < 2 or len(set(names)) != len(names):
@@ -216,23 +210,17 @@ def prepare_comparison(
     single = recipe.model
     for n in names[1:]:
         folder = baselines / "backward" / fit_dir_name(names[0]) / fit_dir_name(n)
-        why = trained_status(folder, backward_identity(base, agents[n], n, single, data_id))
-        say(f"HEAL-style encoder {n}: " + (why or f"reusing {folder}"))
-        steps = single.epochs * -(-len(train) // single.batch_size)
-        with (stage if why else _stage_default)(f"HEAL-style: align {n} to {names[0]}", steps) as advance:
-            backward[n], rec = train_backward(base, agents[n], n, train, single, folder, data_id,
-                                              progress=lambda k, parts: advance(k, f"loss {parts['loss']:.3f}"))
+        backward[n], rec = train_backward(base, agents[n], n, train, single, folder, data_id, stage=stage,
+                                          description=f"HEAL-style: align {n} to {names[0]}",
+                                          on_status=lambda why: say(f"HEAL-style encoder {n}: " + (why or f"reusing {folder}")))
         training["HEAL-style"][n] = {"folder": str(folder), "parameters": rec["trained_parameters"], "wall_s": rec["wall_s"]}
 
     joint = end_to_end_recipe(single, len(names))
     key = hashlib.sha256(json.dumps(names).encode()).hexdigest()[:8]
     folder = baselines / "end-to-end" / f"{len(names)}-agents-{key}"
-    why = trained_status(folder, end_to_end_identity(names, names, agents, joint, data_id))
-    say("end-to-end model: " + (why or f"reusing {folder}"))
-    steps = joint.epochs * -(-len(train) // joint.batch_size)
-    with (stage if why else _stage_default)(f"end-to-end: {len(names)} agents, {joint.epochs} epochs", steps) as advance:
-        e2e, rec = train_end_to_end(names, agents, train, joint, folder, data_id,
-                                    progress=lambda k, parts: advance(k, f"loss {parts['loss']:.3f}"))
+    e2e, rec = train_end_to_end(names, agents, train, joint, folder, data_id, stage=stage,
+                                description=f"end-to-end: {len(names)} agents, {joint.epochs} epochs",
+                                on_status=lambda why: say("end-to-end model: " + (why or f"reusing {folder}")))
     training["end-to-end"] = {"folder": str(folder), "parameters": rec["trained_parameters"], "epochs": joint.epochs, "wall_s": rec["wall_s"]}
     training["late fusion"] = {"wall_s": 0.0, "parameters": 0}
     return Comparison(names, agents, protocol, pairs, backward, e2e, training, recipe)

@@ -34,7 +34,7 @@ from __future__ import annotations
 import os
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -104,8 +104,7 @@ def measure_training_costs(
     a1 = names[0]
     separate_a1 = build_model(a1, archs[a1])  # A1 as a local model distinct from the protocol (same architecture)
     protocol = models[a1]
-    fit_recipe = FitRecipe(epochs=cost.epochs_run, batch_size=cost.batch_size, hidden=cost.fit.hidden, blocks=cost.fit.blocks,
-                           kind=cost.fit.kind, loss=cost.fit.loss, weights=cost.fit.weights)
+    fit_recipe = replace(cost.fit, epochs=cost.epochs_run, batch_size=cost.batch_size)
 
     say(f"protocol / HEAL base {a1}: {cost.epochs_run} epoch(s) on {len(scenes)} scenes")
     st = train_model(build_model(a1, archs[a1]), scenes, cost.run(), work / "base")
@@ -127,10 +126,10 @@ def measure_training_costs(
             _, rec = train_backward(protocol, models[n], n, scenes, cost.run(), work / "heal" / f"a{i + 1}", data_id)
             row["heal"] = {"s_per_epoch": _per_epoch(rec["wall_s"], cost), "parameters": rec["trained_parameters"]}
         say(f"A{i + 1} {n}: STAMP feature cache + pair, {cost.epochs_run} epoch(s)")
-        caches = {f"local_{split}": FeatureCache(work / "cache", local, f"a{i + 1}", data_id, split, len(s)).build(s)
-                  for split, s in (("train", scenes), ("val", val_scenes))}
-        caches.update({"protocol_train": proto_caches["train"], "protocol_val": proto_caches["val"]})
-        caches = {k: caches[k] for k in ("local_train", "protocol_train", "local_val", "protocol_val")}
+        own = {split: FeatureCache(work / "cache", local, f"a{i + 1}", data_id, split, len(s)).build(s)
+               for split, s in (("train", scenes), ("val", val_scenes))}
+        caches = {"local_train": own["train"], "protocol_train": proto_caches["train"], "local_val": own["val"],
+                  "protocol_val": proto_caches["val"]}
         fit = fit_pair(local, protocol, scenes, val_scenes, caches, fit_recipe, work / "stamp" / f"a{i + 1}", identity={})
         row["stamp"] = {"feature_cache_s": caches["local_train"].build_seconds, "s_per_epoch": _per_epoch(fit["wall_s"]["fit"], cost),
                         "parameters": fit["num_parameters"]["total"]}
@@ -171,7 +170,7 @@ def measure_training_costs(
     stamp_mean = sum(p["stamp_s"] for p in per_agent) / len(per_agent)
     return {
         "agents": names,
-        "cost_recipe": {**asdict(cost), "fit": cost.fit.to_dict()},
+        "cost_recipe": asdict(cost),
         "scenes": len(scenes),
         "machine": {"platform": f"{platform.machine()} {os.cpu_count()} cpu", "torch_threads": torch.get_num_threads(),
                     "load_average_before": load_before, "load_average_after": _loadavg()},

@@ -27,6 +27,7 @@ from ..geometry.pose import PoseNoise
 from ..geometry.warp import resize_features
 from ..world.loader import collate_scenes
 from ..models.agent import FeatureBatch
+from ..runtime.codecs import DTYPE_CODECS
 from .runner import noisy_poses, plain_metrics
 
 __all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "assemble_runtime", "evaluate_hetero", "fuse_decode_runtime",
@@ -133,6 +134,7 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
     message for the other egos of the scene.
     """
     memo = {} if memo is None else memo
+    codec = setting.codec or DTYPE_CODECS[setting.wire_dtype]
     rows, keep = [feats[ego][0:1]], [0]
     for k in range(1, len(types)):
         g = setting.shared_group(ego, types[k])
@@ -140,7 +142,6 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
             continue
         key = (g.name, types[k], k, tuple(poses[k]))
         if key not in memo:
-            codec = setting.codec or {"float32": "fp32", "float16": "fp16"}[setting.wire_dtype]
             sent = setting.engines[types[k]].broadcast(g.name, feats[types[k]][k : k + 1].detach().numpy(), sender=f"cav-{k}",
                                                        pose=poses[k], timestamp=0.0, codec=codec, budget_bytes=setting.budget_bytes)
             if setting.wire_log is not None:

@@ -16,19 +16,24 @@ from ..runtime.engine import Engine
 __all__ = ["engines_for"]
 
 
-def _current(pack_dir: Path, fit_dir: Path) -> bool:
-    """The pack exists and was exported from exactly this fit's weights."""
+def _current(pack_dir: Path, fit_dir: Path, precision: str = "fp32") -> bool:
+    """The pack exists, was exported from exactly this fit's weights and has the models of ``precision``."""
     try:
         m = load_manifest(pack_dir)
     except PackError:
+        return False
+    if precision != "fp32" and f"adapter.{precision}" not in m.models:
         return False
     return m.files.get(m.source.file) == sha256_file(fit_dir / "pair.safetensors")
 
 
 def engines_for(fit_dirs: dict[str, dict[str, Path]], packs_root: str | Path, root=None, seed: int = 0,
                 say: Callable[[str], None] | None = None, agents: dict | None = None,
-                agents_root: str | Path | None = None) -> dict[str, Engine]:
+                agents_root: str | Path | None = None, precision: str = "fp32") -> dict[str, Engine]:
     """``{agent: Engine}`` from ``fit_dirs[group][agent]``; packs live in ``packs_root/GROUP--AGENT``.
+
+    The engines run the models of ``precision`` (``fp32``, or the ``fp16`` or ``int8`` twins: a pack
+    without them is exported again, with them).
 
     With ``agents`` (``{name: model}``), every zoo-style agent's engine also
     loads its agent pack from ``agents_root/NAME`` (default ``exports/agents``),
@@ -40,10 +45,12 @@ def engines_for(fit_dirs: dict[str, dict[str, Path]], packs_root: str | Path, ro
         for agent, fit_dir in members.items():
             name = default_pack_name(agent, group)
             pack_dir = packs_root / name
-            if not _current(pack_dir, Path(fit_dir)):
-                say(f"exporting {fit_dir} -> {pack_dir}")
-                export_pack(fit_dir, pack_dir, name=name, group=group, root=root, seed=seed)
-            engines.setdefault(agent, Engine()).load(pack_dir)
+            if not _current(pack_dir, Path(fit_dir), precision):
+                twins = "" if precision == "fp32" else f" with {precision} twins"
+                say(f"exporting {fit_dir}{twins} -> {pack_dir}")
+                export_pack(fit_dir, pack_dir, name=name, group=group, fp16=precision == "fp16", int8=precision == "int8",
+                            root=root, seed=seed)
+            engines.setdefault(agent, Engine(precision=precision)).load(pack_dir)
     for agent, model in (agents or {}).items():
         if agent not in engines or not hasattr(model, "to_ego"):
             continue  # a user's own model: its fusion and decoder stay in its own hands

@@ -32,7 +32,7 @@ from ..world.dataset import SceneShards, default_dataset, generate_split
 from ..world.loader import collate_scenes
 from ..world.simulate import WorldConfig
 from .onnx_graph import OPSET, count_parameters, export_module, fp16_weights
-from .parity import TASK_TOLERANCE, task_comparison, task_metrics
+from .parity import TASK_TOLERANCE, task_comparison
 from .quantize import INT8_RECIPE, INT8_TASK_TOLERANCE, calibration_features, count_stored_values, quantize_int8
 
 __all__ = ["export_pack", "default_pack_name", "PACKS_ROOT"]
@@ -47,14 +47,15 @@ def default_pack_name(agent_ref: str, group: str) -> str:
     return f"{group}--{fit_dir_name(agent_ref)}"
 
 
-def _entry(model: onnx.ModelProto, file: str, data: bytes, precision: str, in_spec, out_spec) -> dict:
+def _entry(model: onnx.ModelProto, file: str, data: bytes, precision: str, in_spec, out_spec,
+           num_parameters: Callable[[onnx.ModelProto], int] = count_parameters) -> dict:
     (iname, idtype, ishape), (oname, odtype, oshape) = graph_io(model.graph.input[0]), graph_io(model.graph.output[0])
     return {
         "file": file, "sha256": sha256_bytes(data), "size_bytes": len(data), "opset": OPSET, "precision": precision,
         "input": {"name": iname, "dtype": idtype, "shape": ishape},
         "output": {"name": oname, "dtype": odtype, "shape": oshape},
         "input_spec": in_spec.to_dict(), "output_spec": out_spec.to_dict(),
-        "num_parameters": count_parameters(model),
+        "num_parameters": num_parameters(model),
     }
 
 
@@ -132,7 +133,7 @@ def export_pack(
     specs = {"adapter": (pair.local, pair.protocol), "reverter": (pair.protocol, pair.local)}
     blobs = {k: g.SerializeToString() for k, g in graphs.items()}
     entries = {k: _entry(graphs[k], f"{k}.onnx", blobs[k], "fp32", *specs[k]) for k in graphs}
-    fp16_info = None
+    fp16_info, m32 = None, None
     if fp16:
         stage("fp16 twins and their task metric")
         for k in list(graphs):
@@ -140,13 +141,13 @@ def export_pack(
             blobs[f"{k}.fp16"] = g16.SerializeToString()
             entries[f"{k}.fp16"] = _entry(g16, f"{k}.fp16.onnx", blobs[f"{k}.fp16"], "fp16-weights", *specs[k])
         test = scenes[:task_scenes]
-        m32 = task_metrics({"adapter": blobs["adapter"], "reverter": blobs["reverter"]}, agent, protocol, test)
-        m16 = task_metrics({"adapter": blobs["adapter.fp16"], "reverter": blobs["reverter.fp16"]}, agent, protocol, test)
-        deltas = {f"{side}/{k}": abs(m16[side][k] - m32[side][k]) for side in ("protocol_metric_on_adapted", "local_metric_on_reverted")
-                  for k in m32[side]}
+        cmp16 = task_comparison({"adapter": blobs["adapter"], "reverter": blobs["reverter"]},
+                                {"adapter": blobs["adapter.fp16"], "reverter": blobs["reverter.fp16"]},
+                                agent, protocol, test, TASK_TOLERANCE, "fp16")
+        m32 = cmp16["fp32"]  # the fp32 task metrics, for the int8 comparison too
         fp16_info = {"mode": "fp16 weights cast to fp32 at load; inputs, outputs and compute fp32",
-                     "task_metric": {"split": "test", "scenes": len(test), "fp32": m32, "fp16": m16,
-                                     "abs_difference": deltas, "tolerance": TASK_TOLERANCE}}
+                     "task_metric": {k: v for k, v in cmp16.items() if k != "ok"}}
+        deltas = cmp16["abs_difference"]
         worst = max(deltas.values())
         if worst > TASK_TOLERANCE:
             raise PackError(f"fp16 twins change the task metric by {worst:.4f} (> {TASK_TOLERANCE}) on {len(test)} test scenes: {deltas}")
@@ -158,13 +159,13 @@ def export_pack(
         for k in list(graphs):
             g8 = quantize_int8(graphs[k], calib[k])
             blobs[f"{k}.int8"] = g8.SerializeToString()
-            entries[f"{k}.int8"] = {**_entry(g8, f"{k}.int8.onnx", blobs[f"{k}.int8"], "int8-qdq", *specs[k]),
-                                    "num_parameters": count_stored_values(g8)}
+            entries[f"{k}.int8"] = _entry(g8, f"{k}.int8.onnx", blobs[f"{k}.int8"], "int8-qdq", *specs[k],
+                                          num_parameters=count_stored_values)
         stage("int8 task metric against fp32")
         test = scenes[:task_scenes]
         cmp = task_comparison({"adapter": blobs["adapter"], "reverter": blobs["reverter"]},
                               {"adapter": blobs["adapter.int8"], "reverter": blobs["reverter.int8"]},
-                              agent, protocol, test, INT8_TASK_TOLERANCE, "int8")
+                              agent, protocol, test, INT8_TASK_TOLERANCE, "int8", ref_metrics=m32)
         int8_info = {**INT8_RECIPE, "calibration_data": {"split": "train", "scenes": calib_scenes},
                      "task_metric": {k: v for k, v in cmp.items() if k != "ok"}}
         if not cmp["ok"]:

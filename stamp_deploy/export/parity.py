@@ -157,7 +157,7 @@ def int8_task_report(pack_dir: str | Path, manifest: Manifest, scenes: int = 20,
     data = default_dataset(root, seed)
     generate_split(data, "test", scenes, WorldConfig(), seed=seed, workers=2)
     test = SceneShards(data, "test")[:scenes]
-    files = {k: (pack_dir / manifest.models[k].file).read_bytes() for k in ("adapter", "reverter", "adapter.int8", "reverter.int8")}
+    files = {k: pack_dir / manifest.models[k].file for k in ("adapter", "reverter", "adapter.int8", "reverter.int8")}
     return task_comparison({"adapter": files["adapter"], "reverter": files["reverter"]},
                            {"adapter": files["adapter.int8"], "reverter": files["reverter.int8"]},
                            agent, protocol, test, INT8_TASK_TOLERANCE, "int8")

@@ -27,12 +27,13 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
+from ..pack.integrity import DEFAULT_DOMAINS
+
 __all__ = ["INT8_TASK_TOLERANCE", "INT8_RECIPE", "calibration_features", "quantize_int8", "count_stored_values", "int8_bench"]
 
 INT8_TASK_TOLERANCE = 0.01
 INT8_RECIPE = {"format": "QDQ", "weights": "int8, per output channel", "activations": "uint8, per tensor",
                "calibration": "MinMax over real features of the training split", "preprocess": "quant_pre_process"}
-_DEFAULT_DOMAINS = ("", "ai.onnx")
 
 
 def calibration_features(agent, protocol, scenes: Iterable) -> dict[str, list[np.ndarray]]:
@@ -67,7 +68,7 @@ def _clean(model: onnx.ModelProto) -> onnx.ModelProto:
     """Drop what the quantizer leaves behind that a pack does not need: unused opset imports
     (quant_pre_process declares every domain onnxruntime knows), value_info, names and notes."""
     used = {n.domain for n in model.graph.node}
-    keep = [o for o in model.opset_import if o.domain in _DEFAULT_DOMAINS or o.domain in used]
+    keep = [o for o in model.opset_import if o.domain in DEFAULT_DOMAINS or o.domain in used]
     del model.opset_import[:]
     model.opset_import.extend(keep)
     del model.metadata_props[:]
@@ -101,7 +102,7 @@ def quantize_int8(model: onnx.ModelProto, samples: list[np.ndarray]) -> onnx.Mod
     """The int8 QDQ twin of ``model`` (one float input), calibrated on ``samples`` (in a child process)."""
     if not samples:
         raise ValueError("int8 quantization needs at least one calibration sample")
-    opset = next(o.version for o in model.opset_import if o.domain in _DEFAULT_DOMAINS)
+    opset = next(o.version for o in model.opset_import if o.domain in DEFAULT_DOMAINS)
     with tempfile.TemporaryDirectory(prefix="stamp-int8-") as d:
         onnx.save(model, str(Path(d) / "model.onnx"))
         np.save(Path(d) / "calibration.npy", np.concatenate([np.asarray(x, np.float32) for x in samples]))
@@ -110,10 +111,10 @@ def quantize_int8(model: onnx.ModelProto, samples: list[np.ndarray]) -> onnx.Mod
             raise RuntimeError(f"int8 quantization failed (exit {r.returncode}): {(r.stderr or r.stdout)[-2000:]}")
         q = onnx.load(str(Path(d) / "int8.onnx"))
     q = _clean(q)
-    foreign = sorted({n.domain for n in q.graph.node} - set(_DEFAULT_DOMAINS))
+    foreign = sorted({n.domain for n in q.graph.node} - set(DEFAULT_DOMAINS))
     if foreign:
         raise ValueError(f"int8 quantization produced operators outside the default ONNX domain ({foreign}); packs refuse them")
-    got = next((o.version for o in q.opset_import if o.domain in _DEFAULT_DOMAINS), None)
+    got = next((o.version for o in q.opset_import if o.domain in DEFAULT_DOMAINS), None)
     if got != opset:
         raise ValueError(f"int8 quantization changed the opset from {opset} to {got}")
     onnx.checker.check_model(q, full_check=True)

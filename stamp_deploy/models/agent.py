@@ -89,11 +89,11 @@ def check_agent_model(model, where: str = "model") -> None:
         raise TypeError(f"{where}: {', '.join(not_callable)} must be callable")
 
 
-def select_agents(batch, keep: Sequence[int], record_len: torch.Tensor | None = None):
+def select_agents(batch, keep: Sequence[int]):
     """The agents ``keep`` of a SceneBatch (sensor data, calibration and poses, in that order).
 
-    ``record_len`` groups them into scenes (default: every agent alone, which
-    is all an encoder needs; ``scenes`` is carried over unchanged).
+    Every agent is alone in ``record_len`` (all an encoder needs, and each
+    scene's ego alone for :func:`ego_only`); ``scenes`` is carried over unchanged.
     """
     from ..world.loader import SceneBatch
 
@@ -106,7 +106,7 @@ def select_agents(batch, keep: Sequence[int], record_len: torch.Tensor | None = 
     points[:, 0] = remap[agent_col[sel]].to(points.dtype)
     return SceneBatch(
         scenes=batch.scenes,
-        record_len=torch.ones(len(index), dtype=torch.long) if record_len is None else record_len,
+        record_len=torch.ones(len(index), dtype=torch.long),
         lidar_pose=batch.lidar_pose[index],
         points=points,
         images=batch.images[index],
@@ -118,7 +118,7 @@ def select_agents(batch, keep: Sequence[int], record_len: torch.Tensor | None = 
 def ego_only(batch):
     """The same batch with only each scene's ego (non-collaborative view)."""
     starts = torch.cumsum(batch.record_len, 0) - batch.record_len
-    return select_agents(batch, starts.tolist(), torch.ones_like(batch.record_len))
+    return select_agents(batch, starts.tolist())
 
 
 class AgentModel(nn.Module):

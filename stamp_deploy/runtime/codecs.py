@@ -42,18 +42,18 @@ from typing import Any
 
 import numpy as np
 
-from .wire import MessageError, check_shape, json_ints, json_numbers, show, strict_json, tensor_entry
+from .wire import _F32_MAX, MessageError, check_shape, json_ints, json_numbers, show, strict_json, tensor_entry
 
-__all__ = ["Codec", "NAMES", "TAGS", "INDEX_KEY", "get_codec", "encode_payload", "Layout", "read_layout", "build_feature",
-           "message_size", "select_cells", "background"]
+__all__ = ["Codec", "NAMES", "TAGS", "INDEX_KEY", "DTYPE_CODECS", "get_codec", "tag_codec", "encode_payload", "Layout",
+           "read_layout", "build_feature", "message_size", "select_cells", "background"]
 
 TENSOR_KEY = "protocol_bev"
 INDEX_KEY = "cell_index"
 NAMES = ("fp32", "fp16", "int8", "sparse-fp32", "sparse-fp16", "sparse-int8")
 TAGS = ("raw", "int8", "sparse", "sparse-int8")
+DTYPE_CODECS = {"float32": "fp32", "float16": "fp16"}  # the raw codec of each feature dtype
 _VALUE_TAGS = {"raw": ("F16", "F32"), "int8": ("I8",), "sparse": ("F16", "F32"), "sparse-int8": ("I8",)}
 _DTYPES = {"F32": np.dtype("<f4"), "F16": np.dtype("<f2"), "I8": np.dtype("i1"), "U16": np.dtype("<u2"), "U32": np.dtype("<u4")}
-_F32_MAX = float(np.finfo(np.float32).max)
 _COUNT = re.compile(r"0|[1-9][0-9]{0,15}")
 
 
@@ -107,6 +107,12 @@ def get_codec(name: str) -> Codec:
 def _from_wire(tag: str, values: str) -> Codec:
     dense = {"F32": "fp32", "F16": "fp16", "I8": "int8"}[values]
     return get_codec(f"sparse-{dense}" if tag.startswith("sparse") else dense)
+
+
+def tag_codec(tag: str) -> Codec:
+    """A codec with wire tag ``tag`` (one of :data:`TAGS`; the fp32 one for ``raw`` and ``sparse``): its
+    metadata and tensor keys are those of every message with that tag."""
+    return _from_wire(tag, "I8" if tag.endswith("int8") else "F32")
 
 
 def _index_tag(cells: int) -> str:
@@ -303,11 +309,12 @@ def read_layout(header: dict, meta: dict, max_payload: int) -> Layout:
         _offsets(INDEX_KEY, ioffsets, vbytes, ibytes, f"[{n}] {itag} after the values")
         tensors = ((TENSOR_KEY, vdtype, 0, vbytes), (INDEX_KEY, idtype, vbytes, nbytes))
         fill = json_numbers(meta, "fill", c)
-        with np.errstate(over="ignore"):
-            fill16 = fill.astype(np.float16)
-        if codec.out_dtype == np.float16 and not np.isfinite(fill16).all():
-            i = int(np.flatnonzero(~np.isfinite(fill16))[0])
-            raise MessageError(f"metadata 'fill'[{i}] = {fill[i]} overflows float16")
+        if codec.out_dtype == np.float16:
+            with np.errstate(over="ignore"):
+                fill16 = fill.astype(np.float16)
+            if not np.isfinite(fill16).all():
+                i = int(np.flatnonzero(~np.isfinite(fill16))[0])
+                raise MessageError(f"metadata 'fill'[{i}] = {fill[i]} overflows float16")
         extra.update(cells=n, fill=fill)
     if codec.quantized:
         channels = dense[1]
@@ -346,7 +353,7 @@ def build_feature(view: memoryview, base: int, layout: Layout) -> np.ndarray:
     when ``view`` is read-only. Index and value checks that need the payload happen here."""
     codec = layout.codec
     _, c, h, w = layout.shape
-    key, vdtype, start, end = layout.tensors[0]
+    _, vdtype, start, end = layout.tensors[0]
     values = np.frombuffer(view, dtype=vdtype, count=(end - start) // vdtype.itemsize, offset=base + start)
     if codec.quantized:
         values = (values.astype(np.float32).reshape(c, -1) - layout.zero_point[:, None].astype(np.float32)) * layout.scale[:, None]
@@ -356,7 +363,7 @@ def build_feature(view: memoryview, base: int, layout: Layout) -> np.ndarray:
     if not codec.sparse:
         out = values.reshape(layout.shape)
     else:
-        _, idtype, istart, iend = layout.tensors[1]
+        _, idtype, istart, _ = layout.tensors[1]
         idx = np.frombuffer(view, dtype=idtype, count=layout.cells, offset=base + istart)
         _check_indices(idx, h, w)
         out = np.empty((c, h * w), codec.out_dtype)

@@ -53,9 +53,6 @@ class Encoding:
     def density(self) -> float:
         return self.cells / self.total_cells
 
-    def to_dict(self) -> dict:
-        return {**self.__dict__, "density": self.density}
-
     def describe(self) -> str:
         text = f"{self.codec}: {self.cells}/{self.total_cells} cells ({100 * self.density:.1f} %), {self.bytes:,} bytes"
         if self.threshold is not None:

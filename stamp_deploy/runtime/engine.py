@@ -35,6 +35,7 @@ from ..geometry.pose import bev_affine_theta, relative_transform
 from ..pack.integrity import require_intact
 from ..pack.manifest import Manifest, ModelEntry, PackError
 from ..spec import FeatureSpec
+from .codecs import DTYPE_CODECS
 from .compress import Encoding, compress
 from .message import Message, MessageError, decode
 from .fusion import FusionDecoderSession
@@ -207,11 +208,11 @@ class Engine:
         """The broadcast message's bytes (see :meth:`broadcast`); ``dtype`` float32/float16 is the raw codec of that dtype
         (the default: fp16)."""
         if dtype is not None:
-            if dtype not in ("float32", "float16"):
+            if dtype not in ("float32", "float16"):  # a tuple: an unhashable dtype is refused here too
                 raise EngineError(f"dtype {dtype!r}: expected float32 or float16 (other codecs: codec=...)")
-            if codec is not None and codec != {"float32": "fp32", "float16": "fp16"}[dtype]:
+            if codec is not None and codec != DTYPE_CODECS[dtype]:
                 raise EngineError(f"dtype={dtype!r} contradicts codec={codec!r}")
-            codec = {"float32": "fp32", "float16": "fp16"}[dtype]
+            codec = DTYPE_CODECS[dtype]
         return self.broadcast(group, local_bev, sender, pose, timestamp, codec or "fp16", budget_bytes).wire
 
     def check_message(self, msg: Message) -> LoadedPack:

@@ -110,7 +110,7 @@ from typing import Any
 
 import numpy as np
 
-from .codecs import TAGS, Codec, build_feature, encode_payload, get_codec, read_layout
+from .codecs import DTYPE_CODECS, TAGS, TENSOR_KEY, Codec, build_feature, encode_payload, get_codec, read_layout, tag_codec
 from .wire import MAX_DIM, MessageError, check_finite, check_shape, exact_keys, json_type, show, strict_json
 
 __all__ = [
@@ -135,7 +135,6 @@ MAX_HEADER_BYTES = 64 * 1024
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 MAX_STRING_CHARS = 256
 FORMAT = "stamp-message"
-TENSOR_KEY = "protocol_bev"
 CODECS = TAGS  # wire tags a reader knows: raw, int8, sparse, sparse-int8
 
 _PREFIX = 8  # bytes of the header-length prefix
@@ -239,7 +238,7 @@ class Encoder:
 
     def encode(self, codec: str | Codec | None = None, cells: Any = None, fill: Any = None) -> bytes:
         if codec is None:
-            codec = "fp16" if self.feature.dtype.name == "float16" else "fp32"
+            codec = DTYPE_CODECS[self.feature.dtype.name]
         chosen = codec if isinstance(codec, Codec) else get_codec(codec)
         extra, tensors = encode_payload(self.feature, chosen, cells, fill)
         header: dict = {"__metadata__": {**self._base, "codec": chosen.tag, **extra}}
@@ -297,7 +296,7 @@ def decode(
     """
     want_shape, want_dtype = _check_expectations(expect_shape, expect_dtype, max_payload)
     view = _byte_view(data)
-    n, header, meta, layout = _read_header(view, max_payload)
+    n, meta, layout = _read_header(view, max_payload)
     if want_shape is not None and layout.shape != want_shape:
         raise MessageError(f"feature shape {layout.shape} does not match the expected {want_shape}")
     if want_dtype is not None and layout.codec.out_dtype.name != want_dtype:
@@ -327,7 +326,7 @@ def header_of(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAYLO
     """What a message's checked header says, without decoding its payload: codec name and wire tag,
     decoded shape, cells sent (sparse codecs), tensor and total bytes."""
     view = _byte_view(data)
-    n, header, meta, layout = _read_header(view, max_payload)
+    n, meta, layout = _read_header(view, max_payload)
     total = layout.shape[2] * layout.shape[3]
     cells = total if layout.cells is None else layout.cells
     return {"codec": layout.codec.name, "wire_codec": layout.codec.tag, "shape": list(layout.shape), "cells": cells,
@@ -345,7 +344,7 @@ def _read_header(view: memoryview, max_payload: int):
         raise MessageError(f"header length {n} is larger than the {total - _PREFIX} bytes after the length prefix")
     header = _parse_header(bytes(view[_PREFIX : _PREFIX + n]))
     meta = _check_metadata(header)
-    return n, header, meta, read_layout(header, meta, max_payload)
+    return n, meta, read_layout(header, meta, max_payload)
 
 
 def _encode_pose(pose: Any) -> list[float]:
@@ -425,8 +424,7 @@ def _check_metadata(header: dict) -> dict:
         raise MessageError("metadata has no 'codec'")
     if meta["codec"] not in CODECS:
         raise MessageError(f"unknown codec {show(meta['codec'])} (this reader knows {', '.join(CODECS)})")
-    tag = meta["codec"]
-    codec = get_codec({"raw": "fp32", "int8": "int8", "sparse": "sparse-fp32", "sparse-int8": "sparse-int8"}[tag])
+    codec = tag_codec(meta["codec"])
     exact_keys("metadata", meta, _METADATA_KEYS + codec.metadata_keys)
     exact_keys("header", header, ("__metadata__", *codec.tensor_keys))
     return meta
