@@ -85,7 +85,9 @@ def hetero(
     fits: Optional[Path] = typer.Option(None, "--fits", help="Folder with one `stamp fit-adapter` output per agent, FITS/<agent>/fit.json "
                                         "(default exports/fits/protocol)."),
     groups: Optional[Path] = typer.Option(None, "--groups", help="Groups file: who collaborates with whom, through which pairs."),
-    agents: List[str] = typer.Option([], "--agent", help="Agents to evaluate: zoo names or package.module:factory (default: every zoo agent)."),
+    agents: List[str] = typer.Option([], "--agent", help="Agents of the setting (they run on the CAVs): zoo names or "
+                                     "package.module:factory (default: the zoo's four agents)."),
+    egos: List[str] = typer.Option([], "--ego", help="Agents scored as ego, among --agent (default: all of them)."),
     setting: List[str] = typer.Option([], "--setting", help="Rows to compute: non-collab, 'collab w/o CFA', STAMP (default: all)."),
     variant: List[str] = typer.Option([], "--variant", help="LABEL=FITS: an extra row 'STAMP (LABEL)' with the pairs in FITS "
                                       "(e.g. a loss ablation), evaluated in the same pass."),
@@ -171,8 +173,9 @@ def hetero(
     scenes = SceneShards(default_dataset(root, seed), split)
     scenes = scenes[: samples or len(scenes)]
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
-        result = evaluate_hetero(setting_, scenes, sigmas=noise, seed=seed, progress=advance, settings=rows, variants=variants)
-    metrics = {n: m.main_metric for n, m in models.items()}
+        result = evaluate_hetero(setting_, scenes, sigmas=noise, seed=seed, progress=advance, settings=rows, variants=variants,
+                                 egos=egos or None)
+    metrics = {n: m.main_metric for n, m in models.items() if not egos or n in egos}
     text = hetero_markdown(result, metrics, title=f"Heterogeneous collaboration on {split} ({len(scenes)} scenes)")
     console.print(text)
     if runtime is not None and "STAMP" in rows:

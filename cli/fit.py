@@ -76,7 +76,7 @@ def fit_adapter(
             _fit_plan(plan, recipe, protocol, train_samples, val_samples, opv2v, seed, root, cache, feature_cache, ranks,
                       stage, notice, say)
             return
-        out = out or default_fit_dir(agent, protocol, loss, kind)
+        out = out or default_fit_dir(agent, protocol, recipe)
         fit = run_fit(agent, protocol, out, recipe, train_samples, val_samples, root=root, seed=seed, cache_root=cache,
                       stage=stage, opv2v=opv2v, feature_cache=feature_cache, ranks=ranks, notice=notice)
         _summary(fit, say)

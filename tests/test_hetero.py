@@ -70,6 +70,19 @@ def test_table_structure_and_what_each_setting_feeds(fitted):
     torch.testing.assert_close(stamp[1:2], expected)
 
 
+def test_egos_are_scored_while_every_agent_runs_on_the_cavs(fitted):
+    setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
+    full = evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,))
+    only = evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,), egos=[A4])
+    for row, per_agent in only["sigma=0.0"].items():
+        assert per_agent == {A4: full["sigma=0.0"][row][A4]}  # the same neighbours as in the full table
+    with pytest.raises(ValueError, match="ego 'nobody' is not an agent of the evaluation"):
+        evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,), egos=["nobody"])
+    alone = HeteroSetting({A4: fitted["agents"][A4]}, {"all": {A4: fitted["pairs"][A4]}})
+    with pytest.raises(ValueError, match="needs at least two agents"):
+        evaluate_hetero(alone, fitted["scenes"], sigmas=(0.0,))
+
+
 def test_variants_are_extra_stamp_rows_of_the_same_pass(fitted):
     setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
     same = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
@@ -175,8 +188,11 @@ def test_groups_file_forms_and_default_fit_folders(tmp_path):
     gf = load_groups(f)
     assert gf.candidates["core"] == {A4: Path("exports/fits/protocol") / A4, USER: Path("exports/fits/protocol/tests.test_agent_models.make_user_model")}
     assert gf.candidates["c16"] == {A4: tmp_path / "fits/a4"}
-    assert default_fit_dir(A4, "protocol", loss="feature") == Path("exports/fits/protocol-feature") / A4
-    assert default_fit_dir(A4, "protocol-c16", kind="conv1x1") == Path("exports/fits/protocol-c16-conv1x1") / A4
+    assert default_fit_dir(A4, "protocol", FitRecipe(loss="feature")) == Path("exports/fits/protocol-feature") / A4
+    assert default_fit_dir(A4, "protocol-c16", FitRecipe(kind="conv1x1")) == Path("exports/fits/protocol-c16-conv1x1") / A4
+    assert default_fit_dir(A4, "protocol", FitRecipe(epochs=1, lr=0.1)) == Path("exports/fits/protocol") / A4
+    assert (default_fit_dir(A4, "protocol", FitRecipe(hidden=32, blocks=1, revert_context="ego"))
+            == Path("exports/fits/protocol-h32-b1-ego") / A4)
     f.write_text(json.dumps({"groups": [{"name": "x", "protocol": "protocol", "candidates": 3}]}))
     with pytest.raises(ValueError, match=r"groups\[0\]: candidates must map agent -> fit folder, or list agent names"):
         load_groups(f)
@@ -252,6 +268,14 @@ def test_a_model_defined_in_a_test_is_fitted_and_evaluated_through_the_commands(
         assert 0.0 <= block[st][A4]["iou/vehicle"] <= 1.0
         assert block[st]["my_agent:make"]["num_gt"] == block["non-collab"]["my_agent:make"]["num_gt"]
     assert "my_agent:make (ap@0.5)" in (tmp_path / "t.md").read_text()
+    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", "my_agent:make", "--agent", A4, "--ego", A4,
+                        "--samples", "2", "--noise", "0", "--json", str(out), *common], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    only = json.loads(out.read_text())
+    assert only["main_metrics"] == {A4: "iou/vehicle"} and only["results"]["sigma=0.0"]["STAMP"] == {A4: block["STAMP"][A4]}
+    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", A4, "--samples", "2", *common],
+                       capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert r.returncode == 2 and "needs at least two agents" in r.stdout + r.stderr and "Traceback" not in r.stdout + r.stderr
 
 
 def test_a_pair_fitted_for_other_weights_is_refused(fitted, tiny_zoo, tmp_path):

@@ -36,14 +36,30 @@ def fit_dir_name(agent_ref: str) -> str:
 FITS_ROOT = Path("exports") / "fits"
 
 
-def default_fit_dir(agent_ref: str, protocol: str, loss: str = "both", kind: str = "convnext") -> Path:
-    """Where ``stamp fit-adapter`` writes without ``--out``: ``exports/fits/<protocol>[-<loss>][-<kind>]/<agent>``.
+def default_fit_dir(agent_ref: str, protocol: str, recipe=None) -> Path:
+    """Where ``stamp fit-adapter`` writes without ``--out``: ``exports/fits/<protocol>[-<variant>...]/<agent>``.
 
-    The paper's recipe (both losses, ConvNeXt blocks) gets the plain protocol
-    folder; an ablation gets its own, so it never overwrites the real pair.
+    The paper's pair and losses (``FitRecipe()``'s loss, kind, hidden, blocks
+    and revert context) get the plain protocol folder; a recipe that changes any
+    of them gets its own (``-feature``, ``-conv1x1``, ``-h32``, ``-b1``,
+    ``-ego``), so an ablation never overwrites the real pair. Schedule settings
+    (epochs, learning rate, batch size, seed) do not name a variant.
     """
-    variant = protocol + ("" if loss == "both" else f"-{loss}") + ("" if kind == "convnext" else f"-{kind}")
-    return FITS_ROOT / variant / fit_dir_name(agent_ref)
+    from .fit import FitRecipe
+
+    r, paper = recipe or FitRecipe(), FitRecipe()
+    parts = [protocol]
+    if r.loss != paper.loss:
+        parts.append(r.loss)
+    if r.kind != paper.kind:
+        parts.append(r.kind)
+    if r.hidden != paper.hidden:
+        parts.append(f"h{r.hidden}")
+    if r.blocks != paper.blocks:
+        parts.append(f"b{r.blocks}")
+    if r.revert_context != paper.revert_context:
+        parts.append(r.revert_context)
+    return FITS_ROOT / "-".join(parts) / fit_dir_name(agent_ref)
 
 
 def load_pair(fit_dir: str | Path, agent=None, protocol_card=None) -> tuple[AdapterReverterPair, dict]:

@@ -20,7 +20,7 @@ Plan file, JSON (or TOML when the name ends in ``.toml``)::
 Pair keys (``defaults`` takes the same ones but ``agent`` and ``out``):
 ``agent`` (required: zoo name or ``package.module:factory``), ``protocol``,
 ``loss``, ``out`` (relative to the plan file; default
-``exports/fits/PROTOCOL[-LOSS][-KIND]/AGENT`` as for one fit), ``recipe``
+``exports/fits/PROTOCOL[-VARIANT...]/AGENT`` as for one fit), ``recipe``
 (fields of :class:`~stamp_deploy.cfa.fit.FitRecipe`: epochs, lr, lr_drop,
 batch_size, seed, hidden, blocks, kind, revert_context, weights),
 ``train_samples``, ``val_samples``, ``opv2v`` (an OPV2V folder, relative to
@@ -148,7 +148,7 @@ def load_plan(path: str | Path, defaults: Mapping) -> list[PlannedPair]:
         merged = {**defaults, **plan_defaults, **entry}
         merged["recipe"] = {**defaults.get("recipe", {}), **plan_defaults.get("recipe", {}), **entry.get("recipe", {}), "loss": merged["loss"]}
         recipe = _recipe(where, merged["recipe"])
-        out = (path.parent / entry["out"]) if "out" in entry else default_fit_dir(entry["agent"], merged["protocol"], recipe.loss, recipe.kind)
+        out = (path.parent / entry["out"]) if "out" in entry else default_fit_dir(entry["agent"], merged["protocol"], recipe)
         opv2v = merged.get("opv2v")
         if opv2v is not None and ("opv2v" in entry or "opv2v" in plan_defaults):
             opv2v = path.parent / opv2v

@@ -175,14 +175,22 @@ def evaluate_hetero(
     progress: Callable[[int], None] | None = None,
     settings: Sequence[str] = SETTINGS,
     variants: dict[str, HeteroSetting] | None = None,
+    egos: Sequence[str] | None = None,
 ) -> dict:
     """``{sigma: {row: {agent: metrics}}}`` on ``scenes``.
 
     Rows are ``settings``, then one ``STAMP (label)`` row per entry of
     ``variants`` (other pairs for the same agents, e.g. a loss ablation); every
-    model encodes each scene once for all rows.
+    model encodes each scene once for all rows. Every agent of the setting
+    runs on the CAVs; ``egos`` (default: all of them) are the ones scored.
     """
     names = list(setting.agents)
+    if len(names) < 2:
+        raise ValueError(f"the heterogeneous evaluation needs at least two agents (one ego and the models of its neighbours), got {names}")
+    egos = list(names if egos is None else egos)
+    unknown = [e for e in egos if e not in names]
+    if unknown or not egos:
+        raise ValueError(f"ego {unknown[0] if unknown else '(none)'!r} is not an agent of the evaluation ({', '.join(names)})")
     rows = [(st, setting, st) for st in settings]
     for label, v in (variants or {}).items():
         if list(v.agents) != names:
@@ -194,14 +202,14 @@ def evaluate_hetero(
         for g in st_setting.pairs.values():
             for p in g.values():
                 p.eval()
-    accs = {s: {row: {n: setting.agents[n].metric() for n in names} for row, _, _ in rows} for s in sigmas}
+    accs = {s: {row: {n: setting.agents[n].metric() for n in egos} for row, _, _ in rows} for s in sigmas}
     for si in range(len(scenes)):
         scene = scenes[si]
         batch = collate_scenes([scene])
         feats = {n: setting.agents[n].encode(batch) for n in names}  # every model on every CAV's sensors
         poses = {s: noisy_poses(batch, PoseNoise(s, seed=seed)) for s in sigmas}
         memos = {row: {} for row, _, _ in rows}  # what each sender sent, for every ego of this scene
-        for ego in names:
+        for ego in egos:
             model = setting.agents[ego]
             types = assign_types(names, ego, scene.num_agents, si)
             for row, st_setting, mode in rows:
@@ -227,5 +235,5 @@ def evaluate_hetero(
         result[f"sigma={s}"] = {}
         for row, _, mode in rows:
             src = accs[sigmas[0]][row] if mode == "non-collab" else accs[s][row]
-            result[f"sigma={s}"][row] = {n: plain_metrics(src[n].compute()) for n in names}
+            result[f"sigma={s}"][row] = {n: plain_metrics(src[n].compute()) for n in egos}
     return result
