@@ -127,6 +127,9 @@ def hetero(
         raise ValueError(f"--setting {unknown[0]!r}: expected one of {', '.join(SETTINGS)}")
     rows = [s for s in SETTINGS if s in setting] if setting else list(SETTINGS)
     names = agents or setting_agents()
+    unknown_egos = [e for e in egos if e not in names]
+    if unknown_egos:
+        raise ValueError(f"--ego {unknown_egos[0]!r} is not one of the agents of the setting ({', '.join(names)})")
     models = {n: resolve_agent(n) for n in names}
     if groups is None:
         pairs, protocols = _fitted_pairs(fits, names, models)

@@ -276,6 +276,9 @@ def test_a_model_defined_in_a_test_is_fitted_and_evaluated_through_the_commands(
     r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", A4, "--samples", "2", *common],
                        capture_output=True, text=True, env=env, cwd=tmp_path)
     assert r.returncode == 2 and "needs at least two agents" in r.stdout + r.stderr and "Traceback" not in r.stdout + r.stderr
+    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", "my_agent:make", "--agent", A4, "--ego", "nobody",
+                        *common], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert r.returncode == 2 and "--ego 'nobody' is not one of the agents" in r.stdout + r.stderr
 
 
 def test_a_pair_fitted_for_other_weights_is_refused(fitted, tiny_zoo, tmp_path):
