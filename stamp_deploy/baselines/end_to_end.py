@@ -77,8 +77,8 @@ def build_end_to_end(names: Sequence[str], agents: dict) -> EndToEndModel:
     return model
 
 
-def end_to_end_identity(names: Sequence[str], refs: Sequence[str], agents: dict, recipe: TrainRecipe, data: dict) -> dict:
-    return {"method": "end-to-end", "agents": list(refs), "agent_sha256": [model_digest(agents[n]) for n in names],
+def end_to_end_identity(names: Sequence[str], agents: dict, recipe: TrainRecipe, data: dict) -> dict:
+    return {"method": "end-to-end", "agents": list(names), "agent_sha256": [model_digest(agents[n]) for n in names],
             "recipe": recipe.to_dict(), "data": data}
 
 
@@ -90,7 +90,7 @@ def train_end_to_end(names: Sequence[str], agents: dict, scenes: Sequence, recip
 
     ``stage``, ``description`` and ``on_status`` as in :func:`~stamp_deploy.baselines.shared.train_or_load`.
     """
-    identity = end_to_end_identity(names, names, agents, recipe, data)
+    identity = end_to_end_identity(names, agents, recipe, data)
     model = build_end_to_end(names, agents)
     record = train_or_load(folder, model, identity, model.loss_of, scenes, recipe, None, progress, stage,
                            description or f"end-to-end: {len(names)} agents, {recipe.epochs} epochs", on_status=on_status)

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from .wire import _F32_MAX, MessageError, check_shape, json_ints, json_numbers, show, strict_json, tensor_entry
+from .wire import F32_MAX, MessageError, check_shape, json_ints, json_numbers, show, strict_json, tensor_entry
 
 __all__ = ["Codec", "NAMES", "TAGS", "INDEX_KEY", "DTYPE_CODECS", "get_codec", "tag_codec", "encode_payload", "Layout",
            "read_layout", "build_feature", "message_size", "select_cells", "background"]
@@ -136,7 +136,7 @@ def _quantize(x: np.ndarray) -> tuple[np.ndarray, dict[str, str]]:
     lo = np.minimum(x32.min(axis=1).astype(np.float64), 0.0) if x.shape[1] else np.zeros(x.shape[0])
     hi = np.maximum(x32.max(axis=1).astype(np.float64), 0.0) if x.shape[1] else np.zeros(x.shape[0])
     scale = (hi - lo) / 255.0
-    if (scale * 255.0 > _F32_MAX).any():
+    if (scale * 255.0 > F32_MAX).any():
         c = int(np.argmax(scale))
         raise MessageError(f"Message.feature channel {c} spans {hi[c] - lo[c]:.3g}, too wide for int8 in float32")
     scale = np.where(scale > 0, np.maximum(scale, np.finfo(np.float32).tiny), 1.0)
@@ -193,7 +193,7 @@ def encode_payload(feature: np.ndarray, codec: Codec, cells: Any = None, fill: A
         raise MessageError(f"codec {codec.name} needs the cells to send")
     idx = _cell_indices(cells, h * w)
     fill = background(feature) if fill is None else np.asarray(fill, np.float64).ravel()
-    if fill.shape != (c,) or not np.isfinite(fill).all() or (np.abs(fill) > _F32_MAX).any():
+    if fill.shape != (c,) or not np.isfinite(fill).all() or (np.abs(fill) > F32_MAX).any():
         raise MessageError(f"fill must be {c} finite float32 numbers, one per channel, got {show(fill)}")
     fill_text, fill32 = _float32_text(fill)
     _cast("fill", fill32, codec.values if not codec.quantized else "F32")
@@ -323,7 +323,7 @@ def read_layout(header: dict, meta: dict, max_payload: int) -> Layout:
         if bad.size:
             i = int(bad[0])
             raise MessageError(f"metadata 'scale'[{i}] must be positive, got {scale[i]:g} (as float32)")
-        big = np.flatnonzero(scale.astype(np.float64) * 255.0 > _F32_MAX)
+        big = np.flatnonzero(scale.astype(np.float64) * 255.0 > F32_MAX)
         if big.size:
             i = int(big[0])
             raise MessageError(f"metadata 'scale'[{i}] = {scale[i]:g} is too large: 255 * scale overflows float32")

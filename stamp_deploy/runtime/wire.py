@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["MessageError", "MAX_DIM", "show", "json_type", "strict_json", "exact_keys", "check_shape", "check_finite",
+__all__ = ["MessageError", "MAX_DIM", "F32_MAX", "show", "json_type", "strict_json", "exact_keys", "check_shape", "check_finite",
            "tensor_entry", "json_numbers", "json_ints", "TENSOR_FIELDS"]
 
 MAX_DIM = 4096
 TENSOR_FIELDS = ("dtype", "shape", "data_offsets")
-_F32_MAX = float(np.finfo(np.float32).max)
+F32_MAX = float(np.finfo(np.float32).max)
 
 
 class MessageError(ValueError):
@@ -120,7 +120,7 @@ def json_numbers(meta: dict, key: str, count: int) -> np.ndarray:
     for i, v in enumerate(values):
         if not isinstance(v, float):
             raise MessageError(f"metadata {key!r}[{i}] must be a number, got {json_type(v)}")
-        if not math.isfinite(v) or abs(v) > _F32_MAX:
+        if not math.isfinite(v) or abs(v) > F32_MAX:
             raise MessageError(f"metadata {key!r}[{i}] is not finite as a float32: {show(v)}")
     return np.asarray(values, dtype=np.float64).astype(np.float32)
 
