@@ -142,6 +142,7 @@ def efficiency(
         if work is None:
             shutil.rmtree(scratch, ignore_errors=True)
     pa = r["per_additional_agent"]
+    console.print(f"roster encoders at {width}x the zoo's channel width", highlight=False)
     console.print(f"one-time: protocol (= HEAL's base) {r['one_time']['protocol_or_base_s']:.0f} s "
                   f"({model_epochs} epochs x {r['one_time']['protocol_or_base_s_per_epoch']:.1f} s), protocol feature cache "
                   f"{r['one_time']['protocol_feature_cache_s']:.1f} s", highlight=False)

@@ -298,3 +298,14 @@ def test_segmentation_validation():
     with pytest.raises(ValueError, match="class_names"):
         SegmentationAccumulator(3, {5: "x"})
     assert acc.tp.sum() == 0 and acc.fp.sum() == 0 and acc.fn.sum() == 0
+
+
+def test_row_difference_compares_metrics_not_counts():
+    from stamp_deploy.evaluate.report import row_difference
+
+    block = {"a": {"ap@0.5": 0.800, "num_gt": 900, "num_pred": 1500}, "b": {"miou": 0.700}}
+    other = {"a": {"ap@0.5": 0.803, "num_gt": 900, "num_pred": 1219}, "b": {"miou": 0.699}}
+    d = row_difference({"sigma=0.0": {"STAMP": block, "STAMP (onnxruntime)": other}}, "STAMP", "STAMP (onnxruntime)")
+    assert d["max_abs_difference"] == pytest.approx(0.003) and "a ap@0.5" in d["where"]
+    nan = {"sigma=0.0": {"x": {"a": {"ap@0.5": float("nan")}}, "y": {"a": {"ap@0.5": 0.5}}}}
+    assert row_difference(nan, "x", "y")["max_abs_difference"] == float("inf")

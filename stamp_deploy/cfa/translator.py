@@ -18,13 +18,11 @@ Only what runs is built (the reference code also saved an unused 3x3 conv).
 
 ONNX notes. Everything is written to export with ``torch.onnx.export(dynamo=True)``
 as a plain NCHW graph: 1x1 projections are ``nn.Conv2d`` (ONNX ``Conv``), not
-``nn.Linear`` on permuted tensors, and the channel LayerNorm is computed with
-reductions over dim 1 (``ReduceMean``/``Sub``/``Mul``/``Sqrt``/``Div``), which
-keeps the graph free of the two ``Transpose`` nodes per norm that
-``permute -> nn.LayerNorm -> permute`` would add (on ORT's CPU provider each
-is a full copy of the map) and does not depend on opset 17's
-``LayerNormalization``. All control flow depends on static shapes only, never on
-tensor values.
+``nn.Linear`` on permuted tensors. The channel LayerNorm is ``F.layer_norm``
+between two permutes, which exports to one ``LayerNormalization`` (opset 17 or
+later) between two ``Transpose`` nodes; onnxruntime runs it as a fused kernel,
+faster than the reductions over dim 1 it replaced (see :class:`ChannelLayerNorm`).
+All control flow depends on static shapes only, never on tensor values.
 """
 
 from __future__ import annotations

@@ -210,6 +210,8 @@ def efficiency_figure(result: dict):
     pa = result["per_additional_agent"]
     ax_t.set_title(f"per additional agent: HEAL-style {pa['heal_mean_s'] / 60:.1f} min, STAMP {pa['stamp_mean_s'] / 60:.1f} min "
                    f"({pa['heal_over_stamp_mean']:.1f}x)", fontsize=9)
+    if "encoder_width" in result:
+        ax_p.set_title(f"roster encoders at {result['encoder_width']}x the zoo's channel width", fontsize=9)
     ax_p.legend(fontsize=8)
     fig.tight_layout()
     return fig

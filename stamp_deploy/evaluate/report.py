@@ -21,12 +21,19 @@ def hetero_markdown(result: dict, main_metrics: dict[str, str], title: str = "He
 
 
 def row_difference(result: dict, row_a: str, row_b: str) -> dict:
-    """The largest absolute difference between two rows over every metric of every agent and noise level."""
+    """The largest absolute difference between two rows over every metric of every agent and noise level.
+
+    Integer entries are counts (``num_gt``, ``num_pred``), not metrics: a codec that
+    drops a few low-score boxes changes ``num_pred`` by hundreds while AP moves by
+    thousandths, so counts are left out.
+    """
     worst, where = 0.0, "no metric"
     for sigma, block in result.items():
         for agent, metrics in block[row_a].items():
             for k, v in metrics.items():
                 w = block[row_b][agent][k]
+                if isinstance(v, int) and isinstance(w, int):
+                    continue
                 if v != v or w != w:  # NaN (e.g. AP with no ground truth): equal only if both are
                     if (v != v) != (w != w):
                         return {"max_abs_difference": float("inf"), "where": f"{sigma} {agent} {k}: {v} vs {w}"}
