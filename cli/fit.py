@@ -37,6 +37,9 @@ def fit_adapter(
     kind: str = typer.Option("convnext", help="Feature-pattern module: convnext, conv1x1 or attention."),
     revert_context: str = typer.Option("protocol", help="Reverter's decision loss: protocol (every CAV reverted, the paper) "
                                        "or ego (the ego keeps its own feature, as deployed)."),
+    weight: Optional[list[str]] = typer.Option(None, "--weight", help="NAME=VALUE: the weight of one loss term (repeatable; "
+                                               "feature_adapt, feature_revert, feature_cycle, decision_adapt, "
+                                               "decision_revert; the paper's 0.5 each)."),
     train_samples: int = typer.Option(100, help="Paired training scenes."),
     val_samples: int = typer.Option(50, help="Validation scenes for fit.json's measures."),
     seed: int = typer.Option(0, "--seed", help="Seed of the fit (and of the dataset)."),
@@ -63,8 +66,10 @@ def fit_adapter(
     from stamp_deploy.cfa.job import default_fit_dir
     from stamp_deploy.cfa.job import fit_adapter as run_fit
 
+    from stamp_deploy.cfa.fit import parse_weights
+
     recipe = FitRecipe(epochs=epochs, lr=lr, batch_size=batch_size, seed=seed, loss=loss, hidden=hidden, blocks=blocks,
-                       kind=kind, revert_context=revert_context)
+                       kind=kind, revert_context=revert_context, weights=parse_weights(weight or []))
     ranks = init_from_env(backend)
     try:
         say = console.print if ranks.is_main else (lambda *a, **k: None)
@@ -104,11 +109,14 @@ def _summary(fit: dict, say) -> None:
 
 def _fit_plan(plan, recipe, protocol, train_samples, val_samples, opv2v, seed, root, cache, feature_cache, ranks, stage,
               notice, say) -> None:
+    from dataclasses import asdict
+
+    from stamp_deploy.cfa.fit import LossWeights
     from stamp_deploy.cfa.plan import RECIPE_KEYS, fit_plan, load_plan
 
     defaults = {"protocol": protocol, "loss": recipe.loss, "train_samples": train_samples, "val_samples": val_samples,
                 "opv2v": None if opv2v is None else str(opv2v),
-                "recipe": {k: v for k, v in recipe.to_dict().items() if k in RECIPE_KEYS and k != "weights"}}
+                "recipe": {k: v for k, v in recipe.to_dict().items() if k in RECIPE_KEYS and (k != "weights" or v != asdict(LossWeights()))}}
     pairs = load_plan(plan, defaults)
     n = len(pairs)
     say(f"plan {plan}: {n} pairs", highlight=False)

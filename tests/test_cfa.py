@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from stamp_deploy.cfa.cache import FeatureCache, model_digest
-from stamp_deploy.cfa.fit import FitRecipe
+from stamp_deploy.cfa.fit import FitRecipe, parse_weights
 from stamp_deploy.cfa.job import fit_adapter, load_pair
 from stamp_deploy.spec import FeatureSpecError
 from stamp_deploy.world.dataset import dataset_dir
@@ -103,6 +103,17 @@ def test_gradients_reach_only_what_each_term_trains(tiny_zoo):
     assert all(p.grad is None for p in pair.adapter.parameters())
     with pytest.raises(ValueError, match="--revert-context must be one of protocol, ego"):
         FitRecipe(revert_context="sideways")
+
+
+def test_loss_weights_from_the_command_line():
+    w = parse_weights(["feature_revert=0", "decision_revert = 1.5"])
+    assert (w.feature_revert, w.feature_cycle, w.decision_revert) == (0.0, 0.5, 1.5)
+    with pytest.raises(ValueError, match="NAME one of feature_adapt, feature_revert"):
+        parse_weights(["feature=1"])
+    with pytest.raises(ValueError, match="'x' is not a number"):
+        parse_weights(["feature_cycle=x"])
+    with pytest.raises(ValueError, match="finite number >= 0"):
+        parse_weights(["feature_cycle=-1"])
 
 
 def test_fit_resumes_after_an_interruption(tiny_zoo, tmp_path):

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from stamp_deploy.cfa.fit import FitRecipe
+from stamp_deploy.cfa.fit import FitRecipe, parse_weights
 from stamp_deploy.cfa.groups import GroupRule, admit, load_groups
 from stamp_deploy.cfa.job import fit_adapter, load_pair
 from stamp_deploy.evaluate.hetero import SETTINGS, Group, HeteroSetting, assemble, assign_types, evaluate_hetero
@@ -193,6 +193,9 @@ def test_groups_file_forms_and_default_fit_folders(tmp_path):
     assert default_fit_dir(A4, "protocol", FitRecipe(epochs=1, lr=0.1)) == Path("exports/fits/protocol") / A4
     assert (default_fit_dir(A4, "protocol", FitRecipe(hidden=32, blocks=1, revert_context="ego"))
             == Path("exports/fits/protocol-h32-b1-ego") / A4)
+    reverter_by_decision = FitRecipe(revert_context="ego", weights=parse_weights(["feature_revert=0", "feature_cycle=0"]))
+    assert default_fit_dir(A4, "protocol", reverter_by_decision) == Path("exports/fits/protocol-ego-fr0-fc0") / A4
+    assert default_fit_dir(A4, "protocol", FitRecipe(weights=parse_weights(["decision_adapt=0.5"]))) == Path("exports/fits/protocol") / A4
     f.write_text(json.dumps({"groups": [{"name": "x", "protocol": "protocol", "candidates": 3}]}))
     with pytest.raises(ValueError, match=r"groups\[0\]: candidates must map agent -> fit folder, or list agent names"):
         load_groups(f)

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from stamp_deploy.cfa.fit import FitRecipe
 from stamp_deploy.cfa.plan import load_plan
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,6 +123,18 @@ def test_plan_files_are_checked_before_anything_runs(tmp_path):
             load_plan(plan(obj), DEFAULTS)
     with pytest.raises(FileNotFoundError, match="no such plan file"):
         load_plan(tmp_path / "missing.json", DEFAULTS)
+
+
+def test_the_shipped_table_plan_fits_agent3_as_deployed():
+    """examples/table3-pairs.json: the pairs behind the README's heterogeneous table, in the default folders."""
+    pairs = {p.agent: p for p in load_plan(REPO / "examples" / "table3-pairs.json", DEFAULTS)}
+    assert len(pairs) == 4
+    for name, p in pairs.items():
+        assert p.out.resolve() == (REPO / "exports" / "fits" / "protocol" / name).resolve() and p.protocol == "protocol"
+    a3 = pairs["agent3-lidar-pillars-pyramid-static"].recipe
+    assert a3.revert_context == "ego" and (a3.weights.feature_revert, a3.weights.feature_cycle) == (0.0, 0.0)
+    assert a3.weights.feature_adapt == 0.5 and a3.epochs == 5
+    assert all(pairs[n].recipe == FitRecipe() for n in pairs if not n.startswith("agent3"))
 
 
 def test_bad_plan_and_arguments_are_one_clear_error(tmp_path):

@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -43,7 +43,7 @@ from .cache import FeatureCache
 from .distributed import Ranks, run_epochs_distributed
 from .translator import AdapterReverterPair
 
-__all__ = ["LossWeights", "FitRecipe", "CFAForward", "fit_pair", "validate_pair", "LOSS_MODES"]
+__all__ = ["LossWeights", "FitRecipe", "CFAForward", "fit_pair", "validate_pair", "parse_weights", "LOSS_MODES"]
 
 LOSS_MODES = ("both", "feature", "decision")
 REVERT_CONTEXTS = ("protocol", "ego")
@@ -56,6 +56,25 @@ class LossWeights:
     feature_cycle: float = 0.5
     decision_adapt: float = 0.5
     decision_revert: float = 0.5
+
+
+def parse_weights(items: Sequence[str]) -> LossWeights:
+    """``LossWeights`` from ``NAME=VALUE`` strings (``--weight``); the terms not named keep the paper's 0.5."""
+    known = [f.name for f in fields(LossWeights)]
+    values = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in known:
+            raise ValueError(f"--weight {item!r}: expected NAME=VALUE with NAME one of {', '.join(known)}")
+        try:
+            w = float(value)
+        except ValueError:
+            raise ValueError(f"--weight {item!r}: {value!r} is not a number") from None
+        if not w >= 0 or w == float("inf"):
+            raise ValueError(f"--weight {item!r}: a loss weight must be a finite number >= 0")
+        values[name] = w
+    return LossWeights(**values)
 
 
 @dataclass(frozen=True)

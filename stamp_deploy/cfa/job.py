@@ -36,14 +36,19 @@ def fit_dir_name(agent_ref: str) -> str:
 FITS_ROOT = Path("exports") / "fits"
 
 
+# folder-name abbreviations of the loss weights (default_fit_dir)
+WEIGHT_SHORT = {"feature_adapt": "fa", "feature_revert": "fr", "feature_cycle": "fc", "decision_adapt": "da", "decision_revert": "dr"}
+
+
 def default_fit_dir(agent_ref: str, protocol: str, recipe=None) -> Path:
     """Where ``stamp fit-adapter`` writes without ``--out``: ``exports/fits/<protocol>[-<variant>...]/<agent>``.
 
-    The paper's pair and losses (``FitRecipe()``'s loss, kind, hidden, blocks
-    and revert context) get the plain protocol folder; a recipe that changes any
-    of them gets its own (``-feature``, ``-conv1x1``, ``-h32``, ``-b1``,
-    ``-ego``), so an ablation never overwrites the real pair. Schedule settings
-    (epochs, learning rate, batch size, seed) do not name a variant.
+    The paper's pair and losses (``FitRecipe()``'s loss, kind, hidden, blocks,
+    revert context and loss weights) get the plain protocol folder; a recipe
+    that changes any of them gets its own (``-feature``, ``-conv1x1``, ``-h32``,
+    ``-b1``, ``-ego``, ``-fr0`` for ``feature_revert`` 0, ...), so an ablation
+    never overwrites the real pair. Schedule settings (epochs, learning rate,
+    batch size, seed) do not name a variant.
     """
     from .fit import FitRecipe
 
@@ -59,6 +64,10 @@ def default_fit_dir(agent_ref: str, protocol: str, recipe=None) -> Path:
         parts.append(f"b{r.blocks}")
     if r.revert_context != paper.revert_context:
         parts.append(r.revert_context)
+    for name, short in WEIGHT_SHORT.items():
+        w = getattr(r.weights, name)
+        if w != getattr(paper.weights, name):
+            parts.append(f"{short}{w:g}")
     return FITS_ROOT / "-".join(parts) / fit_dir_name(agent_ref)
 
 
