@@ -62,11 +62,9 @@ def fit_adapter(
     if train_samples < 1 or val_samples < 1:
         raise ValueError(f"--train-samples and --val-samples must be positive, got {train_samples} and {val_samples}")
     from stamp_deploy.cfa.distributed import init_from_env, shutdown
-    from stamp_deploy.cfa.fit import FitRecipe
+    from stamp_deploy.cfa.fit import FitRecipe, parse_weights
     from stamp_deploy.cfa.job import default_fit_dir
     from stamp_deploy.cfa.job import fit_adapter as run_fit
-
-    from stamp_deploy.cfa.fit import parse_weights
 
     recipe = FitRecipe(epochs=epochs, lr=lr, batch_size=batch_size, seed=seed, loss=loss, hidden=hidden, blocks=blocks,
                        kind=kind, revert_context=revert_context, weights=parse_weights(weight or []))

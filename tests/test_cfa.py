@@ -1,6 +1,9 @@
 """Collaborative feature alignment end to end on a tiny zoo, with real files and caches."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -105,7 +108,7 @@ def test_gradients_reach_only_what_each_term_trains(tiny_zoo):
         FitRecipe(revert_context="sideways")
 
 
-def test_loss_weights_from_the_command_line():
+def test_loss_weights_from_the_command_line(tmp_path):
     w = parse_weights(["feature_revert=0", "decision_revert = 1.5"])
     assert (w.feature_revert, w.feature_cycle, w.decision_revert) == (0.0, 0.5, 1.5)
     with pytest.raises(ValueError, match="NAME one of feature_adapt, feature_revert"):
@@ -114,6 +117,10 @@ def test_loss_weights_from_the_command_line():
         parse_weights(["feature_cycle=x"])
     with pytest.raises(ValueError, match="finite number >= 0"):
         parse_weights(["feature_cycle=-1"])
+    r = subprocess.run([str(Path(sys.executable).with_name("stamp")), "fit-adapter", USER, "--weight", "feature=1",
+                        "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert r.returncode == 2 and "--weight 'feature=1'" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x").exists()
 
 
 def test_fit_resumes_after_an_interruption(tiny_zoo, tmp_path):
