@@ -28,7 +28,8 @@ def export(
     fmt: str = typer.Option("onnx", "--format", help="onnx, or triton to also lay out a Triton model repository."),
     sign_key: Optional[Path] = typer.Option(None, "--sign-key", help="Private key from `stamp keys generate`."),
     golden: int = typer.Option(2, help="Golden samples (test-split scenes) recorded for `stamp verify`."),
-    task_scenes: int = typer.Option(20, help="Test scenes on which the fp16/int8 twins' task metric is compared."),
+    task_scenes: int = typer.Option(50, help="Test scenes on which the fp16/int8 twins' task metric is compared (on 20, "
+                                    "one or two boxes move a camera agent's AP by 0.01)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed."),
 ) -> None:
@@ -60,7 +61,7 @@ def verify(
     pack_dir: Path = typer.Argument(..., help="Pack folder."),
     trust: Optional[Path] = typer.Option(None, "--trust", help="Public key the pack must be signed with."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
-    task_scenes: int = typer.Option(20, "--task-scenes", help="Test scenes for the int8 twins' task metric (measured now)."),
+    task_scenes: int = typer.Option(50, "--task-scenes", help="Test scenes for the int8 twins' task metric (measured now)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (for the int8 task metric)."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (for the int8 task metric)."),
 ) -> None:

@@ -82,7 +82,7 @@ def export_pack(
     triton: bool = False,
     sign_key: str | Path | None = None,
     golden_samples: int = 2,
-    task_scenes: int = 20,
+    task_scenes: int = 50,
     root: str | Path | None = None,
     seed: int = 0,
     zoo=None,
