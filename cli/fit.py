@@ -107,14 +107,11 @@ def _summary(fit: dict, say) -> None:
 
 def _fit_plan(plan, recipe, protocol, train_samples, val_samples, opv2v, seed, root, cache, feature_cache, ranks, stage,
               notice, say) -> None:
-    from dataclasses import asdict
-
-    from stamp_deploy.cfa.fit import LossWeights
     from stamp_deploy.cfa.plan import RECIPE_KEYS, fit_plan, load_plan
 
     defaults = {"protocol": protocol, "loss": recipe.loss, "train_samples": train_samples, "val_samples": val_samples,
                 "opv2v": None if opv2v is None else str(opv2v),
-                "recipe": {k: v for k, v in recipe.to_dict().items() if k in RECIPE_KEYS and (k != "weights" or v != asdict(LossWeights()))}}
+                "recipe": {k: v for k, v in recipe.to_dict().items() if k in RECIPE_KEYS}}
     pairs = load_plan(plan, defaults)
     n = len(pairs)
     say(f"plan {plan}: {n} pairs", highlight=False)

@@ -27,10 +27,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from stamp_deploy.atomic import write_json
+from stamp_deploy.evaluate.metrics import SegmentationAccumulator
 from stamp_deploy.models.heads.common import scaled_spec
 from stamp_deploy.models.resolve import resolve_agent
 from stamp_deploy.world.dataset import SceneShards, default_dataset
-from stamp_deploy.world.labels import bev_static
+from stamp_deploy.world.labels import STATIC_CLASSES, bev_static
 from stamp_deploy.world.loader import collate_scenes
 
 GRID = 64
@@ -45,17 +46,6 @@ def features_and_labels(model, scenes):
         feats.append(F.interpolate(f, size=(GRID, GRID), mode="bilinear", align_corners=False))
         labels.append(torch.from_numpy(np.stack([bev_static(s, k, spec) for k in range(s.num_agents)]).astype(np.int64)))
     return torch.cat(feats), torch.cat(labels)
-
-
-def iou(pred, lab) -> dict:
-    out = {}
-    for c, name in ((1, "road"), (2, "lane")):
-        tp = int(((pred == c) & (lab == c)).sum())
-        fp = int(((pred == c) & (lab != c)).sum())
-        fn = int(((pred != c) & (lab == c)).sum())
-        out[name] = tp / max(tp + fp + fn, 1)
-    out["miou"] = (out["road"] + out["lane"]) / 2
-    return out
 
 
 def probe(kind: str, channels: int) -> nn.Module:
@@ -94,13 +84,14 @@ def main() -> None:
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+            acc = SegmentationAccumulator(3, {1: STATIC_CLASSES[1], 2: STATIC_CLASSES[2]})
             with torch.no_grad():
-                pred = torch.cat([p(x_va[i : i + 32]).argmax(1) for i in range(0, len(x_va), 32)])
-            results[name][kind] = iou(pred, y_va)
+                for i in range(0, len(x_va), 32):
+                    acc.add(p(x_va[i : i + 32]).argmax(1).numpy(), y_va[i : i + 32].numpy())
+            results[name][kind] = acc.compute()
         r = results[name]
-        print(f"{name}: linear mIoU {r['linear']['miou']:.3f} (road {r['linear']['road']:.3f}, lane {r['linear']['lane']:.3f}); "
-              f"conv3 mIoU {r['conv3']['miou']:.3f} (road {r['conv3']['road']:.3f}, lane {r['conv3']['lane']:.3f})  "
-              f"[{time.time() - t0:.0f} s]", flush=True)
+        print(f"{name}: " + "; ".join(f"{k} mIoU {r[k]['miou']:.3f} (road {r[k]['iou/road']:.3f}, lane {r[k]['iou/lane']:.3f})"
+                                      for k in ("linear", "conv3")) + f"  [{time.time() - t0:.0f} s]", flush=True)
     if args.json:
         write_json(args.json, {"train_scenes": len(train), "val_scenes": len(val), "grid": GRID, "results": results})
 

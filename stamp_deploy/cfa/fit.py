@@ -25,6 +25,7 @@ and ``fit.json``.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -57,6 +58,12 @@ class LossWeights:
     decision_adapt: float = 0.5
     decision_revert: float = 0.5
 
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            w = getattr(self, f.name)
+            if not (math.isfinite(w) and w >= 0):
+                raise ValueError(f"loss weight {f.name} must be a finite number >= 0, got {w!r}")
+
 
 def parse_weights(items: Sequence[str]) -> LossWeights:
     """``LossWeights`` from ``NAME=VALUE`` strings (``--weight``); the terms not named keep the paper's 0.5."""
@@ -68,13 +75,13 @@ def parse_weights(items: Sequence[str]) -> LossWeights:
         if not sep or name not in known:
             raise ValueError(f"--weight {item!r}: expected NAME=VALUE with NAME one of {', '.join(known)}")
         try:
-            w = float(value)
+            values[name] = float(value)
         except ValueError:
             raise ValueError(f"--weight {item!r}: {value!r} is not a number") from None
-        if not w >= 0 or w == float("inf"):
-            raise ValueError(f"--weight {item!r}: a loss weight must be a finite number >= 0")
-        values[name] = w
-    return LossWeights(**values)
+    try:
+        return LossWeights(**values)
+    except ValueError as exc:
+        raise ValueError(f"--weight: {exc}") from None
 
 
 @dataclass(frozen=True)
