@@ -97,8 +97,9 @@ def accuracy(
 def efficiency(
     agents: int = typer.Option(8, "--agents", help="Heterogeneous agents A1..AN of the roster (the four of the accuracy table, "
                                "then size variants; at most 8)."),
-    width: int = typer.Option(1, "--width", help="Channel-width multiplier of every roster encoder (1: the zoo's sizes; 4: about "
-                              "15x their FLOPs, the paper's order of encoder parameters). The pairs keep the paper's size."),
+    width: int = typer.Option(4, "--width", help="Channel-width multiplier of every roster encoder. 4 (the default): about 15x the "
+                              "zoo's encoder FLOPs, 0.3 to 22 M parameters, the paper's order of encoder size; 1: the zoo's own "
+                              "encoders, sized to train on two CPU cores. The pairs keep the paper's size either way."),
     scenes: int = typer.Option(8, help="Training scenes every method's training runs on (the same for all)."),
     model_epochs: int = typer.Option(30, help="Epochs of a model (protocol, HEAL base, HEAL encoder); end-to-end gets this times n."),
     pair_epochs: int = typer.Option(5, help="Epochs of a STAMP pair."),
@@ -112,7 +113,8 @@ def efficiency(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write trained parameters and cumulative training time as PNG."),
 ) -> None:
     """The paper's training-cost figure: trained parameters and measured training wall time of STAMP (protocol included),
-    HEAL-style and end-to-end as 1..N heterogeneous agents join, every method's own training code on the same scenes."""
+    HEAL-style and end-to-end as 1..N heterogeneous agents join, every method's own training code on the same scenes,
+    each component in a fresh process; by default with the roster's encoders at the paper's order of size (--width 4)."""
     import shutil
     import tempfile
 
@@ -147,7 +149,8 @@ def efficiency(
                   f"({model_epochs} epochs x {r['one_time']['protocol_or_base_s_per_epoch']:.1f} s), protocol feature cache "
                   f"{r['one_time']['protocol_feature_cache_s']:.1f} s", highlight=False)
     for p in pa["agents"]:
-        console.print(f"A{p['index']} {p['agent']}: HEAL-style {p['heal_s']:.0f} s, STAMP {p['stamp_s']:.0f} s "
+        console.print(f"A{p['index']} {p['agent']} ({r['per_agent'][p['agent']]['heal']['parameters'] / 1e6:.2f} M parameters "
+                      f"HEAL-style trains): HEAL-style {p['heal_s']:.0f} s, STAMP {p['stamp_s']:.0f} s "
                       f"({p['heal_over_stamp']:.2f}x)", highlight=False)
     console.print(f"per additional agent: HEAL-style {pa['heal_mean_s']:.0f} s, STAMP {pa['stamp_mean_s']:.0f} s, "
                   f"ratio {pa['heal_over_stamp_mean']:.2f}x (STAMP at most 1/7 of HEAL: {'yes' if pa['stamp_at_most_a_seventh_of_heal'] else 'no'})",

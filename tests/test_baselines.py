@@ -143,10 +143,10 @@ def test_bench_accuracy_and_efficiency_write_their_json_and_png(detection_zoo, t
     assert acc["training"]["STAMP"][A1]["wall_s"] == 0.0 and acc["training"]["HEAL-style"][LIDAR]["wall_s"] > 0
     assert "AP@0.5 +A2" in (out / "acc.md").read_text() and (out / "acc.png").read_bytes()[:4] == b"\x89PNG"
 
-    _run(["efficiency", "--agents", "2", "--scenes", "2", "--model-epochs", "2", "--pair-epochs", "1", "--fit-hidden", "8",
+    _run(["efficiency", "--agents", "2", "--width", "1", "--scenes", "2", "--model-epochs", "2", "--pair-epochs", "1", "--fit-hidden", "8",
           "--fit-blocks", "1", "--root", root, "--json", str(out / "eff.json"), "--plot", str(out / "eff.png")], env)
     eff = json.loads((out / "eff.json").read_text())
-    assert eff["agents"] == [A1, LIDAR] and eff["scenes"] == 2
+    assert eff["agents"] == [A1, LIDAR] and eff["scenes"] == 2 and eff["encoder_width"] == 1
     c = eff["curves"]
     assert c["STAMP"]["seconds"][0] == pytest.approx(eff["one_time"]["protocol_or_base_s"] + eff["one_time"]["protocol_feature_cache_s"])
     assert c["HEAL-style"]["seconds"][0] == pytest.approx(eff["one_time"]["protocol_or_base_s"])
@@ -155,6 +155,9 @@ def test_bench_accuracy_and_efficiency_write_their_json_and_png(detection_zoo, t
     assert c["STAMP"]["seconds"][1] - c["STAMP"]["seconds"][0] == pytest.approx(pa["stamp_s"])
     assert c["end-to-end"]["seconds"][1] == pytest.approx(sum(c["end-to-end"]["from_scratch_seconds"]))
     assert c["STAMP (separate protocol)"]["parameters"][1] > c["STAMP"]["parameters"][1]
+    measured = [eff["one_time"], *(r[k] for r in eff["per_agent"].values() for k in ("heal", "stamp") if k in r),
+                *eff["end_to_end"].values()]
+    assert len({m["process"] for m in measured}) == len(measured) == 6  # base, A1 pair, A2 HEAL + pair, e2e n=1, 2: a process each
     assert (out / "eff.png").read_bytes()[:4] == b"\x89PNG"
 
 

@@ -14,8 +14,8 @@ the zoo's agents) that are built, untrained, from their architecture.
 encoders are sized to train on two CPU cores (0.07 to 1.9 GFLOP per CAV),
 far below the paper's (PointPillars, SECOND, ResNet-101 / EfficientNet
 Lift-Splat-Shoot on real sensors), while the pairs keep the paper's size; a
-width of 4 (about 15x the encoder FLOPs, 1 to 29 GFLOP, 0.3 to 22 M parameters) brings the roster's encoders to the
-paper's order of parameters.
+width of 4 (about 15x the encoder FLOPs, 1 to 29 GFLOP, 0.3 to 22 M parameters; the default of
+``stamp bench efficiency``) brings the roster's encoders to the paper's order of parameters.
 """
 
 from __future__ import annotations

@@ -2,7 +2,9 @@
 
 For ``n = 1..N`` heterogeneous agents (A1 first, then A2, A3, ... joining one
 at a time) every method's *own* training code runs on the same few training
-scenes, one CPU process, one after the other in the same run:
+scenes, one after the other in the same run, each component (a model, an
+encoder, a pair, a joint training) in a fresh process of its own with the
+same CPU threads:
 
 * **STAMP**: the protocol model once (A1's model is the protocol model here, so
   it is trained by the same recipe as HEAL's base: ``model_epochs`` epochs of
@@ -31,9 +33,12 @@ whole joint model at n).
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import platform
-import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -80,6 +85,66 @@ def _loadavg() -> float | None:
         return None
 
 
+def _model(name: str, arch: dict, role: str = ""):
+    """The (untrained) model ``name``, the same weights in every process (its cache is found again by them)."""
+    torch.manual_seed(zlib.crc32(f"{name}/{role}".encode()))
+    return build_model(name, arch)
+
+
+def _caches(work: Path, model, name: str, data_id: dict, scenes: Sequence, val_scenes: Sequence) -> dict:
+    return {split: FeatureCache(work / "cache", model, name, data_id, split, len(s)).build(s)
+            for split, s in (("train", scenes), ("val", val_scenes))}
+
+
+def _component(task: dict) -> dict:
+    """Train one method's component for ``cost.epochs_run`` epochs and return what it cost (run in a fresh process)."""
+    torch.set_num_threads(task["threads"])
+    archs, names, i, cost = task["archs"], list(task["archs"]), task["index"], task["cost"]
+    scenes, val_scenes, work, data_id = task["scenes"], task["val_scenes"], Path(task["work"]), task["data_id"]
+    a1 = names[0]
+    protocol = _model(a1, archs[a1])
+    if task["kind"] == "base":  # the protocol = HEAL's base, then the protocol's feature cache
+        st = train_model(_model(a1, archs[a1], "base"), scenes, cost.run(), work / "base")
+        cache = _caches(work, protocol, "protocol", data_id, scenes, val_scenes)["train"]
+        return {"s_per_epoch": _per_epoch(st["wall_s"], cost), "protocol_feature_cache_s": cache.build_seconds,
+                "parameters": sum(p.numel() for p in protocol.parameters())}
+    if task["kind"] == "heal":  # A(i+1)'s encoder against the frozen base
+        _, rec = train_backward(protocol, _model(names[i], archs[names[i]]), names[i], scenes, cost.run(),
+                                work / "heal" / f"a{i + 1}", data_id)
+        return {"s_per_epoch": _per_epoch(rec["wall_s"], cost), "parameters": rec["trained_parameters"]}
+    if task["kind"] == "stamp":  # A(i+1)'s feature cache and pair (A1's local model is distinct from the protocol)
+        local = _model(names[i], archs[names[i]], "local" if i == 0 else "")
+        own = _caches(work, local, f"a{i + 1}", data_id, scenes, val_scenes)
+        proto = _caches(work, protocol, "protocol", data_id, scenes, val_scenes)  # built by "base": read from disk
+        caches = {"local_train": own["train"], "protocol_train": proto["train"], "local_val": own["val"], "protocol_val": proto["val"]}
+        fit_recipe = replace(cost.fit, epochs=cost.epochs_run, batch_size=cost.batch_size)
+        fit = fit_pair(local, protocol, scenes, val_scenes, caches, fit_recipe, work / "stamp" / f"a{i + 1}", identity={})
+        return {"feature_cache_s": own["train"].build_seconds, "s_per_epoch": _per_epoch(fit["wall_s"]["fit"], cost),
+                "parameters": fit["num_parameters"]["total"]}
+    if task["kind"] == "e2e":  # all of A1..A(i+1) together
+        k = i + 1
+        models = {n: _model(n, archs[n]) for n in names[:k]}
+        _, rec = train_end_to_end(names[:k], models, scenes, cost.run(), work / "e2e" / f"n{k}", data_id)
+        return {"s_per_epoch": _per_epoch(rec["wall_s"], cost), "parameters": rec["trained_parameters"]}
+    raise ValueError(f"unknown cost component {task['kind']!r}")
+
+
+def _isolated(task: dict) -> dict:
+    """:func:`_component` in a fresh process of its own, so that no measurement inherits another's
+    allocator, caches or memory (in one process a pair fit measured after the wide encoders' trainings
+    ran up to 1.4x slower than the very same fit measured first)."""
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        try:
+            return pool.submit(_measured_in_process, task).result()
+        except BrokenProcessPool as exc:  # killed (out of memory, a signal): say which measurement, not a pool's traceback
+            raise ValueError(f"efficiency: the process measuring {task['kind']} of A{task['index'] + 1} "
+                             f"({list(task['archs'])[task['index']]}) died: {exc}") from None
+
+
+def _measured_in_process(task: dict) -> dict:
+    return {**_component(task), "process": os.getpid()}
+
+
 def measure_training_costs(
     archs: dict[str, dict],
     scenes: Sequence,
@@ -94,49 +159,30 @@ def measure_training_costs(
     if len(names) < 2:
         raise ValueError("the efficiency comparison needs at least two agents")
     say = progress or (lambda m: None)
-    work = Path(work)
     scenes = list(scenes)[: cost.scenes]
     val_scenes = list(val_scenes)[:1] or scenes[:1]
     data_id = dict(data_id or {}, bench="efficiency", scenes=len(scenes))
     load_before = _loadavg()
-    torch.manual_seed(0)
-    models = {n: build_model(n, a) for n, a in archs.items()}
-    a1 = names[0]
-    separate_a1 = build_model(a1, archs[a1])  # A1 as a local model distinct from the protocol (same architecture)
-    protocol = models[a1]
-    fit_recipe = replace(cost.fit, epochs=cost.epochs_run, batch_size=cost.batch_size)
+    common = {"archs": archs, "cost": cost, "scenes": scenes, "val_scenes": val_scenes, "work": str(Path(work)), "data_id": data_id,
+              "threads": torch.get_num_threads()}
+    run = lambda kind, i=0: _isolated({**common, "kind": kind, "index": i})  # noqa: E731
 
-    say(f"protocol / HEAL base {a1}: {cost.epochs_run} epoch(s) on {len(scenes)} scenes")
-    st = train_model(build_model(a1, archs[a1]), scenes, cost.run(), work / "base")
-    base_epoch = _per_epoch(st["wall_s"], cost)
-    protocol_params = sum(p.numel() for p in protocol.parameters())
-    t0 = time.perf_counter()
-    proto_caches = {split: FeatureCache(work / "cache", protocol, "protocol", data_id, split, len(s)).build(s)
-                    for split, s in (("train", scenes), ("val", val_scenes))}
-    proto_cache_s = proto_caches["train"].build_seconds
-    say(f"protocol feature cache: {time.perf_counter() - t0:.1f} s")
+    a1 = names[0]
+    say(f"protocol / HEAL base {a1}: {cost.epochs_run} epoch(s) on {len(scenes)} scenes, then the protocol's feature cache")
+    base = run("base")
+    base_epoch, proto_cache_s, protocol_params = base["s_per_epoch"], base["protocol_feature_cache_s"], base["parameters"]
 
     agents: dict[str, dict] = {}
     e2e: dict[int, dict] = {}
     for i, n in enumerate(names):
         row: dict = {"architecture": archs[n]}
-        local = separate_a1 if i == 0 else models[n]
         if i > 0:  # HEAL: A1 is the base, the others align to it
             say(f"A{i + 1} {n}: HEAL-style encoder, {cost.epochs_run} epoch(s)")
-            _, rec = train_backward(protocol, models[n], n, scenes, cost.run(), work / "heal" / f"a{i + 1}", data_id)
-            row["heal"] = {"s_per_epoch": _per_epoch(rec["wall_s"], cost), "parameters": rec["trained_parameters"]}
+            row["heal"] = run("heal", i)
         say(f"A{i + 1} {n}: STAMP feature cache + pair, {cost.epochs_run} epoch(s)")
-        own = {split: FeatureCache(work / "cache", local, f"a{i + 1}", data_id, split, len(s)).build(s)
-               for split, s in (("train", scenes), ("val", val_scenes))}
-        caches = {"local_train": own["train"], "protocol_train": proto_caches["train"], "local_val": own["val"],
-                  "protocol_val": proto_caches["val"]}
-        fit = fit_pair(local, protocol, scenes, val_scenes, caches, fit_recipe, work / "stamp" / f"a{i + 1}", identity={})
-        row["stamp"] = {"feature_cache_s": caches["local_train"].build_seconds, "s_per_epoch": _per_epoch(fit["wall_s"]["fit"], cost),
-                        "parameters": fit["num_parameters"]["total"]}
-        k = i + 1
-        say(f"end-to-end with {k} agent(s): {cost.epochs_run} epoch(s)")
-        _, rec = train_end_to_end(names[:k], models, scenes, cost.run(), work / "e2e" / f"n{k}", data_id)
-        e2e[k] = {"s_per_epoch": _per_epoch(rec["wall_s"], cost), "parameters": rec["trained_parameters"]}
+        row["stamp"] = run("stamp", i)
+        say(f"end-to-end with {i + 1} agent(s): {cost.epochs_run} epoch(s)")
+        e2e[i + 1] = run("e2e", i)
         agents[n] = row
 
     # recipes: seconds per epoch x the recipe's epochs
@@ -175,7 +221,7 @@ def measure_training_costs(
         "machine": {"platform": f"{platform.machine()} {os.cpu_count()} cpu", "torch_threads": torch.get_num_threads(),
                     "load_average_before": load_before, "load_average_after": _loadavg()},
         "one_time": {"protocol_or_base_s_per_epoch": base_epoch, "protocol_or_base_s": base_s, "protocol_feature_cache_s": proto_cache_s,
-                     "protocol_parameters": protocol_params},
+                     "protocol_parameters": protocol_params, "process": base["process"]},
         "per_agent": agents,
         "end_to_end": {str(k): v for k, v in e2e.items()},
         "curves": curves,
@@ -188,7 +234,8 @@ def measure_training_costs(
 
 
 def efficiency_figure(result: dict):
-    """Trained parameters and cumulative training time against the number of agents (the paper's figure)."""
+    """Trained parameters and cumulative training time against the number of agents (the paper's figure), and
+    each additional agent's HEAL-style / STAMP time ratio against the size of the encoder HEAL-style trains."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -196,7 +243,7 @@ def efficiency_figure(result: dict):
 
     n = list(range(1, len(result["agents"]) + 1))
     styles = {"STAMP": ("-", "o"), "STAMP (separate protocol)": (":", "o"), "HEAL-style": ("-", "s"), "end-to-end": ("-", "^")}
-    fig, (ax_p, ax_t) = plt.subplots(1, 2, figsize=(10.5, 3.9))
+    fig, (ax_p, ax_t, ax_r) = plt.subplots(1, 3, figsize=(15.5, 3.9))
     for m, c in result["curves"].items():
         ls, mk = styles[m]
         ax_p.plot(n, [p / 1e6 for p in c["parameters"]], ls, marker=mk, label=m)
@@ -213,5 +260,19 @@ def efficiency_figure(result: dict):
     if "encoder_width" in result:
         ax_p.set_title(f"roster encoders at {result['encoder_width']}x the zoo's channel width", fontsize=9)
     ax_p.legend(fontsize=8)
+    # agent by agent: the ratio grows with the encoder HEAL-style trains (the pair's size is fixed)
+    rows = pa["agents"]
+    enc = [result["per_agent"][p["agent"]]["heal"]["parameters"] / 1e6 for p in rows]
+    ax_r.scatter(enc, [p["heal_over_stamp"] for p in rows], color="tab:green", zorder=3)
+    for x, p in zip(enc, rows):
+        ax_r.annotate(f"A{p['index']}", (x, p["heal_over_stamp"]), textcoords="offset points", xytext=(4, 3), fontsize=8)
+    ax_r.axhline(7.2, color="0.4", ls="--", lw=1, label="paper: 7.2x on average")
+    ax_r.axhline(pa["heal_over_stamp_mean"], color="tab:green", ls=":", lw=1, label=f"this run, on average: {pa['heal_over_stamp_mean']:.1f}x")
+    ax_r.set_xscale("log")
+    ax_r.set_xlabel("parameters HEAL-style trains for the agent (M)")
+    ax_r.set_ylabel("HEAL-style / STAMP time for the agent")
+    ax_r.set_title("agent by agent (every pair has the paper's size)", fontsize=9)
+    ax_r.grid(alpha=0.3)
+    ax_r.legend(fontsize=8)
     fig.tight_layout()
     return fig
