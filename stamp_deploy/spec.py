@@ -1,4 +1,4 @@
-"""The FeatureSpec contract (DESIGN.md section 4).
+"""The FeatureSpec contract (docs/design.md, section Contracts).
 
 A FeatureSpec describes a BEV feature map: its channel count, its grid size and
 the metric extent it covers in the agent frame (x forward, y left, metres).
@@ -6,16 +6,38 @@ Row index grows with x, column index grows with y, so cell ``[r, c]`` covers
 ``x_min + r * mpc_x ... x_min + (r + 1) * mpc_x`` and the same for y.
 
 This module is torch-free: the runtime and the pack manifest import it.
+
+It is also the one schema of a feature spec: pydantic models (pack manifests,
+zoo cards, fit records) hold a ``FeatureSpec`` field directly. Pydantic validates
+it with :meth:`FeatureSpec.from_dict`'s checks (so they refuse exactly what it
+refuses, with the same messages), serialises it as :meth:`FeatureSpec.to_dict`
+and describes it with :data:`JSON_SCHEMA`. Pydantic is imported only by pydantic.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping
 
-__all__ = ["FeatureSpec", "FeatureSpecError"]
+__all__ = ["FeatureSpec", "FeatureSpecError", "FIELDS", "JSON_SCHEMA", "validation_message"]
+
+FIELDS = ("channels", "height", "width", "x_min", "y_min", "x_max", "y_max")
+
+JSON_SCHEMA: dict[str, Any] = {
+    "title": "FeatureSpec",
+    "description": "A BEV feature map: channels, grid size (rows along x, columns along y) and the metric extent "
+                   "(agent frame, metres, x forward, y left) it covers.",
+    "type": "object",
+    "properties": {
+        **{name: {"type": "integer", "exclusiveMinimum": 0} for name in FIELDS[:3]},
+        **{name: {"type": "number"} for name in FIELDS[3:]},
+    },
+    "required": list(FIELDS),
+    "additionalProperties": False,
+}
 
 
 class FeatureSpecError(ValueError):
@@ -53,6 +75,22 @@ class FeatureSpec:
             raise FeatureSpecError(f"FeatureSpec extent: x_max ({self.x_max}) must exceed x_min ({self.x_min})")
         if self.y_max <= self.y_min:
             raise FeatureSpecError(f"FeatureSpec extent: y_max ({self.y_max}) must exceed y_min ({self.y_min})")
+
+    # -- as a pydantic field ----------------------------------------------
+    @classmethod
+    def __get_pydantic_core_schema__(cls, source: Any, handler: Any) -> Any:
+        from pydantic_core import core_schema
+
+        def validate(value: Any) -> "FeatureSpec":
+            return value if isinstance(value, cls) else cls._from_mapping(value)
+
+        return core_schema.no_info_plain_validator_function(
+            validate, ref=f"{cls.__module__}.{cls.__qualname__}",
+            serialization=core_schema.plain_serializer_function_ser_schema(lambda spec: spec.to_dict()))
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, core_schema: Any, handler: Any) -> dict[str, Any]:
+        return copy.deepcopy(JSON_SCHEMA)
 
     # -- derived geometry -------------------------------------------------
     @property
@@ -117,18 +155,22 @@ class FeatureSpec:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], where: str = "FeatureSpec") -> "FeatureSpec":
+    def _from_mapping(cls, data: Any) -> "FeatureSpec":
+        """:meth:`from_dict` without the ``where`` prefix (pydantic names the field itself)."""
         if not isinstance(data, Mapping):
-            raise FeatureSpecError(f"{where}: expected an object, got {type(data).__name__}")
-        fields = ("channels", "height", "width", "x_min", "y_min", "x_max", "y_max")
-        missing = [f for f in fields if f not in data]
-        extra = [k for k in data if k not in fields]
+            raise FeatureSpecError(f"expected an object, got {type(data).__name__}")
+        missing = [f for f in FIELDS if f not in data]
+        extra = [k for k in data if k not in FIELDS]
         if missing:
-            raise FeatureSpecError(f"{where}: missing field(s) {', '.join(missing)}")
+            raise FeatureSpecError(f"missing field(s) {', '.join(missing)}")
         if extra:
-            raise FeatureSpecError(f"{where}: unknown field(s) {', '.join(map(str, extra))}")
+            raise FeatureSpecError(f"unknown field(s) {', '.join(map(str, extra))}")
+        return cls(**{f: data[f] for f in FIELDS})
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "FeatureSpec") -> "FeatureSpec":
         try:
-            return cls(**{f: data[f] for f in fields})
+            return cls._from_mapping(data)
         except FeatureSpecError as exc:
             raise FeatureSpecError(f"{where}: {exc}") from None
 
@@ -144,3 +186,13 @@ class FeatureSpec:
     def square(cls, channels: int, cells: int, half_extent_m: float) -> "FeatureSpec":
         """A square grid of ``cells`` x ``cells`` centred on the agent."""
         return cls(channels, cells, cells, -half_extent_m, -half_extent_m, half_extent_m, half_extent_m)
+
+
+def validation_message(exc: Any) -> str:
+    """The first problem of a pydantic ValidationError as ``field.path: message``; a ValueError raised by a
+    validator (a FeatureSpecError, a model's own check) keeps its own words, without pydantic's prefix."""
+    e = exc.errors()[0]
+    err = (e.get("ctx") or {}).get("error")
+    msg = str(err) if isinstance(err, Exception) else e["msg"]
+    where = ".".join(str(x) for x in e["loc"])
+    return f"{where}: {msg}" if where else msg

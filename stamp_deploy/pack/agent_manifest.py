@@ -2,7 +2,8 @@
 
 A group pack (:mod:`.manifest`) carries what a vehicle needs to talk in a
 collaboration group; the agent pack carries what it does with what it hears:
-its fusion layer U and decoder D, as one ONNX graph, for one scene::
+its fusion layer U and decoder D, as one ONNX graph, for one scene (its I/O as
+:data:`stamp_deploy.pack.io.AGENT` describes it)::
 
     manifest.json              this schema, ``"kind": "agent"``
     fusion_decoder.onnx        input ``features`` (agents, C, H, W), already in the
@@ -22,12 +23,12 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
+from .io import AGENT, AGENT_INPUT, AGENT_MODEL
 from .manifest import AgentIdentity, Golden, PackName, TensorInfo, _Strict, check_file_entries
 
 __all__ = ["AGENT_MODEL", "AGENT_INPUT", "DecoderEntry", "AgentManifest"]
 
-AGENT_MODEL = "fusion_decoder.onnx"
-AGENT_INPUT = "features"
+_IO = AGENT.model("fusion_decoder")
 
 
 class DecoderEntry(_Strict):
@@ -59,14 +60,21 @@ class AgentManifest(_Strict):
         m = self.model
         if self.files.get(m.file) != m.sha256:
             raise ValueError(f"model: file {m.file!r} is not listed in files with the same sha256")
-        if m.input.name != AGENT_INPUT or m.input.shape[0] != -1:
-            raise ValueError(f"model: input must be {AGENT_INPUT!r} with a dynamic agent axis, got {m.input.name!r} {m.input.shape}")
+        want = _IO.input
+        if m.input.name != want.name or m.input.shape[0] != -1:
+            raise ValueError(f"model: input must be {want.name!r} with a dynamic agent axis, got {m.input.name!r} {m.input.shape}")
+        if m.max_agents > _IO.input.dynamic_axes[0].max:
+            raise ValueError(f"model: max_agents {m.max_agents} exceeds the {want.dynamic_axes[0].name} axis bound "
+                             f"{want.dynamic_axes[0].max}")
         spec = self.agent.feature_spec
         if m.input.shape[1:] != [spec.channels, spec.height, spec.width]:
             raise ValueError(f"model: input shape {m.input.shape} does not match the agent's FeatureSpec "
                              f"{spec.channels}x{spec.height}x{spec.width}")
         if len({o.name for o in m.outputs}) != len(m.outputs):
             raise ValueError("model: output names must be distinct")
+        for t, allowed in ((m.input, want.dtypes), *((o, _IO.outputs[0].dtypes) for o in m.outputs)):
+            if t.dtype not in allowed:
+                raise ValueError(f"model: {t.name} dtype {t.dtype!r}, expected one of {', '.join(allowed)}")
         if self.golden.file not in self.files:
             raise ValueError(f"{self.golden.file!r} is not listed in files")
         return self

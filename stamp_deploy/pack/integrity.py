@@ -14,6 +14,7 @@ import stat
 from pathlib import Path
 
 from ..atomic import sha256_file
+from .io import dtype_of_onnx
 from .manifest import MANIFEST, SIGNATURE, Manifest, ModelEntry, PackError, load_manifest
 
 __all__ = ["file_problems", "onnx_problems", "graph_problems", "graph_io", "check_pack", "check_agent_pack", "require_intact",
@@ -21,7 +22,6 @@ __all__ = ["file_problems", "onnx_problems", "graph_problems", "graph_io", "chec
 
 ALLOWED_SUFFIXES = (".onnx", ".safetensors", ".pbtxt")
 DEFAULT_DOMAINS = ("", "ai.onnx")
-_DTYPES = {1: "float32", 10: "float16"}
 
 
 def file_problems(pack_dir: Path, manifest: Manifest) -> list[str]:
@@ -88,7 +88,8 @@ def graph_io(value_info) -> tuple[str, str | None, list[int]]:
     """(name, dtype, shape with -1 for symbolic dims) of a graph input or output."""
     tt = value_info.type.tensor_type
     dims = [d.dim_value if d.HasField("dim_value") else -1 for d in tt.shape.dim]
-    return value_info.name, _DTYPES.get(tt.elem_type), dims
+    d = dtype_of_onnx(tt.elem_type)
+    return value_info.name, d.name if d else None, dims
 
 
 def onnx_problems(path: Path, entry: ModelEntry, key: str) -> list[str]:

@@ -1,6 +1,6 @@
 """The pack manifest: the contract between a pack and whoever loads it (no torch).
 
-A pack is a folder::
+A pack is a folder (its models' I/O as :data:`stamp_deploy.pack.io.PAIR` describes it)::
 
     manifest.json            this schema (validated on write and on every load)
     adapter.onnx             input ``local_bev``    -> output ``protocol_bev``
@@ -28,6 +28,9 @@ from typing import Annotated, Literal, Optional
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from ..spec import FeatureSpec, validation_message
+from .io import MANIFEST_DTYPES, PAIR, PRECISIONS
+
 __all__ = [
     "SCHEMA_VERSION", "MANIFEST", "SIGNATURE", "PackError", "TensorInfo", "ModelEntry", "Manifest",
     "load_manifest", "manifest_json_schema", "PACK_NAME", "pack_kind", "read_manifest_json",
@@ -47,7 +50,8 @@ def _pack_name(v: str) -> str:
 
 
 PackName = Annotated[str, AfterValidator(_pack_name)]  # the name field of every manifest kind
-ROLES = ("adapter", "reverter")
+ROLES = PAIR.roles
+_PAIR_KEYS = {key: (role, twin and twin.key) for key, role, twin in PAIR.keys()}  # model key -> (role, twin)
 
 
 class PackError(ValueError):
@@ -58,19 +62,9 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class Spec(_Strict):
-    channels: int = Field(gt=0)
-    height: int = Field(gt=0)
-    width: int = Field(gt=0)
-    x_min: float
-    y_min: float
-    x_max: float
-    y_max: float
-
-
 class TensorInfo(_Strict):
     name: str
-    dtype: Literal["float32", "float16"]
+    dtype: Literal[MANIFEST_DTYPES]
     shape: list[int]  # -1: dynamic batch axis
 
     @field_validator("shape")
@@ -88,11 +82,11 @@ class ModelEntry(_Strict):
     opset: int = Field(ge=17)
     # fp16-weights: fp16 initializers cast to fp32; I/O and compute fp32. int8-qdq: onnxruntime static
     # quantization (QuantizeLinear/DequantizeLinear around int8 operators); I/O fp32
-    precision: Literal["fp32", "fp16-weights", "int8-qdq"]
+    precision: Literal[PRECISIONS]
     input: TensorInfo
     output: TensorInfo
-    input_spec: Spec
-    output_spec: Spec
+    input_spec: FeatureSpec
+    output_spec: FeatureSpec
     num_parameters: int = Field(ge=0)
 
 
@@ -101,13 +95,13 @@ class Identity(_Strict):
     id: str
     version: str
     weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
-    feature_spec: Spec
+    feature_spec: FeatureSpec
 
 
 class AgentIdentity(_Strict):
     ref: str
     model_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
-    feature_spec: Spec
+    feature_spec: FeatureSpec
     task: Optional[str] = None
     main_metric: str
 
@@ -162,14 +156,21 @@ class Manifest(_Strict):
             if role not in self.models:
                 raise ValueError(f"models: missing {role!r}")
         for key, m in self.models.items():
-            role = key.split(".")[0]
-            if role not in ROLES:
-                raise ValueError(f"models: unknown entry {key!r} (expected adapter, reverter and their .fp16/.int8 twins)")
+            if key not in _PAIR_KEYS:
+                raise ValueError(f"models: unknown entry {key!r} (expected {', '.join(ROLES)} and their "
+                                 f"{'/'.join('.' + t.key for t in PAIR.twins)} twins)")
+            role, twin = _PAIR_KEYS[key]
+            if m.precision != PAIR.precision(twin):
+                raise ValueError(f"models.{key}: precision {m.precision!r}, expected {PAIR.precision(twin)!r}")
             if self.files.get(m.file) != m.sha256:
                 raise ValueError(f"models.{key}: file {m.file!r} is not listed in files with the same sha256")
-            want = ("local_bev", "protocol_bev") if role == "adapter" else ("protocol_bev", "local_bev")
+            io = PAIR.model(role)
+            want = (io.input.name, io.output.name)
             if (m.input.name, m.output.name) != want:
                 raise ValueError(f"models.{key}: input/output must be named {want[0]} -> {want[1]}")
+            for side, t, allowed in (("input", m.input, io.input.dtypes), ("output", m.output, io.output.dtypes)):
+                if t.dtype not in allowed:
+                    raise ValueError(f"models.{key}: {side} dtype {t.dtype!r}, expected one of {', '.join(allowed)}")
         for f in (self.golden.file, self.source.file):
             if f not in self.files:
                 raise ValueError(f"{f!r} is not listed in files")
@@ -182,12 +183,6 @@ class Manifest(_Strict):
 def manifest_json_schema() -> dict:
     """The JSON Schema of ``manifest.json`` (for tools outside Python)."""
     return Manifest.model_json_schema()
-
-
-def _first_error(exc: ValidationError) -> str:
-    e = exc.errors()[0]
-    where = ".".join(str(x) for x in e["loc"]) or "(top level)"
-    return f"{where}: {e['msg']}"
 
 
 def read_manifest_json(pack_dir: str | Path) -> dict:
@@ -223,4 +218,4 @@ def load_manifest(pack_dir: str | Path, schema: type[BaseModel] | None = None):
     try:
         return (schema or Manifest).model_validate(data)
     except ValidationError as exc:
-        raise PackError(f"{Path(pack_dir) / MANIFEST}: {_first_error(exc)}") from None
+        raise PackError(f"{Path(pack_dir) / MANIFEST}: {validation_message(exc)}") from None

@@ -42,12 +42,13 @@ from typing import Any
 
 import numpy as np
 
+from ..pack.io import PROTOCOL_BEV
 from .wire import F32_MAX, MessageError, check_shape, json_ints, json_numbers, show, strict_json, tensor_entry
 
 __all__ = ["Codec", "NAMES", "TAGS", "INDEX_KEY", "DTYPE_CODECS", "get_codec", "tag_codec", "encode_payload", "Layout",
            "read_layout", "build_feature", "message_size", "select_cells", "background"]
 
-TENSOR_KEY = "protocol_bev"
+TENSOR_KEY = PROTOCOL_BEV  # the broadcast feature is the adapter's output
 INDEX_KEY = "cell_index"
 NAMES = ("fp32", "fp16", "int8", "sparse-fp32", "sparse-fp16", "sparse-int8")
 TAGS = ("raw", "int8", "sparse", "sparse-int8")
@@ -268,6 +269,81 @@ def _bounded(what: str, nbytes: int, max_payload: int) -> None:
         raise MessageError(f"{what} would need {nbytes} bytes, more than max_payload ({max_payload})")
 
 
+def _dense_layout(shape, vtag: str, vdtype: np.dtype, offsets, codec, max_payload: int) -> tuple[tuple, tuple, int]:
+    """(dense shape, tensors, payload bytes) of a dense message; sizes bounded before any allocation."""
+    check_shape(f"{TENSOR_KEY!r} shape", shape)
+    dense = tuple(shape)
+    nbytes = math.prod(shape) * vdtype.itemsize  # Python ints: no overflow, nothing allocated
+    _bounded(f"tensor {shape} {vtag}", nbytes, max_payload)
+    if codec.quantized:
+        _bounded(f"decoded feature {shape} float32", math.prod(shape) * 4, max_payload)
+    _offsets(TENSOR_KEY, offsets, 0, nbytes, f"{shape} {vtag}")
+    return dense, ((TENSOR_KEY, vdtype, 0, nbytes),), nbytes
+
+
+def _sparse_cells(meta: dict, codec, max_payload: int) -> tuple[list, int]:
+    """The dense grid and the cell count of a sparse message's metadata, checked against each other."""
+    grid = strict_json(meta["grid"], "metadata 'grid'")
+    check_shape("metadata 'grid'", grid)
+    _, c, h, w = grid
+    if not _COUNT.fullmatch(meta["cells"]):
+        raise MessageError(f"metadata 'cells' must be a decimal integer, got {show(meta['cells'])}")
+    n = int(meta["cells"])
+    if n > h * w:
+        raise MessageError(f"metadata 'cells' is {n}, more than the {h}x{w} grid's {h * w} cells")
+    _bounded(f"decoded feature {grid} {codec.out_dtype.name}", math.prod(grid) * codec.out_dtype.itemsize, max_payload)
+    return grid, n
+
+
+def _sparse_fill(meta: dict, channels: int, codec) -> np.ndarray:
+    """The per-channel fill values of a sparse message; each must be finite in the codec's output dtype."""
+    fill = json_numbers(meta, "fill", channels)
+    if codec.out_dtype == np.float16:
+        with np.errstate(over="ignore"):
+            fill16 = fill.astype(np.float16)
+        if not np.isfinite(fill16).all():
+            i = int(np.flatnonzero(~np.isfinite(fill16))[0])
+            raise MessageError(f"metadata 'fill'[{i}] = {fill[i]} overflows float16")
+    return fill
+
+
+def _sparse_layout(header: dict, meta: dict, shape, vtag: str, vdtype: np.dtype, offsets, codec, max_payload: int,
+                   extra: dict[str, Any]) -> tuple[tuple, tuple, int]:
+    """(dense shape, tensors, payload bytes) of a sparse message (values then cell indices); adds ``cells`` and
+    ``fill`` to ``extra``. Sizes bounded before any allocation."""
+    grid, n = _sparse_cells(meta, codec, max_payload)
+    _, c, h, w = grid
+    if shape != [1, c, n] or any(type(d) is not int for d in shape):
+        raise MessageError(f"{TENSOR_KEY!r} shape must be [1, C, cells] = [1, {c}, {n}] (from 'grid' and 'cells'), got {show(shape)}")
+    itag = _index_tag(h * w)
+    got, idtype, ishape, ioffsets = tensor_entry(header, INDEX_KEY, {t: _DTYPES[t] for t in ("U16", "U32")})
+    if got != itag:
+        raise MessageError(f"{INDEX_KEY!r} dtype must be {itag!r} for a {h}x{w} grid, got {got!r}")
+    if ishape != [n] or any(type(d) is not int for d in ishape):
+        raise MessageError(f"{INDEX_KEY!r} shape must be [cells] = [{n}], got {show(ishape)}")
+    vbytes, ibytes = c * n * vdtype.itemsize, n * idtype.itemsize
+    nbytes = vbytes + ibytes
+    _bounded(f"tensors of {n} cells", nbytes, max_payload)
+    _offsets(TENSOR_KEY, offsets, 0, vbytes, f"[1, {c}, {n}] {vtag}")
+    _offsets(INDEX_KEY, ioffsets, vbytes, ibytes, f"[{n}] {itag} after the values")
+    extra.update(cells=n, fill=_sparse_fill(meta, c, codec))
+    return tuple(grid), ((TENSOR_KEY, vdtype, 0, vbytes), (INDEX_KEY, idtype, vbytes, nbytes)), nbytes
+
+
+def _quantization(meta: dict, channels: int) -> dict[str, np.ndarray]:
+    """The per-channel scales (positive, 255 * scale finite in float32) and zero points of a quantized message."""
+    scale = json_numbers(meta, "scale", channels)
+    bad = np.flatnonzero(~(scale > 0))
+    if bad.size:
+        i = int(bad[0])
+        raise MessageError(f"metadata 'scale'[{i}] must be positive, got {scale[i]:g} (as float32)")
+    big = np.flatnonzero(scale.astype(np.float64) * 255.0 > F32_MAX)
+    if big.size:
+        i = int(big[0])
+        raise MessageError(f"metadata 'scale'[{i}] = {scale[i]:g} is too large: 255 * scale overflows float32")
+    return {"scale": scale, "zero_point": json_ints(meta, "zero_point", channels, -128, 127)}
+
+
 def read_layout(header: dict, meta: dict, max_payload: int) -> Layout:
     """The payload layout of a message whose metadata keys were checked; sizes bounded before any allocation."""
     tag = meta["codec"]
@@ -275,59 +351,11 @@ def read_layout(header: dict, meta: dict, max_payload: int) -> Layout:
     codec = _from_wire(tag, vtag)
     extra: dict[str, Any] = {}
     if not codec.sparse:
-        check_shape(f"{TENSOR_KEY!r} shape", shape)
-        dense = tuple(shape)
-        nbytes = math.prod(shape) * vdtype.itemsize  # Python ints: no overflow, nothing allocated
-        _bounded(f"tensor {shape} {vtag}", nbytes, max_payload)
-        if codec.quantized:
-            _bounded(f"decoded feature {shape} float32", math.prod(shape) * 4, max_payload)
-        _offsets(TENSOR_KEY, offsets, 0, nbytes, f"{shape} {vtag}")
-        tensors = ((TENSOR_KEY, vdtype, 0, nbytes),)
+        dense, tensors, nbytes = _dense_layout(shape, vtag, vdtype, offsets, codec, max_payload)
     else:
-        grid = strict_json(meta["grid"], "metadata 'grid'")
-        check_shape("metadata 'grid'", grid)
-        _, c, h, w = grid
-        dense = tuple(grid)
-        if not _COUNT.fullmatch(meta["cells"]):
-            raise MessageError(f"metadata 'cells' must be a decimal integer, got {show(meta['cells'])}")
-        n = int(meta["cells"])
-        if n > h * w:
-            raise MessageError(f"metadata 'cells' is {n}, more than the {h}x{w} grid's {h * w} cells")
-        _bounded(f"decoded feature {grid} {codec.out_dtype.name}", math.prod(grid) * codec.out_dtype.itemsize, max_payload)
-        if shape != [1, c, n] or any(type(d) is not int for d in shape):
-            raise MessageError(f"{TENSOR_KEY!r} shape must be [1, C, cells] = [1, {c}, {n}] (from 'grid' and 'cells'), got {show(shape)}")
-        itag = _index_tag(h * w)
-        got, idtype, ishape, ioffsets = tensor_entry(header, INDEX_KEY, {t: _DTYPES[t] for t in ("U16", "U32")})
-        if got != itag:
-            raise MessageError(f"{INDEX_KEY!r} dtype must be {itag!r} for a {h}x{w} grid, got {got!r}")
-        if ishape != [n] or any(type(d) is not int for d in ishape):
-            raise MessageError(f"{INDEX_KEY!r} shape must be [cells] = [{n}], got {show(ishape)}")
-        vbytes, ibytes = c * n * vdtype.itemsize, n * idtype.itemsize
-        nbytes = vbytes + ibytes
-        _bounded(f"tensors of {n} cells", nbytes, max_payload)
-        _offsets(TENSOR_KEY, offsets, 0, vbytes, f"[1, {c}, {n}] {vtag}")
-        _offsets(INDEX_KEY, ioffsets, vbytes, ibytes, f"[{n}] {itag} after the values")
-        tensors = ((TENSOR_KEY, vdtype, 0, vbytes), (INDEX_KEY, idtype, vbytes, nbytes))
-        fill = json_numbers(meta, "fill", c)
-        if codec.out_dtype == np.float16:
-            with np.errstate(over="ignore"):
-                fill16 = fill.astype(np.float16)
-            if not np.isfinite(fill16).all():
-                i = int(np.flatnonzero(~np.isfinite(fill16))[0])
-                raise MessageError(f"metadata 'fill'[{i}] = {fill[i]} overflows float16")
-        extra.update(cells=n, fill=fill)
+        dense, tensors, nbytes = _sparse_layout(header, meta, shape, vtag, vdtype, offsets, codec, max_payload, extra)
     if codec.quantized:
-        channels = dense[1]
-        scale = json_numbers(meta, "scale", channels)
-        bad = np.flatnonzero(~(scale > 0))
-        if bad.size:
-            i = int(bad[0])
-            raise MessageError(f"metadata 'scale'[{i}] must be positive, got {scale[i]:g} (as float32)")
-        big = np.flatnonzero(scale.astype(np.float64) * 255.0 > F32_MAX)
-        if big.size:
-            i = int(big[0])
-            raise MessageError(f"metadata 'scale'[{i}] = {scale[i]:g} is too large: 255 * scale overflows float32")
-        extra.update(scale=scale, zero_point=json_ints(meta, "zero_point", channels, -128, 127))
+        extra.update(_quantization(meta, dense[1]))
     return Layout(codec, dense, tensors, nbytes, **extra)
 
 

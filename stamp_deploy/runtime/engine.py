@@ -33,6 +33,7 @@ from ..atomic import sha256_bytes
 from ..geometry.grid import warp_features_np
 from ..geometry.pose import bev_affine_theta, relative_transform
 from ..pack.integrity import require_intact
+from ..pack.io import DTYPES, MANIFEST_DTYPES, PAIR
 from ..pack.manifest import Manifest, ModelEntry, PackError
 from ..spec import FeatureSpec
 from .codecs import DTYPE_CODECS
@@ -43,7 +44,7 @@ from .sessions import new_session, use_global_pool
 
 __all__ = ["Engine", "LoadedPack", "EngineError", "Broadcast", "PRECISIONS"]
 
-PRECISIONS = {"fp32": "", "fp16": ".fp16", "int8": ".int8"}  # which models of a pack an engine runs
+PRECISIONS = {"fp32": "", **{t.key: f".{t.key}" for t in PAIR.twins}}  # which models of a pack an engine runs: model key suffix
 
 
 @dataclass(frozen=True)
@@ -75,11 +76,11 @@ class LoadedPack:
 
     @property
     def local_spec(self) -> FeatureSpec:
-        return FeatureSpec.from_dict(self.manifest.agent.feature_spec.model_dump())
+        return self.manifest.agent.feature_spec
 
     @property
     def protocol_spec(self) -> FeatureSpec:
-        return FeatureSpec.from_dict(self.manifest.protocol.feature_spec.model_dump())
+        return self.manifest.protocol.feature_spec
 
 
 class Engine:
@@ -118,7 +119,7 @@ class Engine:
         manifest = require_intact(pack_dir, trust or self.trust)
         suffix = PRECISIONS[self.precision]
         entries = {}
-        for role in ("adapter", "reverter"):
+        for role in PAIR.roles:
             key = role + suffix
             if key not in manifest.models:
                 raise PackError(f"{pack_dir}: no {key} model (export it with --{self.precision})")
@@ -169,7 +170,7 @@ class Engine:
             raise EngineError(f"pack {name!r} has no model {role!r} (adapter, reverter)")
         entry = pack.entries[role]
         want = entry.input
-        if not isinstance(x, np.ndarray) or x.dtype != np.dtype(want.dtype):
+        if not isinstance(x, np.ndarray) or x.dtype != DTYPES[want.dtype].numpy:
             raise EngineError(f"{name}.{role}: input {want.name} must be {want.dtype}, got "
                               f"{x.dtype if isinstance(x, np.ndarray) else type(x).__name__}")
         if x.ndim != 4 or list(x.shape[1:]) != want.shape[1:] or (want.shape[0] != -1 and x.shape[0] != want.shape[0]) or x.shape[0] < 1:
@@ -208,7 +209,7 @@ class Engine:
         """The broadcast message's bytes (see :meth:`broadcast`); ``dtype`` float32/float16 is the raw codec of that dtype
         (the default: fp16)."""
         if dtype is not None:
-            if dtype not in ("float32", "float16"):  # a tuple: an unhashable dtype is refused here too
+            if dtype not in MANIFEST_DTYPES:  # a tuple: an unhashable dtype is refused here too
                 raise EngineError(f"dtype {dtype!r}: expected float32 or float16 (other codecs: codec=...)")
             if codec is not None and codec != DTYPE_CODECS[dtype]:
                 raise EngineError(f"dtype={dtype!r} contradicts codec={codec!r}")

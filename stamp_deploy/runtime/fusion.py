@@ -43,7 +43,7 @@ class FusionDecoderSession:
 
     @property
     def feature_spec(self) -> FeatureSpec:
-        return FeatureSpec.from_dict(self.manifest.agent.feature_spec.model_dump())
+        return self.manifest.agent.feature_spec
 
     def run(self, features: np.ndarray) -> dict[str, np.ndarray]:
         """Fuse one scene's features (ego first) and decode; raises ValueError naming what does not fit."""

@@ -12,11 +12,10 @@ __all__ = ["build_model", "spec_of"]
 
 
 def spec_of(arch: dict) -> FeatureSpec:
+    """The FeatureSpec of an architecture: a FeatureSpec (a zoo definition) or its dict (a card)."""
     fs = arch["feature_spec"]
-    if "cells" in fs:  # definitions use the square shorthand
-        from .definitions import HALF_EXTENT
-
-        return FeatureSpec.square(int(fs["channels"]), int(fs["cells"]), float(fs.get("half_extent", HALF_EXTENT)))
+    if isinstance(fs, FeatureSpec):
+        return fs
     return FeatureSpec.from_dict(fs, where="feature_spec")
 
 

@@ -22,7 +22,9 @@ different encoder families, two camera agents of different sizes.
 
 from __future__ import annotations
 
-HALF_EXTENT = 32.0
+from ..spec import FeatureSpec
+
+HALF_EXTENT = 32.0  # metres: every zoo feature map is a square grid over 64 m x 64 m centred on the agent
 
 # Zoo entries that exist only for the detection comparison (``stamp bench accuracy``): left out of
 # the default heterogeneous setting of ``stamp demo`` and ``stamp eval hetero`` (the paper's Table 3:
@@ -36,7 +38,7 @@ DEFINITIONS: dict[str, dict] = {
         "task": "detection",
         "description": "Published protocol model: PointPillars + pyramid fusion + centre-based detection.",
         "protocol": {"id": "stamp-sim", "version": "1.0"},
-        "feature_spec": {"channels": 64, "cells": 64},
+        "feature_spec": FeatureSpec.square(64, 64, HALF_EXTENT),
         "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64]}},
         "fusion": {"name": "pyramid", "args": {}},
         "head": {"name": "detection", "args": {}},
@@ -47,7 +49,7 @@ DEFINITIONS: dict[str, dict] = {
         "task": "detection",
         "description": "Compressed protocol: the protocol's architecture with a 16-channel BEV feature (4x less to send).",
         "protocol": {"id": "stamp-sim-c16", "version": "1.0"},
-        "feature_spec": {"channels": 16, "cells": 64},
+        "feature_spec": FeatureSpec.square(16, 64, HALF_EXTENT),
         "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64]}},
         "fusion": {"name": "pyramid", "args": {}},
         "head": {"name": "detection", "args": {}},
@@ -57,7 +59,7 @@ DEFINITIONS: dict[str, dict] = {
         "modality": "lidar",
         "task": "detection",
         "description": "LiDAR, SECOND-style dense voxel encoder, per-location attention fusion, detection.",
-        "feature_spec": {"channels": 128, "cells": 32},
+        "feature_spec": FeatureSpec.square(128, 32, HALF_EXTENT),
         "encoder": {"name": "voxel", "args": {}},
         "fusion": {"name": "attention", "args": {}},
         "head": {"name": "detection", "args": {}},
@@ -67,7 +69,7 @@ DEFINITIONS: dict[str, dict] = {
         "modality": "camera",
         "task": "detection",
         "description": "Four cameras, Lift-Splat-Shoot encoder, pyramid fusion, detection.",
-        "feature_spec": {"channels": 32, "cells": 64},
+        "feature_spec": FeatureSpec.square(32, 64, HALF_EXTENT),
         "encoder": {"name": "liftsplat", "args": {}},
         "fusion": {"name": "pyramid", "args": {}},
         "head": {"name": "detection", "args": {}},
@@ -77,7 +79,7 @@ DEFINITIONS: dict[str, dict] = {
         "modality": "lidar",
         "task": "static_seg",
         "description": "LiDAR, PointPillars, pyramid fusion, static BEV segmentation (road, lane).",
-        "feature_spec": {"channels": 48, "cells": 64},
+        "feature_spec": FeatureSpec.square(48, 64, HALF_EXTENT),
         "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64]}},
         "fusion": {"name": "pyramid", "args": {}},
         "head": {"name": "static_seg", "args": {"label_scale": 2, "class_weights": [1.0, 1.0, 4.0]}},
@@ -87,7 +89,7 @@ DEFINITIONS: dict[str, dict] = {
         "modality": "lidar",
         "task": "dynamic_seg",
         "description": "LiDAR, PointPillars, pyramid fusion, dynamic BEV segmentation (vehicle).",
-        "feature_spec": {"channels": 96, "cells": 32},
+        "feature_spec": FeatureSpec.square(96, 32, HALF_EXTENT),
         "encoder": {"name": "pointpillars", "args": {"pillar_channels": 32, "backbone_channels": [32, 64], "pillar_factor": 2}},
         "fusion": {"name": "pyramid", "args": {}},
         "head": {"name": "dynamic_seg", "args": {"label_scale": 2, "class_weights": [1.0, 2.0]}},
@@ -97,7 +99,7 @@ DEFINITIONS: dict[str, dict] = {
         "modality": "camera",
         "task": "detection",
         "description": "Four cameras, a small Lift-Splat-Shoot encoder (narrow image and BEV nets), pyramid fusion, detection.",
-        "feature_spec": {"channels": 16, "cells": 32},
+        "feature_spec": FeatureSpec.square(16, 32, HALF_EXTENT),
         "encoder": {"name": "liftsplat", "args": {"depth_bins": 24, "context_channels": 16, "image_channels": [8, 16, 32],
                                                   "bev_channels": [16, 32]}},
         "fusion": {"name": "pyramid", "args": {}},

@@ -5,17 +5,23 @@ it records the architecture, FeatureSpec, task, parameter count, the weights'
 file name (which carries the first 8 hex digits of its sha256, as torchvision
 does) and full digest, the training recipe and data, the wall time, and the
 metrics measured on the test split. Loading a model checks the digest first.
+
+:class:`ModelCard` is the card's schema (pydantic, like the pack manifests; its
+JSON Schema is ``docs/schemas/card.schema.json``). Unknown top-level keys are
+ignored, as they always were; the FeatureSpec refuses unknown keys.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, PrivateAttr, ValidationError, model_validator
 
 from ..atomic import sha256_file
-from ..spec import FeatureSpec
+from ..spec import FeatureSpec, validation_message
 
 __all__ = ["ZooError", "ModelCard", "zoo_dir", "list_cards", "setting_agents", "load_card", "load_model", "sha256_file", "CARD_SCHEMA_VERSION"]
 
@@ -39,30 +45,63 @@ def zoo_dir() -> Path:
     return Path(stamp_zoo.__file__).parent
 
 
-@dataclass
-class ModelCard:
+class ModelCard(BaseModel):
+    """A zoo card (``zoo/NAME.json``)."""
+
+    model_config = ConfigDict(extra="ignore", json_schema_extra={  # what _present checks beyond the field types
+        "if": {"properties": {"kind": {"const": "protocol"}}},
+        "then": {"required": ["protocol"], "properties": {"protocol": {"type": "object", "required": ["id", "version"]}}},
+    })
+
+    schema_version: Literal[1]
     name: str
-    kind: str
+    kind: Literal["protocol", "agent"]
     modality: str
     task: str
     description: str
-    architecture: dict
+    architecture: dict[str, Any]  # the zoo definition (kept as written: its feature_spec is a dict)
     feature_spec: FeatureSpec
     weights: str
     sha256: str
     file_size: int
     num_params: int
-    recipe: dict
-    training: dict
-    metrics: dict
+    recipe: dict[str, Any]
+    training: dict[str, Any]
+    metrics: dict[str, Any]
     reproduce: str
-    protocol: dict | None = None
-    schema_version: int = CARD_SCHEMA_VERSION
-    path: Path | None = field(default=None, compare=False)
+    protocol: Optional[dict[str, Any]] = None  # protocol cards: id, version and weights_sha256
+    _path: Optional[Path] = PrivateAttr(default=None)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _present(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            raise ValueError("a card must be a JSON object")
+        missing = [k for k in CARD_FIELDS if k not in data]
+        if missing:
+            raise ValueError(f"card lacks {', '.join(missing)}")
+        if data["schema_version"] != CARD_SCHEMA_VERSION:
+            raise ValueError(f"card schema {data['schema_version']} is not the supported {CARD_SCHEMA_VERSION}")
+        if data["kind"] not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {data['kind']!r}")
+        if data["kind"] == "protocol":
+            proto = data.get("protocol")
+            if not isinstance(proto, dict) or not {"id", "version"} <= set(proto):
+                raise ValueError("a protocol card needs protocol.id and protocol.version")
+        return data
+
+    @property
+    def path(self) -> Path | None:
+        """Where the card was read from or written to (not part of the card)."""
+        return self._path
+
+    @path.setter
+    def path(self, value: Path | None) -> None:
+        self._path = value
 
     def to_dict(self) -> dict:
-        d = {k: getattr(self, k) for k in CARD_FIELDS}
-        d["feature_spec"] = self.feature_spec.to_dict()
+        d = self.model_dump(exclude={"protocol"})
+        d = {k: d[k] for k in CARD_FIELDS}
         if self.protocol is not None:
             d["protocol"] = self.protocol
         return d
@@ -92,22 +131,11 @@ class ModelCard:
 
     @classmethod
     def from_dict(cls, data: dict, where: str) -> "ModelCard":
-        if not isinstance(data, dict):
-            raise ZooError(f"{where}: a card must be a JSON object")
-        missing = [k for k in CARD_FIELDS if k not in data]
-        if missing:
-            raise ZooError(f"{where}: card lacks {', '.join(missing)}")
-        if data["schema_version"] != CARD_SCHEMA_VERSION:
-            raise ZooError(f"{where}: card schema {data['schema_version']} is not the supported {CARD_SCHEMA_VERSION}")
-        if data["kind"] not in KINDS:
-            raise ZooError(f"{where}: kind must be one of {KINDS}, got {data['kind']!r}")
-        if data["kind"] == "protocol":
-            proto = data.get("protocol")
-            if not isinstance(proto, dict) or not {"id", "version"} <= set(proto):
-                raise ZooError(f"{where}: a protocol card needs protocol.id and protocol.version")
-        spec = FeatureSpec.from_dict(data["feature_spec"], where=f"{where}: feature_spec")
-        fields = {k: data[k] for k in CARD_FIELDS if k != "feature_spec"}
-        return cls(**fields, feature_spec=spec, protocol=data.get("protocol"))
+        """Validate a card's JSON object; a ZooError naming ``where`` and the field otherwise."""
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise ZooError(f"{where}: {validation_message(exc)}") from None
 
 
 def list_cards(directory: str | Path | None = None) -> list[ModelCard]:
