@@ -205,3 +205,52 @@ def test_failed_export_leaves_no_half_pack(fit_dir, tiny_zoo, tmp_path):
     export_pack(fit_dir, out, name="p2", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
     assert load_manifest(out).name == "p2" and first
     assert sorted(x.name for x in out.parent.iterdir()) == ["p"]
+
+
+def test_make_check_write_take_scenes_of_ones_own_and_give_what_export_pack_gives(fit_dir, tiny_zoo, tmp_path):
+    from stamp_deploy.export.check import check_twin
+    from stamp_deploy.export.make import load_fitted_pair, make_pack, make_twin
+    from stamp_deploy.export.write import write_pack
+    from stamp_deploy.world.dataset import first_scenes
+
+    loaded = load_fitted_pair(fit_dir, tiny_zoo["zoo"])
+    scenes = first_scenes("test", 2, root=tiny_zoo["root"])
+    made = make_pack(loaded, scenes[:1])
+    make_twin(made, "fp16")
+    with pytest.raises(ValueError, match="int8 twins need calibration features"):
+        make_twin(made, "int8")
+    with pytest.raises(PackError, match="fp16 twins were not checked"):
+        write_pack(tmp_path / "steps", loaded, made, "steps", "protocol")
+    assert not (tmp_path / "steps").exists()
+    cmp = check_twin(made, "fp16", loaded, scenes)
+    assert cmp["scenes"] == 2 and cmp["tolerance"] == 0.005 and set(cmp) >= {"fp32", "fp16", "abs_difference"}
+    steps = write_pack(tmp_path / "steps", loaded, made, "steps", "protocol")
+    whole = export_pack(fit_dir, tmp_path / "whole", name="steps", fp16=True, golden_samples=1, task_scenes=2,
+                        root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+    assert steps.model_dump(exclude={"created"}) == whole.model_dump(exclude={"created"})
+    for f in whole.files:
+        assert (tmp_path / "steps" / f).read_bytes() == (tmp_path / "whole" / f).read_bytes(), f
+
+
+def test_ensure_pack_exports_only_a_missing_or_stale_pack(fit_dir, tiny_zoo, tmp_path, monkeypatch):
+    from safetensors.numpy import load_file, save_file
+
+    from stamp_deploy.export.exporter import ensure_pack, pack_current
+
+    monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
+    said: list[str] = []
+    kw = dict(root=tiny_zoo["root"], say=said.append)
+    d = ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw)
+    assert d == tmp_path / "packs" / f"g--{A4}" and load_manifest(d).group == "g" and said == [f"exporting {fit_dir} -> {d}"]
+    before = (d / "manifest.json").stat().st_mtime_ns
+    assert ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw) == d and len(said) == 1  # current: left as it is
+    assert (d / "manifest.json").stat().st_mtime_ns == before
+    assert pack_current(d, fit_dir) and not pack_current(d, fit_dir, "fp16")  # no fp16 twins: not current for them
+    refit = tmp_path / "refit"  # the same fit with other pair weights: the pack is stale
+    shutil.copytree(fit_dir, refit)
+    weights = load_file(str(refit / "pair.safetensors"))
+    first = next(iter(weights))
+    save_file({**weights, first: weights[first] + 1}, str(refit / "pair.safetensors"))
+    assert ensure_pack(refit, tmp_path / "packs", A4, "g", **kw) == d and said[1] == f"exporting {refit} -> {d}"
+    m = load_manifest(d)
+    assert m.files[m.source.file] == sha256_file(refit / "pair.safetensors") and pack_current(d, refit)

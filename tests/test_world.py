@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from stamp_deploy.geometry.boxes import points_in_boxes
 from stamp_deploy.geometry.pose import transform_points, x_to_world
@@ -152,3 +153,31 @@ def test_collaboration_matters(tiny_dataset):
     r = coverage(SceneShards(tiny_dataset, "test"), FeatureSpec.square(1, 64, 32.0))
     assert r["gt_vehicles_in_extent"] > 50
     assert r["own_fraction"] < r["union_fraction"] - 0.03
+
+
+def test_first_scenes_generates_what_is_missing_and_reads_what_is_there(tmp_path):
+    from stamp_deploy.world.dataset import DatasetError, default_dataset, first_scenes, sample_seed
+    from stamp_deploy.world.simulate import WorldConfig
+
+    with pytest.raises(DatasetError, match="no such split"):
+        first_scenes("val", root=tmp_path)  # all of a split: read only
+    with pytest.raises(DatasetError, match="no such split"):
+        first_scenes("val", 1, root=tmp_path, generate=False)
+    done: list[int] = []
+    made = first_scenes("val", 2, root=tmp_path, progress=done.append, workers=1)
+    assert len(made) == 2 and sum(done) == 2
+    fresh = simulate_scene(sample_seed(0, "val", 1), WorldConfig())  # the embedded world at the callers' seed
+    assert made[1].scene_id == fresh.scene_id and np.array_equal(made[1].agents[0].lidar, fresh.agents[0].lidar)
+
+    shard = default_dataset(tmp_path, 0) / "val" / "shard-00000.safetensors"
+    stamp = shard.stat().st_mtime_ns, shard.stat().st_ino
+    done.clear()
+    again = first_scenes("val", 1, root=tmp_path, progress=done.append)
+    assert (shard.stat().st_mtime_ns, shard.stat().st_ino) == stamp and sum(done) == 1  # read, not generated again
+    assert [s.scene_id for s in again] == [made[0].scene_id]
+    assert np.array_equal(again[0].vehicles, made[0].vehicles)
+    assert [s.scene_id for s in first_scenes("val", root=tmp_path)] == [s.scene_id for s in made]
+    with pytest.raises(DatasetError, match="holds 2 scenes, 3 asked for"):
+        first_scenes("val", 3, root=tmp_path, generate=False)
+    with pytest.raises(ValueError, match="n must be >= 0"):
+        first_scenes("val", -1, root=tmp_path)

@@ -25,7 +25,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..world.dataset import SceneShards, default_dataset, generate_split
+from ..world.dataset import first_scenes
 from ..world.opv2v import MAP_FILE, OPV2VDataset, OPV2VFormatError
 from ..world.simulate import WorldConfig
 from .distributed import Ranks
@@ -124,14 +124,14 @@ def load_paired_data(opv2v: str | Path | None, root, seed: int, train_samples: i
         return PairedData(_Prefix(tr, n_tr), _Prefix(va, n_va), _Prefix(tr_labels, n_tr), _Prefix(va_labels, n_va),
                           identity, cache_ids)
     stage = stage or (lambda desc, total: nullcontext(lambda n=1, info=None: None))
-    data = default_dataset(root, seed)
     if ranks.is_main:
         with stage("simulating scenes", train_samples + val_samples) as advance:
-            generate_split(data, "train", train_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
-            generate_split(data, "val", val_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
+            train = first_scenes("train", train_samples, root, seed, progress=advance)
+            val = first_scenes("val", val_samples, root, seed, progress=advance)
     ranks.barrier()
-    train = SceneShards(data, "train")[:train_samples]
-    val = SceneShards(data, "val")[:val_samples]
+    if not ranks.is_main:  # rank 0 has generated them
+        train = first_scenes("train", train_samples, root, seed, generate=False)
+        val = first_scenes("val", val_samples, root, seed, generate=False)
     identity = _simulated_identity(seed, len(train), len(val))
     data_id = {"world_digest": identity["world_digest"], "dataset_seed": identity["dataset_seed"]}
     return PairedData(train, val, train, val, identity, {"train": data_id, "val": data_id})

@@ -10,37 +10,35 @@ test scenes (collaborative and ego alone); ``stamp verify`` replays them.
 
 from __future__ import annotations
 
-import datetime as dt
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import onnx
-import onnxruntime
 import torch
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import load_file
 from torch import nn
 
-from .. import __version__
 from ..atomic import atomic_dir, sha256_file, write_bytes, write_text
 from ..cfa.cache import model_digest
 from ..cfa.job import fit_dir_name
-from ..models.resolve import resolve_agent
-from ..pack.agent_manifest import AGENT_INPUT, AGENT_MODEL, AgentManifest
+from ..pack.agent_manifest import AgentManifest
 from ..pack.integrity import graph_io
-from ..pack.manifest import MANIFEST, PACK_NAME, PackError
+from ..pack.io import AGENT_INPUT, AGENT_MODEL, AGENTS_AXIS
+from ..pack.manifest import MANIFEST, PackError
 from ..runtime.sessions import new_session
-from ..world.dataset import SceneShards, default_dataset, generate_split
+from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
-from ..world.simulate import WorldConfig
+from ..zoo.resolve import resolve_agent
 from .onnx_graph import OPSET, count_parameters, export_module
 from .parity import FP32_ATOL, difference
+from .write import GOLDEN_FILE, check_pack_name, created_now, save_golden, tool_versions
 
-__all__ = ["FusionDecoder", "AGENTS_ROOT", "export_agent_pack", "agent_parity_report", "agent_pack_current", "scene_input"]
+__all__ = ["FusionDecoder", "AGENTS_ROOT", "AgentGraph", "make_agent_pack", "check_agent_pack", "write_agent_pack",
+           "export_agent_pack", "ensure_agent_pack", "agent_parity_report", "agent_pack_current", "scene_input"]
 
 AGENTS_ROOT = Path("exports") / "agents"
-GOLDEN_FILE = "golden.safetensors"
-MAX_AGENTS = 64
 
 
 class FusionDecoder(nn.Module):
@@ -78,6 +76,91 @@ def _torch_outputs(agent, names: list[str], x: np.ndarray) -> list[np.ndarray]:
     return [out[k].numpy() for k in names]
 
 
+def _replay(sess, golden: dict[str, np.ndarray], names: list[str], samples: int, label: str) -> dict:
+    """onnxruntime on each golden input against its recorded torch outputs: ``{"LABELi (n agents) output": difference}``."""
+    checks = {}
+    for i in range(samples):
+        x = golden[f"sample{i}.{AGENT_INPUT}"]
+        for k, got in zip(names, sess.run(None, {AGENT_INPUT: x})):
+            checks[f"{label}{i} ({len(x)} agents) {k}"] = difference(golden[f"sample{i}.{k}"], got)
+    return checks
+
+
+@dataclass
+class AgentGraph:
+    """What making an agent pack gives: the ONNX graph and golden samples (inputs with their torch outputs);
+    checking adds ``checks``."""
+
+    graph: onnx.ModelProto
+    blob: bytes
+    names: list[str]  # the head's outputs, in the graph's order
+    golden: dict[str, np.ndarray]
+    samples: int
+    golden_split: str
+    checks: dict | None = None
+
+
+def make_agent_pack(agent, scenes: Sequence, stage: Callable[[str], None] | None = None,
+                    golden_split: str = "test") -> AgentGraph:
+    """``agent``'s fusion + decoder in ONNX, and golden samples from ``scenes`` (each collaborative and ego alone)."""
+    inputs = [x for scene in scenes for x in scene_input(agent, scene)]
+    with torch.no_grad():
+        names = list(agent.decode(agent.fusion(torch.from_numpy(inputs[0]), None)))
+    (stage or (lambda msg: None))("exporting fusion + decoder to ONNX")
+    example = torch.from_numpy(inputs[0] if len(inputs[0]) > 1 else np.repeat(inputs[0], 2, axis=0))
+    graph = export_module(FusionDecoder(agent, names), example, AGENT_INPUT, names, axis=AGENTS_AXIS.name,
+                          max_axis=AGENTS_AXIS.max)
+    golden: dict[str, np.ndarray] = {}
+    for i, x in enumerate(inputs):
+        golden[f"sample{i}.{AGENT_INPUT}"] = x
+        golden.update({f"sample{i}.{k}": r for k, r in zip(names, _torch_outputs(agent, names, x))})
+    return AgentGraph(graph, graph.SerializeToString(), names, golden, len(inputs), golden_split)
+
+
+def check_agent_pack(made: AgentGraph, agent_ref: str) -> dict:
+    """onnxruntime against torch on the golden samples, recorded in ``made.checks`` and returned;
+    :class:`PackError` beyond the fp32 tolerance."""
+    checks = _replay(new_session(made.blob), made.golden, made.names, made.samples, "sample")
+    worst = max(d["max_abs"] for d in checks.values())
+    if worst > FP32_ATOL:
+        raise PackError(f"{agent_ref}: onnxruntime differs from torch by {worst:.2e} (> {FP32_ATOL}) on the golden samples")
+    made.checks = checks
+    return checks
+
+
+def _agent_manifest_data(name: str, agent_ref: str, agent, made: AgentGraph, files: dict[str, str]) -> dict:
+    iname, idtype, ishape = graph_io(made.graph.graph.input[0])
+    outputs = [dict(zip(("name", "dtype", "shape"), graph_io(vi))) for vi in made.graph.graph.output]
+    return {
+        "schema_version": 1, "kind": "agent", "name": name, "created": created_now(),
+        "agent": {"ref": agent_ref, "model_sha256": model_digest(agent), "feature_spec": agent.feature_spec.to_dict(),
+                  "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
+        "model": {"file": AGENT_MODEL, "sha256": files[AGENT_MODEL], "size_bytes": len(made.blob), "opset": OPSET,
+                  "input": {"name": iname, "dtype": idtype, "shape": ishape}, "outputs": outputs,
+                  "max_agents": AGENTS_AXIS.max, "num_parameters": count_parameters(made.graph)},
+        "files": files,
+        "golden": {"file": GOLDEN_FILE, "samples": made.samples, "split": made.golden_split},
+        "parity": {"tolerance": f"max_abs <= {FP32_ATOL}", "checks": made.checks},
+        "tools": tool_versions(),
+    }
+
+
+def write_agent_pack(out_dir: str | Path, name: str, agent_ref: str, agent, made: AgentGraph,
+                     stage: Callable[[str], None] | None = None) -> AgentManifest:
+    """The agent pack folder ``out_dir`` of a checked ``made``; returns its (validated) manifest."""
+    check_pack_name(name)
+    if made.checks is None:
+        raise PackError(f"{name}: the agent graph was not checked against torch (export.agent_pack.check_agent_pack); not writing it")
+    with atomic_dir(out_dir) as tmp:
+        (stage or (lambda msg: None))("writing the agent pack")
+        write_bytes(tmp / AGENT_MODEL, made.blob)
+        save_golden(tmp / GOLDEN_FILE, made.golden)
+        files = {AGENT_MODEL: sha256_file(tmp / AGENT_MODEL), GOLDEN_FILE: sha256_file(tmp / GOLDEN_FILE)}
+        manifest = AgentManifest.model_validate(_agent_manifest_data(name, agent_ref, agent, made, files))
+        write_text(tmp / MANIFEST, manifest.to_json())
+    return manifest
+
+
 def export_agent_pack(
     agent_ref: str,
     out_dir: str | Path | None = None,
@@ -90,73 +173,31 @@ def export_agent_pack(
 ) -> AgentManifest:
     """Export ``agent_ref``'s fusion + decoder to ``out_dir`` (default ``exports/agents/NAME``); returns the manifest.
 
-    Fails (writing nothing) when onnxruntime differs from torch by more than
-    the fp32 tolerance on any golden input."""
+    The golden samples come from the embedded world's test split (``root``,
+    ``seed``; generated where missing). Fails (writing nothing) when
+    onnxruntime differs from torch by more than the fp32 tolerance on any
+    golden input."""
     stage = stage or (lambda msg: None)
     agent = resolve_agent(agent_ref, zoo).eval()
     _check_exportable(agent, agent_ref)
-    name = name or fit_dir_name(agent_ref)
-    if not PACK_NAME.match(name):
-        raise PackError(f"pack name {name!r}: use letters, digits, '_', '.', '-' (at most 128)")
+    name = check_pack_name(name or fit_dir_name(agent_ref))
     out_dir = Path(out_dir) if out_dir is not None else AGENTS_ROOT / name
-
     stage("golden samples from the test split")
-    data = default_dataset(root, seed)
-    generate_split(data, "test", golden_scenes, WorldConfig(), seed=seed, workers=2)
-    scenes = SceneShards(data, "test")[:golden_scenes]
-    inputs = [x for scene in scenes for x in scene_input(agent, scene)]
-    spec = agent.feature_spec
-    with torch.no_grad():
-        names = list(agent.decode(agent.fusion(torch.from_numpy(inputs[0]), None)))
-
-    stage("exporting fusion + decoder to ONNX")
-    example = torch.from_numpy(inputs[0] if len(inputs[0]) > 1 else np.repeat(inputs[0], 2, axis=0))
-    graph = export_module(FusionDecoder(agent, names), example, AGENT_INPUT, names, axis="agents", max_axis=MAX_AGENTS)
-    blob = graph.SerializeToString()
-
+    made = make_agent_pack(agent, first_scenes("test", golden_scenes, root, seed), stage)
     stage("checking onnxruntime against torch")
-    sess = new_session(blob)
-    golden: dict[str, np.ndarray] = {}
-    checks = {}
-    for i, x in enumerate(inputs):
-        ref = _torch_outputs(agent, names, x)
-        got = sess.run(None, {AGENT_INPUT: x})
-        golden[f"sample{i}.{AGENT_INPUT}"] = x
-        for k, r, g in zip(names, ref, got):
-            golden[f"sample{i}.{k}"] = r
-            checks[f"sample{i} ({len(x)} agents) {k}"] = difference(r, g)
-    worst = max(d["max_abs"] for d in checks.values())
-    if worst > FP32_ATOL:
-        raise PackError(f"{agent_ref}: onnxruntime differs from torch by {worst:.2e} (> {FP32_ATOL}) on the golden samples")
+    check_agent_pack(made, agent_ref)
+    return write_agent_pack(out_dir, name, agent_ref, agent, made, stage)
 
-    outputs = []
-    for vi in graph.graph.output:
-        oname, dtype, shape = graph_io(vi)
-        outputs.append({"name": oname, "dtype": dtype, "shape": shape})
-    iname, idtype, ishape = graph_io(graph.graph.input[0])
-    with atomic_dir(out_dir) as tmp:
-        stage("writing the agent pack")
-        write_bytes(tmp / AGENT_MODEL, blob)
-        save_file({k: np.ascontiguousarray(v) for k, v in golden.items()}, str(tmp / GOLDEN_FILE))
-        files = {AGENT_MODEL: sha256_file(tmp / AGENT_MODEL), GOLDEN_FILE: sha256_file(tmp / GOLDEN_FILE)}
-        manifest = AgentManifest.model_validate({
-            "schema_version": 1,
-            "kind": "agent",
-            "name": name,
-            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-            "agent": {"ref": agent_ref, "model_sha256": model_digest(agent), "feature_spec": spec.to_dict(),
-                      "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
-            "model": {"file": AGENT_MODEL, "sha256": files[AGENT_MODEL], "size_bytes": len(blob), "opset": OPSET,
-                      "input": {"name": iname, "dtype": idtype, "shape": ishape}, "outputs": outputs,
-                      "max_agents": MAX_AGENTS, "num_parameters": count_parameters(graph)},
-            "files": files,
-            "golden": {"file": GOLDEN_FILE, "samples": len(inputs), "split": "test"},
-            "parity": {"tolerance": f"max_abs <= {FP32_ATOL}", "checks": checks},
-            "tools": {"stamp": __version__, "torch": torch.__version__, "onnx": onnx.__version__,
-                      "onnxruntime": onnxruntime.__version__},
-        })
-        write_text(tmp / MANIFEST, manifest.to_json())
-    return manifest
+
+def ensure_agent_pack(agent_ref: str, agent, agents_root: str | Path | None = None, root=None, seed: int = 0,
+                      say: Callable[[str], None] | None = None) -> Path:
+    """``agents_root/NAME`` (default ``exports/agents``): ``agent``'s agent pack, exported first when missing or
+    made from other weights (told to ``say``)."""
+    pack_dir = Path(agents_root or AGENTS_ROOT) / Path(agent_ref).name
+    if not agent_pack_current(pack_dir, agent):
+        (say or (lambda msg: None))(f"exporting {agent_ref}'s fusion + decoder -> {pack_dir}")
+        export_agent_pack(agent_ref, pack_dir, root=root, seed=seed)
+    return pack_dir
 
 
 @torch.no_grad()
@@ -168,11 +209,7 @@ def agent_parity_report(pack_dir: str | Path, manifest: AgentManifest, agent_cou
     sess = new_session(pack_dir / m.file)
     golden = load_file(str(pack_dir / manifest.golden.file))
     names = [o.name for o in m.outputs]
-    checks = {}
-    for i in range(manifest.golden.samples):
-        x = golden[f"sample{i}.{AGENT_INPUT}"]
-        for k, g in zip(names, sess.run(None, {AGENT_INPUT: x})):
-            checks[f"golden {i} ({len(x)} agents) {k}"] = difference(golden[f"sample{i}.{k}"], g)
+    checks = _replay(sess, golden, names, manifest.golden.samples, "golden ")
     torch_note = None
     try:
         agent = resolve_agent(manifest.agent.ref, zoo).eval()

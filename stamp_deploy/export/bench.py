@@ -99,43 +99,53 @@ def _pack_copies(pack_dir, out_dir, n: int) -> list:
     return out
 
 
-def runtime_bench(pack_dir=None, threads: int = 2, runs: int = 10, packs: int = 32) -> dict:
-    """Latency of adapter/reverter at the paper's shapes in onnxruntime vs torch eager, against the
-    compute floor measured in the same run; with a pack: memory per loaded pack, load time, HTTP round trip."""
+def _model_latency(module: torch.nn.Module, spec: FeatureSpec, rate: float, runs: int) -> dict:
+    """One model at batch 1: torch eager, onnxruntime fp32 and fp16-weight latency, against the compute floor at ``rate``."""
+    from ..runtime.sessions import new_session
+
+    x = torch.randn(1, spec.channels, spec.height, spec.width)
+    g = export_module(module, x, "in", "out")
+    s32, s16 = new_session(g.SerializeToString()), new_session(fp16_weights(g).SerializeToString())
+    xn = x.numpy()
+    flops = conv_flops(module, x)
+    floor_ms = flops / (rate * 1e9) * 1e3
+    with torch.inference_mode():
+        eager = _median_ms(lambda: module(x), runs)
+    ort32 = _median_ms(lambda: s32.run(None, {"in": xn}), runs)
+    ort16 = _median_ms(lambda: s16.run(None, {"in": xn}), runs)
+    return {
+        "input": list(x.shape), "gflop": round(flops / 1e9, 3), "floor_ms": round(floor_ms, 2),
+        "torch_eager_ms": round(eager, 2), "onnxruntime_fp32_ms": round(ort32, 2), "onnxruntime_fp16_weights_ms": round(ort16, 2),
+        "onnxruntime_over_floor": round(ort32 / floor_ms, 2), "torch_over_onnxruntime": round(eager / ort32, 2),
+        "fp16_over_fp32": round(ort16 / ort32, 2),
+    }
+
+
+def _http_ms(engine, entry, x, runs: int) -> float | None:
+    """Median KServe v2 round trip of ``bench00.adapter`` through ``stamp serve`` (None without tritonclient)."""
+    from ..runtime.server import StampServer
+
+    try:
+        import tritonclient.http as http
+    except ImportError:
+        return None
+    with StampServer(engine, port=0) as server:
+        server.start()
+        c = http.InferenceServerClient(url=server.url.split("://", 1)[1])
+        inp = http.InferInput(entry.input.name, list(x.shape), "FP32")
+        inp.set_data_from_numpy(x, binary_data=True)
+        req = [http.InferRequestedOutput(entry.output.name, binary_data=True)]
+        return _median_ms(lambda: c.infer("bench00.adapter", [inp], outputs=req), runs)
+
+
+def _packs_bench(pack_dir, threads: int, runs: int, packs: int) -> dict:
+    """``packs`` copies of the pack in one engine: memory per loaded pack, load time, in-process and HTTP latency."""
     import tempfile
     import time
 
     import numpy as np
 
-    from ..runtime.sessions import new_session, use_global_pool
-
-    use_global_pool(threads)
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    pair = AdapterReverterPair(PAPER_LOCAL, PAPER_PROTOCOL).eval()
-    rate = matmul_gflops(threads)
-    out: dict = {"threads": threads, "runs": runs, "matmul_gflops_fp32": round(rate, 1), "models": {}}
-    for role, module, spec in (("adapter", pair.adapter, PAPER_LOCAL), ("reverter", pair.reverter, PAPER_PROTOCOL)):
-        x = torch.randn(1, spec.channels, spec.height, spec.width)
-        g = export_module(module, x, "in", "out")
-        s32, s16 = new_session(g.SerializeToString()), new_session(fp16_weights(g).SerializeToString())
-        xn = x.numpy()
-        flops = conv_flops(module, x)
-        floor_ms = flops / (rate * 1e9) * 1e3
-        with torch.inference_mode():
-            eager = _median_ms(lambda: module(x), runs)
-        ort32 = _median_ms(lambda: s32.run(None, {"in": xn}), runs)
-        ort16 = _median_ms(lambda: s16.run(None, {"in": xn}), runs)
-        out["models"][role] = {
-            "input": list(x.shape), "gflop": round(flops / 1e9, 3), "floor_ms": round(floor_ms, 2),
-            "torch_eager_ms": round(eager, 2), "onnxruntime_fp32_ms": round(ort32, 2), "onnxruntime_fp16_weights_ms": round(ort16, 2),
-            "onnxruntime_over_floor": round(ort32 / floor_ms, 2), "torch_over_onnxruntime": round(eager / ort32, 2),
-            "fp16_over_fp32": round(ort16 / ort32, 2),
-        }
-    if pack_dir is None:
-        return out
     from ..runtime.engine import Engine
-    from ..runtime.server import StampServer
 
     with tempfile.TemporaryDirectory() as tmp:
         copies = _pack_copies(pack_dir, tmp, packs)
@@ -156,20 +166,8 @@ def runtime_bench(pack_dir=None, threads: int = 2, runs: int = 10, packs: int = 
             engine.run(name, "reverter", np.zeros((1, *first.entries["reverter"].input.shape[1:]), np.float32))
         rss_run = _rss_mib()
         inproc = _median_ms(lambda: engine.run("bench00", "adapter", x), runs)
-        http_ms = None
-        try:
-            import tritonclient.http as http
-        except ImportError:
-            pass
-        else:
-            with StampServer(engine, port=0) as server:
-                server.start()
-                c = http.InferenceServerClient(url=server.url.split("://", 1)[1])
-                inp = http.InferInput(entry.input.name, list(x.shape), "FP32")
-                inp.set_data_from_numpy(x, binary_data=True)
-                req = [http.InferRequestedOutput(entry.output.name, binary_data=True)]
-                http_ms = _median_ms(lambda: c.infer("bench00.adapter", [inp], outputs=req), runs)
-        out["packs"] = {
+        http_ms = _http_ms(engine, entry, x, runs)
+        return {
             "pack": str(pack_dir), "loaded": packs, "shapes": {"adapter": entry.input.shape, "reverter": first.entries["reverter"].input.shape},
             "load_s_total": round(load_s, 2), "load_ms_per_pack": round(load_s / packs * 1e3, 1),
             "rss_mib": {"before": round(rss0, 1), "one_pack": round(rss1, 1), "all_loaded": round(rss_n, 1), "after_running_all": round(rss_run, 1)},
@@ -178,4 +176,21 @@ def runtime_bench(pack_dir=None, threads: int = 2, runs: int = 10, packs: int = 
             "in_process_ms": round(inproc, 2), "http_round_trip_ms": None if http_ms is None else round(http_ms, 2),
             "http_over_in_process": None if http_ms is None else round(http_ms / inproc, 2),
         }
+
+
+def runtime_bench(pack_dir=None, threads: int = 2, runs: int = 10, packs: int = 32) -> dict:
+    """Latency of adapter/reverter at the paper's shapes in onnxruntime vs torch eager, against the
+    compute floor measured in the same run; with a pack: memory per loaded pack, load time, HTTP round trip."""
+    from ..runtime.sessions import use_global_pool
+
+    use_global_pool(threads)
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    pair = AdapterReverterPair(PAPER_LOCAL, PAPER_PROTOCOL).eval()
+    rate = matmul_gflops(threads)
+    out: dict = {"threads": threads, "runs": runs, "matmul_gflops_fp32": round(rate, 1), "models": {}}
+    for role, module, spec in (("adapter", pair.adapter, PAPER_LOCAL), ("reverter", pair.reverter, PAPER_PROTOCOL)):
+        out["models"][role] = _model_latency(module, spec, rate, runs)
+    if pack_dir is not None:
+        out["packs"] = _packs_bench(pack_dir, threads, runs, packs)
     return out

@@ -31,15 +31,12 @@ from safetensors.numpy import load_file
 
 from ..cfa.translator import AdapterReverterPair
 from ..models.train import load_weights
+from ..pack.io import FP16_RTOL, FP32_ATOL, LOCAL_BEV, PROTOCOL_BEV, TASK_TOLERANCE
 from ..pack.manifest import Manifest
 from ..runtime.sessions import new_session
 
 __all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "difference", "parity_report", "task_metrics", "task_comparison",
            "int8_task_report"]
-
-FP32_ATOL = 1e-4
-FP16_RTOL = 1e-2
-TASK_TOLERANCE = 0.005
 
 
 def difference(ref: np.ndarray, out: np.ndarray) -> dict:
@@ -112,8 +109,8 @@ def task_metrics(models: dict[str, bytes | str | Path], agent, protocol, scenes)
         sub = FeatureBatch.of_agents(batch, [0])
         f_local = agent.encode(batch)[0:1].numpy()
         f_proto = protocol.encode(batch)[0:1].numpy()
-        adapted = torch.from_numpy(adapter.run(None, {"local_bev": f_local})[0])
-        reverted = torch.from_numpy(reverter.run(None, {"protocol_bev": f_proto})[0])
+        adapted = torch.from_numpy(adapter.run(None, {LOCAL_BEV: f_local})[0])
+        reverted = torch.from_numpy(reverter.run(None, {PROTOCOL_BEV: f_proto})[0])
         protocol.update_metric(acc_p, protocol.predict(protocol.decode(protocol.fuse(adapted, sub))), sub)
         agent.update_metric(acc_a, agent.predict(agent.decode(agent.fuse(reverted, sub))), sub)
     return {"scenes": len(scenes),
@@ -138,11 +135,10 @@ def int8_task_report(pack_dir: str | Path, manifest: Manifest, scenes: int = 20,
     ``scenes`` test scenes with the zoo's agent and protocol (refused if they are not the pack's weights)."""
     from ..cfa.cache import model_digest
     from ..cfa.job import load_protocol
-    from ..models.resolve import resolve_agent
+    from ..zoo.resolve import resolve_agent
     from ..pack.manifest import PackError
-    from ..world.dataset import SceneShards, default_dataset, generate_split
-    from ..world.simulate import WorldConfig
-    from .quantize import INT8_TASK_TOLERANCE
+    from ..world.dataset import first_scenes
+    from ..pack.io import INT8_TASK_TOLERANCE
 
     pack_dir = Path(pack_dir)
     if "adapter.int8" not in manifest.models:
@@ -154,9 +150,7 @@ def int8_task_report(pack_dir: str | Path, manifest: Manifest, scenes: int = 20,
     if model_digest(agent) != manifest.agent.model_sha256:
         raise PackError(f"{pack_dir}: exported for other weights of agent {manifest.agent.ref}; cannot measure its task metric")
     agent.eval(), protocol.eval()
-    data = default_dataset(root, seed)
-    generate_split(data, "test", scenes, WorldConfig(), seed=seed, workers=2)
-    test = SceneShards(data, "test")[:scenes]
+    test = first_scenes("test", scenes, root, seed)
     files = {k: pack_dir / manifest.models[k].file for k in ("adapter", "reverter", "adapter.int8", "reverter.int8")}
     return task_comparison({"adapter": files["adapter"], "reverter": files["reverter"]},
                            {"adapter": files["adapter.int8"], "reverter": files["reverter.int8"]},

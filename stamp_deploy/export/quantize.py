@@ -28,11 +28,15 @@ import onnx
 from onnx import numpy_helper
 
 from ..pack.integrity import DEFAULT_DOMAINS
+from ..pack.io import INT8_TASK_TOLERANCE
 
 __all__ = ["INT8_TASK_TOLERANCE", "INT8_RECIPE", "calibration_features", "quantize_int8", "count_stored_values", "int8_bench"]
 
-INT8_TASK_TOLERANCE = 0.01
-INT8_RECIPE = {"format": "QDQ", "weights": "int8, per output channel", "activations": "uint8, per tensor",
+# Weights use 7 of their 8 bits (onnxruntime's reduce_range): its U8S8 kernels on x86 CPUs without VNNI sum pairs of
+# uint8 x int8 products in int16 (VPMADDUBSW), which saturates with full-range weights, so the same twin was less
+# accurate there than on a VNNI CPU; with 7-bit weights no pair can saturate, on any x86 CPU.
+INT8_RECIPE = {"format": "QDQ", "weights": "int8 with 7-bit range (reduce_range), per output channel",
+               "activations": "uint8, per tensor",
                "calibration": "MinMax over real features of the training split", "preprocess": "quant_pre_process"}
 
 
@@ -94,7 +98,7 @@ def _quantize_folder(folder: Path) -> None:
     name = onnx.load(str(src), load_external_data=False).graph.input[0].name
     quant_pre_process(str(src), str(pre))
     quantize_static(str(pre), str(out), _Reader(name, [x[i : i + 1] for i in range(len(x))]), quant_format=QuantFormat.QDQ,
-                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    per_channel=True, reduce_range=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                     calibrate_method=CalibrationMethod.MinMax)
 
 
@@ -138,18 +142,59 @@ def count_stored_values(model: onnx.ModelProto) -> int:
     return total
 
 
+def _timed(fp32: bytes, int8: bytes, x: np.ndarray, name: str, runs: int) -> dict:
+    """Bytes and median onnxruntime latency of an fp32 graph and its int8 twin on input ``x``."""
+    from ..runtime.sessions import new_session
+    from .bench import _median_ms
+
+    s32, s8 = new_session(fp32), new_session(int8)
+    ms32 = _median_ms(lambda: s32.run(None, {name: x}), runs)
+    ms8 = _median_ms(lambda: s8.run(None, {name: x}), runs)
+    return {"fp32_bytes": len(fp32), "int8_bytes": len(int8), "int8_over_fp32_bytes": round(len(int8) / len(fp32), 3),
+            "fp32_ms": round(ms32, 2), "int8_ms": round(ms8, 2), "int8_speedup": round(ms32 / ms8, 2)}
+
+
+def _paper_shapes_int8(runs: int, calib: int) -> dict:
+    """A fresh pair at the paper's shapes, its int8 twins calibrated on random inputs (timing only)."""
+    import torch
+
+    from ..cfa.translator import AdapterReverterPair
+    from .bench import PAPER_LOCAL, PAPER_PROTOCOL
+    from .onnx_graph import export_module
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    out = {}
+    pair = AdapterReverterPair(PAPER_LOCAL, PAPER_PROTOCOL).eval()
+    for role, module, spec in (("adapter", pair.adapter, PAPER_LOCAL), ("reverter", pair.reverter, PAPER_PROTOCOL)):
+        shape = (1, spec.channels, spec.height, spec.width)
+        g = export_module(module, torch.randn(*shape), "in", "out")
+        samples = [rng.standard_normal(shape, dtype=np.float32) for _ in range(calib)]
+        q = quantize_int8(g, samples)
+        out[role] = {"input": list(shape), **_timed(g.SerializeToString(), q.SerializeToString(), samples[0], "in", runs)}
+    return out
+
+
+def _pack_int8(pack_dir: Path, m, runs: int) -> dict:
+    """A pack's fp32 models and int8 twins on its golden input, with the task metrics recorded at export."""
+    from safetensors.numpy import load_file
+
+    golden = load_file(str(pack_dir / m.golden.file))
+    out = {"pack": str(pack_dir), "models": {}, "task_metric": m.int8["task_metric"], "calibration": m.int8["calibration_data"]}
+    for role in ("adapter", "reverter"):
+        e32, e8 = m.models[role], m.models[f"{role}.int8"]
+        x = golden[f"{role}.input"][0:1]
+        out["models"][role] = {"input": list(x.shape), **_timed((pack_dir / e32.file).read_bytes(),
+                                                                (pack_dir / e8.file).read_bytes(), x, e32.input.name, runs)}
+    return out
+
+
 def int8_bench(pack_dir=None, threads: int = 2, runs: int = 20, calib: int = 4) -> dict:
     """int8 against fp32 in the same run: ONNX bytes and onnxruntime latency of adapter and reverter at the
     paper's shapes (a fresh pair, calibrated on random inputs: timing only) and, with a pack holding int8
     twins, of that pack's models on its golden input, with the task metrics recorded at export."""
-    import torch
-    from safetensors.numpy import load_file
-
-    from ..cfa.translator import AdapterReverterPair
     from ..pack.manifest import load_manifest
-    from ..runtime.sessions import new_session, use_global_pool
-    from .bench import PAPER_LOCAL, PAPER_PROTOCOL, _median_ms
-    from .onnx_graph import export_module
+    from ..runtime.sessions import use_global_pool
 
     m = None
     if pack_dir is not None:  # refuse a pack without int8 twins before timing anything
@@ -158,32 +203,9 @@ def int8_bench(pack_dir=None, threads: int = 2, runs: int = 20, calib: int = 4) 
         if "adapter.int8" not in m.models:
             raise ValueError(f"{pack_dir}: no int8 twins (export the pack with --int8)")
     use_global_pool(threads)
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    out: dict = {"threads": threads, "runs": runs, "vnni": _has_vnni(), "paper_shapes": {}}
-
-    def timed(fp32: bytes, int8: bytes, x: np.ndarray, name: str) -> dict:
-        s32, s8 = new_session(fp32), new_session(int8)
-        ms32 = _median_ms(lambda: s32.run(None, {name: x}), runs)
-        ms8 = _median_ms(lambda: s8.run(None, {name: x}), runs)
-        return {"fp32_bytes": len(fp32), "int8_bytes": len(int8), "int8_over_fp32_bytes": round(len(int8) / len(fp32), 3),
-                "fp32_ms": round(ms32, 2), "int8_ms": round(ms8, 2), "int8_speedup": round(ms32 / ms8, 2)}
-
-    pair = AdapterReverterPair(PAPER_LOCAL, PAPER_PROTOCOL).eval()
-    for role, module, spec in (("adapter", pair.adapter, PAPER_LOCAL), ("reverter", pair.reverter, PAPER_PROTOCOL)):
-        shape = (1, spec.channels, spec.height, spec.width)
-        g = export_module(module, torch.randn(*shape), "in", "out")
-        samples = [rng.standard_normal(shape, dtype=np.float32) for _ in range(calib)]
-        q = quantize_int8(g, samples)
-        out["paper_shapes"][role] = {"input": list(shape), **timed(g.SerializeToString(), q.SerializeToString(), samples[0], "in")}
+    out: dict = {"threads": threads, "runs": runs, "vnni": _has_vnni(), "paper_shapes": _paper_shapes_int8(runs, calib)}
     if m is not None:
-        golden = load_file(str(pack_dir / m.golden.file))
-        out["pack"] = {"pack": str(pack_dir), "models": {}, "task_metric": m.int8["task_metric"], "calibration": m.int8["calibration_data"]}
-        for role in ("adapter", "reverter"):
-            e32, e8 = m.models[role], m.models[f"{role}.int8"]
-            x = golden[f"{role}.input"][0:1]
-            out["pack"]["models"][role] = {"input": list(x.shape), **timed((pack_dir / e32.file).read_bytes(),
-                                                                           (pack_dir / e8.file).read_bytes(), x, e32.input.name)}
+        out["pack"] = _pack_int8(pack_dir, m, runs)
     return out
 
 

@@ -38,6 +38,7 @@ __all__ = [
     "default_dataset",
     "generate_split",
     "SceneShards",
+    "first_scenes",
 ]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
@@ -114,6 +115,124 @@ def _simulate(args: tuple[int, str]) -> Scene:
     return simulate_scene(seed, WorldConfig.from_dict(json.loads(cfg_json)))
 
 
+def _shard_path(split_dir: Path, sh: int) -> Path:
+    return split_dir / f"shard-{sh:05d}.safetensors"
+
+
+def _check_world_json(out: Path, cfg: WorldConfig, seed: int) -> None:
+    """Write ``world.json`` of a new dataset folder, or refuse a folder made with another config or seed."""
+    world_json = out / "world.json"
+    info = {"format": FORMAT_VERSION, "seed": seed, "config": cfg.to_dict(), "digest": cfg.digest()}
+    if world_json.exists():
+        old = json.loads(world_json.read_text())
+        if old.get("digest") != cfg.digest() or old.get("seed") != seed:
+            raise DatasetError(f"{world_json}: dataset was made with another world config or seed; use another folder")
+    else:
+        write_text(world_json, json.dumps(info, indent=2, sort_keys=True))
+
+
+def _grown_size(index_path: Path, cfg: WorldConfig, seed: int, num_samples: int) -> int:
+    """``num_samples``, or the size the split already has if larger (a split never shrinks)."""
+    if index_path.exists():
+        try:
+            existing = json.loads(index_path.read_text())
+        except json.JSONDecodeError:
+            existing = {}
+        if existing.get("digest") == cfg.digest() and existing.get("seed") == seed:
+            num_samples = max(num_samples, int(existing.get("num_samples", 0)))
+    return num_samples
+
+
+def _counted(idx: Sequence[int], requested: int) -> int:
+    """How many of the sample indices ``idx`` are among the first ``requested``."""
+    return sum(1 for i in idx if i < requested)
+
+
+def _shards_to_make(
+    split_dir: Path,
+    num_samples: int,
+    shard_size: int,
+    cfg: WorldConfig,
+    seed: int,
+    requested: int,
+    progress: Callable[[int], None] | None,
+) -> list[tuple[int, list[int]]]:
+    """The (shard, sample indices) not complete on disk yet; ``progress`` is told of the complete ones."""
+    n_shards = (num_samples + shard_size - 1) // shard_size
+    todo: list[tuple[int, list[int]]] = []
+    for sh in range(n_shards):
+        idx = list(range(sh * shard_size, min(num_samples, (sh + 1) * shard_size)))
+        meta = _shard_meta(_shard_path(split_dir, sh))
+        if meta and meta.get("indices") == idx and meta.get("digest") == cfg.digest() and meta.get("seed") == seed:
+            if progress:
+                progress(_counted(idx, requested))
+            continue
+        todo.append((sh, idx))
+    return todo
+
+
+def _write_shard(split_dir: Path, sh: int, idx: list[int], scenes: list[Scene], cfg: WorldConfig, seed: int, split: str) -> None:
+    tensors: dict[str, np.ndarray] = {}
+    for local, s in enumerate(scenes):
+        tensors.update(_scene_tensors(local, s))
+    meta = {
+        "indices": idx,
+        "digest": cfg.digest(),
+        "seed": seed,
+        "split": split,
+        "samples": [{"scene_id": s.scene_id, "timestamp": s.timestamp, "agent_ids": [a.agent_id for a in s.agents]} for s in scenes],
+    }
+    _atomic_save(tensors, {"stamp": json.dumps(meta)}, _shard_path(split_dir, sh))
+
+
+def _simulate_shards(
+    todo: list[tuple[int, list[int]]],
+    split_dir: Path,
+    split: str,
+    cfg: WorldConfig,
+    seed: int,
+    workers: int,
+    requested: int,
+    progress: Callable[[int], None] | None,
+) -> None:
+    """Simulate and write the shards of ``todo``, in this process or in ``workers`` processes."""
+    if workers <= 1:
+        _make_shards(map, todo, split_dir, split, cfg, seed, requested, progress)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        _make_shards(pool.map, todo, split_dir, split, cfg, seed, requested, progress)
+
+
+def _make_shards(
+    mapper: Callable,
+    todo: list[tuple[int, list[int]]],
+    split_dir: Path,
+    split: str,
+    cfg: WorldConfig,
+    seed: int,
+    requested: int,
+    progress: Callable[[int], None] | None,
+) -> None:
+    """Simulate each shard's scenes with ``mapper`` (``map`` or a pool's), then write the shard."""
+    cfg_json = json.dumps(cfg.to_dict())
+    for sh, idx in todo:
+        scenes = []
+        for i, s in zip(idx, mapper(_simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx])):
+            scenes.append(s)
+            if progress:
+                progress(_counted([i], requested))
+        _write_shard(split_dir, sh, idx, scenes, cfg, seed, split)
+
+
+def _write_index(split_dir: Path, split: str, num_samples: int, shard_size: int, cfg: WorldConfig, seed: int) -> None:
+    shards = []
+    for sh in range((num_samples + shard_size - 1) // shard_size):
+        path = _shard_path(split_dir, sh)
+        shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": sha256_file(path)})
+    index = {"format": FORMAT_VERSION, "split": split, "num_samples": num_samples, "digest": cfg.digest(), "seed": seed, "shards": shards}
+    write_text(split_dir / "index.json", json.dumps(index, indent=2))
+
+
 def generate_split(
     out_dir: str | Path,
     split: str,
@@ -136,75 +255,12 @@ def generate_split(
     out = Path(out_dir)
     split_dir = out / split
     split_dir.mkdir(parents=True, exist_ok=True)
-    world_json = out / "world.json"
-    info = {"format": FORMAT_VERSION, "seed": seed, "config": cfg.to_dict(), "digest": cfg.digest()}
-    if world_json.exists():
-        old = json.loads(world_json.read_text())
-        if old.get("digest") != cfg.digest() or old.get("seed") != seed:
-            raise DatasetError(f"{world_json}: dataset was made with another world config or seed; use another folder")
-    else:
-        write_text(world_json, json.dumps(info, indent=2, sort_keys=True))
-
+    _check_world_json(out, cfg, seed)
     requested = num_samples
-    index_path = split_dir / "index.json"
-    if index_path.exists():
-        try:
-            existing = json.loads(index_path.read_text())
-        except json.JSONDecodeError:
-            existing = {}
-        if existing.get("digest") == cfg.digest() and existing.get("seed") == seed:
-            num_samples = max(num_samples, int(existing.get("num_samples", 0)))
-    counted = lambda idx: sum(1 for i in idx if i < requested)  # noqa: E731
-    n_shards = (num_samples + shard_size - 1) // shard_size
-    cfg_json = json.dumps(cfg.to_dict())
-    todo: list[tuple[int, list[int]]] = []
-    for sh in range(n_shards):
-        idx = list(range(sh * shard_size, min(num_samples, (sh + 1) * shard_size)))
-        path = split_dir / f"shard-{sh:05d}.safetensors"
-        meta = _shard_meta(path)
-        if meta and meta.get("indices") == idx and meta.get("digest") == cfg.digest() and meta.get("seed") == seed:
-            if progress:
-                progress(counted(idx))
-            continue
-        todo.append((sh, idx))
-
-    def write(sh: int, idx: list[int], scenes: list[Scene]) -> None:
-        tensors: dict[str, np.ndarray] = {}
-        for local, s in enumerate(scenes):
-            tensors.update(_scene_tensors(local, s))
-        meta = {
-            "indices": idx,
-            "digest": cfg.digest(),
-            "seed": seed,
-            "split": split,
-            "samples": [{"scene_id": s.scene_id, "timestamp": s.timestamp, "agent_ids": [a.agent_id for a in s.agents]} for s in scenes],
-        }
-        _atomic_save(tensors, {"stamp": json.dumps(meta)}, split_dir / f"shard-{sh:05d}.safetensors")
-
-    if workers <= 1:
-        for sh, idx in todo:
-            scenes = []
-            for i in idx:
-                scenes.append(_simulate((sample_seed(seed, split, i), cfg_json)))
-                if progress:
-                    progress(counted([i]))
-            write(sh, idx, scenes)
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for sh, idx in todo:
-                scenes = []
-                for i, s in zip(idx, pool.map(_simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx])):
-                    scenes.append(s)
-                    if progress:
-                        progress(counted([i]))
-                write(sh, idx, scenes)
-
-    shards = []
-    for sh in range(n_shards):
-        path = split_dir / f"shard-{sh:05d}.safetensors"
-        shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": sha256_file(path)})
-    index = {"format": FORMAT_VERSION, "split": split, "num_samples": num_samples, "digest": cfg.digest(), "seed": seed, "shards": shards}
-    write_text(index_path, json.dumps(index, indent=2))
+    num_samples = _grown_size(split_dir / "index.json", cfg, seed, num_samples)
+    todo = _shards_to_make(split_dir, num_samples, shard_size, cfg, seed, requested, progress)
+    _simulate_shards(todo, split_dir, split, cfg, seed, workers, requested, progress)
+    _write_index(split_dir, split, num_samples, shard_size, cfg, seed)
     return split_dir
 
 
@@ -269,3 +325,40 @@ class SceneShards(Sequence[Scene]):
     def __iter__(self) -> Iterator[Scene]:
         for i in range(len(self)):
             yield self[i]
+
+
+# -- the embedded world's scenes ----------------------------------------------
+
+def first_scenes(
+    split: str,
+    n: int | None = None,
+    root: str | Path | None = None,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+    workers: int = 2,
+    generate: bool = True,
+) -> Sequence[Scene]:
+    """The first ``n`` scenes of ``split`` of the embedded world (the default :class:`WorldConfig`,
+    dataset ``seed``, under ``root`` or :func:`default_root`), as a list.
+
+    Scenes the split does not hold yet are generated first (:func:`generate_split`
+    with ``workers`` processes; ``progress(k)`` is told of each ``k`` requested
+    samples finished); the ones it holds are read, not generated again. With
+    ``generate=False`` nothing is written and a split too short to read raises
+    :class:`DatasetError` (a reader waiting for another process to generate).
+    With ``n`` None: every scene the split holds, read lazily (a
+    :class:`SceneShards`; nothing is generated, the split must exist).
+    """
+    data = default_dataset(root, seed)
+    if n is None:
+        return SceneShards(data, split)
+    if n < 0:
+        raise ValueError(f"the first {n} scenes of {split!r}: n must be >= 0")
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+    if generate:
+        generate_split(data, split, n, WorldConfig(), seed=seed, workers=workers, progress=progress)
+    scenes = SceneShards(data, split)
+    if len(scenes) < n:
+        raise DatasetError(f"{scenes.dir}: holds {len(scenes)} scenes, {n} asked for")
+    return scenes[:n]
