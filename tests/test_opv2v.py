@@ -21,7 +21,6 @@ from stamp_deploy.world.opv2v import (
     MAP_FILE,
     OPV2VDataset,
     OPV2VFormatError,
-    _count_points_in_boxes,
     list_frames,
     read_pcd,
     read_scene,
@@ -30,6 +29,7 @@ from stamp_deploy.world.opv2v import (
     write_scene,
     write_split,
 )
+from stamp_deploy.world.opv2v.conventions import _count_points_in_boxes
 from stamp_deploy.world.sample import AgentFrame, RoadMap, Scene
 
 FRONT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # OpenCV camera -> LiDAR, looking forward

@@ -14,7 +14,7 @@ import typer
 from tritonclient.utils import InferenceServerException
 from typer.testing import CliRunner
 
-from cli.serve import serve
+from stamp_cli.serve import serve
 from stamp_deploy.export.exporter import export_pack
 from stamp_deploy.runtime.engine import Engine
 from stamp_deploy.runtime.server import StampServer
@@ -91,6 +91,22 @@ def test_server_module_does_not_import_torch():
     code = "import sys, stamp_deploy.runtime.server; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "False"
+
+
+def test_protocol_layer_has_no_transport():
+    """oip.py decides what requests mean; sockets and http.server belong to server.py only."""
+    import ast
+
+    from stamp_deploy.runtime import oip
+
+    tree = ast.parse(open(oip.__file__, encoding="utf-8").read())
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    imported |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    transport = {m for m in imported if m.split(".")[0] in ("http", "socket", "socketserver", "urllib")}
+    assert not transport, transport
+    code = "import sys, stamp_deploy.runtime.oip; print(sorted(m for m in ('http.server', 'socketserver') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]"
 
 
 def test_health_and_metadata_match_the_manifests(server, engine, packs):

@@ -37,11 +37,11 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from ..atomic import write_json
 from ..models.agent import FeatureBatch
 from ..models.train import load_checkpoint, save_checkpoint, save_weights
 from .cache import FeatureCache
 from .distributed import Ranks, run_epochs_distributed
+from .record import FIT_JSON, FitRecord
 from .translator import AdapterReverterPair
 
 __all__ = ["LossWeights", "FitRecipe", "CFAForward", "fit_pair", "validate_pair", "parse_weights", "LOSS_MODES"]
@@ -199,6 +199,48 @@ def validate_pair(pair, agent, protocol, scenes, local: FeatureCache, proto: Fea
     }
 
 
+def _new_pair(agent, protocol, recipe: FitRecipe, ranks: Ranks) -> tuple[AdapterReverterPair, torch.optim.Optimizer]:
+    """The recipe's pair, initialised from ``recipe.seed`` on this rank's device, and its optimizer."""
+    torch.manual_seed(recipe.seed)
+    pair = AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+    # NHWC: the ConvNeXt blocks' depthwise and 1x1 convolutions train ~1.5x faster on CPU than in NCHW
+    # (same values up to float rounding; saved weights are written contiguous, as always)
+    pair.to(ranks.device, memory_format=torch.channels_last)
+    return pair, torch.optim.Adam(pair.parameters(), lr=recipe.lr)
+
+
+def _resume(ckpt: Path, pair: AdapterReverterPair, optimizer: torch.optim.Optimizer, recipe: FitRecipe) -> dict:
+    """The state of an interrupted fit of the same recipe (pair and optimizer restored), or a fresh one."""
+    state = load_checkpoint(ckpt, pair, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
+    if state["recipe"] != json.loads(json.dumps(recipe.to_dict())):
+        raise ValueError(f"{ckpt}: an interrupted fit with another recipe is there; remove it or use another --out")
+    return state
+
+
+def _step_fn(net: nn.Module, optimizer: torch.optim.Optimizer, agent, protocol, train_scenes: Sequence, local: FeatureCache,
+             proto: FeatureCache, recipe: FitRecipe, ranks: Ranks) -> Callable[[list[int]], dict[str, float]]:
+    """One optimisation step on this rank's share of a global batch (all of it in one process)."""
+    weights = asdict(recipe.weights)
+
+    def step(idx: list[int]) -> dict[str, float]:
+        batch = _batch(train_scenes, idx)
+        f_local = torch.cat([local[j] for j in idx]).to(ranks.device)
+        f_proto = torch.cat([proto[j] for j in idx]).to(ranks.device)
+        terms = _terms(net, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
+        # The feature terms are means over this rank's agents (scenes have 2-5); weighted by the rank's share
+        # of the global batch's agents, DDP's gradient average is the gradient of the global batch's mean
+        # (the share is exactly 1 in one process).
+        share = ranks.world_size * batch.num_agents / ranks.sum([batch.num_agents])[0]
+        terms = {k: v * share if k.startswith("feature") else v for k, v in terms.items()}
+        total = sum(weights[k] * v for k, v in terms.items())
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        return ranks.mean({"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}})
+
+    return step
+
+
 def fit_pair(
     agent,
     protocol,
@@ -229,40 +271,15 @@ def fit_pair(
     if ranks.device.type != "cpu":
         agent.to(ranks.device)
         protocol.to(ranks.device)
-    torch.manual_seed(recipe.seed)
-    pair = AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
-    # NHWC: the ConvNeXt blocks' depthwise and 1x1 convolutions train ~1.5x faster on CPU than in NCHW
-    # (same values up to float rounding; saved weights are written contiguous, as always)
-    pair.to(ranks.device, memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(pair.parameters(), lr=recipe.lr)
-
-    state = load_checkpoint(ckpt, pair, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
-    if state["recipe"] != json.loads(json.dumps(recipe.to_dict())):
-        raise ValueError(f"{ckpt}: an interrupted fit with another recipe is there; remove it or use another --out")
+    pair, optimizer = _new_pair(agent, protocol, recipe, ranks)
+    state = _resume(ckpt, pair, optimizer, recipe)
     local, proto = caches["local_train"], caches["protocol_train"]
-    weights = asdict(recipe.weights)
     lr_at = lambda epoch: recipe.lr * (recipe.lr_drop if epoch >= 1 else 1.0)  # noqa: E731
 
     net = CFAForward(pair)
     if ranks.distributed:
         net = DistributedDataParallel(net, device_ids=[ranks.local_rank] if ranks.device.type == "cuda" else None)
-
-    def step(idx: list[int]) -> dict[str, float]:  # this rank's share of a global batch (all of it in one process)
-        batch = _batch(train_scenes, idx)
-        f_local = torch.cat([local[j] for j in idx]).to(ranks.device)
-        f_proto = torch.cat([proto[j] for j in idx]).to(ranks.device)
-        terms = _terms(net, agent, protocol, f_local, f_proto, batch, recipe.loss, recipe.revert_context)
-        # The feature terms are means over this rank's agents (scenes have 2-5); weighted by the rank's share
-        # of the global batch's agents, DDP's gradient average is the gradient of the global batch's mean
-        # (the share is exactly 1 in one process).
-        share = ranks.world_size * batch.num_agents / ranks.sum([batch.num_agents])[0]
-        terms = {k: v * share if k.startswith("feature") else v for k, v in terms.items()}
-        total = sum(weights[k] * v for k, v in terms.items())
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        return ranks.mean({"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}})
-
+    step = _step_fn(net, optimizer, agent, protocol, train_scenes, local, proto, recipe, ranks)
     run_epochs_distributed(net, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed,
                            lr_at, step, ranks, save=lambda c, s: save_checkpoint(c, pair, optimizer, s), progress=progress)
 
@@ -296,8 +313,10 @@ def _finish(pair, agent, protocol, val_scenes, caches, recipe, out: Path, identi
         "data_parallel": ranks.describe(),
         "validation": validation,
     }
+    record = FitRecord.model_validate(fit)  # validated on write, before anything is written
     pair.cpu()
     save_weights(pair, out / "pair.safetensors")
-    write_json(out / "fit.json", fit)
+    record.write(out / FIT_JSON)
+    fit = record.to_dict()
     shutil.rmtree(out / ".checkpoint", ignore_errors=True)
     return fit

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .job import default_fit_dir
+from .record import FIT_JSON, read_fit
 
 __all__ = ["GroupRule", "GroupsFile", "admit", "load_groups", "CRITERIA"]
 
@@ -120,3 +121,24 @@ def load_groups(path: str | Path) -> GroupsFile:
         else:
             raise ValueError(f"{where}: candidates must map agent -> fit folder, or list agent names")
     return GroupsFile(path, rules, candidates)
+
+
+def resolve_members(groups_file: str | Path):
+    """``(GroupsFile, {group: {agent: (admitted, reasons, fit dir)}})``: every candidate of every group judged
+    against its group's admission rule from its ``fit.json``."""
+    from ..zoo.registry import load_card
+
+    gf = load_groups(groups_file)
+    decisions = {}
+    for rule in gf.rules:
+        card = load_card(rule.protocol)
+        if card.kind != "protocol":
+            raise ValueError(f"{groups_file}: group {rule.name} names {rule.protocol!r}, which is not a zoo protocol")
+        decisions[rule.name] = {}
+        for agent, fit_dir in gf.candidates[rule.name].items():
+            fit_json = fit_dir / FIT_JSON
+            if not fit_json.exists():
+                raise FileNotFoundError(f"{groups_file}: group {rule.name}, candidate {agent}: {fit_json} does not exist")
+            ok, reasons = admit(rule, read_fit(fit_json).to_dict(), card.protocol)
+            decisions[rule.name][agent] = (ok, reasons, fit_dir)
+    return gf, decisions

@@ -9,12 +9,13 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Callable
 
-from ..models.resolve import resolve_agent
+from ..zoo.resolve import resolve_agent
 from ..zoo.registry import ZooError, load_card, load_model
 from .cache import EncoderFeatures, FeatureCache, default_cache_root
 from .distributed import Ranks, check_batch_size, steps_per_epoch
 from .fit import FitRecipe, fit_pair
 from .paired_data import load_paired_data
+from .record import FIT_JSON, read_fit
 from .translator import AdapterReverterPair
 
 __all__ = ["FITS_ROOT", "default_fit_dir", "fit_adapter", "fit_dir_name", "fit_status", "load_protocol", "load_pair"]
@@ -82,14 +83,11 @@ def load_pair(fit_dir: str | Path, agent=None, protocol_card=None) -> tuple[Adap
     from .cache import model_digest
 
     d = Path(fit_dir)
-    fit_json = d / "fit.json"
+    fit_json = d / FIT_JSON
     if not fit_json.exists():
         raise FileNotFoundError(f"{fit_json}: no fit.json (not a finished `stamp fit-adapter` folder)")
-    try:
-        fit = json.loads(fit_json.read_text())
-        config = fit["pair"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{fit_json}: not a fit.json written by `stamp fit-adapter` ({exc})") from None
+    fit = read_fit(fit_json).to_dict()  # a ValueError naming the file and the field when it is not a fit.json
+    config = fit["pair"]
     redo = (f"refit with `stamp fit-adapter {fit.get('agent', {}).get('ref', 'AGENT')} "
             f"--protocol {fit.get('protocol', {}).get('name', 'PROTOCOL')} --out {d}`")
     if agent is not None and fit["agent"]["sha256"] != model_digest(agent):
@@ -108,7 +106,7 @@ def fit_status(fit_dir: str | Path, agent, protocol_card, recipe: FitRecipe, dat
     """None when ``fit_dir`` holds a finished fit that is still valid (:func:`load_pair` accepts it for
     these weights) and was made with this recipe on this data; else why it must be (re)fitted."""
     d = Path(fit_dir)
-    if not (d / "fit.json").exists():
+    if not (d / FIT_JSON).exists():
         state = d / ".checkpoint" / "state.json"
         if state.exists():
             try:
@@ -126,6 +124,45 @@ def fit_status(fit_dir: str | Path, agent, protocol_card, recipe: FitRecipe, dat
     if content(fit.get("data")) != content(data):
         return "fitted on other data: refitting"
     return None
+
+
+def _refuse_what_cannot_work(agent, protocol, recipe: FitRecipe, ranks: Ranks) -> None:
+    """Raise before any time is spent when the agent's features cannot be resized to the protocol's,
+    the recipe's pair cannot be built, or the batch size does not split over the ranks."""
+    agent.feature_spec.check_resizable_to(protocol.feature_spec)
+    AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+    check_batch_size(recipe.batch_size, ranks)
+
+
+def _build_feature_caches(agent, agent_name: str, protocol, protocol_name: str, data, cache_root: Path, feature_cache: bool,
+                          ranks: Ranks, stage: Callable, notice: Callable[[str], None] | None) -> dict:
+    """The local and protocol features of the train and val scenes, built (or read back), each as a stage;
+    ``notice`` hears about stale caches. Keys in the order fit.json's feature_cache records:
+    local_train, protocol_train, local_val, protocol_val."""
+    splits = {"train": data.train, "val": data.val}
+    caches = {}
+    for split, scenes in splits.items():
+        for who, model, name in (("local", agent, agent_name), ("protocol", protocol, protocol_name)):
+            caches[f"{who}_{split}"] = (FeatureCache(cache_root, model, name, data.cache_ids[split], split, len(scenes))
+                                        if feature_cache else EncoderFeatures(model, scenes))
+    for key, cache in caches.items():
+        if notice and ranks.is_main:
+            for reason in cache.stale():
+                notice(f"stale feature cache {reason}")
+        scenes = splits[key.split("_")[1]]
+        with stage(f"features {key.replace('_', ' ')}", len(scenes)) as advance:
+            cache.build(scenes, progress=advance, ranks=ranks)
+    return caches
+
+
+def _fit_identity(agent_ref: str, agent, agent_digest: str, protocol_name: str, proto_card, protocol, data) -> dict:
+    """What fit.json records of the agent, the protocol and the data."""
+    return {
+        "agent": {"ref": agent_ref, "sha256": agent_digest, "feature_spec": agent.feature_spec.to_dict(),
+                  "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
+        "protocol": {"name": protocol_name, **proto_card.protocol, "feature_spec": protocol.feature_spec.to_dict()},
+        "data": data.identity,
+    }
 
 
 def fit_adapter(
@@ -160,38 +197,17 @@ def fit_adapter(
     stage = stage or (lambda desc, total: nullcontext(lambda n=1, info=None: None))
     proto_card, protocol = load_protocol(protocol_name, zoo)
     agent = resolve_agent(agent_ref, zoo)
-    # refuse what cannot work before spending any time
-    agent.feature_spec.check_resizable_to(protocol.feature_spec)
-    AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
-    check_batch_size(recipe.batch_size, ranks)
+    _refuse_what_cannot_work(agent, protocol, recipe, ranks)
 
     data = load_paired_data(opv2v, root, seed, train_samples, val_samples, ranks, stage)
     if ranks.device.type != "cpu":
         agent.to(ranks.device)
         protocol.to(ranks.device)
 
-    agent_name = fit_dir_name(agent_ref)
     cache_root = Path(cache_root) if cache_root else default_cache_root()
-    splits = {"train": data.train, "val": data.val}
-    caches = {}  # local_train, protocol_train, local_val, protocol_val: the order fit.json's feature_cache records
-    for split, scenes in splits.items():
-        for who, model, name in (("local", agent, agent_name), ("protocol", protocol, protocol_name)):
-            caches[f"{who}_{split}"] = (FeatureCache(cache_root, model, name, data.cache_ids[split], split, len(scenes))
-                                        if feature_cache else EncoderFeatures(model, scenes))
-    for key, cache in caches.items():
-        if notice and ranks.is_main:
-            for reason in cache.stale():
-                notice(f"stale feature cache {reason}")
-        scenes = splits[key.split("_")[1]]
-        with stage(f"features {key.replace('_', ' ')}", len(scenes)) as advance:
-            cache.build(scenes, progress=advance, ranks=ranks)
-
-    identity = {
-        "agent": {"ref": agent_ref, "sha256": caches["local_train"].digest, "feature_spec": agent.feature_spec.to_dict(),
-                  "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
-        "protocol": {"name": protocol_name, **proto_card.protocol, "feature_spec": protocol.feature_spec.to_dict()},
-        "data": data.identity,
-    }
+    caches = _build_feature_caches(agent, fit_dir_name(agent_ref), protocol, protocol_name, data, cache_root, feature_cache,
+                                   ranks, stage, notice)
+    identity = _fit_identity(agent_ref, agent, caches["local_train"].digest, protocol_name, proto_card, protocol, data)
     steps = recipe.epochs * steps_per_epoch(len(data.train), recipe.batch_size, ranks)
     with stage(f"fit {agent_ref} -> {protocol_name}", steps) as advance:
         return fit_pair(

@@ -37,7 +37,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable, Mapping
 
-from ..models.resolve import resolve_agent
+from ..zoo.resolve import resolve_agent
 from .distributed import Ranks
 from .fit import FitRecipe, LossWeights
 from .job import default_fit_dir, fit_adapter, fit_status, load_protocol

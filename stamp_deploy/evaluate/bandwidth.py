@@ -30,12 +30,13 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..cfa.job import FITS_ROOT, fit_dir_name, load_pair
+from ..cfa.record import FIT_JSON
 from ..export.bench import PAPER_PROTOCOL
 from ..export.exporter import PACKS_ROOT
 from ..runtime.engine import Engine
 from ..runtime.codecs import get_codec, message_size
-from ..world.dataset import SceneShards, default_dataset
-from ..models.resolve import resolve_agent
+from ..world.dataset import first_scenes
+from ..zoo.resolve import resolve_agent
 from ..zoo.registry import load_card, setting_agents
 from .hetero import Group, HeteroSetting, evaluate_hetero
 from .packs import engines_for
@@ -88,7 +89,7 @@ def paper_bytes(encoding, channels: int, header_bytes: int) -> int:
 def _setting(protocol: str, names: list[str], models: dict, fits_root: Path, packs_root: Path, root, seed, say, zoo,
              precision: str = "fp32") -> tuple:
     card = load_card(protocol, zoo)
-    members = [n for n in names if (fits_root / protocol / fit_dir_name(n) / "fit.json").exists()]
+    members = [n for n in names if (fits_root / protocol / fit_dir_name(n) / FIT_JSON).exists()]
     if not members:
         raise FileNotFoundError(f"{fits_root / protocol}: no fitted pairs (make them with `stamp fit-adapter AGENT --protocol {protocol}`)")
     dirs = {n: fits_root / protocol / fit_dir_name(n) for n in members}
@@ -97,6 +98,71 @@ def _setting(protocol: str, names: list[str], models: dict, fits_root: Path, pac
     for n in names:  # outside this group: sends and receives nothing, fuses its own feature alone
         engines.setdefault(n, Engine())
     return card, [Group(protocol, protocol, tuple(members))], {protocol: pairs}, engines
+
+
+def _bench_agents(agents: Sequence[str] | None, protocols: list[str], fits_root: Path, zoo,
+                  say: Callable[[str], None]) -> tuple[list[str], dict[str, list[str]]]:
+    """The agents of the bench and the zoo agents left out (each with the protocols it has no pair for)."""
+    left_out: dict[str, list[str]] = {}
+    if agents:
+        names = list(agents)
+    else:
+        names = []
+        for name in setting_agents(zoo):
+            missing = [p for p in protocols if not (fits_root / p / fit_dir_name(name) / FIT_JSON).exists()]
+            if missing:
+                left_out[name] = missing
+            else:
+                names.append(name)
+        for n, missing in left_out.items():
+            say(f"{n}: left out (no pair for {', '.join(missing)})")
+    if len(names) < 2:
+        raise FileNotFoundError(f"{fits_root}: the bench needs pairs of at least two agents for {', '.join(protocols)}, "
+                                f"found {names or 'none'}")
+    return names, left_out
+
+
+def _row_variants(rows: list[RowSpec], built: dict, models: dict) -> tuple[dict, dict]:
+    """One runtime setting per row (its codec, its budget scaled to the zoo shape, a wire log); returns
+    (variants, logs). Sets each row's ``zoo_budget`` and ``channels``."""
+    variants, logs = {}, {}
+    for r in rows:
+        card, groups, pairs, engines = built[r.protocol, r.precision]
+        fs = card.feature_spec
+        zoo_cells = fs.height * fs.width
+        budget = None if r.budget_kb is None else int(r.budget_kb * KB * zoo_cells / PAPER_CELLS)
+        logs[r.label] = []
+        variants[r.label] = HeteroSetting(models, pairs, groups, engines=engines, codec=r.codec, budget_bytes=budget,
+                                          wire_log=logs[r.label])
+        r.zoo_budget, r.channels = budget, fs.channels
+    return variants, logs
+
+
+def _row_report(r: RowSpec, log: list, block: dict, names: list[str], metrics: dict, ref: dict) -> dict:
+    """One row of the report: its metrics, their change against the reference, its messages' bytes."""
+    per_agent = {n: block[f"STAMP ({r.label})"][n][metrics[n]] for n in names}
+    delta = {n: per_agent[n] - ref[n] for n in names}
+    paper = [paper_bytes(e, r.channels, e.header_bytes) for e in log]
+    return {
+        "label": r.label, "protocol": r.protocol, "codec": r.codec, "precision": r.precision, "channels": r.channels,
+        "budget_kb_paper": r.budget_kb, "budget_bytes_zoo": r.zoo_budget, "messages": len(log),
+        "chosen": dict(Counter(e.codec for e in log)),
+        "density_mean": float(np.mean([e.density for e in log])) if log else None,
+        "bytes_zoo_mean": float(np.mean([e.bytes for e in log])) if log else None,
+        "bytes_zoo_max": int(max(e.bytes for e in log)) if log else None,
+        "bytes_paper_mean": float(np.mean(paper)) if paper else None,
+        "bytes_paper_max": int(max(paper)) if paper else None,
+        "metrics": per_agent, "delta_vs_fp32": delta,
+        "max_abs_delta": max(abs(v) for v in delta.values()), "worst_change": min(delta.values()),
+        "within_tolerance": all(abs(v) <= TOLERANCE for v in delta.values()),
+        "no_loss_beyond_tolerance": all(v >= -TOLERANCE for v in delta.values()),
+    }
+
+
+def _smallest(out_rows: list[dict], flag: str) -> str | None:
+    """Label of the row with the fewest bytes per message (paper shape) among those where ``flag`` holds."""
+    ok = [r for r in out_rows[1:] if r[flag] and r["bytes_paper_max"] is not None]
+    return min(ok, key=lambda r: r["bytes_paper_max"])["label"] if ok else None
 
 
 def bandwidth_bench(scenes: int = 50, rows: list[RowSpec] | None = None,
@@ -117,22 +183,7 @@ def bandwidth_bench(scenes: int = 50, rows: list[RowSpec] | None = None,
     if not rows or rows[0].label != "fp32":
         raise ValueError("the first row must be the reference: the zoo protocol's fp32 messages")
     protocols = list(dict.fromkeys(r.protocol for r in rows))
-    left_out: dict[str, list[str]] = {}
-    if agents:
-        names = list(agents)
-    else:
-        names = []
-        for name in setting_agents(zoo):
-            missing = [p for p in protocols if not (fits_root / p / fit_dir_name(name) / "fit.json").exists()]
-            if missing:
-                left_out[name] = missing
-            else:
-                names.append(name)
-        for n, missing in left_out.items():
-            say(f"{n}: left out (no pair for {', '.join(missing)})")
-    if len(names) < 2:
-        raise FileNotFoundError(f"{fits_root}: the bench needs pairs of at least two agents for {', '.join(protocols)}, "
-                                f"found {names or 'none'}")
+    names, left_out = _bench_agents(agents, protocols, fits_root, zoo, say)
     models = {n: resolve_agent(n, zoo) for n in names}
     if any(r.precision == "int8" for r in rows) and int8_packs_root is None:
         raise ValueError("rows with int8 packs need int8_packs_root (a folder for packs exported with --int8)")
@@ -142,47 +193,14 @@ def bandwidth_bench(scenes: int = 50, rows: list[RowSpec] | None = None,
                                   say, zoo, prec)
     base_card, base_groups, base_pairs, _ = built["protocol", "fp32"]
     base = HeteroSetting(models, base_pairs, base_groups)
-    variants, logs = {}, {}
-    for r in rows:
-        card, groups, pairs, engines = built[r.protocol, r.precision]
-        fs = card.feature_spec
-        zoo_cells = fs.height * fs.width
-        budget = None if r.budget_kb is None else int(r.budget_kb * KB * zoo_cells / PAPER_CELLS)
-        logs[r.label] = []
-        variants[r.label] = HeteroSetting(models, pairs, groups, engines=engines, codec=r.codec, budget_bytes=budget,
-                                          wire_log=logs[r.label])
-        r.zoo_budget, r.channels = budget, fs.channels
-    test = SceneShards(default_dataset(root, seed), split)
-    test = test[: min(scenes, len(test))]
+    variants, logs = _row_variants(rows, built, models)
+    test = first_scenes(split, scenes, root, seed)
     result = evaluate_hetero(base, test, sigmas=(sigma,), seed=seed, progress=progress, settings=("non-collab",), variants=variants)
     block = result[f"sigma={sigma}"]
     metrics = {n: m.main_metric for n, m in models.items()}
     ref = {n: block[f"STAMP ({rows[0].label})"][n][metrics[n]] for n in names}
     out_rows = [{"label": "non-collab", "protocol": None, "codec": None, "metrics": {n: block["non-collab"][n][metrics[n]] for n in names}}]
-    for r in rows:
-        log = logs[r.label]
-        per_agent = {n: block[f"STAMP ({r.label})"][n][metrics[n]] for n in names}
-        delta = {n: per_agent[n] - ref[n] for n in names}
-        paper = [paper_bytes(e, r.channels, e.header_bytes) for e in log]
-        out_rows.append({
-            "label": r.label, "protocol": r.protocol, "codec": r.codec, "precision": r.precision, "channels": r.channels,
-            "budget_kb_paper": r.budget_kb, "budget_bytes_zoo": r.zoo_budget, "messages": len(log),
-            "chosen": dict(Counter(e.codec for e in log)),
-            "density_mean": float(np.mean([e.density for e in log])) if log else None,
-            "bytes_zoo_mean": float(np.mean([e.bytes for e in log])) if log else None,
-            "bytes_zoo_max": int(max(e.bytes for e in log)) if log else None,
-            "bytes_paper_mean": float(np.mean(paper)) if paper else None,
-            "bytes_paper_max": int(max(paper)) if paper else None,
-            "metrics": per_agent, "delta_vs_fp32": delta,
-            "max_abs_delta": max(abs(v) for v in delta.values()), "worst_change": min(delta.values()),
-            "within_tolerance": all(abs(v) <= TOLERANCE for v in delta.values()),
-            "no_loss_beyond_tolerance": all(v >= -TOLERANCE for v in delta.values()),
-        })
-
-    def smallest(flag: str) -> str | None:
-        ok = [r for r in out_rows[1:] if r[flag] and r["bytes_paper_max"] is not None]
-        return min(ok, key=lambda r: r["bytes_paper_max"])["label"] if ok else None
-
+    out_rows += [_row_report(r, logs[r.label], block, names, metrics, ref) for r in rows]
     return {"split": split, "scenes": len(test), "sigma": sigma, "agents": names, "main_metrics": metrics,
             "reference": rows[0].label, "tolerance": TOLERANCE, "kb": KB, "paper_cells": PAPER_CELLS,
             "zoo_protocol": base_card.name, "zoo_shape": [1, base_card.feature_spec.channels, base_card.feature_spec.height,
@@ -190,7 +208,8 @@ def bandwidth_bench(scenes: int = 50, rows: list[RowSpec] | None = None,
             "groups": {p: list(b[1][0].members) for (p, _), b in built.items()}, "left_out": {n: f"no pair for {', '.join(m)}"
                                                                                               for n, m in left_out.items()},
             "rows": out_rows,
-            "smallest_within_tolerance": smallest("within_tolerance"), "smallest_without_loss": smallest("no_loss_beyond_tolerance")}
+            "smallest_within_tolerance": _smallest(out_rows, "within_tolerance"),
+            "smallest_without_loss": _smallest(out_rows, "no_loss_beyond_tolerance")}
 
 
 def bandwidth_plot(report: dict, out: str | Path) -> Path:

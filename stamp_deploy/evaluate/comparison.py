@@ -11,7 +11,7 @@ Protocol of the table (columns ``A1``, ``+A2``, ..., ``+AN``):
   evaluation's own rotation), so every added agent shows up as a neighbour;
 * pose noise sigma (m on x, y; deg on yaw) perturbs the poses used to move
   features or boxes, drawn per scene and CAV exactly as in ``stamp eval
-  hetero`` (:func:`~stamp_deploy.evaluate.runner.noisy_poses`); every method
+  hetero`` (:func:`~stamp_deploy.models.runner.noisy_poses`); every method
   sees the same noisy poses.
 
 Per method, what a neighbour of type t sends and the ego does with it:
@@ -45,16 +45,16 @@ from ..baselines.shared import model_digest, no_stage
 from ..cfa.fit import FitRecipe
 from ..cfa.job import fit_adapter, fit_dir_name, fit_status, load_pair, load_protocol
 from ..cfa.paired_data import data_identity
+from ..cfa.record import FIT_JSON, read_fit
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
-from ..models.resolve import resolve_agent
+from ..zoo.resolve import resolve_agent
 from ..models.train import TrainRecipe
-from ..world.dataset import SceneShards, default_dataset, generate_split
+from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
-from ..world.simulate import WorldConfig
 from ..zoo.trainer import ZOO_RECIPE
 from .hetero import HeteroSetting, assemble, assign_types
-from .runner import noisy_poses, plain_metrics
+from ..models.runner import noisy_poses, plain_metrics
 
 __all__ = ["METHODS", "ComparisonRecipe", "Comparison", "column_labels", "column_types", "prepare_comparison",
            "evaluate_comparison", "comparison_markdown", "comparison_checks", "comparison_figure"]
@@ -140,10 +140,73 @@ def _pair_status(folder: Path, agent, card, recipe: FitRecipe, data: dict) -> st
     why = fit_status(folder, agent, card, recipe, data)
     if why != "fitted with another recipe: refitting":
         return why
-    stored = json.loads((folder / "fit.json").read_text()).get("recipe", {})
+    stored = read_fit(folder / FIT_JSON).recipe
     wanted = json.loads(json.dumps(recipe.to_dict()))
     defaults = json.loads(json.dumps(FitRecipe().to_dict()))
     return None if {**defaults, **stored} == wanted else why
+
+
+def _detection_agents(names: list[str]) -> dict:
+    """The agents ``names`` (at least two, distinct, A1 first), each a detection model."""
+    if len(names) < 2 or len(set(names)) != len(names):
+        raise ValueError(f"the comparison needs at least two distinct agents (A1 first), got {names}")
+    agents = {n: resolve_agent(n) for n in names}
+    for n, m in agents.items():
+        if getattr(m, "task", None) != "detection":
+            raise ValueError(f"{n}: the comparison is detection-only (late fusion merges boxes); its task is {getattr(m, 'task', None)!r}")
+    return agents
+
+
+def _stamp_pairs(names: list[str], agents: dict, protocol: str, card, proto_digest: str, recipe: ComparisonRecipe, fits: Path,
+                 fit_data: dict, root, seed: int, cache_root, stage: Callable, say: Callable[[str], None]) -> tuple[dict, dict]:
+    """STAMP: one pair per agent against the protocol (none for the protocol model itself, whose digest is
+    ``proto_digest``), fitted when missing or stale; returns (pairs, their training costs)."""
+    pairs, training = {}, {}
+    for n in names:
+        if model_digest(agents[n]) == proto_digest:
+            pairs[n] = ProtocolAsAgent()
+            training[n] = {"pair": "none: the agent's model is the protocol model", "wall_s": 0.0}
+            continue
+        d = fits / fit_dir_name(n)
+        why = _pair_status(d, agents[n], card, recipe.fit, fit_data)
+        if why is not None:
+            say(f"STAMP pair {n} -> {protocol}: {why}")
+            fit_adapter(n, protocol, d, recipe.fit, train_samples=recipe.train_samples, val_samples=recipe.val_samples, root=root,
+                        seed=seed, cache_root=cache_root, stage=stage)
+        else:
+            say(f"STAMP pair {n} -> {protocol}: reusing {d}")
+        pairs[n], fit = load_pair(d, agents[n], card)
+        w = fit["wall_s"]
+        training[n] = {"folder": str(d), "parameters": fit["num_parameters"]["total"], "fit_s": w["fit"],
+                       "feature_cache_s": w["feature_cache_build"].get("local_train", 0.0),
+                       "wall_s": round(w["fit"] + w["feature_cache_build"].get("local_train", 0.0), 2)}
+    return pairs, training
+
+
+def _heal_encoders(names: list[str], agents: dict, train, single: TrainRecipe, baselines: Path, data_id: dict,
+                   stage: Callable, say: Callable[[str], None]) -> tuple[dict, dict]:
+    """HEAL-style: every agent after A1 aligned to A1's frozen model; returns (encoders, their training costs)."""
+    base = agents[names[0]]
+    backward, training = {}, {}
+    for n in names[1:]:
+        folder = baselines / "backward" / fit_dir_name(names[0]) / fit_dir_name(n)
+        backward[n], rec = train_backward(base, agents[n], n, train, single, folder, data_id, stage=stage,
+                                          description=f"HEAL-style: align {n} to {names[0]}",
+                                          on_status=lambda why: say(f"HEAL-style encoder {n}: " + (why or f"reusing {folder}")))
+        training[n] = {"folder": str(folder), "parameters": rec["trained_parameters"], "wall_s": rec["wall_s"]}
+    return backward, training
+
+
+def _end_to_end_model(names: list[str], agents: dict, train, single: TrainRecipe, baselines: Path, data_id: dict,
+                      stage: Callable, say: Callable[[str], None]) -> tuple:
+    """End-to-end: all agents' encoders, fusion and decoder trained together; returns (model, its training cost)."""
+    joint = end_to_end_recipe(single, len(names))
+    key = hashlib.sha256(json.dumps(names).encode()).hexdigest()[:8]
+    folder = baselines / "end-to-end" / f"{len(names)}-agents-{key}"
+    e2e, rec = train_end_to_end(names, agents, train, joint, folder, data_id, stage=stage,
+                                description=f"end-to-end: {len(names)} agents, {joint.epochs} epochs",
+                                on_status=lambda why: say("end-to-end model: " + (why or f"reusing {folder}")))
+    return e2e, {"folder": str(folder), "parameters": rec["trained_parameters"], "epochs": joint.epochs, "wall_s": rec["wall_s"]}
 
 
 def prepare_comparison(
@@ -166,62 +229,21 @@ def prepare_comparison(
     stage = stage or no_stage
     say = say or (lambda m: None)
     names = list(names)
-    if len(names) < 2 or len(set(names)) != len(names):
-        raise ValueError(f"the comparison needs at least two distinct agents (A1 first), got {names}")
-    agents = {n: resolve_agent(n) for n in names}
-    for n, m in agents.items():
-        if getattr(m, "task", None) != "detection":
-            raise ValueError(f"{n}: the comparison is detection-only (late fusion merges boxes); its task is {getattr(m, 'task', None)!r}")
+    agents = _detection_agents(names)
     card, proto_model = load_protocol(protocol)
     proto_digest = model_digest(proto_model)
     fits, baselines = Path(fits), Path(baselines)
-
-    # STAMP: one pair per agent against the protocol (none for the protocol model itself)
-    pairs, training = {}, {"STAMP": {}, "HEAL-style": {}, "end-to-end": {}}
+    training = {}
     fit_data = data_identity(None, seed, recipe.train_samples, recipe.val_samples)
-    for n in names:
-        if model_digest(agents[n]) == proto_digest:
-            pairs[n] = ProtocolAsAgent()
-            training["STAMP"][n] = {"pair": "none: the agent's model is the protocol model", "wall_s": 0.0}
-            continue
-        d = fits / fit_dir_name(n)
-        why = _pair_status(d, agents[n], card, recipe.fit, fit_data)
-        if why is not None:
-            say(f"STAMP pair {n} -> {protocol}: {why}")
-            fit_adapter(n, protocol, d, recipe.fit, train_samples=recipe.train_samples, val_samples=recipe.val_samples, root=root,
-                        seed=seed, cache_root=cache_root, stage=stage)
-        else:
-            say(f"STAMP pair {n} -> {protocol}: reusing {d}")
-        pairs[n], fit = load_pair(d, agents[n], card)
-        w = fit["wall_s"]
-        training["STAMP"][n] = {"folder": str(d), "parameters": fit["num_parameters"]["total"], "fit_s": w["fit"],
-                                "feature_cache_s": w["feature_cache_build"].get("local_train", 0.0),
-                                "wall_s": round(w["fit"] + w["feature_cache_build"].get("local_train", 0.0), 2)}
+    pairs, training["STAMP"] = _stamp_pairs(names, agents, protocol, card, proto_digest, recipe, fits, fit_data, root, seed,
+                                            cache_root, stage, say)
 
     # the same training scenes for HEAL and end-to-end as for the pairs
-    data = default_dataset(root, seed)
     with stage("simulating scenes", recipe.train_samples) as advance:
-        generate_split(data, "train", recipe.train_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
-    train = SceneShards(data, "train")[: recipe.train_samples]
+        train = first_scenes("train", recipe.train_samples, root, seed, progress=advance)
     data_id = {k: fit_data[k] for k in ("world_digest", "dataset_seed", "train_samples")}
-
-    base = agents[names[0]]
-    backward = {}
-    single = recipe.model
-    for n in names[1:]:
-        folder = baselines / "backward" / fit_dir_name(names[0]) / fit_dir_name(n)
-        backward[n], rec = train_backward(base, agents[n], n, train, single, folder, data_id, stage=stage,
-                                          description=f"HEAL-style: align {n} to {names[0]}",
-                                          on_status=lambda why: say(f"HEAL-style encoder {n}: " + (why or f"reusing {folder}")))
-        training["HEAL-style"][n] = {"folder": str(folder), "parameters": rec["trained_parameters"], "wall_s": rec["wall_s"]}
-
-    joint = end_to_end_recipe(single, len(names))
-    key = hashlib.sha256(json.dumps(names).encode()).hexdigest()[:8]
-    folder = baselines / "end-to-end" / f"{len(names)}-agents-{key}"
-    e2e, rec = train_end_to_end(names, agents, train, joint, folder, data_id, stage=stage,
-                                description=f"end-to-end: {len(names)} agents, {joint.epochs} epochs",
-                                on_status=lambda why: say("end-to-end model: " + (why or f"reusing {folder}")))
-    training["end-to-end"] = {"folder": str(folder), "parameters": rec["trained_parameters"], "epochs": joint.epochs, "wall_s": rec["wall_s"]}
+    backward, training["HEAL-style"] = _heal_encoders(names, agents, train, recipe.model, baselines, data_id, stage, say)
+    e2e, training["end-to-end"] = _end_to_end_model(names, agents, train, recipe.model, baselines, data_id, stage, say)
     training["late fusion"] = {"wall_s": 0.0, "parameters": 0}
     return Comparison(names, agents, protocol, pairs, backward, e2e, training, recipe)
 

@@ -96,6 +96,17 @@ def _caches(work: Path, model, name: str, data_id: dict, scenes: Sequence, val_s
             for split, s in (("train", scenes), ("val", val_scenes))}
 
 
+def _fit_identity(local, local_name: str, protocol, protocol_name: str, data_id: dict) -> dict:
+    """What the bench's fit.json records of who was fitted against what (its models are the roster's, not the zoo's)."""
+    from ..cfa.cache import model_digest
+
+    return {"agent": {"ref": local_name, "sha256": model_digest(local), "feature_spec": local.feature_spec.to_dict(),
+                      "task": getattr(local, "task", None), "main_metric": local.main_metric},
+            "protocol": {"name": protocol_name, "id": f"bench-{protocol_name}", "version": "bench",
+                         "feature_spec": protocol.feature_spec.to_dict()},
+            "data": data_id}
+
+
 def _component(task: dict) -> dict:
     """Train one method's component for ``cost.epochs_run`` epochs and return what it cost (run in a fresh process)."""
     torch.set_num_threads(task["threads"])
@@ -118,7 +129,8 @@ def _component(task: dict) -> dict:
         proto = _caches(work, protocol, "protocol", data_id, scenes, val_scenes)  # built by "base": read from disk
         caches = {"local_train": own["train"], "protocol_train": proto["train"], "local_val": own["val"], "protocol_val": proto["val"]}
         fit_recipe = replace(cost.fit, epochs=cost.epochs_run, batch_size=cost.batch_size)
-        fit = fit_pair(local, protocol, scenes, val_scenes, caches, fit_recipe, work / "stamp" / f"a{i + 1}", identity={})
+        fit = fit_pair(local, protocol, scenes, val_scenes, caches, fit_recipe, work / "stamp" / f"a{i + 1}",
+                       identity=_fit_identity(local, names[i], protocol, a1, data_id))
         return {"feature_cache_s": own["train"].build_seconds, "s_per_epoch": _per_epoch(fit["wall_s"]["fit"], cost),
                 "parameters": fit["num_parameters"]["total"]}
     if task["kind"] == "e2e":  # all of A1..A(i+1) together
@@ -143,6 +155,70 @@ def _isolated(task: dict) -> dict:
 
 def _measured_in_process(task: dict) -> dict:
     return {**_component(task), "process": os.getpid()}
+
+
+def _run_components(names: list[str], archs: dict[str, dict], cost: CostRecipe, run: Callable,
+                    say: Callable[[str], None]) -> tuple[dict[str, dict], dict[int, dict]]:
+    """Each agent's HEAL-style encoder (not A1's), its STAMP cache + pair, and the end-to-end training as it
+    joins, each in a fresh process; returns (per agent, end-to-end by agent count)."""
+    agents: dict[str, dict] = {}
+    e2e: dict[int, dict] = {}
+    for i, n in enumerate(names):
+        row: dict = {"architecture": archs[n]}
+        if i > 0:  # HEAL: A1 is the base, the others align to it
+            say(f"A{i + 1} {n}: HEAL-style encoder, {cost.epochs_run} epoch(s)")
+            row["heal"] = run("heal", i)
+        say(f"A{i + 1} {n}: STAMP feature cache + pair, {cost.epochs_run} epoch(s)")
+        row["stamp"] = run("stamp", i)
+        say(f"end-to-end with {i + 1} agent(s): {cost.epochs_run} epoch(s)")
+        e2e[i + 1] = run("e2e", i)
+        agents[n] = row
+    return agents, e2e
+
+
+def _recipe_seconds(names: list[str], agents: dict[str, dict], e2e: dict[int, dict], cost: CostRecipe) -> list[dict]:
+    """Adds each component's recipe cost ``s`` (seconds per epoch x the recipe's epochs); returns each
+    additional agent's HEAL-style and STAMP seconds."""
+    per_agent = []
+    for i, n in enumerate(names):
+        r = agents[n]
+        r["stamp"]["s"] = r["stamp"]["feature_cache_s"] + r["stamp"]["s_per_epoch"] * cost.pair_epochs
+        if i:
+            r["heal"]["s"] = r["heal"]["s_per_epoch"] * cost.model_epochs
+            per_agent.append({"agent": n, "index": i + 1, "heal_s": r["heal"]["s"], "stamp_s": r["stamp"]["s"],
+                              "heal_over_stamp": r["heal"]["s"] / r["stamp"]["s"]})
+    for k, r in e2e.items():
+        r["s"] = r["s_per_epoch"] * cost.model_epochs * k
+    return per_agent
+
+
+def _cost_curves(names: list[str], agents: dict[str, dict], e2e: dict[int, dict], base_s: float, stamp_once: float,
+                 protocol_params: int) -> dict:
+    """Every method's cumulative seconds and trained parameters for ``n = 1..N`` agents."""
+    curves = {m: {"seconds": [], "parameters": []} for m in METHOD_CURVES}
+    curves["end-to-end"]["from_scratch_seconds"] = []
+    for n in range(1, len(names) + 1):
+        joined = names[1:n]
+        curves["STAMP"]["seconds"].append(stamp_once + sum(agents[a]["stamp"]["s"] for a in joined))
+        curves["STAMP"]["parameters"].append(protocol_params + sum(agents[a]["stamp"]["parameters"] for a in joined))
+        curves["STAMP (separate protocol)"]["seconds"].append(stamp_once + sum(agents[a]["stamp"]["s"] for a in names[:n]))
+        curves["STAMP (separate protocol)"]["parameters"].append(protocol_params + sum(agents[a]["stamp"]["parameters"] for a in names[:n]))
+        curves["HEAL-style"]["seconds"].append(base_s + sum(agents[a]["heal"]["s"] for a in joined))
+        curves["HEAL-style"]["parameters"].append(protocol_params + sum(agents[a]["heal"]["parameters"] for a in joined))
+        curves["end-to-end"]["seconds"].append(sum(e2e[k]["s"] for k in range(1, n + 1)))
+        curves["end-to-end"]["from_scratch_seconds"].append(e2e[n]["s"])
+        curves["end-to-end"]["parameters"].append(e2e[n]["parameters"])
+    return curves
+
+
+def _per_additional_agent(per_agent: list[dict]) -> dict:
+    """The mean HEAL-style and STAMP seconds per additional agent, and their ratios."""
+    heal_mean = sum(p["heal_s"] for p in per_agent) / len(per_agent)
+    stamp_mean = sum(p["stamp_s"] for p in per_agent) / len(per_agent)
+    return {"agents": per_agent, "heal_mean_s": heal_mean, "stamp_mean_s": stamp_mean,
+            "heal_over_stamp_mean": heal_mean / stamp_mean,
+            "heal_over_stamp_min": min(p["heal_over_stamp"] for p in per_agent),
+            "stamp_at_most_a_seventh_of_heal": stamp_mean <= heal_mean / 7}
 
 
 def measure_training_costs(
@@ -171,49 +247,14 @@ def measure_training_costs(
     say(f"protocol / HEAL base {a1}: {cost.epochs_run} epoch(s) on {len(scenes)} scenes, then the protocol's feature cache")
     base = run("base")
     base_epoch, proto_cache_s, protocol_params = base["s_per_epoch"], base["protocol_feature_cache_s"], base["parameters"]
-
-    agents: dict[str, dict] = {}
-    e2e: dict[int, dict] = {}
-    for i, n in enumerate(names):
-        row: dict = {"architecture": archs[n]}
-        if i > 0:  # HEAL: A1 is the base, the others align to it
-            say(f"A{i + 1} {n}: HEAL-style encoder, {cost.epochs_run} epoch(s)")
-            row["heal"] = run("heal", i)
-        say(f"A{i + 1} {n}: STAMP feature cache + pair, {cost.epochs_run} epoch(s)")
-        row["stamp"] = run("stamp", i)
-        say(f"end-to-end with {i + 1} agent(s): {cost.epochs_run} epoch(s)")
-        e2e[i + 1] = run("e2e", i)
-        agents[n] = row
+    agents, e2e = _run_components(names, archs, cost, run, say)
 
     # recipes: seconds per epoch x the recipe's epochs
     base_s = base_epoch * cost.model_epochs
     stamp_once = base_s + proto_cache_s
-    per_agent = []
-    for i, n in enumerate(names):
-        r = agents[n]
-        r["stamp"]["s"] = r["stamp"]["feature_cache_s"] + r["stamp"]["s_per_epoch"] * cost.pair_epochs
-        if i:
-            r["heal"]["s"] = r["heal"]["s_per_epoch"] * cost.model_epochs
-            per_agent.append({"agent": n, "index": i + 1, "heal_s": r["heal"]["s"], "stamp_s": r["stamp"]["s"],
-                              "heal_over_stamp": r["heal"]["s"] / r["stamp"]["s"]})
-    for k, r in e2e.items():
-        r["s"] = r["s_per_epoch"] * cost.model_epochs * k
-
-    curves = {m: {"seconds": [], "parameters": []} for m in METHOD_CURVES}
-    curves["end-to-end"]["from_scratch_seconds"] = []
-    for n in range(1, len(names) + 1):
-        joined = names[1:n]
-        curves["STAMP"]["seconds"].append(stamp_once + sum(agents[a]["stamp"]["s"] for a in joined))
-        curves["STAMP"]["parameters"].append(protocol_params + sum(agents[a]["stamp"]["parameters"] for a in joined))
-        curves["STAMP (separate protocol)"]["seconds"].append(stamp_once + sum(agents[a]["stamp"]["s"] for a in names[:n]))
-        curves["STAMP (separate protocol)"]["parameters"].append(protocol_params + sum(agents[a]["stamp"]["parameters"] for a in names[:n]))
-        curves["HEAL-style"]["seconds"].append(base_s + sum(agents[a]["heal"]["s"] for a in joined))
-        curves["HEAL-style"]["parameters"].append(protocol_params + sum(agents[a]["heal"]["parameters"] for a in joined))
-        curves["end-to-end"]["seconds"].append(sum(e2e[k]["s"] for k in range(1, n + 1)))
-        curves["end-to-end"]["from_scratch_seconds"].append(e2e[n]["s"])
-        curves["end-to-end"]["parameters"].append(e2e[n]["parameters"])
-    heal_mean = sum(p["heal_s"] for p in per_agent) / len(per_agent)
-    stamp_mean = sum(p["stamp_s"] for p in per_agent) / len(per_agent)
+    per_agent = _recipe_seconds(names, agents, e2e, cost)
+    curves = _cost_curves(names, agents, e2e, base_s, stamp_once, protocol_params)
+    per_additional = _per_additional_agent(per_agent)
     return {
         "agents": names,
         "cost_recipe": asdict(cost),
@@ -225,10 +266,7 @@ def measure_training_costs(
         "per_agent": agents,
         "end_to_end": {str(k): v for k, v in e2e.items()},
         "curves": curves,
-        "per_additional_agent": {"agents": per_agent, "heal_mean_s": heal_mean, "stamp_mean_s": stamp_mean,
-                                 "heal_over_stamp_mean": heal_mean / stamp_mean,
-                                 "heal_over_stamp_min": min(p["heal_over_stamp"] for p in per_agent),
-                                 "stamp_at_most_a_seventh_of_heal": stamp_mean <= heal_mean / 7},
+        "per_additional_agent": per_additional,
         "accounting": __doc__.split("\n\n", 1)[1].strip(),
     }
 

@@ -28,7 +28,7 @@ from ..geometry.warp import resize_features
 from ..world.loader import collate_scenes
 from ..models.agent import FeatureBatch
 from ..runtime.codecs import DTYPE_CODECS
-from .runner import noisy_poses, plain_metrics
+from ..models.runner import noisy_poses, plain_metrics
 
 __all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "assemble_runtime", "evaluate_hetero", "fuse_decode_runtime",
            "SETTINGS"]
@@ -166,6 +166,75 @@ def fuse_decode_runtime(model, engine, x: torch.Tensor, sub: FeatureBatch, poses
     return {k: torch.from_numpy(v) for k, v in out.items()}
 
 
+def _scored_egos(names: list[str], egos: Sequence[str] | None) -> list[str]:
+    """The egos to score (default: every agent); each must be an agent of the evaluation."""
+    if len(names) < 2:
+        raise ValueError(f"the heterogeneous evaluation needs at least two agents (one ego and the models of its neighbours), got {names}")
+    egos = list(names if egos is None else egos)
+    unknown = [e for e in egos if e not in names]
+    if unknown or not egos:
+        raise ValueError(f"ego {unknown[0] if unknown else '(none)'!r} is not an agent of the evaluation ({', '.join(names)})")
+    return egos
+
+
+def _rows(setting: HeteroSetting, names: list[str], settings: Sequence[str],
+          variants: dict[str, HeteroSetting] | None) -> list[tuple[str, HeteroSetting, str]]:
+    """(row label, its setting, its mode) for every row; models and pairs put in eval mode."""
+    rows = [(st, setting, st) for st in settings]
+    for label, v in (variants or {}).items():
+        if list(v.agents) != names:
+            raise ValueError(f"variant {label!r} has agents {list(v.agents)}, the evaluation has {names}")
+        rows.append((f"STAMP ({label})", v, "STAMP"))
+    for m in setting.agents.values():
+        m.eval()
+    for _, st_setting, _ in rows:
+        for g in st_setting.pairs.values():
+            for p in g.values():
+                p.eval()
+    return rows
+
+
+def _score_runtime_row(model, acc: dict, st_setting: HeteroSetting, feats: dict, ego: str, types: list[str], batch,
+                       poses: dict, sigmas: Sequence[float], memo: dict) -> None:
+    """A STAMP row through the engines: the message carries the noisy pose, so it is assembled per noise level."""
+    for s in sigmas:
+        x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s], memo)
+        sub = FeatureBatch.of_agents(batch, keep)
+        out = fuse_decode_runtime(model, st_setting.engines[ego], x, sub, p)
+        model.update_metric(acc[s], model.predict(out), sub)
+
+
+def _score_torch_row(model, acc: dict, st_setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str, batch,
+                     poses: dict, sigmas: Sequence[float], memo: dict) -> None:
+    """A row in torch: assembled once, fused at every noise level (once for a lone ego)."""
+    x, keep = assemble(st_setting, feats, ego, types, mode, memo)
+    sub = FeatureBatch.of_agents(batch, keep)
+    for s in sigmas:
+        if mode == "non-collab" and s != sigmas[0]:
+            continue  # noise does not touch a lone ego
+        p = poses[s][keep]
+        out = model.decode(model.fuse(x, sub, p))
+        model.update_metric(acc[s], model.predict(out), sub)
+
+
+def _score_scene(si: int, scene, setting: HeteroSetting, names: list[str], egos: list[str], rows: list, sigmas: Sequence[float],
+                 seed: int, accs: dict) -> None:
+    """Every row's metrics of every ego updated with scene ``si`` (every model encodes it once)."""
+    batch = collate_scenes([scene])
+    feats = {n: setting.agents[n].encode(batch) for n in names}  # every model on every CAV's sensors
+    poses = {s: noisy_poses(batch, PoseNoise(s, seed=seed)) for s in sigmas}
+    memos = {row: {} for row, _, _ in rows}  # what each sender sent, for every ego of this scene
+    for ego in egos:
+        model = setting.agents[ego]
+        types = assign_types(names, ego, scene.num_agents, si)
+        for row, st_setting, mode in rows:
+            acc = {s: accs[s][row][ego] for s in sigmas}
+            if mode == "STAMP" and st_setting.engines:
+                _score_runtime_row(model, acc, st_setting, feats, ego, types, batch, poses, sigmas, memos[row])
+            else:
+                _score_torch_row(model, acc, st_setting, feats, ego, types, mode, batch, poses, sigmas, memos[row])
+
+
 @torch.no_grad()
 def evaluate_hetero(
     setting: HeteroSetting,
@@ -185,49 +254,11 @@ def evaluate_hetero(
     runs on the CAVs; ``egos`` (default: all of them) are the ones scored.
     """
     names = list(setting.agents)
-    if len(names) < 2:
-        raise ValueError(f"the heterogeneous evaluation needs at least two agents (one ego and the models of its neighbours), got {names}")
-    egos = list(names if egos is None else egos)
-    unknown = [e for e in egos if e not in names]
-    if unknown or not egos:
-        raise ValueError(f"ego {unknown[0] if unknown else '(none)'!r} is not an agent of the evaluation ({', '.join(names)})")
-    rows = [(st, setting, st) for st in settings]
-    for label, v in (variants or {}).items():
-        if list(v.agents) != names:
-            raise ValueError(f"variant {label!r} has agents {list(v.agents)}, the evaluation has {names}")
-        rows.append((f"STAMP ({label})", v, "STAMP"))
-    for m in setting.agents.values():
-        m.eval()
-    for _, st_setting, _ in rows:
-        for g in st_setting.pairs.values():
-            for p in g.values():
-                p.eval()
+    egos = _scored_egos(names, egos)
+    rows = _rows(setting, names, settings, variants)
     accs = {s: {row: {n: setting.agents[n].metric() for n in egos} for row, _, _ in rows} for s in sigmas}
     for si in range(len(scenes)):
-        scene = scenes[si]
-        batch = collate_scenes([scene])
-        feats = {n: setting.agents[n].encode(batch) for n in names}  # every model on every CAV's sensors
-        poses = {s: noisy_poses(batch, PoseNoise(s, seed=seed)) for s in sigmas}
-        memos = {row: {} for row, _, _ in rows}  # what each sender sent, for every ego of this scene
-        for ego in egos:
-            model = setting.agents[ego]
-            types = assign_types(names, ego, scene.num_agents, si)
-            for row, st_setting, mode in rows:
-                if mode == "STAMP" and st_setting.engines:
-                    for s in sigmas:  # the message carries the noisy pose: assemble per noise level
-                        x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s], memos[row])
-                        sub = FeatureBatch.of_agents(batch, keep)
-                        out = fuse_decode_runtime(model, st_setting.engines[ego], x, sub, p)
-                        model.update_metric(accs[s][row][ego], model.predict(out), sub)
-                    continue
-                x, keep = assemble(st_setting, feats, ego, types, mode, memos[row])
-                sub = FeatureBatch.of_agents(batch, keep)
-                for s in sigmas:
-                    if mode == "non-collab" and s != sigmas[0]:
-                        continue  # noise does not touch a lone ego
-                    p = poses[s][keep]
-                    out = model.decode(model.fuse(x, sub, p))
-                    model.update_metric(accs[s][row][ego], model.predict(out), sub)
+        _score_scene(si, scenes[si], setting, names, egos, rows, sigmas, seed, accs)
         if progress:
             progress(1)
     result: dict = {}

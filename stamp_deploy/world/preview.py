@@ -39,16 +39,8 @@ def save_figure(fig, out: str | Path, dpi: int = 110) -> Path:
     return out
 
 
-def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
-    """Figure of a scene (matplotlib Figure)."""
-    n_cam_rows = min(max_camera_agents, scene.num_agents)
-    fig = plt.figure(figsize=(17, 9.5))
-    grid = fig.add_gridspec(max(2, n_cam_rows * 1), 6, width_ratios=[3.2, 3.2, 1.6, 1.6, 1.6, 1.6])
-    ax = fig.add_subplot(grid[:, :2])
-    ax.set_facecolor("#7d9a66")
-
-    ego_xy = scene.agents[0].lidar_pose[:2]
-    span = 60.0
+def _draw_map(ax, scene: Scene) -> None:
+    """Roads, lane markings and buildings (world frame)."""
     for cx, cy, length, width, yaw in scene.road_map.roads:
         ax.add_patch(MplPolygon(_corners(cx, cy, length, width, yaw), closed=True, fc="#4a4a50", ec="none", zorder=1))
     for x0, y0, x1, y1 in scene.road_map.lanes:
@@ -56,6 +48,9 @@ def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
     for x, y, _z, l, w, h, yaw in scene.road_map.buildings:
         ax.add_patch(MplPolygon(_corners(x, y, l, w, yaw), closed=True, fc="#a08b76", ec="#5a4a3a", lw=0.6, zorder=3))
 
+
+def _draw_lidar_and_vehicles(ax, scene: Scene) -> None:
+    """Every agent's LiDAR points above the ground, then the vehicle boxes (agents in their colour)."""
     agent_ids = {a.agent_id: k for k, a in enumerate(scene.agents)}
     for k, a in enumerate(scene.agents):
         pts = a.lidar
@@ -70,6 +65,10 @@ def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
         ax.add_patch(MplPolygon(_corners(x, y, l, w, yaw), closed=True, fc=colour if is_agent else "none",
                                 ec="k" if is_agent else colour, lw=1.2, zorder=5))
         ax.plot([x, x + 0.5 * l * np.cos(yaw)], [y, y + 0.5 * l * np.sin(yaw)], color="k", lw=0.8, zorder=6)
+
+
+def _draw_agent_ranges(ax, scene: Scene, spec: FeatureSpec) -> None:
+    """Each agent's BEV range (dashed) and its name."""
     for k, a in enumerate(scene.agents):
         x, y, yaw = a.lidar_pose[0], a.lidar_pose[1], np.radians(a.lidar_pose[4])
         ext = _corners(x + (spec.x_min + spec.x_max) / 2 * np.cos(yaw) - (spec.y_min + spec.y_max) / 2 * np.sin(yaw),
@@ -78,16 +77,27 @@ def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
         ax.add_patch(MplPolygon(ext, closed=True, fc="none", ec=AGENT_COLOURS[k % 5], ls="--", lw=1.0, zorder=6))
         ax.annotate(f"CAV {a.agent_id}" + (" (ego)" if k == 0 else ""), (x, y), xytext=(4, 4), textcoords="offset points",
                     color="white", fontsize=8, weight="bold", zorder=7)
+
+
+def _draw_bev(ax, scene: Scene, spec: FeatureSpec) -> None:
+    """The world-frame BEV map around the ego."""
+    ax.set_facecolor("#7d9a66")
+    ego_xy = scene.agents[0].lidar_pose[:2]
+    span = 60.0
+    _draw_map(ax, scene)
+    _draw_lidar_and_vehicles(ax, scene)
+    _draw_agent_ranges(ax, scene, spec)
     ax.set_xlim(ego_xy[0] - span, ego_xy[0] + span)
     ax.set_ylim(ego_xy[1] - span, ego_xy[1] + span)
     ax.set_aspect("equal")
     ax.set_title(f"scene {scene.scene_id}: {scene.num_agents} CAVs, {len(scene.vehicles)} vehicles, "
                  f"{len(scene.road_map.buildings)} buildings/walls (world frame, m)", fontsize=10)
 
-    # ego label rasters (row = x forward, drawn with forward up)
+
+def _draw_ego_labels(axl, scene: Scene, spec: FeatureSpec) -> None:
+    """The ego's label rasters (row = x forward, drawn with forward up)."""
     st = bev_static(scene, 0, spec)
     dy = bev_dynamic(scene, 0, spec)
-    axl = fig.add_subplot(grid[0, 2:4]) if n_cam_rows > 1 else fig.add_subplot(grid[0, 2:4])
     lab = np.zeros(st.shape + (3,))
     lab[st == 1] = (0.35, 0.35, 0.38)
     lab[st == 2] = (0.95, 0.95, 0.9)
@@ -96,8 +106,11 @@ def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
     axl.set_title("ego labels: road / lane / vehicle\n(ego frame, forward up)", fontsize=9)
     axl.set_xlabel("y (m, left)")
     axl.set_ylabel("x (m, forward)")
+
+
+def _draw_ego_lidar(axp, scene: Scene, spec: FeatureSpec) -> None:
+    """The ego's LiDAR points inside its BEV range, coloured by height."""
     pts = scene.agents[0].lidar
-    axp = fig.add_subplot(grid[0, 4:6])
     inside = (pts[:, 0] > spec.x_min) & (pts[:, 0] < spec.x_max) & (pts[:, 1] > spec.y_min) & (pts[:, 1] < spec.y_max)
     axp.scatter(pts[inside, 1], pts[inside, 0], s=0.2, c=pts[inside, 2], cmap="viridis", linewidths=0)
     axp.set_xlim(spec.y_max, spec.y_min)
@@ -105,10 +118,11 @@ def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
     axp.set_aspect("equal")
     axp.set_title(f"ego LiDAR ({len(pts)} points, colour = z)", fontsize=9)
 
-    # cameras: ego and one neighbour
+
+def _draw_cameras(fig, grid, scene: Scene, n_cam_rows: int) -> None:
+    """The four camera images of the first ``n_cam_rows`` agents (ego first)."""
     for row in range(n_cam_rows):
         a = scene.agents[row]
-        r = grid[1, 2:] if n_cam_rows == 1 else None
         for c in range(4):
             if n_cam_rows == 1:
                 axc = fig.add_subplot(grid[1, 2 + c])
@@ -118,6 +132,16 @@ def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
             axc.imshow(a.camera_images[c])
             axc.set_axis_off()
             axc.set_title(f"CAV {a.agent_id} {CAMERA_NAMES[c]}", fontsize=7)
-        del r
+
+
+def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
+    """Figure of a scene (matplotlib Figure)."""
+    n_cam_rows = min(max_camera_agents, scene.num_agents)
+    fig = plt.figure(figsize=(17, 9.5))
+    grid = fig.add_gridspec(max(2, n_cam_rows * 1), 6, width_ratios=[3.2, 3.2, 1.6, 1.6, 1.6, 1.6])
+    _draw_bev(fig.add_subplot(grid[:, :2]), scene, spec)
+    _draw_ego_labels(fig.add_subplot(grid[0, 2:4]), scene, spec)
+    _draw_ego_lidar(fig.add_subplot(grid[0, 4:6]), scene, spec)
+    _draw_cameras(fig, grid, scene, n_cam_rows)  # ego and one neighbour
     fig.tight_layout()
     return fig

@@ -27,6 +27,61 @@ class RayHits:
         self.normal = normal  # (N, 3) world-frame surface normal at the hit
 
 
+def _hit_ground(origin: np.ndarray, d: np.ndarray, t_best: np.ndarray, hit: np.ndarray, normal: np.ndarray) -> None:
+    """Record the rays' hits of the ground plane z=0 where they are nearer than ``t_best``."""
+    down = d[:, 2] < -1e-9
+    t_ground = np.where(down, -origin[2] / np.where(down, d[:, 2], -1.0), np.inf)
+    g = t_ground < t_best
+    t_best[g] = t_ground[g]
+    hit[g] = GROUND
+    normal[g] = (0.0, 0.0, 1.0)
+
+
+def _entry_normals(ok: np.ndarray, t_near: np.ndarray, nx: np.ndarray, ny: np.ndarray, lx: np.ndarray, ly: np.ndarray,
+                   dz: np.ndarray, c: float, s: float) -> np.ndarray:
+    """World-frame normals of the faces the rays ``ok`` enter a box by: the axis whose slab was entered last."""
+    tn = t_near[ok]
+    on_x = nx[ok] == tn
+    on_y = ~on_x & (ny[ok] == tn)
+    on_z = ~on_x & ~on_y
+    nl_x = np.where(on_x, -np.sign(lx[ok]), 0.0)
+    nl_y = np.where(on_y, -np.sign(ly[ok]), 0.0)
+    nl_z = np.where(on_z, -np.sign(dz[ok]), 0.0)
+    return np.stack([c * nl_x - s * nl_y, s * nl_x + c * nl_y, nl_z], axis=1)
+
+
+def _hit_box(k: int, b: np.ndarray, origin: np.ndarray, safe: np.ndarray, inv_z: np.ndarray, max_range: float,
+             t_best: np.ndarray, hit: np.ndarray, normal: np.ndarray) -> None:
+    """Record the rays' hits of box ``k`` (slab test in its yaw frame) where they are nearer than ``t_best``;
+    a box whose bounding sphere lies beyond ``max_range`` is skipped."""
+    dx, dy, dz = safe[:, 0], safe[:, 1], safe[:, 2]
+    rel = origin - b[:3]
+    radius = 0.5 * np.linalg.norm(b[3:6])
+    if np.linalg.norm(rel) - radius > max_range:
+        return
+    c, s = np.cos(b[6]), np.sin(b[6])
+    # rotate the ray into the box frame (yaw only); slab test per axis
+    ox, oy, oz = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2]
+    lx = c * dx + s * dy
+    ly = -s * dx + c * dy
+    lx = np.where(np.abs(lx) < 1e-12, 1e-12, lx)
+    ly = np.where(np.abs(ly) < 1e-12, 1e-12, ly)
+    hx, hy, hz = b[3] / 2, b[4] / 2, b[5] / 2
+    inv_x, inv_y = 1.0 / lx, 1.0 / ly
+    ax, bx = (-hx - ox) * inv_x, (hx - ox) * inv_x
+    ay, by = (-hy - oy) * inv_y, (hy - oy) * inv_y
+    az, bz = (-hz - oz) * inv_z, (hz - oz) * inv_z
+    nx, ny, nz = np.minimum(ax, bx), np.minimum(ay, by), np.minimum(az, bz)
+    t_near = np.maximum(np.maximum(nx, ny), nz)
+    t_far = np.minimum(np.minimum(np.maximum(ax, bx), np.maximum(ay, by)), np.maximum(az, bz))
+    ok = (t_far >= t_near) & (t_near > 1e-6) & (t_near < t_best)
+    if not ok.any():
+        return
+    t_best[ok] = t_near[ok]
+    hit[ok] = k
+    normal[ok] = _entry_normals(ok, t_near, nx, ny, lx, ly, dz, c, s)
+
+
 def cast_rays(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray, max_range: float) -> RayHits:
     """First intersection of rays ``origin + t * dirs`` (unit dirs) with z=0 and boxes.
 
@@ -39,52 +94,12 @@ def cast_rays(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray, max_range
     t_best = np.full(n, np.inf)
     hit = np.full(n, NO_HIT, dtype=np.int64)
     normal = np.zeros((n, 3))
-
-    # ground plane
-    down = d[:, 2] < -1e-9
-    t_ground = np.where(down, -origin[2] / np.where(down, d[:, 2], -1.0), np.inf)
-    g = t_ground < t_best
-    t_best[g] = t_ground[g]
-    hit[g] = GROUND
-    normal[g] = (0.0, 0.0, 1.0)
+    _hit_ground(origin, d, t_best, hit, normal)
 
     safe = np.where(np.abs(d) < 1e-12, 1e-12, d)
-    dx, dy, dz = safe[:, 0], safe[:, 1], safe[:, 2]
-    inv_z = 1.0 / dz
+    inv_z = 1.0 / safe[:, 2]
     for k, b in enumerate(np.asarray(boxes, dtype=np.float64).reshape(-1, 7)):
-        rel = origin - b[:3]
-        radius = 0.5 * np.linalg.norm(b[3:6])
-        if np.linalg.norm(rel) - radius > max_range:
-            continue
-        c, s = np.cos(b[6]), np.sin(b[6])
-        # rotate the ray into the box frame (yaw only); slab test per axis
-        ox, oy, oz = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2]
-        lx = c * dx + s * dy
-        ly = -s * dx + c * dy
-        lx = np.where(np.abs(lx) < 1e-12, 1e-12, lx)
-        ly = np.where(np.abs(ly) < 1e-12, 1e-12, ly)
-        hx, hy, hz = b[3] / 2, b[4] / 2, b[5] / 2
-        inv_x, inv_y = 1.0 / lx, 1.0 / ly
-        ax, bx = (-hx - ox) * inv_x, (hx - ox) * inv_x
-        ay, by = (-hy - oy) * inv_y, (hy - oy) * inv_y
-        az, bz = (-hz - oz) * inv_z, (hz - oz) * inv_z
-        nx, ny, nz = np.minimum(ax, bx), np.minimum(ay, by), np.minimum(az, bz)
-        t_near = np.maximum(np.maximum(nx, ny), nz)
-        t_far = np.minimum(np.minimum(np.maximum(ax, bx), np.maximum(ay, by)), np.maximum(az, bz))
-        ok = (t_far >= t_near) & (t_near > 1e-6) & (t_near < t_best)
-        if not ok.any():
-            continue
-        t_best[ok] = t_near[ok]
-        hit[ok] = k
-        # the entering face is the axis whose slab was entered last
-        tn = t_near[ok]
-        on_x = nx[ok] == tn
-        on_y = ~on_x & (ny[ok] == tn)
-        on_z = ~on_x & ~on_y
-        nl_x = np.where(on_x, -np.sign(lx[ok]), 0.0)
-        nl_y = np.where(on_y, -np.sign(ly[ok]), 0.0)
-        nl_z = np.where(on_z, -np.sign(dz[ok]), 0.0)
-        normal[ok] = np.stack([c * nl_x - s * nl_y, s * nl_x + c * nl_y, nl_z], axis=1)
+        _hit_box(k, b, origin, safe, inv_z, max_range, t_best, hit, normal)
 
     far = t_best > max_range
     t_best[far] = np.inf

@@ -12,8 +12,8 @@ from typing import Callable
 
 import torch
 
-from .. import __version__
-from ..evaluate.runner import evaluate_model
+from ..version import __version__
+from ..models.runner import evaluate_model
 from ..models.train import TrainRecipe, save_weights, train_model
 from ..world.dataset import SceneShards
 from .build import build_model, spec_of
@@ -45,50 +45,28 @@ def measure(model, scenes, progress: Callable[[int], None] | None = None, seed: 
     return out
 
 
-def train_entry(
-    name: str,
-    dataset: Path,
-    zoo_out: Path,
-    work_dir: Path,
-    recipe: TrainRecipe = ZOO_RECIPE,
-    train_samples: int | None = None,
-    test_samples: int | None = None,
-    on_step: Callable[[int, dict], None] | None = None,
-    on_eval: Callable[[int], None] | None = None,
-    reproduce: str | None = None,
-) -> ModelCard:
-    """Train zoo entry ``name`` on ``dataset`` and publish weights + card in ``zoo_out``.
-
-    Training checkpoints go to ``work_dir`` (a rerun resumes); the weights and
-    card appear in ``zoo_out`` only once everything, evaluation included, is done.
-    ``reproduce`` is the command line the card records (default: the plain one).
-    """
-    arch = architecture_of(name)
-    definition = DEFINITIONS[name]
-    train_all, test_all = SceneShards(dataset, "train"), SceneShards(dataset, "test")
-    n_train = len(train_all) if train_samples is None else min(train_samples, len(train_all))
-    n_test = len(test_all) if test_samples is None else min(test_samples, len(test_all))
-    if n_train == 0 or n_test == 0:
-        raise ZooError(f"{dataset}: need training and test samples (have {len(train_all)} and {len(test_all)})")
+def _data_identity(dataset: Path, n_train: int, n_test: int) -> dict:
+    """The world and samples an entry is trained and measured on, as its card records them."""
     world = json.loads((Path(dataset) / "world.json").read_text())
-    data = {"world_digest": world["digest"], "dataset_seed": world["seed"], "train_split": "train", "train_samples": n_train,
+    return {"world_digest": world["digest"], "dataset_seed": world["seed"], "train_split": "train", "train_samples": n_train,
             "test_split": "test", "test_samples": n_test}
-    key = hashlib.sha256(json.dumps([arch, recipe.to_dict(), data], sort_keys=True).encode()).hexdigest()[:10]
-    ckpt = Path(work_dir) / f"{name}-{key}"
 
-    torch.manual_seed(recipe.seed)
-    model = build_model(name, arch)
-    train_scenes = train_all[:n_train]
-    state = train_model(model, train_scenes, recipe, ckpt, progress=on_step)
-    metrics = measure(model, test_all[:n_test], progress=on_eval)
 
-    zoo_out = Path(zoo_out)
+def _publish_weights(model, zoo_out: Path, name: str) -> tuple[Path, str]:
+    """Write the weights atomically as ``zoo_out/NAME-DIGEST8.safetensors``; returns (path, sha256)."""
     zoo_out.mkdir(parents=True, exist_ok=True)
     staged = save_weights(model, zoo_out / f".staged-{name}.safetensors", {"name": name})
     digest = sha256_file(staged)
     weights = zoo_out / f"{name}-{digest[:8]}.safetensors"
     os.replace(staged, weights)
-    card = ModelCard(
+    return weights, digest
+
+
+def _entry_card(name: str, arch: dict, model, weights: Path, digest: str, recipe: TrainRecipe, data: dict, state: dict,
+                metrics: dict, reproduce: str | None) -> ModelCard:
+    """The card of a trained entry: its definition, weights, recipe, training record and measured metrics."""
+    definition = DEFINITIONS[name]
+    return ModelCard(
         name=name,
         kind=definition["kind"],
         modality=definition["modality"],
@@ -108,10 +86,53 @@ def train_entry(
         protocol={**definition["protocol"], "weights_sha256": digest} if definition["kind"] == "protocol" else None,
         schema_version=CARD_SCHEMA_VERSION,
     )
-    card_path = zoo_out / f"{name}.json"
-    write_json(card_path, card.to_dict())
+
+
+def _remove_earlier_weights(zoo_out: Path, name: str, weights: Path) -> None:
     for old in zoo_out.glob(f"{name}-*.safetensors"):  # earlier weights of this entry
         if old != weights and re.fullmatch(re.escape(name) + r"-[0-9a-f]{8}\.safetensors", old.name):
             old.unlink()
+
+
+def train_entry(
+    name: str,
+    dataset: Path,
+    zoo_out: Path,
+    work_dir: Path,
+    recipe: TrainRecipe = ZOO_RECIPE,
+    train_samples: int | None = None,
+    test_samples: int | None = None,
+    on_step: Callable[[int, dict], None] | None = None,
+    on_eval: Callable[[int], None] | None = None,
+    reproduce: str | None = None,
+) -> ModelCard:
+    """Train zoo entry ``name`` on ``dataset`` and publish weights + card in ``zoo_out``.
+
+    Training checkpoints go to ``work_dir`` (a rerun resumes); the weights and
+    card appear in ``zoo_out`` only once everything, evaluation included, is done.
+    ``reproduce`` is the command line the card records (default: the plain one).
+    """
+    arch = architecture_of(name)
+    train_all, test_all = SceneShards(dataset, "train"), SceneShards(dataset, "test")
+    n_train = len(train_all) if train_samples is None else min(train_samples, len(train_all))
+    n_test = len(test_all) if test_samples is None else min(test_samples, len(test_all))
+    if n_train == 0 or n_test == 0:
+        raise ZooError(f"{dataset}: need training and test samples (have {len(train_all)} and {len(test_all)})")
+    data = _data_identity(dataset, n_train, n_test)
+    key = hashlib.sha256(json.dumps([arch, recipe.to_dict(), data], sort_keys=True).encode()).hexdigest()[:10]
+    ckpt = Path(work_dir) / f"{name}-{key}"
+
+    torch.manual_seed(recipe.seed)
+    model = build_model(name, arch)
+    train_scenes = train_all[:n_train]
+    state = train_model(model, train_scenes, recipe, ckpt, progress=on_step)
+    metrics = measure(model, test_all[:n_test], progress=on_eval)
+
+    zoo_out = Path(zoo_out)
+    weights, digest = _publish_weights(model, zoo_out, name)
+    card = _entry_card(name, arch, model, weights, digest, recipe, data, state, metrics, reproduce)
+    card_path = zoo_out / f"{name}.json"
+    write_json(card_path, card.to_dict())
+    _remove_earlier_weights(zoo_out, name, weights)
     card.path = card_path
     return card
