@@ -8,25 +8,20 @@ from typing import List, Optional
 import typer
 from rich.console import Console
 
-from stamp_deploy.atomic import write_json
-
 from .errors import clean_errors
+from .report import RESULTS_HELP, int8_metric_changes, write_results
+from .report import write_json_report as _write
 
 app = typer.Typer(help="Benchmarks: sizes and speeds, written as JSON.", no_args_is_help=True)
 console = Console()
-
-
-def _write(json_out: Optional[Path], r: dict) -> None:
-    if json_out:
-        write_json(json_out, r)
-        console.print(f"wrote {json_out}")
 
 
 @app.command("pack")
 @clean_errors
 def pack(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON."),
          hidden: int = typer.Option(64, help="Adapter/reverter hidden width."),
-         blocks: int = typer.Option(3, help="Feature-pattern blocks.")) -> None:
+         blocks: int = typer.Option(3, help="Feature-pattern blocks."),
+         results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP)) -> None:
     """Pack size at the paper's shapes (local 256x64x64, protocol 64x128x128): both ONNX files, fp32 and fp16."""
     from stamp_deploy.export.bench import pack_size
 
@@ -36,6 +31,12 @@ def pack(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the
                   f"({t['fp32_MiB']:.4f} MiB, {t['fp32_over_raw_weights']:.4f}x the raw fp32 weights), "
                   f"fp16 {t['fp16_bytes']:,} B ({t['fp16_MiB']:.4f} MiB, {t['fp16_over_fp32']:.3f}x fp32)", highlight=False)
     _write(json_out, r)
+    write_results(results, "pack-size", "\n".join([
+        "| pair at the paper's shapes | value |", "|---|---:|",
+        f"| parameters | {r['pair_parameters']['total']:,} |",
+        f"| adapter.onnx + reverter.onnx | {t['fp32_bytes']:,} bytes ({t['fp32_MiB']:.3f} MiB; "
+        f"{t['fp32_over_raw_weights']:.3f}× the raw fp32 weights) |",
+        f"| fp16 twins | {t['fp16_bytes']:,} bytes ({t['fp16_MiB']:.3f} MiB; {t['fp16_over_fp32']:.3f}× fp32) |"]))
 
 
 @app.command("serve")
@@ -68,7 +69,8 @@ def runtime(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack
             threads: int = typer.Option(2, help="Threads for onnxruntime and torch."),
             runs: int = typer.Option(10, help="Timed runs per measurement (median)."),
             packs: int = typer.Option(32, help="Packs loaded for the memory and load-time measurement."),
-            json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON.")) -> None:
+            json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON."),
+            results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP)) -> None:
     """Adapter/reverter latency at the paper's shapes: onnxruntime vs torch eager vs the compute floor, fp16 vs fp32;
     memory per loaded pack, load time of many packs, HTTP round trip vs in-process."""
     from stamp_deploy.export.bench import runtime_bench
@@ -85,6 +87,7 @@ def runtime(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack
                       f"{p['rss_mib_per_additional_pack_loaded']} MiB loaded, {p['rss_mib_per_additional_pack_after_runs']} MiB after a run each; "
                       f"in-process {p['in_process_ms']} ms, HTTP round trip {p['http_round_trip_ms']} ms", highlight=False)
     _write(json_out, r)
+    write_results(results, "runtime", _runtime_markdown(r, threads))
 
 
 @app.command("int8")
@@ -98,7 +101,6 @@ def int8(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack ex
     shapes (and of a pack's own models with --pack)."""
     from stamp_deploy.export.quantize import int8_bench
 
-    from .pack import int8_metric_changes
 
     r = int8_bench(pack_dir, threads=threads, runs=runs)
     console.print(f"VNNI: {r['vnni']}, {threads} threads, median of {runs} runs", highlight=False)
@@ -174,4 +176,12 @@ def bandwidth(json_out: Optional[Path] = typer.Option(None, "--json", help="Writ
         bandwidth_plot(r, plot)
         console.print(f"wrote {plot}")
 
-from .bench_baselines import register as _register_baselines; _register_baselines(app)  # noqa: E402,E702  (accuracy, efficiency)
+
+def _runtime_markdown(r: dict, threads: int) -> str:
+    lines = [f"| model at the paper's shapes ({threads} threads, fp32 matrix product {r['matmul_gflops_fp32']} GFLOP/s) | GFLOP "
+             "| floor ms | onnxruntime ms | × floor | fp16 weights ms | torch eager ms | torch / onnxruntime |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for role, m in r["models"].items():
+        lines.append(f"| {role} {m['input']} | {m['gflop']} | {m['floor_ms']} | {m['onnxruntime_fp32_ms']} | {m['onnxruntime_over_floor']} "
+                     f"| {m['onnxruntime_fp16_weights_ms']} | {m['torch_eager_ms']} | {m['torch_over_onnxruntime']} |")
+    return "\n".join(lines)

@@ -12,7 +12,8 @@ from rich.console import Console
 from stamp_deploy.atomic import write_json, write_text
 
 from .errors import clean_errors
-from .progress import progress_bar
+from .progress import progress_bar, split_scenes
+from .report import RESULTS_HELP, write_results
 
 console = Console()
 
@@ -39,6 +40,7 @@ def accuracy(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the table, recipes and training costs as JSON."),
     markdown: Optional[Path] = typer.Option(None, "--markdown", help="Write the table as markdown."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write AP@0.5 against the number of agent types as PNG."),
+    results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP),
 ) -> None:
     """The paper's Table 2: late fusion, end-to-end, HEAL-style and STAMP as agents join (A1, +A2, ...), AP@0.3 / AP@0.5
     per pose-noise level; trains whatever is missing first, every method on the same training scenes."""
@@ -52,8 +54,6 @@ def accuracy(
         evaluate_comparison,
         prepare_comparison,
     )
-    from stamp_deploy.world.dataset import SceneShards, default_dataset, generate_split
-    from stamp_deploy.world.simulate import WorldConfig
 
     if samples < 1 or not noise or any(s < 0 for s in noise):
         raise ValueError(f"--samples must be >= 1 and --noise non-negative, got {samples} and {noise}")
@@ -61,10 +61,7 @@ def accuracy(
     names = agents or list(COMPARISON_AGENTS)
     cmp = prepare_comparison(names, protocol, recipe, fits, baselines, root=root, seed=seed, stage=progress_bar,
                              say=lambda m: console.print(m, highlight=False))
-    data = default_dataset(root, seed)
-    with progress_bar("simulating test scenes", samples) as advance:
-        generate_split(data, "test", samples, WorldConfig(), seed=seed, workers=2, progress=advance)
-    scenes = SceneShards(data, "test")[:samples]
+    scenes = split_scenes("test", samples, root=root, seed=seed)
     with progress_bar("comparison on the test split", len(scenes)) as advance:
         result = evaluate_comparison(cmp, scenes, sigmas=noise, seed=seed, progress=advance)
     text = comparison_markdown(result, title=f"Heterogeneous detection on test ({len(scenes)} scenes), ego A1 = {names[0]}")
@@ -78,9 +75,11 @@ def accuracy(
         [f"STAMP pair {n}: {v['wall_s']:.0f} s" for n, v in t["STAMP"].items()]
         + [f"HEAL-style {n}: {v['wall_s']:.0f} s" for n, v in t["HEAL-style"].items()]
         + [f"end-to-end ({t['end-to-end']['epochs']} epochs): {t['end-to-end']['wall_s']:.0f} s"]), highlight=False)
+    table = text + "\n" + "\n".join(f"- {line}" for line in legend.splitlines()) + "\n"
     if markdown:
-        write_text(markdown, text + "\n" + "\n".join(f"- {line}" for line in legend.splitlines()) + "\n")
+        write_text(markdown, table)
         console.print(f"wrote {markdown}")
+    write_results(results, "accuracy", table)
     if json_out:
         write_json(json_out, {"split": "test", "scenes": len(scenes), "agents": names, "protocol": protocol,
                               "columns": {f"A{i + 1}": n for i, n in enumerate(names)}, "recipe": recipe.to_dict(),
@@ -121,8 +120,7 @@ def efficiency(
     from stamp_deploy.baselines.roster import roster_architectures
     from stamp_deploy.cfa.fit import FitRecipe
     from stamp_deploy.evaluate.efficiency import CostRecipe, efficiency_figure, measure_training_costs
-    from stamp_deploy.world.dataset import SceneShards, default_dataset, generate_split
-    from stamp_deploy.world.simulate import WorldConfig
+    from stamp_deploy.world.dataset import default_dataset
 
     if agents < 2:
         raise ValueError(f"--agents must be at least 2, got {agents}")
@@ -130,10 +128,8 @@ def efficiency(
         raise ValueError(f"--width must be a positive integer, got {width}")
     archs = roster_architectures(agents, width=width)
     cost = CostRecipe(model_epochs, pair_epochs, scenes, epochs_run, fit=FitRecipe(hidden=fit_hidden, blocks=fit_blocks))
+    train, val = split_scenes("train", scenes, root=root, seed=seed), split_scenes("val", 1, root=root, seed=seed)
     data = default_dataset(root, seed)
-    generate_split(data, "train", scenes, WorldConfig(), seed=seed, workers=2)
-    generate_split(data, "val", 1, WorldConfig(), seed=seed, workers=2)
-    train, val = SceneShards(data, "train")[:scenes], SceneShards(data, "val")[:1]
     scratch = Path(work) if work else Path(tempfile.mkdtemp(prefix="stamp-efficiency-"))
     try:
         world = json.loads((Path(data) / "world.json").read_text())

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import typer
 
-from stamp_deploy import __version__
+from stamp_deploy.version import __version__
 
-from . import agent_pack, bench, demo, evaluate, fit, group, pack, serve, world, zoo
+from . import agent_pack, bench, bench_baselines, demo, evaluate, fit, group, pack, schemas, serve, verify, world, zoo
 
 app = typer.Typer(
     help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
@@ -21,10 +21,12 @@ app.command("fit-adapter")(fit.fit_adapter)
 app.add_typer(group.app, name="group")
 app.command("export")(pack.export)
 app.command("export-agent")(agent_pack.export_agent)
-app.command("verify")(pack.verify)
+app.command("verify")(verify.verify)
 app.add_typer(pack.keys_app, name="keys")
+bench_baselines.register(bench.app)  # accuracy, efficiency
 app.add_typer(bench.app, name="bench")
 app.command("serve")(serve.serve)
+app.command("schemas")(schemas.schemas)
 
 
 def _version(value: bool) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
@@ -54,87 +53,6 @@ def export(
         line += f"; int8 twins {q:,} bytes ({q / 2**20:.3f} MiB, {q / fp32:.2f}x fp32)"
         line += "; int8 task-metric difference " + ", ".join(f"{k} {v:.4f}" for k, v in m.int8["task_metric"]["abs_difference"].items())
     console.print(line, highlight=False)
-
-
-@clean_errors
-def verify(
-    pack_dir: Path = typer.Argument(..., help="Pack folder."),
-    trust: Optional[Path] = typer.Option(None, "--trust", help="Public key the pack must be signed with."),
-    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
-    task_scenes: int = typer.Option(50, "--task-scenes", help="Test scenes for the int8 twins' task metric (measured now)."),
-    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (for the int8 task metric)."),
-    seed: int = typer.Option(0, "--seed", help="Dataset seed (for the int8 task metric)."),
-) -> None:
-    """Check a pack's integrity (digests, files, ONNX graphs vs manifest, signature) and torch/ONNX parity.
-
-    int8 twins are judged by the downstream task metric (within 0.01 of the fp32 models, measured now on
-    test scenes); their elementwise differences are reported too.
-
-    Works on group packs (`stamp export`) and agent packs (`stamp export-agent`)."""
-    from stamp_deploy.pack.integrity import check_pack
-    from stamp_deploy.pack.manifest import PackError, pack_kind
-
-    try:
-        kind = pack_kind(pack_dir)
-    except PackError:
-        kind = "pair"  # check_pack reports what is wrong with the manifest
-    if kind == "agent":
-        from .agent_pack import verify_agent
-
-        return verify_agent(pack_dir, trust, as_json)
-
-    manifest, problems = check_pack(pack_dir, trust)
-    report: dict = {"pack": str(pack_dir), "integrity": {"ok": not problems, "problems": problems}}
-    if manifest is not None and not problems:
-        from stamp_deploy.export.parity import parity_report
-
-        report["parity"] = parity_report(pack_dir, manifest)
-        if manifest.fp16:
-            report["fp16_task_metric"] = manifest.fp16["task_metric"]
-        if "adapter.int8" in manifest.models:
-            from stamp_deploy.export.parity import int8_task_report
-
-            report["int8_task_metric"] = int8_task_report(pack_dir, manifest, scenes=task_scenes, root=root, seed=seed)
-        report["signed"] = trust is not None
-    ok = not problems and report.get("parity", {}).get("ok", False) and report.get("int8_task_metric", {}).get("ok", True)
-
-    def details() -> None:
-        console.print(f"[green]integrity ok[/]: {len(manifest.files)} files, digests match, no external data, default domain only, "
-                      f"graphs match the manifest" + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
-        for key, r in report["parity"]["models"].items():
-            for check, d in r["checks"].items():
-                mark = "[dim]info[/]" if d["ok"] is None else "[green]ok[/]" if d["ok"] else "[red]FAIL[/]"
-                console.print(f"{mark} {key:<14} {check:<32} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  "
-                              f"({r['tolerance']})", highlight=False)
-        if manifest.fp16:
-            console.print("fp16 task metric difference (recorded at export): " + ", ".join(
-                f"{k} {v:.4f}" for k, v in manifest.fp16["task_metric"]["abs_difference"].items()), highlight=False)
-        if "int8_task_metric" in report:
-            t = report["int8_task_metric"]
-            mark = "[green]ok[/]" if t["ok"] else "[red]FAIL[/]"
-            console.print(f"{mark} int8 task metric on {t['scenes']} test scenes, fp32 -> int8 (within {t['tolerance']}): "
-                          + int8_metric_changes(t), highlight=False)
-
-    finish_report(report, problems, ok, as_json, details)
-
-
-def int8_metric_changes(t: dict) -> str:
-    """``protocol METRIC a -> b; local METRIC c -> d``: the fp32 -> int8 task metrics of a task comparison ``t``."""
-    return "; ".join(f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
-                     for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in t["fp32"][side])
-
-
-def finish_report(report: dict, problems: list[str], ok: bool, as_json: bool, details) -> None:
-    """End of `stamp verify`: the report as JSON, or its problems (and ``details()`` when there are none); exit 0 or 1."""
-    report["ok"] = ok
-    if as_json:
-        typer.echo(json.dumps(report, indent=2))
-    else:
-        for p in problems:
-            console.print(f"[red]FAIL[/] {p}", highlight=False)
-        if not problems:
-            details()
-    raise typer.Exit(0 if ok else 1)
 
 
 @keys_app.command("generate")

@@ -60,3 +60,14 @@ def _log_lines(console: Console, description: str, total: int):
 
 def format_losses(parts: dict) -> str:
     return " ".join(f"{k} {v:.3f}" for k, v in parts.items())
+
+
+def split_scenes(split: str, n: int | None, root=None, seed: int = 0):
+    """The first ``n`` scenes of ``split`` of the embedded world, generated first (with a progress bar) when the
+    split holds fewer; ``n`` None: every scene the split holds."""
+    from stamp_deploy.world.dataset import first_scenes
+
+    if n is None:
+        return first_scenes(split, None, root=root, seed=seed)
+    with progress_bar(f"scenes of the {split} split", n) as advance:
+        return first_scenes(split, n, root=root, seed=seed, progress=advance)

@@ -27,9 +27,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from stamp_deploy.atomic import write_json
-from stamp_deploy.evaluate.metrics import SegmentationAccumulator
+from stamp_deploy.metrics import SegmentationAccumulator
 from stamp_deploy.models.heads.common import scaled_spec
-from stamp_deploy.models.resolve import resolve_agent
+from stamp_deploy.zoo.resolve import resolve_agent
 from stamp_deploy.world.dataset import SceneShards, default_dataset
 from stamp_deploy.world.labels import STATIC_CLASSES, bev_static
 from stamp_deploy.world.loader import collate_scenes

@@ -1,7 +1,7 @@
 """Detection AP and segmentation IoU over a whole evaluation split (numpy only).
 
-Detection (DESIGN.md section 5)
--------------------------------
+Detection (docs/design.md, section Metrics)
+-------------------------------------------
 Boxes are ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` (see
 :mod:`stamp_deploy.geometry.boxes`); overlap is the rotated BEV IoU of their
 footprints. For every IoU threshold and every frame, predictions are visited
@@ -49,7 +49,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from ..geometry.boxes import _as_boxes, bev_iou_matrix
+from .geometry.boxes import _as_boxes, bev_iou_matrix
 
 __all__ = [
     "voc_ap",

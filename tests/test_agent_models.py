@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from stamp_deploy.evaluate.runner import evaluate_model
+from stamp_deploy.models.runner import evaluate_model
 from stamp_deploy.models.agent import AgentModel, check_agent_model, ego_only
-from stamp_deploy.models.resolve import resolve_agent
+from stamp_deploy.zoo.resolve import resolve_agent
 from stamp_deploy.models.train import TrainRecipe, train_model
 from stamp_deploy.world.dataset import SceneShards
 from stamp_deploy.world.loader import collate_scenes
@@ -138,7 +138,7 @@ def test_pose_noise_changes_collaboration_but_not_solo(scenes):
     torch.manual_seed(0)
     model = build_model("protocol", architecture_of("protocol"))
     batch = collate_scenes(scenes[:2])
-    from stamp_deploy.evaluate.runner import noisy_poses
+    from stamp_deploy.models.runner import noisy_poses
     from stamp_deploy.geometry.pose import PoseNoise
 
     clean = model.fuse(model.encode(batch), batch)
@@ -148,7 +148,7 @@ def test_pose_noise_changes_collaboration_but_not_solo(scenes):
 
 
 def test_unaligned_neighbour_features_are_resized_into_the_ego_spec(scenes):
-    from stamp_deploy.evaluate.runner import scene_features
+    from stamp_deploy.models.runner import scene_features
 
     torch.manual_seed(0)
     ego = build_model("protocol", architecture_of("protocol"))

@@ -59,7 +59,7 @@ def test_user_model_gets_a_pair_and_only_the_pair_learns(tiny_zoo, tmp_path):
 def test_gradients_reach_only_what_each_term_trains(tiny_zoo):
     from stamp_deploy.cfa.fit import _batch, _terms
     from stamp_deploy.cfa.translator import AdapterReverterPair
-    from stamp_deploy.models.resolve import resolve_agent
+    from stamp_deploy.zoo.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.loader import collate_scenes
 
@@ -174,7 +174,7 @@ def far_away_model():
 
 
 def test_stale_feature_cache_is_detected(tiny_zoo, tmp_path):
-    from stamp_deploy.models.resolve import resolve_agent
+    from stamp_deploy.zoo.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards
 
     scenes = SceneShards(dataset_dir(tiny_zoo["root"], WorldConfig(), 0), "val")[:2]
@@ -196,10 +196,10 @@ def test_fit_from_an_opv2v_folder_written_by_the_simulator(tiny_zoo, tmp_path):
     from safetensors.torch import load_file
     from typer.testing import CliRunner
 
-    from cli.main import app
+    from stamp_cli.main import app
     from stamp_deploy.cfa.job import fit_status, load_protocol
     from stamp_deploy.cfa.paired_data import data_identity
-    from stamp_deploy.models.resolve import resolve_agent
+    from stamp_deploy.zoo.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.loader import collate_scenes
     from stamp_deploy.world.opv2v import OPV2VDataset, OPV2VFormatError

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from stamp_deploy.evaluate.metrics import DetectionAccumulator, SegmentationAccumulator
+from stamp_deploy.metrics import DetectionAccumulator, SegmentationAccumulator
 from stamp_deploy.models.heads import (
     HEADS,
     REG_CHANNELS,

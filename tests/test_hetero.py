@@ -13,7 +13,7 @@ from stamp_deploy.cfa.fit import FitRecipe, parse_weights
 from stamp_deploy.cfa.groups import GroupRule, admit, load_groups
 from stamp_deploy.cfa.job import fit_adapter, load_pair
 from stamp_deploy.evaluate.hetero import SETTINGS, Group, HeteroSetting, assemble, assign_types, evaluate_hetero
-from stamp_deploy.models.resolve import resolve_agent
+from stamp_deploy.zoo.resolve import resolve_agent
 from stamp_deploy.world.dataset import SceneShards, dataset_dir
 from stamp_deploy.world.simulate import WorldConfig
 from stamp_deploy.zoo.registry import load_model
@@ -120,7 +120,7 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
                 assert (v != v and w != w) or abs(v - w) <= 0.005, (sigma, agent, k, v, w)
     # the tiny models score ~0, so compare what the ego decodes from: the fused features of both paths
     from stamp_deploy.evaluate.hetero import assemble_runtime, fuse_decode_runtime
-    from stamp_deploy.evaluate.runner import noisy_poses
+    from stamp_deploy.models.runner import noisy_poses
     from stamp_deploy.geometry.pose import PoseNoise
     from stamp_deploy.models.agent import FeatureBatch
     from stamp_deploy.world.loader import collate_scenes

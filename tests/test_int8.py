@@ -73,7 +73,7 @@ def test_engine_runs_the_int8_twins(pack8, tmp_path):
 def test_verify_judges_int8_by_the_task_metric_and_reports_elementwise_too(pack8, tiny_zoo, monkeypatch):
     from typer.testing import CliRunner
 
-    from cli.main import app
+    from stamp_cli.main import app
 
     m = require_intact(pack8)
     report = parity_report(pack8, m)

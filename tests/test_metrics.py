@@ -1,4 +1,4 @@
-"""Hand-computed checks of stamp_deploy.evaluate.metrics."""
+"""Hand-computed checks of stamp_deploy.metrics."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from stamp_deploy.evaluate.metrics import (
+from stamp_deploy.metrics import (
     DetectionAccumulator,
     SegmentationAccumulator,
     average_precision,

@@ -14,8 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_every_subpackage_is_listed_in_pyproject():
     listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {
-        ".".join(p.parent.relative_to(ROOT).parts)
-        for top in ("stamp_deploy", "cli")
+        ".".join((package, *p.parent.relative_to(ROOT / top).parts))
+        for top, package in (("stamp_deploy", "stamp_deploy"), ("cli", "stamp_cli"))
         for p in (ROOT / top).rglob("__init__.py")
     }
     assert found <= listed, f"add to [tool.setuptools].packages: {sorted(found - listed)}"
@@ -33,7 +33,8 @@ def test_wheel_contains_library_cli_and_zoo(tmp_path):
     wheel = next(tmp_path.glob("stamp_deploy-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     assert "stamp_deploy/world/simulate.py" in names
-    assert "cli/main.py" in names
+    assert "stamp_cli/main.py" in names
+    assert not any(n.startswith("cli/") for n in names), "the wheel must not install a top-level package named cli"
     assert "stamp_zoo/README.md" in names
     entry = next(n for n in names if n.endswith("entry_points.txt"))
-    assert "stamp = cli.main:run" in zipfile.ZipFile(wheel).read(entry).decode()
+    assert "stamp = stamp_cli.main:run" in zipfile.ZipFile(wheel).read(entry).decode()

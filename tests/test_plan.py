@@ -140,7 +140,7 @@ def test_the_shipped_table_plan_fits_agent3_as_deployed():
 def test_bad_plan_and_arguments_are_one_clear_error(tmp_path):
     from typer.testing import CliRunner
 
-    from cli.main import app
+    from stamp_cli.main import app
 
     p = tmp_path / "p.json"
     p.write_text(json.dumps({"pairs": [{"agent": "a", "recipe": {"epochs": 0}}]}))

@@ -6,7 +6,7 @@ import importlib
 import os
 import sys
 
-from .agent import check_agent_model
+from ..models.agent import check_agent_model
 
 __all__ = ["resolve_agent"]
 
@@ -34,6 +34,6 @@ def resolve_agent(ref: str, zoo=None):
         except TypeError as exc:
             raise ValueError(str(exc)) from None
         return model
-    from ..zoo.registry import load_model
+    from .registry import load_model
 
     return load_model(ref, zoo)

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...evaluate.metrics import DetectionAccumulator
+from ...metrics import DetectionAccumulator
 from ...geometry.boxes import rotated_nms
 from ...spec import FeatureSpec
 from ...world.labels import visible_boxes

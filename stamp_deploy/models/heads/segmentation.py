@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...evaluate.metrics import SegmentationAccumulator
+from ...metrics import SegmentationAccumulator
 from ...spec import FeatureSpec
 from ...world.labels import DYNAMIC_CLASSES, STATIC_CLASSES, bev_dynamic, bev_static
 from ..layers import conv_bn_relu
