@@ -1,4 +1,4 @@
-"""Collaborative feature alignment: adapters and reverters (DESIGN.md section 5)."""
+"""Collaborative feature alignment: adapters and reverters (docs/design.md, sections Adapter and reverter, Fitting losses)."""
 
 from .translator import (
     TRANSLATOR_KINDS,

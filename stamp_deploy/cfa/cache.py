@@ -1,5 +1,5 @@
 """Cached outputs of frozen encoders, so adapter fitting costs the same whatever
-the encoder's size (DESIGN.md section 3).
+the encoder's size (docs/design.md, section Data flow).
 
 A cache holds, for every scene of a split prefix, the BEV features of all its
 agents from one model's ``encode``: sharded safetensors (fp16) plus a

@@ -1,4 +1,4 @@
-"""Adapter and reverter networks (DESIGN.md section 5, paper section 3.3 / appendix).
+"""Adapter and reverter networks (docs/design.md, section Adapter and reverter; the paper's section 3.3 and appendix).
 
 A :class:`FeatureTranslator` maps a BEV feature map described by one
 :class:`~stamp_deploy.spec.FeatureSpec` onto another:

@@ -1,4 +1,4 @@
-"""The agent-model interface (DESIGN.md section 4) and its zoo implementation.
+"""The agent-model interface (docs/design.md, section Contracts) and its zoo implementation.
 
 An agent model is an encoder E, a fusion layer U and a decoder D plus the
 FeatureSpec of its BEV feature. Everything that consumes models (training,

@@ -67,7 +67,7 @@ def boxes_in_extent(boxes: np.ndarray, spec: FeatureSpec) -> np.ndarray:
 def visible_boxes(
     scene: Scene, ego_index: int, spec: FeatureSpec, agent_indices=None, min_points: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Detection ground truth in the ego frame (DESIGN.md section 5).
+    """Detection ground truth in the ego frame (docs/design.md, section Labels and ground truth).
 
     The union of the vehicles hit by at least ``min_points`` LiDAR points of any
     agent in ``agent_indices`` (default: all agents of the scene), whose centre
