@@ -101,7 +101,6 @@ def int8(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack ex
     shapes (and of a pack's own models with --pack)."""
     from stamp_deploy.export.quantize import int8_bench
 
-
     r = int8_bench(pack_dir, threads=threads, runs=runs)
     console.print(f"VNNI: {r['vnni']}, {threads} threads, median of {runs} runs", highlight=False)
     blocks = [("paper shapes", r["paper_shapes"])] + ([("pack", r["pack"]["models"])] if "pack" in r else [])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
@@ -114,7 +113,7 @@ def hetero(
     write_results(results, "hetero", text)
     if json_out:
         write_json(json_out, {"split": split, "scenes": len(scenes), "settings": run.rows, "main_metrics": metrics, "results": result,
-                              "fits": str(fits) if fits else None if groups else str(_default_fits()),
+                              "fits": str(run.fits) if run.fits else None,
                               "groups": str(groups) if groups else None,
                               "variants": dict(v.partition("=")[::2] for v in variant)})
     if figure:
@@ -124,12 +123,6 @@ def hetero(
         pick = max(range(len(scenes)), key=lambda i: (min(scenes[i].num_agents, len(run.models)), -i))
         save_figure(alignment_figure(run.setting, scenes[pick], pick), figure)
         console.print(f"wrote {figure} (scene index {pick})")
-
-
-def _default_fits() -> Path:
-    from stamp_deploy.cfa.job import FITS_ROOT
-
-    return FITS_ROOT / "protocol"
 
 
 def _runtime_summary(run, result: dict, budget_kb: Optional[float]) -> None:

@@ -69,5 +69,7 @@ def split_scenes(split: str, n: int | None, root=None, seed: int = 0):
 
     if n is None:
         return first_scenes(split, None, root=root, seed=seed)
+    if n < 1:
+        raise ValueError(f"--samples must be at least 1, got {n} (leave it out for every scene of the split)")
     with progress_bar(f"scenes of the {split} split", n) as advance:
         return first_scenes(split, n, root=root, seed=seed, progress=advance)

@@ -30,10 +30,9 @@ def verify(
     test scenes); their elementwise differences are reported too.
 
     Works on group packs (`stamp export`) and agent packs (`stamp export-agent`)."""
-    from stamp_deploy.export.verify import verify_pack
+    from stamp_deploy.export.verify import verify_report
 
-    report = verify_pack(pack_dir, trust, task_scenes=task_scenes, root=root, seed=seed)
-    manifest = report.pop("manifest")
+    report, manifest = verify_report(pack_dir, trust, task_scenes=task_scenes, root=root, seed=seed)
     if as_json:
         typer.echo(json.dumps(report, indent=2))
     else:

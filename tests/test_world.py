@@ -169,11 +169,12 @@ def test_first_scenes_generates_what_is_missing_and_reads_what_is_there(tmp_path
     fresh = simulate_scene(sample_seed(0, "val", 1), WorldConfig())  # the embedded world at the callers' seed
     assert made[1].scene_id == fresh.scene_id and np.array_equal(made[1].agents[0].lidar, fresh.agents[0].lidar)
 
-    shard = default_dataset(tmp_path, 0) / "val" / "shard-00000.safetensors"
-    stamp = shard.stat().st_mtime_ns, shard.stat().st_ino
+    split_dir = default_dataset(tmp_path, 0) / "val"
+    written = {p.name: (p.stat().st_mtime_ns, p.stat().st_ino) for p in split_dir.iterdir()}
     done.clear()
     again = first_scenes("val", 1, root=tmp_path, progress=done.append)
-    assert (shard.stat().st_mtime_ns, shard.stat().st_ino) == stamp and sum(done) == 1  # read, not generated again
+    assert {p.name: (p.stat().st_mtime_ns, p.stat().st_ino) for p in split_dir.iterdir()} == written  # nothing written
+    assert sum(done) == 1  # read, not generated again: the progress bar still completes
     assert [s.scene_id for s in again] == [made[0].scene_id]
     assert np.array_equal(again[0].vehicles, made[0].vehicles)
     assert [s.scene_id for s in first_scenes("val", root=tmp_path)] == [s.scene_id for s in made]

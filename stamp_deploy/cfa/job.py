@@ -155,13 +155,15 @@ def _build_feature_caches(agent, agent_name: str, protocol, protocol_name: str, 
     return caches
 
 
-def _fit_identity(agent_ref: str, agent, agent_digest: str, protocol_name: str, proto_card, protocol, data) -> dict:
-    """What fit.json records of the agent, the protocol and the data."""
+def fit_identity(agent_ref: str, agent, agent_digest: str, protocol_name: str, protocol_identity: dict, protocol,
+                 data_identity: dict) -> dict:
+    """What fit.json records of who was fitted against what: the agent (``agent_digest``: its weights' digest), the
+    protocol (``protocol_identity``: its id, version and weights digest) and the paired data."""
     return {
         "agent": {"ref": agent_ref, "sha256": agent_digest, "feature_spec": agent.feature_spec.to_dict(),
                   "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
-        "protocol": {"name": protocol_name, **proto_card.protocol, "feature_spec": protocol.feature_spec.to_dict()},
-        "data": data.identity,
+        "protocol": {"name": protocol_name, **protocol_identity, "feature_spec": protocol.feature_spec.to_dict()},
+        "data": data_identity,
     }
 
 
@@ -207,7 +209,8 @@ def fit_adapter(
     cache_root = Path(cache_root) if cache_root else default_cache_root()
     caches = _build_feature_caches(agent, fit_dir_name(agent_ref), protocol, protocol_name, data, cache_root, feature_cache,
                                    ranks, stage, notice)
-    identity = _fit_identity(agent_ref, agent, caches["local_train"].digest, protocol_name, proto_card, protocol, data)
+    identity = fit_identity(agent_ref, agent, caches["local_train"].digest, protocol_name, proto_card.protocol, protocol,
+                            data.identity)
     steps = recipe.epochs * steps_per_epoch(len(data.train), recipe.batch_size, ranks)
     with stage(f"fit {agent_ref} -> {protocol_name}", steps) as advance:
         return fit_pair(

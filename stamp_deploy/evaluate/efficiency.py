@@ -47,8 +47,9 @@ import torch
 
 from ..baselines.backward import train_backward
 from ..baselines.end_to_end import train_end_to_end
-from ..cfa.cache import FeatureCache
+from ..cfa.cache import FeatureCache, model_digest
 from ..cfa.fit import FitRecipe, fit_pair
+from ..cfa.job import fit_identity
 from ..models.train import TrainRecipe, train_model
 from ..zoo.build import build_model
 
@@ -96,17 +97,6 @@ def _caches(work: Path, model, name: str, data_id: dict, scenes: Sequence, val_s
             for split, s in (("train", scenes), ("val", val_scenes))}
 
 
-def _fit_identity(local, local_name: str, protocol, protocol_name: str, data_id: dict) -> dict:
-    """What the bench's fit.json records of who was fitted against what (its models are the roster's, not the zoo's)."""
-    from ..cfa.cache import model_digest
-
-    return {"agent": {"ref": local_name, "sha256": model_digest(local), "feature_spec": local.feature_spec.to_dict(),
-                      "task": getattr(local, "task", None), "main_metric": local.main_metric},
-            "protocol": {"name": protocol_name, "id": f"bench-{protocol_name}", "version": "bench",
-                         "feature_spec": protocol.feature_spec.to_dict()},
-            "data": data_id}
-
-
 def _component(task: dict) -> dict:
     """Train one method's component for ``cost.epochs_run`` epochs and return what it cost (run in a fresh process)."""
     torch.set_num_threads(task["threads"])
@@ -130,7 +120,8 @@ def _component(task: dict) -> dict:
         caches = {"local_train": own["train"], "protocol_train": proto["train"], "local_val": own["val"], "protocol_val": proto["val"]}
         fit_recipe = replace(cost.fit, epochs=cost.epochs_run, batch_size=cost.batch_size)
         fit = fit_pair(local, protocol, scenes, val_scenes, caches, fit_recipe, work / "stamp" / f"a{i + 1}",
-                       identity=_fit_identity(local, names[i], protocol, a1, data_id))
+                       identity=fit_identity(names[i], local, model_digest(local), a1,
+                                             {"id": f"bench-{a1}", "version": "bench"}, protocol, data_id))
         return {"feature_cache_s": own["train"].build_seconds, "s_per_epoch": _per_epoch(fit["wall_s"]["fit"], cost),
                 "parameters": fit["num_parameters"]["total"]}
     if task["kind"] == "e2e":  # all of A1..A(i+1) together

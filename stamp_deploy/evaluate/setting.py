@@ -36,6 +36,7 @@ class HeteroRun:
     variants: dict = field(default_factory=dict)  # label -> HeteroSetting, extra rows "STAMP (label)"
     fit_dirs: dict = field(default_factory=dict)  # group -> {agent -> fit folder}
     wire_log: list = field(default_factory=list)  # how each wire message was encoded (with engines)
+    fits: Path | None = None  # the folder of the pairs (None: they come from a groups file)
 
     @property
     def main_metrics(self) -> dict[str, str]:
@@ -128,11 +129,9 @@ def hetero_setting(fits: str | Path | None = None, groups: str | Path | None = N
     rows, names = _check_names(settings, agents, egos)
     wire = check_wire(wire, budget_kb) if runtime is not None else wire
     models = {n: resolve_agent(n) for n in names}
-    if groups is None:
-        setting, fit_dirs = _from_fits(models, Path(fits) if fits is not None else FITS_ROOT / "protocol")
-    else:
-        setting, fit_dirs = _from_groups(models, Path(groups), say)
-    run = HeteroRun(setting, models, rows, list(egos), _parse_variants(variants, models), fit_dirs)
+    fits = None if groups is not None else Path(fits) if fits is not None else FITS_ROOT / "protocol"
+    setting, fit_dirs = _from_fits(models, fits) if fits is not None else _from_groups(models, Path(groups), say)
+    run = HeteroRun(setting, models, rows, list(egos), _parse_variants(variants, models), fit_dirs, fits=fits)
     if runtime is not None:
         from .packs import engines_for
 
@@ -145,7 +144,8 @@ def hetero_setting(fits: str | Path | None = None, groups: str | Path | None = N
 
 def run_hetero(run: HeteroRun, split: str = "test", samples: int | None = None, sigmas: Sequence[float] = (0.0, 0.2, 0.4),
                root=None, seed: int = 0, progress: Callable[[int], None] | None = None, scenes=None) -> dict:
-    """Evaluate ``run`` on the first ``samples`` scenes of ``split`` (generated when missing): the result of
+    """Evaluate ``run`` on the first ``samples`` scenes of ``split`` (generated when the split holds fewer; every scene
+    it holds when ``samples`` is None), or on ``scenes`` when given: the result of
     :func:`~stamp_deploy.evaluate.hetero.evaluate_hetero` (rows per ego and pose-noise level)."""
     scenes = scenes if scenes is not None else first_scenes(split, samples, root=root, seed=seed)
     return evaluate_hetero(run.setting, scenes, sigmas=sigmas, seed=seed, progress=progress, settings=run.rows,

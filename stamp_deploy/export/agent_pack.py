@@ -35,7 +35,7 @@ from .onnx_graph import OPSET, count_parameters, export_module
 from .parity import FP32_ATOL, difference
 from .write import GOLDEN_FILE, check_pack_name, created_now, save_golden, tool_versions
 
-__all__ = ["FusionDecoder", "AGENTS_ROOT", "AgentGraph", "make_agent_pack", "check_agent_pack", "write_agent_pack",
+__all__ = ["FusionDecoder", "AGENTS_ROOT", "AgentGraph", "make_agent_pack", "check_agent_graph", "write_agent_pack",
            "export_agent_pack", "ensure_agent_pack", "agent_parity_report", "agent_pack_current", "scene_input"]
 
 AGENTS_ROOT = Path("exports") / "agents"
@@ -117,7 +117,7 @@ def make_agent_pack(agent, scenes: Sequence, stage: Callable[[str], None] | None
     return AgentGraph(graph, graph.SerializeToString(), names, golden, len(inputs), golden_split)
 
 
-def check_agent_pack(made: AgentGraph, agent_ref: str) -> dict:
+def check_agent_graph(made: AgentGraph, agent_ref: str) -> dict:
     """onnxruntime against torch on the golden samples, recorded in ``made.checks`` and returned;
     :class:`PackError` beyond the fp32 tolerance."""
     checks = _replay(new_session(made.blob), made.golden, made.names, made.samples, "sample")
@@ -150,7 +150,7 @@ def write_agent_pack(out_dir: str | Path, name: str, agent_ref: str, agent, made
     """The agent pack folder ``out_dir`` of a checked ``made``; returns its (validated) manifest."""
     check_pack_name(name)
     if made.checks is None:
-        raise PackError(f"{name}: the agent graph was not checked against torch (export.agent_pack.check_agent_pack); not writing it")
+        raise PackError(f"{name}: the agent graph was not checked against torch (export.agent_pack.check_agent_graph); not writing it")
     with atomic_dir(out_dir) as tmp:
         (stage or (lambda msg: None))("writing the agent pack")
         write_bytes(tmp / AGENT_MODEL, made.blob)
@@ -185,7 +185,7 @@ def export_agent_pack(
     stage("golden samples from the test split")
     made = make_agent_pack(agent, first_scenes("test", golden_scenes, root, seed), stage)
     stage("checking onnxruntime against torch")
-    check_agent_pack(made, agent_ref)
+    check_agent_graph(made, agent_ref)
     return write_agent_pack(out_dir, name, agent_ref, agent, made, stage)
 
 

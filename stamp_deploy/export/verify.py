@@ -7,22 +7,28 @@ from pathlib import Path
 from ..pack.integrity import check_agent_pack, check_pack
 from ..pack.manifest import PackError, pack_kind
 
-__all__ = ["verify_pack"]
+__all__ = ["verify_pack", "verify_report"]
 
 
 def verify_pack(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0) -> dict:
-    """The verification report of the pack in ``pack_dir``: ``ok``, ``kind``, ``integrity`` (digests, files, ONNX
-    graphs against the manifest, the signature by ``trust`` when given), ``parity`` (golden samples and the torch
-    model against onnxruntime), and for int8 twins their task metric measured now on ``task_scenes`` test scenes.
-    ``manifest`` holds the validated manifest (absent when it could not be read)."""
+    """The verification report of the pack in ``pack_dir`` (JSON-ready): ``ok``, ``kind``, ``integrity`` (digests,
+    files, ONNX graphs against the manifest, the signature by ``trust`` when given), ``parity`` (golden samples and
+    the torch model against onnxruntime), and for int8 twins their task metric measured now on ``task_scenes`` test
+    scenes."""
+    return verify_report(pack_dir, trust, task_scenes, root, seed)[0]
+
+
+def verify_report(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0):
+    """``(report, manifest)``: :func:`verify_pack`'s report and the validated manifest (None when unreadable)."""
     try:
         kind = pack_kind(pack_dir)
     except PackError:
         kind = "pair"  # check_pack reports what is wrong with the manifest
     report = _agent_report(pack_dir, trust) if kind == "agent" else _pair_report(pack_dir, trust, task_scenes, root, seed)
+    manifest = report.pop("manifest")
     report["ok"] = (report["integrity"]["ok"] and report.get("parity", {}).get("ok", False)
                     and report.get("int8_task_metric", {}).get("ok", True))
-    return report
+    return report, manifest
 
 
 def _pair_report(pack_dir, trust, task_scenes: int, root, seed: int) -> dict:

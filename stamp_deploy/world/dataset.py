@@ -329,6 +329,14 @@ class SceneShards(Sequence[Scene]):
 
 # -- the embedded world's scenes ----------------------------------------------
 
+def _held(data: Path, split: str) -> int:
+    """How many scenes ``split`` of the dataset in ``data`` holds (0 when it does not exist yet)."""
+    try:
+        return len(SceneShards(data, split))
+    except DatasetError:
+        return 0
+
+
 def first_scenes(
     split: str,
     n: int | None = None,
@@ -343,7 +351,8 @@ def first_scenes(
 
     Scenes the split does not hold yet are generated first (:func:`generate_split`
     with ``workers`` processes; ``progress(k)`` is told of each ``k`` requested
-    samples finished); the ones it holds are read, not generated again. With
+    samples finished); the ones it holds are read, not generated again, and a
+    split that holds enough is only read (nothing is written). With
     ``generate=False`` nothing is written and a split too short to read raises
     :class:`DatasetError` (a reader waiting for another process to generate).
     With ``n`` None: every scene the split holds, read lazily (a
@@ -356,8 +365,10 @@ def first_scenes(
         raise ValueError(f"the first {n} scenes of {split!r}: n must be >= 0")
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-    if generate:
+    if generate and _held(data, split) < n:
         generate_split(data, split, n, WorldConfig(), seed=seed, workers=workers, progress=progress)
+    elif generate and progress is not None:
+        progress(n)  # all of them were there already
     scenes = SceneShards(data, split)
     if len(scenes) < n:
         raise DatasetError(f"{scenes.dir}: holds {len(scenes)} scenes, {n} asked for")

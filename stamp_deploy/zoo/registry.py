@@ -72,6 +72,9 @@ class ModelCard(BaseModel):
     protocol: Optional[dict[str, Any]] = None  # protocol cards: id, version and weights_sha256
     _path: Optional[Path] = PrivateAttr(default=None)
 
+    def __eq__(self, other: object) -> bool:  # the file a card was read from is not part of the card
+        return type(other) is type(self) and self.model_dump() == other.model_dump()
+
     @model_validator(mode="before")
     @classmethod
     def _present(cls, data: Any) -> Any:
