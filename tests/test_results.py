@@ -191,6 +191,7 @@ def test_results_doc_sections_are_well_formed():
     assert len(names) >= 8
     for name in names:
         body = read_section(path, name).splitlines()
-        assert body[0].startswith("|"), f"section {name}: starts with a table"
+        tables = [line for line in body if not line.startswith(("#", "**")) and line]  # headings of blocks aside
+        assert tables and tables[0].startswith("|"), f"section {name}: starts with a table"
         assert body[-2] == "", f"section {name}: a blank line before the command line"
         assert re.fullmatch(r"`[^`]+` — \d{4}-\d{2}-\d{2}(, .+)?", body[-1]), f"section {name}: {body[-1]!r}"
