@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import typer
 from rich.console import Console
@@ -142,12 +142,17 @@ def read_opv2v(
     root: Path = typer.Argument(..., help="OPV2V root folder (containing split folders)."),
     split: str = typer.Option("test", help="Split folder to read."),
     extent: float = typer.Option(DEFAULT_HALF_EXTENT, help="Half size (m) of each agent's extent for the visibility numbers."),
+    center_convention: Literal["opencood", "rotated"] = typer.Option(
+        "opencood", "--center-convention",
+        help="Box centre of a vehicle entry: location + center (opencood, the field's loaders) "
+        "or location + R(angle) @ center (rotated); see docs/formats/opv2v.md.",
+    ),
 ) -> None:
     """Read every frame of an OPV2V folder, check it, and summarise it."""
     from stamp_deploy.world.opv2v import OPV2VDataset
     from stamp_deploy.world.stats import coverage
 
-    ds = OPV2VDataset(root, split)
+    ds = OPV2VDataset(root, split, center_convention=center_convention)
     with progress_bar(f"reading {root / split}", len(ds)) as advance:
         result = coverage((ds[i] for i in range(len(ds))), _spec(extent), progress=advance)
     console.print(

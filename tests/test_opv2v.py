@@ -1,4 +1,4 @@
-"""OPV2V-layout reader/writer: round trip, real-data fallbacks, PCD variants, errors."""
+"""OPV2V-layout reader/writer: round trip, real-data fallbacks, the field's box centres, PCD variants, errors."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import yaml
 from PIL import Image
+from pypcd4 import Encoding, PointCloud
 
 from stamp_deploy.geometry.pose import transform_boxes, x_to_world
 from stamp_deploy.world.opv2v import (
@@ -202,7 +203,126 @@ def test_general_vehicle_box_and_dotless_floats(written):
     got = read_scene(root, "train", "000007", TS)
     assert got.agents[0].lidar_pose[0] == 1e-05
     k = got.vehicle_ids.tolist().index(5)
-    np.testing.assert_allclose(got.vehicles[k], [10.0, 1.0, 0.5, 4.0, 2.0, 1.0, math.pi / 2], atol=1e-12)
+    # the field's convention: location + center, the offset in world axes
+    np.testing.assert_allclose(got.vehicles[k], [11.0, 0.0, 0.5, 4.0, 2.0, 1.0, math.pi / 2], atol=1e-12)
+    rotated = read_scene(root, "train", "000007", TS, center_convention="rotated")
+    np.testing.assert_allclose(rotated.vehicles[k], [10.0, 1.0, 0.5, 4.0, 2.0, 1.0, math.pi / 2], atol=1e-12)
+
+
+# ------------------------------------------------------------------ a folder written by hand, as the format documents it
+
+HAND_VEHICLES = {  # id -> OPV2V entry: location (the actor), center (box centre offset), angle [roll, yaw, pitch], extent
+    641: {"location": [10.0, -3.0, 0.02], "center": [0.25, 0.0, 0.72], "angle": [0.0, 30.0, 0.0],
+          "extent": [2.3, 1.0, 0.75], "speed": 21.3},
+    650: {"location": [-20.0, 5.0, 0.0], "center": [-0.1, 0.05, 0.8], "angle": [0.0, -120.0, 0.0],
+          "extent": [2.5, 1.05, 0.8], "speed": 0.0},
+    12: {"location": [4.0, 18.0, 0.1], "center": [0.4, -0.2, 0.7], "angle": [0.0, 97.0, 0.0],
+         "extent": [2.0, 0.9, 0.7], "speed": 8.0},
+    77: {"location": [30.0, 2.0, 1.0], "center": [0.3, 0.0, 0.75], "angle": [1.5, 170.0, -2.0],
+         "extent": [2.2, 1.0, 0.75], "speed": 12.5},
+}
+HAND_POSES = {641: [10.0, -3.0, 1.9, 0.0, 30.0, 0.0], 650: [-20.0, 5.0, 1.95, 0.1, -120.0, -0.3]}
+HAND_ENCODINGS = {641: Encoding.BINARY, 650: Encoding.BINARY_COMPRESSED}
+
+
+def _hand_camera(c: int, pose: list) -> dict:
+    yaw = CAMERA_YAWS[c]
+    extrinsic = np.eye(4)
+    extrinsic[:3, :3] = rz(yaw)  # UE4 camera axes (x forward) turned by the camera's yaw
+    extrinsic[:3, 3] = rz(yaw) @ [0.6, 0.0, -0.2]
+    return {"cords": [pose[0], pose[1], pose[2] - 0.2, 0.0, pose[4] + yaw, 0.0], "extrinsic": extrinsic.tolist(),
+            "intrinsic": [[40.0, 0.0, 16.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]]}
+
+
+def _write_hand_folder(root: Path) -> dict[int, np.ndarray]:
+    """``root/test/2021_08_18_19_48_05/{641,650}/000068.*`` with OPV2V's keys only; returns each CAV's points."""
+    rng = np.random.default_rng(11)
+    clouds = {}
+    for aid, pose in HAND_POSES.items():
+        agent_dir = root / "test" / "2021_08_18_19_48_05" / str(aid)
+        agent_dir.mkdir(parents=True)
+        doc = {f"camera{c}": _hand_camera(c, pose) for c in range(4)}
+        doc.update(ego_speed=18.6, lidar_pose=pose, predicted_ego_pos=pose, true_ego_pos=pose,
+                   vehicles={vid: v for vid, v in HAND_VEHICLES.items() if vid != aid})
+        (agent_dir / f"{TS}.yaml").write_text(yaml.safe_dump(doc))
+        clouds[aid] = rng.uniform(-40, 40, size=(500, 4)).astype(np.float32)
+        clouds[aid][:, 2] = rng.uniform(10, 20, 500)  # above every box: no LiDAR hits
+        PointCloud.from_xyzi_points(clouds[aid]).save(agent_dir / f"{TS}.pcd", encoding=HAND_ENCODINGS[aid])
+        for c in range(4):
+            Image.new("RGB", (32, 24), (10 * c, 0, 0)).save(agent_dir / f"{TS}_camera{c}.png")
+    return clouds
+
+
+def _expected_boxes(rotated: bool) -> np.ndarray:
+    """Each vehicle's box, computed here: centre = location + center (rotated: + R(angle) @ center)."""
+    rows = []
+    for vid in sorted(HAND_VEHICLES):
+        v = HAND_VEHICLES[vid]
+        roll, yaw, pitch = v["angle"]
+        offset = np.array(v["center"])
+        if rotated:
+            offset = x_to_world([0, 0, 0, roll, yaw, pitch])[:3, :3] @ offset
+            if roll == pitch == 0:
+                np.testing.assert_allclose(offset, rz(yaw) @ v["center"], atol=1e-12)
+        centre = np.array(v["location"]) + offset
+        rows.append([*centre, *(2 * np.array(v["extent"])), wrap(math.radians(yaw))])
+    return np.array(rows)
+
+
+def test_hand_written_folder_boxes_by_the_fields_convention(tmp_path):
+    clouds = _write_hand_folder(tmp_path)
+    field, rotated = _expected_boxes(rotated=False), _expected_boxes(rotated=True)
+    assert np.abs(field[:, :3] - rotated[:, :3]).max() > 0.4  # the conventions really differ on this folder
+    for convention, want in (("opencood", field), ("rotated", rotated)):
+        kw = {} if convention == "opencood" else {"center_convention": convention}
+        got = read_scene(tmp_path, "test", "2021_08_18_19_48_05", TS, **kw)
+        assert got.vehicle_ids.tolist() == sorted(HAND_VEHICLES)
+        np.testing.assert_allclose(got.vehicles[:, :6], want[:, :6], atol=1e-12)
+        assert np.all(np.abs(wrap(got.vehicles[:, 6] - want[:, 6])) < 1e-12)
+        assert [a.agent_id for a in got.agents] == [641, 650]
+        for agent in got.agents:
+            np.testing.assert_array_equal(agent.lidar, clouds[agent.agent_id])  # binary and binary_compressed
+            np.testing.assert_array_equal(agent.lidar_pose, HAND_POSES[agent.agent_id])
+            assert agent.lidar_hits.tolist() == [0, 0, 0, 0]
+            assert agent.camera_images.shape == (4, 24, 32, 3)
+        ds = OPV2VDataset(tmp_path, "test", load_images=False, **kw)
+        np.testing.assert_allclose(ds[0].vehicles, got.vehicles, atol=0)
+
+
+def test_center_convention_is_checked(tmp_path, written):
+    root, scene, scen = written
+    for call in (lambda c: read_scene(root, "train", "000007", TS, center_convention=c),
+                 lambda c: OPV2VDataset(root, "train", center_convention=c),
+                 lambda c: write_scene(scene, tmp_path / "w", "train", center_convention=c),
+                 lambda c: write_split([scene], tmp_path / "w", "train", center_convention=c)):
+        with pytest.raises(ValueError, match="'opencood'.*'rotated'.*got 'field'"):
+            call("field")
+    assert not (tmp_path / "w").exists()
+
+
+def test_writer_conventions_write_the_same_files(tmp_path):
+    scene = make_scene()
+    for convention in ("opencood", "rotated"):
+        write_scene(scene, tmp_path / convention, "train", center_convention=convention)
+        assert_scene_equal(read_scene(tmp_path / convention, "train", "000007", TS, center_convention=convention),
+                           scene)
+    for path in sorted((tmp_path / "opencood").rglob("*.*")):
+        twin = tmp_path / "rotated" / path.relative_to(tmp_path / "opencood")
+        assert path.read_bytes() == twin.read_bytes(), path  # no roll or pitch, centre offset straight up
+
+
+def test_read_opv2v_command_takes_the_convention(tmp_path):
+    from typer.testing import CliRunner
+
+    from stamp_cli.main import app
+
+    _write_hand_folder(tmp_path)
+    for convention in ("opencood", "rotated"):
+        r = CliRunner().invoke(app, ["world", "read-opv2v", str(tmp_path), "--center-convention", convention])
+        assert r.exit_code == 0, r.output
+        assert "1 frames, 2 agent views" in r.output
+    r = CliRunner().invoke(app, ["world", "read-opv2v", str(tmp_path), "--center-convention", "field"])
+    assert r.exit_code == 2 and "opencood" in r.output
 
 
 # ------------------------------------------------------------------ real OPV2V data (no stamp keys)
@@ -273,13 +393,18 @@ def test_count_points_in_boxes():
 
 def test_pcd_ascii_writer_round_trip(tmp_path):
     pts = np.random.default_rng(3).normal(size=(100, 4)).astype(np.float32) * 37
+    pts[:5] *= 1e-5  # pypcd4 prints 10 decimal places: tiny values round to 1e-10
     write_pcd(tmp_path / "a.pcd", pts, data="ascii")
     assert b"DATA ascii" in (tmp_path / "a.pcd").read_bytes()
-    np.testing.assert_array_equal(read_pcd(tmp_path / "a.pcd"), pts)
+    got = read_pcd(tmp_path / "a.pcd")
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, pts, rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(got[5:], pts[5:])  # exact where a float32 step is above 1e-10
 
 
 def test_ascii_pcd_in_scene(written):
     root, scene, scen = written
+    scene.agents[1].lidar = np.round(scene.agents[1].lidar, 4)  # decimals that 10 places print exactly
     write_pcd(scen / "650" / f"{TS}.pcd", scene.agents[1].lidar, data="ascii")
     assert_scene_equal(read_scene(root, "train", "000007", TS), scene)
 
@@ -306,12 +431,128 @@ def test_pcd_binary_fields_in_any_order(tmp_path):
     np.testing.assert_array_equal(read_pcd(tmp_path / "c.pcd"), [[1, -1, 0.5, 3], [2, -2, 1.5, 4]])
 
 
-def test_pcd_binary_compressed_refused(tmp_path):
+def _pcd_with_extra_fields(points: np.ndarray) -> PointCloud:
+    """A cloud as PCL tools write one: fields in another order, a uint16 ring field, float64 z."""
+    ring = (np.arange(len(points)) % 32).astype(np.uint16)
+    columns = [points[:, 3], points[:, 0], ring, points[:, 1], points[:, 2].astype(np.float64)]
+    return PointCloud.from_points(columns, ("intensity", "x", "ring", "y", "z"),
+                                  (np.float32, np.float32, np.uint16, np.float32, np.float64))
+
+
+def _compressible_points(n: int = 2000) -> np.ndarray:
+    """A LiDAR-like sweep (rings of points at fixed heights), which LZF does compress."""
+    k = np.arange(n)
+    angle, ring = np.radians(k % 360), k // 360
+    r = 10.0 + ring
+    return np.stack([r * np.cos(angle), r * np.sin(angle), -1.5 + 0.1 * ring, (k % 7) / 7], axis=1).astype(np.float32)
+
+
+def test_pcd_binary_compressed_reads(tmp_path):
+    pts = _compressible_points()
     path = tmp_path / "d.pcd"
-    path.write_bytes(b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA binary_compressed\n\x00" * 1)
-    with pytest.raises(OPV2VFormatError, match="binary_compressed.*unsupported") as err:
+    _pcd_with_extra_fields(pts).save(path, encoding=Encoding.BINARY_COMPRESSED)  # pypcd4's LZF writer, as PCL's
+    raw = path.read_bytes()
+    assert b"DATA binary_compressed\n" in raw
+    assert len(raw) < 0.8 * len(pts) * (4 + 4 + 2 + 4 + 8)  # really compressed
+    np.testing.assert_array_equal(read_pcd(path), pts)
+
+
+def test_pcd_binary_compressed_non_finite(tmp_path):
+    pts = _compressible_points(400)
+    pts[3, 1], pts[7, 3] = np.nan, np.inf  # a non-finite y drops the point, a non-finite intensity reads as 0
+    path = tmp_path / "e.pcd"
+    PointCloud.from_xyzi_points(pts).save(path, encoding=Encoding.BINARY_COMPRESSED)
+    want = np.delete(pts, 3, axis=0)
+    want[6, 3] = 0.0
+    np.testing.assert_array_equal(read_pcd(path), want)
+
+
+def test_pcd_ascii_written_by_pypcd4_reads(tmp_path):
+    pts = np.round(_compressible_points(300), 4)
+    path = tmp_path / "f.pcd"
+    _pcd_with_extra_fields(pts).save(path, encoding=Encoding.ASCII)
+    assert b"DATA ascii\n" in path.read_bytes()
+    np.testing.assert_array_equal(read_pcd(path), pts)
+
+
+def test_pcd_ascii_any_whitespace_one_row(tmp_path):
+    path = tmp_path / "g.pcd"
+    path.write_bytes(b"VERSION 0.7\r\nFIELDS x y z\r\nSIZE 4 4 4\r\nTYPE F F F\r\nCOUNT 1 1 1\r\nWIDTH 1\r\n"
+                     b"HEIGHT 1\r\nPOINTS 1\r\nDATA ascii\r\n 1.5\t-2  3 \r\n")
+    np.testing.assert_array_equal(read_pcd(path), [[1.5, -2, 3, 0]])
+
+
+@pytest.mark.parametrize("data", ["binary", "binary_compressed"])
+def test_write_pcd_exact(tmp_path, data):
+    pts = _compressible_points()
+    path = tmp_path / f"{data}.pcd"
+    write_pcd(path, pts, data=data)
+    raw = path.read_bytes()
+    assert b"FIELDS x y z intensity\n" in raw and f"DATA {data}\n".encode() in raw
+    np.testing.assert_array_equal(read_pcd(path), pts)
+    write_pcd(path, pts[:, :3], data=data)  # (N, 3): intensity 0
+    np.testing.assert_array_equal(read_pcd(path), np.c_[pts[:, :3], np.zeros(len(pts), np.float32)])
+    write_pcd(path, np.zeros((0, 4)), data=data)
+    assert read_pcd(path).shape == (0, 4)
+
+
+def test_write_pcd_refuses_unknown_encoding(tmp_path):
+    with pytest.raises(ValueError, match="binary_compressed"):
+        write_pcd(tmp_path / "h.pcd", np.zeros((3, 4)), data="binaryscompressed")
+    assert not (tmp_path / "h.pcd").exists()
+
+
+def _saved(tmp_path, name, encoding, n=2000) -> tuple[Path, bytes]:
+    path = tmp_path / name
+    PointCloud.from_xyzi_points(_compressible_points(n)).save(path, encoding=encoding)
+    return path, path.read_bytes()
+
+
+def _data_offset(raw: bytes) -> int:
+    return raw.index(b"\nDATA ") + raw[raw.index(b"\nDATA ") + 1:].index(b"\n") + 2
+
+
+def _corrupt_lzf(raw: bytes) -> bytes:
+    start = _data_offset(raw) + 8
+    return raw[:start] + b"\xff" * 64 + raw[start + 64:]  # back references past the start of the output
+
+
+def _lie_about_size(raw: bytes) -> bytes:
+    start = _data_offset(raw)
+    return raw[:start + 4] + (1 << 31).to_bytes(4, "little") + raw[start + 8:]  # 2 GiB would be allocated
+
+
+PCD_ERRORS = {  # name -> (encoding, mutate the file's bytes, words of the message)
+    "truncated binary_compressed": (Encoding.BINARY_COMPRESSED, lambda raw: raw[:-50], "truncated PCD"),
+    "binary_compressed sizes cut": (Encoding.BINARY_COMPRESSED, lambda raw: raw[:_data_offset(raw) + 5],
+                                    "truncated PCD"),
+    "corrupt LZF data": (Encoding.BINARY_COMPRESSED, _corrupt_lzf, "malformed binary_compressed PCD data"),
+    "uncompressed size lies": (Encoding.BINARY_COMPRESSED, _lie_about_size, "uncompressed bytes"),
+    "truncated binary": (Encoding.BINARY, lambda raw: raw[:-1], "truncated PCD"),
+    "truncated ascii": (Encoding.ASCII, lambda raw: raw[:raw.rstrip().rindex(b" ")], "truncated PCD"),
+    "extra ascii rows": (Encoding.ASCII, lambda raw: raw + b"1 2 3 4\n", "malformed ascii PCD data"),
+    "non-numeric ascii": (Encoding.ASCII, lambda raw: raw.replace(b"\n1", b"\nabc", 1), "malformed ascii PCD data"),
+    "no y field": (Encoding.BINARY, lambda raw: raw.replace(b"FIELDS x y z", b"FIELDS x q z", 1), "no 'y' field"),
+    "wrong header line": (Encoding.BINARY, lambda raw: raw.replace(b"VERSION", b"VERSON", 1), "bad PCD header"),
+    "unknown DATA": (Encoding.BINARY, lambda raw: raw.replace(b"DATA binary", b"DATA lz4", 1), "unknown DATA"),
+    "bad TYPE": (Encoding.BINARY, lambda raw: raw.replace(b"TYPE F F F F", b"TYPE F F F X", 1), "bad PCD header"),
+    "unsupported SIZE": (Encoding.BINARY, lambda raw: raw.replace(b"SIZE 4 4 4 4", b"SIZE 4 4 4 2", 1),
+                         "unsupported TYPE F with SIZE 2"),
+    "no DATA line": (Encoding.BINARY, lambda raw: raw[:raw.index(b"DATA")], "no DATA line"),
+}
+
+
+@pytest.mark.parametrize("case", list(PCD_ERRORS))
+def test_pcd_errors_name_the_file(tmp_path, case):
+    encoding, mutate, problem = PCD_ERRORS[case]
+    path, raw = _saved(tmp_path, "broken.pcd", encoding)
+    path.write_bytes(mutate(raw))
+    with pytest.raises(OPV2VFormatError) as err:
         read_pcd(path)
-    assert "d.pcd" in str(err.value)
+    assert str(err.value).startswith(f"{path}: ")
+    assert problem in str(err.value)
+    shown = err.value.__cause__ or (None if err.value.__suppress_context__ else err.value.__context__)
+    assert shown is None  # no traceback from inside pypcd4 printed behind it
 
 
 # ------------------------------------------------------------------ errors

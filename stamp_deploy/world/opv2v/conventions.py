@@ -7,12 +7,19 @@ uses; ``docs/formats/opv2v.md`` states them.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 
 from ...geometry.pose import x_to_world
 
-__all__ = ["DEFAULT_CAR_SIZE", "DEFAULT_LIDAR_HEIGHT"]
+__all__ = ["CENTER_CONVENTIONS", "CenterConvention", "DEFAULT_CAR_SIZE", "DEFAULT_LIDAR_HEIGHT"]
+
+CenterConvention = Literal["opencood", "rotated"]
+CENTER_CONVENTIONS: tuple[str, ...] = ("opencood", "rotated")
+"""How a vehicle's ``center`` offset places its box centre: ``"opencood"`` (the default, the
+field's reference loaders: ``location + center``, world axes) or ``"rotated"``
+(``location + R(angle) @ center``, the offset in the vehicle's axes)."""
 
 DEFAULT_CAR_SIZE = (4.5, 1.9, 1.6)
 """Length, width, height (m) of a CAV whose own box is not recorded."""
@@ -48,21 +55,42 @@ def _camera_cords(lidar_pose: np.ndarray, extrinsic_ue: np.ndarray) -> list[floa
     return _pose_from_rotation(cam_to_world[:3, 3], cam_to_world[:3, :3] @ _MIRROR_Y)
 
 
-def _box_to_opv2v(box: np.ndarray) -> dict:
+def _check_center_convention(value: str) -> str:
+    """``value`` if it is one of :data:`CENTER_CONVENTIONS`, else a ValueError saying what each means."""
+    if value not in CENTER_CONVENTIONS:
+        raise ValueError(
+            f"center_convention must be 'opencood' (box centre = location + center, the field's convention) "
+            f"or 'rotated' (location + R(angle) @ center), got {value!r}"
+        )
+    return value
+
+
+def _center_offset(center: np.ndarray, rot: np.ndarray, convention: str) -> np.ndarray:
+    """The world vector from a vehicle's ``location`` to its box centre."""
+    return np.asarray(center, dtype=np.float64) if convention == "opencood" else rot @ center
+
+
+def _box_to_opv2v(box: np.ndarray, convention: str = "opencood") -> dict:
+    """An OPV2V vehicle entry whose box, read by ``convention``, is ``box`` (the centre offset straight up)."""
     x, y, z, length, width, height, yaw = (float(v) for v in box)
+    center = np.array([0.0, 0.0, height / 2])
+    angle = [0.0, math.degrees(yaw), 0.0]
+    location = np.array([x, y, z]) - _center_offset(center, _rotation(*angle), convention)
     return {
-        "location": [x, y, z - height / 2],
-        "center": [0.0, 0.0, height / 2],
-        "angle": [0.0, math.degrees(yaw), 0.0],
+        "location": [float(v) for v in location],
+        "center": center.tolist(),
+        "angle": angle,
         "extent": [length / 2, width / 2, height / 2],
     }
 
 
-def _box_from_opv2v(location: np.ndarray, center: np.ndarray, angle: np.ndarray, extent: np.ndarray) -> np.ndarray:
+def _box_from_opv2v(
+    location: np.ndarray, center: np.ndarray, angle: np.ndarray, extent: np.ndarray, convention: str = "opencood"
+) -> np.ndarray:
     """The box ``[x, y, z, l, w, h, yaw]`` of an OPV2V vehicle entry (the general form, any roll and pitch)."""
     roll, yaw, pitch = angle
     rot = _rotation(roll, yaw, pitch)
-    centre = location + rot @ center
+    centre = location + _center_offset(center, rot, convention)
     heading = math.atan2(rot[1, 0], rot[0, 0])
     return np.array([*centre, *(2 * extent), float(_wrap_angle(heading))])
 

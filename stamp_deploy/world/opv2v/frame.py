@@ -86,7 +86,7 @@ def _parse_pose(path: Path, doc: dict) -> np.ndarray:
     return _floats(path, value, (6,), "lidar_pose")
 
 
-def _parse_vehicle(path: Path, vid: int, entry: Any) -> np.ndarray:
+def _parse_vehicle(path: Path, vid: int, entry: Any, convention: str) -> np.ndarray:
     what = f"vehicle {vid}"
     if not isinstance(entry, Mapping):
         raise OPV2VFormatError(f"{path}: {what} must be a mapping, got {type(entry).__name__}")
@@ -99,10 +99,10 @@ def _parse_vehicle(path: Path, vid: int, entry: Any) -> np.ndarray:
     extent = _floats(path, entry["extent"], (3,), f"{what} extent")
     if np.any(extent < 0):
         raise OPV2VFormatError(f"{path}: {what} extent has negative half sizes")
-    return _box_from_opv2v(location, center, angle, extent)
+    return _box_from_opv2v(location, center, angle, extent, convention)
 
 
-def _parse_vehicles(path: Path, raw: Any) -> dict[int, np.ndarray]:
+def _parse_vehicles(path: Path, raw: Any, convention: str) -> dict[int, np.ndarray]:
     if raw is None:
         return {}
     if not isinstance(raw, Mapping):
@@ -110,7 +110,7 @@ def _parse_vehicles(path: Path, raw: Any) -> dict[int, np.ndarray]:
     out: dict[int, np.ndarray] = {}
     for key, entry in raw.items():
         vid = _parse_id(path, key, "vehicle id")
-        out[vid] = _parse_vehicle(path, vid, entry)
+        out[vid] = _parse_vehicle(path, vid, entry, convention)
     return out
 
 
@@ -207,11 +207,12 @@ class _AgentRecord:
     images: np.ndarray
 
 
-def _read_agent(agent_id: int, agent_dir: Path, ts: str, load_images: bool) -> _AgentRecord:
+def _read_agent(agent_id: int, agent_dir: Path, ts: str, load_images: bool, convention: str) -> _AgentRecord:
+    """One agent's frame; ``convention`` places the vehicle box centres (:data:`.conventions.CENTER_CONVENTIONS`)."""
     ypath = agent_dir / f"{ts}.yaml"
     doc = _load_yaml(ypath)
     pose = _parse_pose(ypath, doc)
-    vehicles = _parse_vehicles(ypath, doc.get("vehicles"))
+    vehicles = _parse_vehicles(ypath, doc.get("vehicles"), convention)
     intrinsics, extrinsics = _parse_cameras(ypath, doc)
     ego_box = _parse_ego_box(ypath, doc)
     hits = _parse_hits(ypath, doc)

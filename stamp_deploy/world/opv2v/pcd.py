@@ -1,14 +1,20 @@
-"""PCD point cloud files: read binary or ascii (fields in any order), write binary or ascii PCD v0.7.
+"""PCD point cloud files through ``pypcd4``: read ascii, binary and binary_compressed; write binary (or the others).
 
-The encodings read and written are listed in ``docs/formats/opv2v.md``.
+The header is checked here, so that every problem is an :class:`OPV2VFormatError`
+naming the file and what is wrong; the data are decoded and encoded by
+``pypcd4``. The encodings read and written are listed in ``docs/formats/opv2v.md``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import io
+import struct
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
+from pypcd4 import Encoding, MetaData, PointCloud
+from pypcd4.pypcd4 import PCD_TYPE_TO_NUMPY_TYPE
 
 from ...atomic import write_bytes
 from .layout import OPV2VFormatError, _read_bytes
@@ -16,40 +22,16 @@ from .layout import OPV2VFormatError, _read_bytes
 __all__ = ["read_pcd", "write_pcd"]
 
 _MAX_HEADER_BYTES = 1 << 16
-
-_PCD_TYPES = {
-    ("F", 4): "<f4",
-    ("F", 8): "<f8",
-    ("I", 1): "i1",
-    ("I", 2): "<i2",
-    ("I", 4): "<i4",
-    ("I", 8): "<i8",
-    ("U", 1): "u1",
-    ("U", 2): "<u2",
-    ("U", 4): "<u4",
-    ("U", 8): "<u8",
-}
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 _COLUMNS = ("x", "y", "z", "intensity")  # the columns read_pcd returns, in order
-
-
-@dataclass(frozen=True)
-class _PcdLayout:
-    """What a PCD header says about the data after it."""
-
-    fields: list[str]
-    sizes: list[int]
-    types: list[str]
-    counts: list[int]
-    n_points: int
-    data_kind: str  # "binary" or "ascii"
-    index: dict[str, int]  # column name (x, y, z, intensity when present) -> field number
+_ENCODINGS = ("binary", "binary_compressed", "ascii")
 
 
 # --------------------------------------------------------------------------- header
 
 
 def _pcd_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int]:
+    """The header's lines as ``KEY -> values`` up to ``DATA``, and the offset of the data after it."""
     header: dict[str, list[str]] = {}
     pos = 0
     while "DATA" not in header:
@@ -86,48 +68,48 @@ def _header_ints(path: Path, header: dict, key: str, n: int | None = None) -> li
     return ints
 
 
-def _header_n_points(path: Path, header: dict) -> int:
-    if "POINTS" in header:
-        pts = _header_ints(path, header, "POINTS")
-        if len(pts) != 1:
-            raise OPV2VFormatError(f"{path}: bad PCD header: POINTS must be one integer")
-        return pts[0]
-    if "WIDTH" in header and "HEIGHT" in header:
-        w, h = _header_ints(path, header, "WIDTH"), _header_ints(path, header, "HEIGHT")
-        if len(w) != 1 or len(h) != 1:
-            raise OPV2VFormatError(f"{path}: bad PCD header: WIDTH and HEIGHT must be one integer each")
-        return w[0] * h[0]
-    raise OPV2VFormatError(f"{path}: bad PCD header: no POINTS line")
+def _one_int(path: Path, header: dict, key: str) -> int:
+    values = _header_ints(path, header, key)
+    if len(values) != 1:
+        raise OPV2VFormatError(f"{path}: bad PCD header: {key} must be one integer")
+    return values[0]
+
+
+def _header_shape(path: Path, header: dict) -> tuple[int, int, int]:
+    """``(points, width, height)``; a missing POINTS is WIDTH x HEIGHT, a missing WIDTH is POINTS x 1."""
+    if "POINTS" not in header and not ("WIDTH" in header and "HEIGHT" in header):
+        raise OPV2VFormatError(f"{path}: bad PCD header: no POINTS line")
+    height = _one_int(path, header, "HEIGHT") if "HEIGHT" in header else 1
+    width = _one_int(path, header, "WIDTH") if "WIDTH" in header else None
+    points = _one_int(path, header, "POINTS") if "POINTS" in header else width * height
+    if width is None:
+        width, height = points, 1
+    return points, width, height
 
 
 def _header_data_kind(path: Path, header: dict) -> str:
     data_kind = " ".join(header["DATA"]).lower()
-    if data_kind == "binary_compressed":
-        raise OPV2VFormatError(
-            f"{path}: PCD 'DATA binary_compressed' is unsupported; re-save the cloud as binary or ascii"
-        )
-    if data_kind not in ("binary", "ascii"):
-        raise OPV2VFormatError(f"{path}: bad PCD header: unknown DATA {data_kind!r}")
+    if data_kind not in _ENCODINGS:
+        expected = ", ".join(_ENCODINGS)
+        raise OPV2VFormatError(f"{path}: bad PCD header: unknown DATA {data_kind!r} (expected one of {expected})")
     return data_kind
 
 
-def _column_index(path: Path, fields: list[str], counts: list[int]) -> dict[str, int]:
-    index: dict[str, int] = {}
+def _field_names(path: Path, fields: list[str], counts: list[int]) -> list[str]:
+    """The names handed to pypcd4: x, y, z and intensity as they are, every other field ``f<i>`` (ignored)."""
     for name in _COLUMNS:
         where = [i for i, f in enumerate(fields) if f == name]
         if len(where) > 1:
             raise OPV2VFormatError(f"{path}: bad PCD header: field {name!r} given twice")
-        if not where:
-            if name != "intensity":
-                raise OPV2VFormatError(f"{path}: bad PCD header: no {name!r} field (FIELDS {' '.join(fields)})")
-            continue
-        if counts[where[0]] != 1:
+        if not where and name != "intensity":
+            raise OPV2VFormatError(f"{path}: bad PCD header: no {name!r} field (FIELDS {' '.join(fields)})")
+        if where and counts[where[0]] != 1:
             raise OPV2VFormatError(f"{path}: bad PCD header: field {name!r} must have COUNT 1")
-        index[name] = where[0]
-    return index
+    return [f if f in _COLUMNS else f"f{i}" for i, f in enumerate(fields)]
 
 
-def _pcd_layout(path: Path, header: dict) -> _PcdLayout:
+def _pcd_metadata(path: Path, header: dict) -> MetaData:
+    """The header as pypcd4's :class:`MetaData` (missing COUNT is 1 per field, missing WIDTH is POINTS)."""
     for key in ("FIELDS", "SIZE", "TYPE"):
         if key not in header:
             raise OPV2VFormatError(f"{path}: bad PCD header: no {key} line")
@@ -139,65 +121,91 @@ def _pcd_layout(path: Path, header: dict) -> _PcdLayout:
     types = [t.upper() for t in header["TYPE"]]
     if len(types) != nf:
         raise OPV2VFormatError(f"{path}: bad PCD header: TYPE has {len(types)} entries for {nf} FIELDS")
+    for t, s in zip(types, sizes):
+        if (t, s) not in PCD_TYPE_TO_NUMPY_TYPE:
+            raise OPV2VFormatError(f"{path}: bad PCD header: unsupported TYPE {t} with SIZE {s}")
     counts = _header_ints(path, header, "COUNT", nf) if "COUNT" in header else [1] * nf
-    n_points = _header_n_points(path, header)
-    data_kind = _header_data_kind(path, header)
-    index = _column_index(path, fields, counts)
-    return _PcdLayout(fields, sizes, types, counts, n_points, data_kind, index)
+    if 0 in counts:
+        raise OPV2VFormatError(f"{path}: bad PCD header: COUNT 0")
+    points, width, height = _header_shape(path, header)
+    names = _field_names(path, fields, counts)
+    data = _header_data_kind(path, header)
+    try:
+        return MetaData(fields=names, size=sizes, type=types, count=counts, points=points, width=width,
+                        height=height, data=Encoding(data))
+    except ValidationError as exc:
+        detail = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise OPV2VFormatError(f"{path}: bad PCD header: {detail}") from None
 
 
 # --------------------------------------------------------------------------- data
 
 
-def _binary_columns(path: Path, raw: bytes, offset: int, layout: _PcdLayout, out: np.ndarray) -> None:
-    dtype_fields = []
-    for i, (t, s, c) in enumerate(zip(layout.types, layout.sizes, layout.counts)):
-        base = _PCD_TYPES.get((t, s))
-        if base is None:
-            raise OPV2VFormatError(f"{path}: bad PCD header: unsupported TYPE {t} with SIZE {s}")
-        dtype_fields.append((f"f{i}", base) if c == 1 else (f"f{i}", base, (c,)))
-    dtype = np.dtype(dtype_fields)
-    n_points = layout.n_points
-    need = n_points * dtype.itemsize
-    have = len(raw) - offset
-    if have < need:
-        raise OPV2VFormatError(
-            f"{path}: truncated PCD: POINTS {n_points} x {dtype.itemsize} bytes needs {need} bytes of data, "
-            f"file has {have}"
-        )
-    records = np.frombuffer(raw, dtype=dtype, count=n_points, offset=offset)
-    for col, name in enumerate(_COLUMNS):
-        if name in layout.index:
-            out[:, col] = records[f"f{layout.index[name]}"]
+def _truncated(path: Path, what: str, need: int, have: int, unit: str = "bytes") -> OPV2VFormatError:
+    return OPV2VFormatError(f"{path}: truncated PCD: {what} needs {need} {unit}, the file has {have}")
 
 
-def _ascii_columns(path: Path, raw: bytes, offset: int, layout: _PcdLayout, out: np.ndarray) -> None:
-    for t, s in zip(layout.types, layout.sizes):
-        if (t, s) not in _PCD_TYPES:
-            raise OPV2VFormatError(f"{path}: bad PCD header: unsupported TYPE {t} with SIZE {s}")
+def _ascii_body(path: Path, body: memoryview, meta: MetaData) -> bytes:
+    """The ascii rows, checked against POINTS and COUNT, one space between values (any whitespace is read)."""
     try:
-        tokens = raw[offset:].decode("ascii").split()
+        text = str(body, "ascii")
     except UnicodeDecodeError:
         raise OPV2VFormatError(f"{path}: malformed ascii PCD data: not ASCII text") from None
-    n_points, counts = layout.n_points, layout.counts
-    width = sum(counts)
-    if len(tokens) < n_points * width:
+    rows = [r for r in (line.split() for line in text.splitlines()) if r]
+    width = sum(meta.count)
+    need, have = meta.points * width, sum(len(r) for r in rows)
+    if have < need:
+        raise _truncated(path, f"POINTS {meta.points} x {width} values", need, have, "values")
+    if have > need or len(rows) != meta.points:
         raise OPV2VFormatError(
-            f"{path}: truncated PCD: POINTS {n_points} x {width} values needs {n_points * width} values, "
-            f"file has {len(tokens)}"
+            f"{path}: malformed ascii PCD data: {len(rows)} rows of {have} values for POINTS {meta.points} x {width}"
         )
-    if len(tokens) > n_points * width:
+    return "".join(" ".join(r) + "\n" for r in rows).encode("ascii")
+
+
+def _compressed_sizes(path: Path, body: memoryview, need: int) -> None:
+    """binary_compressed data: uint32 compressed size, uint32 uncompressed size, then that many LZF bytes."""
+    if len(body) < 8:
+        raise _truncated(path, "binary_compressed data (two uint32 sizes first)", 8, len(body))
+    compressed, uncompressed = struct.unpack("<II", body[:8])
+    if uncompressed != need:
         raise OPV2VFormatError(
-            f"{path}: malformed ascii PCD data: {len(tokens)} values for POINTS {n_points} x {width}"
+            f"{path}: malformed binary_compressed PCD data: {uncompressed} uncompressed bytes, "
+            f"the header's fields and POINTS need {need}"
         )
+    if len(body) - 8 < compressed:
+        raise _truncated(path, "binary_compressed data", compressed, len(body) - 8, "compressed bytes")
+
+
+def _checked_body(path: Path, body: memoryview, meta: MetaData) -> bytes | memoryview:
+    """The data after the header, once their size agrees with the header (pypcd4 does not check it)."""
+    if meta.data == Encoding.ASCII:
+        return _ascii_body(path, body, meta)
+    itemsize = meta.build_dtype().itemsize
+    need = meta.points * itemsize
+    if meta.points == 0:
+        return b""
+    if meta.data == Encoding.BINARY:
+        if len(body) < need:
+            raise _truncated(path, f"POINTS {meta.points} x {itemsize} bytes", need, len(body))
+        return body[:need]
+    _compressed_sizes(path, body, need)
+    return body
+
+
+def _decode(path: Path, body: bytes | memoryview, meta: MetaData) -> np.ndarray:
+    """pypcd4's decoding of ``body`` as ``(N, 4)`` float32 ``x, y, z, intensity`` (no intensity: zeros)."""
+    stream = io.BytesIO(meta.compose_header().encode("ascii") + body)
     try:
-        table = np.array(tokens, dtype=np.float64).reshape(n_points, width)
-    except ValueError:
-        raise OPV2VFormatError(f"{path}: malformed ascii PCD data: non-numeric value") from None
-    starts = np.cumsum([0] + counts[:-1])
+        records = PointCloud.from_fileobj(stream).pc_data  # type: ignore[arg-type]  # any binary stream
+    except Exception as exc:  # pypcd4, numpy and lzf raise many kinds for corrupt data
+        detail = " ".join(str(exc).split())[:200] or type(exc).__name__
+        raise OPV2VFormatError(f"{path}: malformed {meta.data.value} PCD data: {detail}") from None
+    out = np.zeros((meta.points, 4), dtype=np.float32)
     for col, name in enumerate(_COLUMNS):
-        if name in layout.index:
-            out[:, col] = table[:, starts[layout.index[name]]]
+        if name in meta.fields:
+            out[:, col] = np.reshape(records[name], -1)  # one ascii row decodes as a 0-d record
+    return out
 
 
 def _finite_rows(out: np.ndarray) -> np.ndarray:
@@ -214,20 +222,19 @@ def _finite_rows(out: np.ndarray) -> np.ndarray:
 def read_pcd(path) -> np.ndarray:
     """Read a ``.pcd`` point cloud as ``(N, 4)`` float32 ``x, y, z, intensity``.
 
-    Accepts ``DATA binary`` and ``DATA ascii`` with the fields in any order
-    (extra fields are ignored, a missing intensity reads as zeros). Rows with a
-    non-finite x, y or z are dropped. Raises :class:`OPV2VFormatError` naming
-    the file for a missing file, a bad header, truncated data or
-    ``binary_compressed`` data (unsupported).
+    Accepts ``DATA ascii``, ``binary`` and ``binary_compressed`` (decoded by
+    ``pypcd4``) with the fields in any order (extra fields are ignored, a
+    missing intensity reads as zeros). Rows with a non-finite x, y or z are
+    dropped. Raises :class:`OPV2VFormatError` naming the file for a missing
+    file, a bad header (no x, y or z field among them), truncated or malformed
+    data.
     """
     path = Path(path)
     raw = _read_bytes(path, "point cloud file")
     header, offset = _pcd_header(path, raw)
-    layout = _pcd_layout(path, header)
-    out = np.zeros((layout.n_points, 4), dtype=np.float32)
-    columns = _binary_columns if layout.data_kind == "binary" else _ascii_columns
-    columns(path, raw, offset, layout, out)
-    return _finite_rows(out)
+    meta = _pcd_metadata(path, header)
+    body = _checked_body(path, memoryview(raw)[offset:], meta)  # a view: the data are copied once, for pypcd4
+    return _finite_rows(_decode(path, body, meta))
 
 
 # --------------------------------------------------------------------------- writing
@@ -237,34 +244,22 @@ def _pcd_bytes(points: np.ndarray, data: str = "binary") -> bytes:
     pts = np.asarray(points, dtype=np.float32)
     if pts.ndim != 2 or pts.shape[1] not in (3, 4):
         raise ValueError(f"points must be (N, 3) or (N, 4), got shape {pts.shape}")
+    if data not in _ENCODINGS:
+        raise ValueError(f"PCD data must be one of {', '.join(map(repr, _ENCODINGS))}, got {data!r}")
     if pts.shape[1] == 3:
         pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
-    n = len(pts)
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\n"
-        "VERSION 0.7\n"
-        "FIELDS x y z intensity\n"
-        "SIZE 4 4 4 4\n"
-        "TYPE F F F F\n"
-        "COUNT 1 1 1 1\n"
-        f"WIDTH {n}\n"
-        "HEIGHT 1\n"
-        "VIEWPOINT 0 0 0 1 0 0 0\n"
-        f"POINTS {n}\n"
-        f"DATA {data}\n"
-    ).encode("ascii")
-    if data == "binary":
-        return header + np.ascontiguousarray(pts, dtype="<f4").tobytes()
-    if data == "ascii":
-        body = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in pts.tolist())
-        return header + body.encode("ascii")
-    raise ValueError(f"PCD data must be 'binary' or 'ascii', got {data!r}")
+    buf = io.BytesIO()
+    PointCloud.from_xyzi_points(pts).save(buf, encoding=Encoding(data))
+    buf.truncate()  # where LZF cannot shrink the data pypcd4 rewrites the file as binary from the start
+    return buf.getvalue()
 
 
 def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
-    """Write ``(N, 4)`` (or ``(N, 3)``) points as a PCD v0.7 file, atomically.
+    """Write ``(N, 4)`` (or ``(N, 3)``) points as a PCD v0.7 file with ``pypcd4``, atomically.
 
-    ``data`` is ``"binary"`` (default, exact float32) or ``"ascii"`` (9
-    significant digits, which also round-trips float32 exactly).
+    Fields ``x y z intensity``, float32. ``data`` is ``"binary"`` (default,
+    what the OPV2V writer uses), ``"binary_compressed"`` (LZF, as PCL writes
+    it; both exact) or ``"ascii"`` (pypcd4 prints 10 decimal places, so a
+    value is exact only to 1e-10).
     """
     write_bytes(Path(path), _pcd_bytes(points, data))

@@ -15,7 +15,7 @@ import numpy as np
 
 from ...geometry.pose import transform_boxes, x_to_world
 from ..sample import AgentFrame, RoadMap, Scene
-from .conventions import _count_points_in_boxes, _default_ego_box
+from .conventions import CenterConvention, _check_center_convention, _count_points_in_boxes, _default_ego_box
 from .frame import _ABSENT, _AgentRecord, _floats, _load_yaml, _parse_id, _read_agent
 from .layout import (
     _FRAME_SUFFIXES,
@@ -148,10 +148,10 @@ def _scene_id(ego: _AgentRecord, scenario_dir: Path) -> int:
 
 
 def _read_scene(
-    scenario_dir: Path, ts: str, load_images: bool, map_cache: dict[Path, RoadMap] | None
+    scenario_dir: Path, ts: str, load_images: bool, map_cache: dict[Path, RoadMap] | None, convention: str
 ) -> Scene:
     present = _present_agents(scenario_dir, ts)
-    records = [_read_agent(aid, agent_dir, ts, load_images) for aid, agent_dir in present]
+    records = [_read_agent(aid, agent_dir, ts, load_images, convention) for aid, agent_dir in present]
     boxes = _vehicle_boxes(records)
     ego = records[0]
     order = _vehicle_order(ego, boxes)
@@ -168,15 +168,27 @@ def _read_scene(
     )
 
 
-def read_scene(root, split: str, scenario: str, timestamp, *, load_images: bool = True) -> Scene:
+def read_scene(
+    root,
+    split: str,
+    scenario: str,
+    timestamp,
+    *,
+    load_images: bool = True,
+    center_convention: CenterConvention = "opencood",
+) -> Scene:
     """Read one frame ``root/split/scenario/*/timestamp.*`` as a :class:`Scene`.
 
     ``timestamp`` is the file stem (``"000068"``) or an int (zero-padded to 6
     digits). With ``load_images=False`` the PNGs are not opened and each agent's
-    ``camera_images`` is an empty ``(C, 0, 0, 3)`` array. Raises
+    ``camera_images`` is an empty ``(C, 0, 0, 3)`` array. A vehicle's box
+    centre is ``location + center`` (``center_convention="opencood"``, the
+    field's reference loaders) or ``location + R(angle) @ center``
+    (``"rotated"``), see ``docs/formats/opv2v.md``. Raises
     :class:`OPV2VFormatError` naming the offending file.
     """
-    return _read_scene(Path(root) / split / scenario, _timestamp_str(timestamp), load_images, None)
+    convention = _check_center_convention(center_convention)
+    return _read_scene(Path(root) / split / scenario, _timestamp_str(timestamp), load_images, None, convention)
 
 
 # --------------------------------------------------------------------------- splits
@@ -217,13 +229,17 @@ class OPV2VDataset(Sequence):
     """The frames of one split as a plain sequence of :class:`Scene` (no torch).
 
     ``dataset[i]`` reads frame ``dataset.frames[i]`` from disk on every access;
-    the scenario road maps are read once and cached.
+    the scenario road maps are read once and cached. ``load_images`` and
+    ``center_convention`` are those of :func:`read_scene`.
     """
 
-    def __init__(self, root, split: str, *, load_images: bool = True):
+    def __init__(
+        self, root, split: str, *, load_images: bool = True, center_convention: CenterConvention = "opencood"
+    ):
         self.root = Path(root)
         self.split = split
         self.load_images = bool(load_images)
+        self.center_convention = _check_center_convention(center_convention)
         self.frames: list[tuple[str, str]] = list_frames(self.root, split)
         self._maps: dict[Path, RoadMap] = {}
 
@@ -240,7 +256,7 @@ class OPV2VDataset(Sequence):
         if not 0 <= i < n:
             raise IndexError(f"frame index {index} out of range for {n} frames")
         scenario, ts = self.frames[i]
-        return _read_scene(self.root / self.split / scenario, ts, self.load_images, self._maps)
+        return _read_scene(self.root / self.split / scenario, ts, self.load_images, self._maps, self.center_convention)
 
     def __repr__(self) -> str:
         return f"OPV2VDataset(root={str(self.root)!r}, split={self.split!r}, frames={len(self.frames)})"

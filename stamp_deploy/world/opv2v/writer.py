@@ -16,7 +16,7 @@ from PIL import Image
 
 from ...atomic import write_bytes
 from ..sample import AgentFrame, RoadMap, Scene
-from .conventions import _OPENCV_TO_UE4, _box_to_opv2v, _camera_cords
+from .conventions import _OPENCV_TO_UE4, CenterConvention, _box_to_opv2v, _camera_cords, _check_center_convention
 from .layout import MAP_FILE, _timestamp_str, default_scenario_name
 from .pcd import _pcd_bytes
 
@@ -139,6 +139,7 @@ def write_scene(
     scenario: str | None = None,
     *,
     ego_speeds: Mapping[int, float] | None = None,
+    center_convention: CenterConvention = "opencood",
 ) -> Path:
     """Write ``scene`` as one OPV2V frame under ``root/split/scenario``; returns the scenario folder.
 
@@ -147,14 +148,19 @@ def write_scene(
     by ``agent_id``. ``ego_speeds`` (agent id -> km/h) fills OPV2V's
     ``ego_speed`` key, 0.0 when not given. The scenario's road map goes to
     ``scenario_map.yaml`` (rewritten by every frame of the scenario).
-    Existing files of the same frame are replaced.
+    Existing files of the same frame are replaced. Each vehicle entry is
+    written so that ``center_convention`` (that of :func:`.reader.read_scene`)
+    reads its box back; the boxes written here have no roll or pitch and their
+    ``center`` offset points straight up, so both conventions write the same
+    files (``docs/formats/opv2v.md``).
     """
+    convention = _check_center_convention(center_convention)
     split = _check_folder_name("split", split)
     scenario = _check_folder_name("scenario", default_scenario_name(scene) if scenario is None else scenario)
     ts = _timestamp_str(int(scene.timestamp))
     vehicle_ids = _check_scene(scene)
     boxes = {vid: scene.vehicles[k] for k, vid in enumerate(vehicle_ids)}
-    opv2v_boxes = {vid: _box_to_opv2v(box) for vid, box in boxes.items()}
+    opv2v_boxes = {vid: _box_to_opv2v(box, convention) for vid, box in boxes.items()}
 
     scenario_dir = Path(root) / split / scenario
     scenario_dir.mkdir(parents=True, exist_ok=True)
@@ -170,12 +176,15 @@ def write_scene(
     return scenario_dir
 
 
-def write_split(scenes: Iterable[Scene], root, split: str) -> list[tuple[str, str]]:
-    """Write every scene with :func:`write_scene` (default scenario names).
+def write_split(
+    scenes: Iterable[Scene], root, split: str, *, center_convention: CenterConvention = "opencood"
+) -> list[tuple[str, str]]:
+    """Write every scene with :func:`write_scene` (default scenario names, its ``center_convention``).
 
     Scenes sharing a ``scene_id`` become timestamps of one scenario and must
     share its road map. Returns the ``(scenario, timestamp)`` pairs written.
     """
+    _check_center_convention(center_convention)
     scenes = list(scenes)
     keys: list[tuple[str, str]] = []
     maps: dict[str, RoadMap] = {}
@@ -191,5 +200,5 @@ def write_split(scenes: Iterable[Scene], root, split: str) -> list[tuple[str, st
         ):
             raise ValueError(f"scenes of scenario {scenario} (scene_id {scene.scene_id}) have different road maps")
     for scene, (scenario, _) in zip(scenes, keys):
-        write_scene(scene, root, split, scenario)
+        write_scene(scene, root, split, scenario, center_convention=center_convention)
     return keys
