@@ -42,24 +42,37 @@ def pack(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the
 @app.command("serve")
 @clean_errors
 def serve_load(pack_dir: Path = typer.Argument(..., help="Pack to serve."),
-               clients: int = typer.Option(4, help="Concurrent KServe v2 clients."),
-               seconds: float = typer.Option(20.0, help="How long the clients keep sending."),
-               server_threads: int = typer.Option(1, help="onnxruntime threads of the server."),
+               clients: List[int] = typer.Option([1, 4], "--clients", help="Concurrent clients (repeat for several runs)."),
+               protocols: List[str] = typer.Option(["http", "grpc"], "--protocol", help="http (REST) or grpc (repeat for both)."),
+               seconds: float = typer.Option(10.0, help="How long the clients of each run keep sending."),
+               server_threads: int = typer.Option(1, help="onnxruntime threads of the server (and of the in-process call)."),
                json_out: Optional[Path] = typer.Option(None, "--json", help="Write the measurements as JSON.")) -> None:
-    """Load test: `stamp serve PACK` in its own process, concurrent tritonclient.http clients from this one."""
-    try:
-        import tritonclient.http  # noqa: F401
-    except ImportError:
-        raise ValueError("stamp bench serve needs tritonclient: pip install 'tritonclient[http]'") from None
-    from stamp_deploy.runtime.loadtest import load_test
+    """Load test: `stamp serve PACK` in its own process, stock tritonclient.http and tritonclient.grpc clients from
+    this one; throughput and p50/p99 per protocol and client count, round trip against the in-process call."""
+    from stamp_deploy.runtime.loadtest import PROTOCOLS, serve_bench
 
-    if clients < 1 or seconds <= 0:
+    if any(c < 1 for c in clients) or seconds <= 0:
         raise ValueError(f"--clients must be >= 1 and --seconds > 0, got {clients} and {seconds}")
-    r = load_test(pack_dir, clients=clients, seconds=seconds, server_threads=server_threads)
-    console.print(f"{r['requests']} requests from {r['clients']} clients in {r['seconds']} s ({r['throughput_per_s']}/s), "
-                  f"{r['errors']} errors; latency ms {r['latency_ms']}; server RSS MiB {r['server_rss_mib']}", highlight=False)
+    bad = [p for p in protocols if p not in PROTOCOLS]
+    if bad:
+        raise ValueError(f"--protocol {bad[0]!r}: expected one of {', '.join(PROTOCOLS)}")
+    try:
+        for p in protocols:
+            __import__(f"tritonclient.{p}")
+    except ImportError:
+        raise ValueError("stamp bench serve needs tritonclient: pip install 'tritonclient[http,grpc]'") from None
+    r = serve_bench(pack_dir, clients=tuple(clients), protocols=tuple(dict.fromkeys(protocols)), seconds=seconds,
+                    server_threads=server_threads)
+    console.print(f"in-process Engine.run: {r['in_process_ms']} ms ({server_threads} thread(s))", highlight=False)
+    for run in r["runs"]:
+        console.print(f"{run['protocol']:4} {run['clients']} client(s): {run['requests']} requests in {run['seconds']} s "
+                      f"({run['throughput_per_s']}/s), {run['errors']} errors; latency ms {run['latency_ms']}; server RSS MiB "
+                      f"{run['server_rss_mib']}", highlight=False)
+    for protocol, t in r["round_trip"].items():
+        console.print(f"{protocol} round trip p50 {t['p50_ms']} ms = {t['over_in_process']}x in-process "
+                      f"(goal <= {t['goal_ms']} ms: {'met' if t['within_goal'] else 'missed'})", highlight=False)
     _write(json_out, r)
-    if r["errors"]:
+    if any(run["errors"] for run in r["runs"]):
         raise typer.Exit(1)
 
 

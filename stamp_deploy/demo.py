@@ -42,14 +42,13 @@ RUNTIME_ROW = "onnxruntime, fp16 wire"  # packs, wire messages and the agents' f
 
 def _client_check(engine, pack_name: str) -> dict:
     """Serve one vehicle's engine on 127.0.0.1 and infer through a stock KServe v2 client when installed."""
-    from .runtime.server import StampServer
+    from .serve import StampServer
 
     pack = engine.pack(pack_name)
     entry = pack.entries["adapter"]
     x = np.random.default_rng(0).standard_normal((1, *entry.input.shape[1:]), dtype=np.float32)
     local = engine.run(pack_name, "adapter", x)
-    with StampServer(engine, host="127.0.0.1", port=0) as server:
-        server.start()
+    with StampServer(engine, host="127.0.0.1", http_port=0, grpc_port=None) as server:
         try:
             import tritonclient.http as http
         except ImportError:  # the demo needs no test dependency; fall back to the protocol by hand

@@ -39,7 +39,9 @@ def tree_copy(tmp_path_factory) -> Path:
 
 
 @pytest.mark.parametrize("module, line, contract", [
-    ("stamp_deploy/runtime/wire.py", "import torch", "pack and runtime never import torch"),
+    ("stamp_deploy/runtime/wire.py", "import torch", "pack, runtime and the server never import torch"),
+    ("stamp_deploy/runtime/engine.py", "import kserve", "The vehicle side never imports the server"),
+    ("stamp_deploy/pack/io.py", "from .. import serve", "The vehicle side never imports the server"),
     ("stamp_deploy/pack/triton.py", "from ..runtime import engine", "The vehicle side goes one way"),
     ("stamp_deploy/models/layers.py", "from ..evaluate import report", "The torch side goes one way"),
     ("stamp_deploy/geometry/pose.py", "from ..world import labels", "The torch side goes one way"),

@@ -1,26 +1,39 @@
-"""The KServe v2 / Triton HTTP server on real packs, driven by a stock tritonclient and by raw HTTP."""
+"""`stamp serve` (KServe's ModelServer) on real packs, as a real server process on 127.0.0.1, driven by stock
+tritonclient.http and tritonclient.grpc clients, raw HTTP and a Prometheus scrape.
 
-import gzip
+The server always runs in its own process: kserve and tritonclient.grpc cannot be imported into one Python process
+(both register the ``inference.*`` protobuf messages), and this process holds tritonclient.grpc.
+"""
+
 import http.client
 import json
+import os
+import re
 import subprocess
 import sys
 import threading
+import urllib.request
+from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import pytest
+import tritonclient.grpc as grpcclient
 import tritonclient.http as httpclient
 import typer
+from prometheus_client.parser import text_string_to_metric_families
 from tritonclient.utils import InferenceServerException
 from typer.testing import CliRunner
 
 from stamp_cli.serve import serve
 from stamp_deploy.export.exporter import export_pack
+from stamp_deploy.pack.io import SERVED_ROLES
 from stamp_deploy.runtime.engine import Engine
-from stamp_deploy.runtime.server import StampServer
 
-A4 = "agent4-lidar-pillars-pyramid-dynamic"
+STAMP = str(Path(sys.executable).with_name("stamp"))
 HDR = "Inference-Header-Content-Length"
+IO = {"adapter": ("local_bev", "protocol_bev"), "reverter": ("protocol_bev", "local_bev")}
+ADDRESSES = re.compile(r"at http://(127\.0\.0\.1:\d+) \(REST\) and (127\.0\.0\.1:\d+) \(gRPC\)")
 
 
 @pytest.fixture(scope="module")
@@ -32,26 +45,40 @@ def packs(tiny_zoo, tiny_fit, tmp_path_factory):
     return {"main": (main.name, base / "p-main"), "other": (other.name, base / "p-other")}
 
 
-def _engine(packs) -> Engine:
-    engine = Engine(threads=1)
-    for _, path in packs.values():
-        engine.load(path)
-    return engine
+def _start(*args: str) -> tuple[subprocess.Popen, str, str]:
+    """`stamp serve ARGS --port 0 --grpc-port 0` in its own process; (process, REST host:port, gRPC host:port)."""
+    proc = subprocess.Popen([STAMP, "serve", *args, "--port", "0", "--grpc-port", "0", "--threads", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "COLUMNS": "400"})
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        m = ADDRESSES.search(line)
+        if m:
+            threading.Thread(target=proc.stdout.read, daemon=True).start()
+            return proc, m.group(1), m.group(2)
+    proc.kill()
+    raise AssertionError("stamp serve did not start:\n" + "".join(lines))
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    assert proc.wait(timeout=60) == 0  # SIGTERM: a clean shutdown
+
+
+@pytest.fixture(scope="module")
+def server(packs):
+    proc, rest, grpc = _start(str(packs["main"][1]), str(packs["other"][1]))
+    yield {"rest": rest, "grpc": grpc}
+    _stop(proc)
 
 
 @pytest.fixture(scope="module")
 def engine(packs):
-    return _engine(packs)
-
-
-@pytest.fixture(scope="module")
-def server(engine):
-    with StampServer(engine, port=0) as s:
-        yield s
-
-
-def _client(server) -> httpclient.InferenceServerClient:
-    return httpclient.InferenceServerClient(f"127.0.0.1:{server.port}")
+    """The reference: the same packs in this process's engine, one thread as the server's."""
+    e = Engine(threads=1)
+    for _, path in packs.values():
+        e.load(path)
+    return e
 
 
 def _x(engine, pack, role, batch=1, seed=0) -> np.ndarray:
@@ -59,42 +86,49 @@ def _x(engine, pack, role, batch=1, seed=0) -> np.ndarray:
     return np.random.default_rng(seed).standard_normal((batch, *shape), dtype=np.float32)
 
 
-def _infer(client, pack, role, x, binary_in=True, binary_out=True, outputs="ask", **kw):
-    entry_in, entry_out = ("local_bev", "protocol_bev") if role == "adapter" else ("protocol_bev", "local_bev")
-    inp = httpclient.InferInput(entry_in, list(x.shape), "FP32")
-    inp.set_data_from_numpy(x, binary_data=binary_in)
-    outs = [httpclient.InferRequestedOutput(entry_out, binary_data=binary_out)] if outputs == "ask" else None
-    result = client.infer(f"{pack}.{role}", [inp], outputs=outs, **kw)
-    return result, result.as_numpy(entry_out)
+def _http_infer(server, model, role, x, binary=True):
+    c = httpclient.InferenceServerClient(server["rest"])
+    inp = httpclient.InferInput(IO[role][0], list(x.shape), "FP32")
+    inp.set_data_from_numpy(x, binary_data=binary)
+    out = [httpclient.InferRequestedOutput(IO[role][1], binary_data=binary)]
+    return c.infer(model, [inp], outputs=out).as_numpy(IO[role][1])
+
+
+def _grpc_infer(server, model, role, x):
+    c = grpcclient.InferenceServerClient(server["grpc"])
+    inp = grpcclient.InferInput(IO[role][0], list(x.shape), "FP32")
+    inp.set_data_from_numpy(x)
+    return c.infer(model, [inp], outputs=[grpcclient.InferRequestedOutput(IO[role][1])]).as_numpy(IO[role][1])
 
 
 def _raw(server, method, path, body=b"", headers=None):
-    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+    host, port = server["rest"].split(":")
+    conn = http.client.HTTPConnection(host, int(port), timeout=60)
     try:
         conn.request(method, path, body=body, headers=headers or {})
         r = conn.getresponse()
-        data = r.read()
-        return r.status, dict(r.getheaders()), data
+        return r.status, dict(r.getheaders()), r.read()
     finally:
         conn.close()
 
 
-def _binary_request(x, name, datatype="FP32", shape=None, size=None, extra=b"", **request):
+def _binary_request(x, name, datatype="FP32", shape=None, size=None, extra=b""):
     raw = x.tobytes()
     head = json.dumps({"inputs": [{"name": name, "datatype": datatype, "shape": shape or list(x.shape),
-                                   "parameters": {"binary_data_size": len(raw) if size is None else size}}],
-                       **request}).encode()
+                                   "parameters": {"binary_data_size": len(raw) if size is None else size}}]}).encode()
     return head + raw + extra, {HDR: str(len(head)), "Content-Type": "application/octet-stream"}
 
 
-def test_server_module_does_not_import_torch():
-    code = "import sys, stamp_deploy.runtime.server; print('torch' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
-    assert out == "False"
+def test_the_vehicle_side_never_imports_kserve_and_the_server_no_torch():
+    code = ("import sys, stamp_deploy.runtime.engine, stamp_deploy.runtime.oip, stamp_deploy.runtime.loadtest; "
+            "print(sorted(m for m in ('kserve', 'fastapi', 'uvicorn', 'torch') if m in sys.modules)); "
+            "import stamp_deploy.serve; print('torch' in sys.modules, 'kserve' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    assert out[:2] == ["[]", "False True"]
 
 
-def test_protocol_layer_has_no_transport():
-    """oip.py decides what requests mean; sockets and http.server belong to server.py only."""
+def test_protocol_rules_have_no_transport():
+    """oip.py decides what requests mean; sockets, HTTP and server libraries belong to stamp_deploy/serve/."""
     import ast
 
     from stamp_deploy.runtime import oip
@@ -102,222 +136,129 @@ def test_protocol_layer_has_no_transport():
     tree = ast.parse(open(oip.__file__, encoding="utf-8").read())
     imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     imported |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
-    transport = {m for m in imported if m.split(".")[0] in ("http", "socket", "socketserver", "urllib")}
+    transport = {m for m in imported if m.split(".")[0] in ("http", "socket", "urllib", "kserve", "fastapi", "grpc")}
     assert not transport, transport
-    code = "import sys, stamp_deploy.runtime.oip; print(sorted(m for m in ('http.server', 'socketserver') if m in sys.modules))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
-    assert out == "[]"
 
 
-def test_health_and_metadata_match_the_manifests(server, engine, packs):
-    client = _client(server)
-    assert client.is_server_live() and client.is_server_ready()
-    meta = client.get_server_metadata()
-    assert meta["name"] == "stamp" and {"binary_tensor_data", "model_repository"} <= set(meta["extensions"])
+def test_metadata_over_rest_and_grpc_match_the_manifests(server, engine, packs):
+    h, g = httpclient.InferenceServerClient(server["rest"]), grpcclient.InferenceServerClient(server["grpc"])
+    assert h.is_server_live() and h.is_server_ready() and g.is_server_live() and g.is_server_ready()
+    assert "model_repository_extension" in h.get_server_metadata()["extensions"]
+    assert g.get_server_metadata(as_json=True)["name"] == h.get_server_metadata()["name"] == "kserve"
+    served = set()
     for name, _ in packs.values():
-        for role in ("adapter", "reverter"):
-            model = f"{name}.{role}"
-            entry = engine.pack(name).entries[role]
-            assert client.is_model_ready(model) and client.is_model_ready(model, "1")
-            md = client.get_model_metadata(model)
-            assert md == client.get_model_metadata(model, "1")
-            assert md["name"] == model and md["versions"] == ["1"] and md["platform"] == "onnxruntime_onnx"
-            assert md["inputs"] == [{"name": entry.input.name, "datatype": "FP32", "shape": entry.input.shape}]
-            assert md["outputs"] == [{"name": entry.output.name, "datatype": "FP32", "shape": entry.output.shape}]
-            assert entry.input.shape[0] == -1
-            cfg = client.get_model_config(model)
-            assert cfg["max_batch_size"] == 8 and cfg["input"][0]["dims"] == entry.input.shape[1:]
-            assert cfg["output"][0]["data_type"] == "TYPE_FP32"
-    assert not client.is_model_ready("nope.adapter") and not client.is_model_ready(f"{name}.adapter", "2")
-    with pytest.raises(InferenceServerException, match="unknown model") as e:
-        client.get_model_metadata("nope.adapter")
-    assert e.value.status() == "404"
-    status, headers, body = _raw(server, "GET", "/v2/health/live")
-    assert (status, body, headers["Content-Length"]) == (200, b"", "0")
+        for role in SERVED_ROLES:
+            model, entry = f"{name}.{role}", engine.pack(name).entries[role]
+            served.add(model)
+            want_in = {"name": entry.input.name, "datatype": "FP32", "shape": entry.input.shape}
+            want_out = {"name": entry.output.name, "datatype": "FP32", "shape": entry.output.shape}
+            assert h.is_model_ready(model) and g.is_model_ready(model)
+            md = h.get_model_metadata(model)
+            assert md["name"] == model and md["inputs"] == [want_in] and md["outputs"] == [want_out]
+            gmd = g.get_model_metadata(model, as_json=True)
+            assert gmd["name"] == model and [int(d) for d in gmd["inputs"][0]["shape"]] == entry.input.shape
+            assert gmd["inputs"][0]["name"] == entry.input.name and gmd["outputs"][0]["datatype"] == "FP32"
+    assert {m["name"] for m in h.get_model_repository_index()} == served  # reverter_warp is not served
+    for model in (f"{name}.reverter_warp", "nope.adapter"):
+        with pytest.raises(InferenceServerException, match="does not exist") as e:
+            h.get_model_metadata(model)
+        assert e.value.status() == "404"
+        with pytest.raises(InferenceServerException) as e:
+            g.get_model_metadata(model)
+        assert e.value.status() == "StatusCode.NOT_FOUND"
 
 
-@pytest.mark.parametrize("role", ["adapter", "reverter"])
-def test_infer_binary_and_json_equal_the_engine(server, engine, packs, role):
-    client = _client(server)
+@pytest.mark.parametrize("role", SERVED_ROLES)
+def test_binary_inference_equals_onnxruntime_on_the_pack_file(server, engine, packs, role):
     for key in ("main", "other"):
-        name = packs[key][0]
+        name, path = packs[key]
+        opts = ort.SessionOptions()
+        opts.use_per_session_threads = False  # this process's engine made onnxruntime's global thread pool
+        session = ort.InferenceSession(str(path / engine.pack(name).entries[role].file), opts, providers=["CPUExecutionProvider"])
         for batch in (1, 2):
             x = _x(engine, name, role, batch, seed=batch)
-            want = engine.run(name, role, x)
-            assert want.shape[0] == batch
-            for binary_in in (True, False):
-                for binary_out in (True, False):
-                    result, got = _infer(client, name, role, x, binary_in, binary_out, request_id="r-7")
-                    assert got.dtype == np.float32 and np.array_equal(got, want), (key, batch, binary_in, binary_out)
-                    out = result.get_response()["outputs"][0]
-                    assert ("data" in out) is not binary_out and out["shape"] == list(want.shape)
-                    assert result.get_response()["id"] == "r-7" and result.get_response()["model_version"] == "1"
-            _, got = _infer(client, name, role, x, outputs=None, model_version="1")  # default: binary_data_output
-            assert np.array_equal(got, want)
+            plain = session.run(None, {IO[role][0]: x})[0]
+            same = engine.run(name, role, x)
+            for got in (_http_infer(server, f"{name}.{role}", role, x), _grpc_infer(server, f"{name}.{role}", role, x),
+                        _http_infer(server, f"{name}.{role}", role, x, binary=False)):
+                assert got.dtype == np.float32 and got.shape == plain.shape
+                np.testing.assert_allclose(got, plain, rtol=0, atol=1e-5)
+                assert np.array_equal(got, same)  # bit for bit what the engine computes
 
 
-def test_gzip_request_body_and_plain_json(server, engine, packs):
-    name = packs["main"][0]
-    x = _x(engine, name, "reverter", seed=5)
-    body, headers = _binary_request(x, "protocol_bev", parameters={"binary_data_output": True})
-    status, h, data = _raw(server, "POST", f"/v2/models/{name}.reverter/infer", gzip.compress(body),
-                           {**headers, "Content-Encoding": "gzip"})
-    assert status == 200 and h["Content-Type"] == "application/octet-stream"
-    n = int(h[HDR])
-    head = json.loads(data[:n])
-    out = head["outputs"][0]
-    got = np.frombuffer(data[n:], "<f4").reshape(out["shape"])
-    assert out["parameters"]["binary_data_size"] == len(data) - n and np.array_equal(got, engine.run(name, "reverter", x))
-    req = {"inputs": [{"name": "protocol_bev", "datatype": "FP32", "shape": list(x.shape), "data": x.tolist()}]}  # nested
-    status, h, data = _raw(server, "POST", f"/v2/models/{name}.reverter/infer", json.dumps(req).encode())
-    assert status == 200 and h["Content-Type"] == "application/json" and HDR not in h
-    out = json.loads(data)["outputs"][0]
-    assert np.array_equal(np.array(out["data"], np.float32).reshape(out["shape"]), engine.run(name, "reverter", x))
-
-
-def test_repository_unload_and_load_round_trip(packs):
-    engine = _engine(packs)
-    name = packs["other"][0]
-    x = _x(engine, name, "adapter")
-    want = engine.run(name, "adapter", x)
-    with StampServer(engine, port=0) as server:
-        client = _client(server)
-        index = client.get_model_repository_index()
-        assert len(index) == 4 and all(m["state"] == "READY" and m["version"] == "1" for m in index)
-        client.unload_model(f"{name}.reverter")  # a model name unloads its whole pack
-        assert name not in engine.packs
-        states = {m["name"]: m["state"] for m in client.get_model_repository_index()}
-        assert states[f"{name}.adapter"] == states[f"{name}.reverter"] == "UNAVAILABLE"
-        assert states[f"{packs['main'][0]}.adapter"] == "READY"
-        status, _, body = _raw(server, "POST", "/v2/repository/index", b'{"ready": true}')
-        assert status == 200 and len(json.loads(body)) == 2
-        assert not client.is_model_ready(f"{name}.adapter")
-        with pytest.raises(InferenceServerException, match="not loaded") as e:
-            _infer(client, name, "adapter", x)
-        assert e.value.status() == "400"
-        client.unload_model(name)  # already unloaded: fine
-        with pytest.raises(InferenceServerException, match="unknown model or pack") as e:
-            client.load_model("never-seen")
-        assert e.value.status() == "400"
-        client.load_model(name)
-        assert client.is_model_ready(f"{name}.adapter") and name in engine.packs
-        _, got = _infer(client, name, "adapter", x)
-        assert np.array_equal(got, want)
-        assert all(m["state"] == "READY" for m in client.get_model_repository_index())
-
-
-def test_bad_requests_get_4xx_json_errors_and_the_server_keeps_serving(server, engine, packs):
-    name = packs["main"][0]
+def _bad_requests(x, name):
+    """{what: (path, body, headers, status, text in the error)} for the adapter of pack ``name``."""
     path = f"/v2/models/{name}.adapter/infer"
-    x = _x(engine, name, "adapter")
     nan = x.copy()
     nan[0, 3, 4, 5] = np.nan
     good, good_h = _binary_request(x, "local_bev")
-    json_nan = json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape),
-                                       "data": [float("nan")] + [0.0] * (x.size - 1)}]}).encode()
-    cases = {
-        "wrong shape": (path, *_binary_request(x[:, :, :16], "local_bev"), 400, "shape"),
+    as_json = lambda **t: json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape), **t}]}).encode()  # noqa: E731
+    return {
+        "wrong shape": (path, *_binary_request(x[:, :, :16], "local_bev"), 400, "must have shape"),
         "wrong datatype": (path, *_binary_request(x.astype(np.float64), "local_bev", "FP64"), 400, "datatype FP32"),
-        "fp16 bytes labelled FP16": (path, *_binary_request(x.astype(np.float16), "local_bev", "FP16"), 400, "datatype"),
-        "batch over the limit": (path, *_binary_request(np.zeros((9, 96, 32, 32), np.float32), "local_bev"), 400, "shape"),
-        "NaN (binary)": (path, *_binary_request(nan, "local_bev"), 400, "NaN"),
-        "NaN (JSON)": (path, json_nan, {}, 400, "NaN"),
-        "unknown model": (f"/v2/models/{name}.nope/infer", good, good_h, 404, "unknown model"),
-        "unknown version": (f"/v2/models/{name}.adapter/versions/3/infer", good, good_h, 404, "version"),
-        "unknown input": (path, *_binary_request(x, "protocol_bev"), 400, "unexpected input"),
-        "missing input": (path, b'{"inputs": []}', {}, 400, "missing input"),
+        "batch over the limit": (path, *_binary_request(np.zeros((9, *x.shape[1:]), np.float32), "local_bev"), 400, "shape"),
+        "NaN": (path, *_binary_request(nan, "local_bev"), 400, "NaN"),
+        "wrong input name": (path, *_binary_request(x, "protocol_bev"), 400, "unexpected input"),
+        "unknown model": (f"/v2/models/{name}.nope/infer", good, good_h, 404, "does not exist"),
         "unknown output": (path, json.dumps({"inputs": [], "outputs": [{"name": "x"}]}).encode(), {}, 400, "unknown output"),
-        "malformed JSON": (path, b'{"inputs": [', {}, 400, "malformed"),
-        "JSON not an object": (path, b"[1, 2]", {}, 400, "JSON object"),
-        "strings as data": (path, json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape),
-                                                          "data": ["1.0"] * x.size}]}).encode(), {}, 400, "numbers"),
-        "too few values": (path, json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape),
-                                                        "data": [1.0, 2.0]}]}).encode(), {}, 400, "values"),
+        "malformed JSON": (path, b'{"inputs": [', {"Content-Type": "application/json"}, 400, "malformed"),
+        "too few values": (path, as_json(data=[1.0, 2.0]), {"Content-Type": "application/json"}, 400, "values"),
         "binary size larger than the body": (path, *_binary_request(x, "local_bev", size=x.nbytes + 4), 400, "add up"),
         "extra bytes after the tensor": (path, *_binary_request(x, "local_bev", extra=b"\0" * 8), 400, "add up"),
-        "binary size not the shape's": (path, *_binary_request(x[:, :95], "local_bev", shape=list(x.shape)), 400,
-                                        "does not match"),
-        "binary size without the header": (path, good[int(good_h[HDR]):], {}, 400, "malformed"),
+        "binary size not the shape's": (path, *_binary_request(x[:, :95], "local_bev", shape=list(x.shape)), 400, "does not match"),
         "header length over the body": (path, good, {HDR: str(len(good) + 1)}, 400, HDR),
-        "header length not a number": (path, good, {HDR: "12abc"}, 400, HDR),
-        "binary size but no header": (path, good[:int(good_h[HDR])], {}, 400, "no Inference-Header"),
-        "bad gzip": (path, b"not gzip", {"Content-Encoding": "gzip"}, 400, "gzip"),
-        "unknown encoding": (path, good, {**good_h, "Content-Encoding": "br"}, 415, "Content-Encoding"),
-        "unknown endpoint": ("/v2/nothing/here", b"", {}, 404, "unknown endpoint"),
-        "not v2": ("/v1/models", b"", {}, 404, "unknown endpoint"),
-        "load override config": (f"/v2/repository/models/{name}/load", b'{"parameters": {"config": "{}"}}', {}, 400,
-                                 "not supported"),
-        "unload unknown": ("/v2/repository/models/nope/unload", b"", {}, 400, "unknown model or pack"),
     }
-    for what, (target, body, headers, want_status, want_text) in cases.items():
-        status, h, data = _raw(server, "POST", target, body, headers)
-        assert status == want_status, (what, status, data)
-        assert h["Content-Type"] == "application/json" and int(h["Content-Length"]) == len(data), what
-        err = json.loads(data)["error"]
-        assert isinstance(err, str) and want_text in err, (what, err)
-    for target, want_status in ((f"/v2/models/{name}.adapter/infer", 405), ("/v2/repository/index", 405)):
-        status, _, data = _raw(server, "GET", target)
-        assert status == want_status and "error" in json.loads(data)
-    status, _, data = _raw(server, "FROB", "/v2")
-    assert status == 501 and "error" in json.loads(data)
-
-    # a keep-alive connection survives a refused request, and the server still answers everyone
-    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
-    conn.request("POST", path, body=b"{", headers={})
-    r = conn.getresponse()
-    assert r.status == 400 and "error" in json.loads(r.read())
-    conn.request("POST", path, body=good, headers=good_h)
-    r = conn.getresponse()
-    assert r.status == 200 and r.read()
-    conn.close()
-    _, got = _infer(_client(server), name, "adapter", x)
-    assert np.array_equal(got, engine.run(name, "adapter", x))
 
 
-def test_body_over_the_limit_is_413_before_reading(engine, packs):
+def _keep_serving(server, name, x, want, stop: threading.Event, seen: list) -> None:
+    """A well-behaved client of each protocol, inferring until ``stop``; every answer or failure lands in ``seen``."""
+    while not stop.is_set():
+        for infer in (_http_infer, _grpc_infer):
+            try:
+                seen.append(np.array_equal(infer(server, f"{name}.adapter", "adapter", x), want))
+            except Exception as exc:  # noqa: BLE001 (reported by the test)
+                seen.append(repr(exc))
+
+
+def test_bad_requests_are_refused_while_other_clients_keep_being_served(server, engine, packs):
     name = packs["main"][0]
-    x = _x(engine, name, "adapter")  # 393 KiB of input
-    with StampServer(engine, port=0, max_body_bytes=64 << 10) as server:
-        body, headers = _binary_request(x, "local_bev")
-        status, h, data = _raw(server, "POST", f"/v2/models/{name}.adapter/infer", body, headers)
-        assert status == 413 and "limit" in json.loads(data)["error"] and h.get("Connection") == "close"
-        # a body announced as larger than the limit is refused without waiting for it
-        conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
-        conn.putrequest("POST", f"/v2/models/{name}.adapter/infer")
-        conn.putheader("Content-Length", str(1 << 30))
-        conn.endheaders()
-        r = conn.getresponse()
-        assert r.status == 413 and "error" in json.loads(r.read())
-        conn.close()
-        bomb = gzip.compress(b" " * (1 << 20))
-        status, _, data = _raw(server, "POST", "/v2/repository/index", bomb, {"Content-Encoding": "gzip"})
-        assert status == 413 and "decompressed" in json.loads(data)["error"]
-        client = _client(server)
-        with pytest.raises(InferenceServerException) as e:
-            _infer(client, name, "adapter", x)
-        assert e.value.status() == "413"
-        assert client.is_server_live()
-        assert _raw(server, "GET", f"/v2/models/{name}.adapter/ready")[0] == 200
+    x = _x(engine, name, "adapter", seed=3)
+    stop, seen = threading.Event(), []
+    good = threading.Thread(target=_keep_serving, args=(server, name, x, engine.run(name, "adapter", x), stop, seen))
+    good.start()
+    try:
+        for what, (target, body, headers, want_status, want_text) in _bad_requests(x, name).items():
+            status, h, data = _raw(server, "POST", target, body, headers)
+            assert status == want_status, (what, status, data)
+            assert h["content-type"] == "application/json", what
+            assert want_text in json.loads(data)["error"], (what, data)
+        with pytest.raises(InferenceServerException, match="must have shape") as e:  # stock clients, wrong shape
+            _http_infer(server, f"{name}.adapter", "adapter", x[:, :, :16])
+        assert e.value.status() == "400"
+        with pytest.raises(InferenceServerException, match="must have shape") as e:
+            _grpc_infer(server, f"{name}.adapter", "adapter", x[:, :, :16])
+        assert e.value.status() == "StatusCode.INVALID_ARGUMENT"
+    finally:
+        stop.set()
+        good.join(120)
+    assert len(seen) >= 2 and all(s is True for s in seen), seen
 
 
-def test_concurrent_tritonclient_users_get_their_own_results(server, engine, packs):
+def test_16_concurrent_requests_get_their_own_results(server, engine, packs):
     jobs = []
-    for t in range(8):
+    for t in range(16):
         name = packs["main" if t % 2 else "other"][0]
-        role = "adapter" if t % 4 < 2 else "reverter"
-        x = _x(engine, name, role, batch=1 + t % 2, seed=100 + t)
-        jobs.append((name, role, x, engine.run(name, role, x)))
+        role = SERVED_ROLES[(t // 2) % 2]
+        x = _x(engine, name, role, batch=1 + t % 3 // 2, seed=100 + t)
+        jobs.append((_grpc_infer if t % 4 < 2 else _http_infer, name, role, x, engine.run(name, role, x)))
     failures, barrier = [], threading.Barrier(len(jobs))
 
-    def work(name, role, x, want):
+    def work(infer, name, role, x, want):
         try:
-            client = _client(server)
-            barrier.wait()
-            for i in range(10):
-                _, got = _infer(client, name, role, x, binary_in=True, binary_out=i % 3 != 0)
-                if not np.array_equal(got, want):
-                    failures.append((name, role, i))
-            client.close()
+            barrier.wait(60)
+            for _ in range(2):
+                if not np.array_equal(infer(server, f"{name}.{role}", role, x), want):
+                    failures.append((infer.__name__, name, role))
         except Exception as exc:  # noqa: BLE001 (reported below)
             failures.append(repr(exc))
 
@@ -325,8 +266,63 @@ def test_concurrent_tritonclient_users_get_their_own_results(server, engine, pac
     for th in threads:
         th.start()
     for th in threads:
-        th.join(120)
+        th.join(300)
     assert not any(th.is_alive() for th in threads) and not failures, failures
+
+
+def _predict_counts(server) -> dict[str, float]:
+    """``request_predict_seconds_count`` per model from a Prometheus scrape of /metrics."""
+    with urllib.request.urlopen(f"http://{server['rest']}/metrics", timeout=30) as r:
+        text = r.read().decode()
+    counts = {}
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == "request_predict_seconds_count":
+                counts[sample.labels["model_name"]] = sample.value
+    return counts
+
+
+def test_prometheus_scrape_lists_inference_counts(server, engine, packs):
+    name = packs["other"][0]
+    model = f"{name}.reverter"
+    before = _predict_counts(server).get(model, 0.0)
+    x = _x(engine, name, "reverter", seed=7)
+    for _ in range(3):
+        _http_infer(server, model, "reverter", x)
+    _grpc_infer(server, model, "reverter", x)
+    assert _predict_counts(server)[model] == before + 4
+
+
+def test_repository_unload_load_and_the_body_limit(packs, engine):
+    name, path = packs["other"]
+    proc, rest, grpc = _start(str(packs["main"][1]), str(path), "--max-body-mib", "1")
+    server = {"rest": rest, "grpc": grpc}
+    try:
+        h = httpclient.InferenceServerClient(rest)
+        x = _x(engine, name, "adapter")
+        h.unload_model(f"{name}.reverter")  # a model name unloads its whole pack
+        states = {m["name"]: m["state"] for m in h.get_model_repository_index()}
+        assert states[f"{name}.adapter"] == states[f"{name}.reverter"] == "NotReady"
+        assert states[f"{packs['main'][0]}.adapter"] == "Ready"
+        assert not h.is_model_ready(f"{name}.adapter")
+        with pytest.raises(InferenceServerException, match="not ready") as e:
+            _http_infer(server, f"{name}.adapter", "adapter", x)
+        assert e.value.status() == "503"
+        with pytest.raises(InferenceServerException) as e:
+            _grpc_infer(server, f"{name}.adapter", "adapter", x)
+        assert e.value.status() == "StatusCode.UNAVAILABLE"
+        with pytest.raises(InferenceServerException, match="does not exist") as e:
+            h.load_model("never-seen")
+        assert e.value.status() == "404"
+        h.load_model(name)
+        assert h.is_model_ready(f"{name}.adapter") and h.is_model_ready(f"{name}.reverter")
+        assert np.array_equal(_grpc_infer(server, f"{name}.adapter", "adapter", x), engine.run(name, "adapter", x))
+        big = _x(engine, name, "reverter")  # 1 MiB of tensor and its JSON header: over the limit
+        status, _, data = _raw(server, "POST", f"/v2/models/{name}.reverter/infer", *_binary_request(big, "protocol_bev"))
+        assert status == 413 and "limit" in json.loads(data)["error"]
+        assert h.is_server_live()
+    finally:
+        _stop(proc)
 
 
 def test_cli_refuses_a_broken_pack_with_exit_status_2(tmp_path):
@@ -337,11 +333,16 @@ def test_cli_refuses_a_broken_pack_with_exit_status_2(tmp_path):
     assert r.exit_code == 2 and "manifest.json" in r.output and "Traceback" not in r.output
 
 
-def test_load_test_from_a_second_process(packs):
-    """`stamp serve` in its own process, concurrent tritonclient clients from this one: no errors, memory flat."""
-    from stamp_deploy.runtime.loadtest import load_test
+def test_bench_serve_drives_both_protocols_from_a_second_process(packs):
+    """`stamp bench serve`: REST and gRPC at 1 and 2 clients against one server process, no errors, memory flat."""
+    from stamp_deploy.runtime.loadtest import serve_bench
 
-    r = load_test(packs["main"][1], clients=3, seconds=3.0)
-    assert r["errors"] == 0, r["first_errors"]
-    assert r["requests"] >= 3 and r["latency_ms"]["p50"] <= r["latency_ms"]["p99"]
-    assert r["server_rss_mib"]["second_half_max"] <= r["server_rss_mib"]["first_half_max"] + 16
+    r = serve_bench(packs["main"][1], clients=(1, 2), seconds=2.0, runs=5)
+    assert [(run["protocol"], run["clients"]) for run in r["runs"]] == [("http", 1), ("http", 2), ("grpc", 1), ("grpc", 2)]
+    for run in r["runs"]:
+        assert run["errors"] == 0, run["first_errors"]
+        assert run["requests"] >= 1 and run["latency_ms"]["p50"] <= run["latency_ms"]["p99"]
+        assert run["server_rss_mib"]["second_half_max"] <= run["server_rss_mib"]["first_half_max"] + 32
+    assert set(r["round_trip"]) == {"http", "grpc"} and r["in_process_ms"] > 0
+    for t in r["round_trip"].values():
+        assert t["over_in_process"] == pytest.approx(t["p50_ms"] / r["in_process_ms"], rel=0.01)

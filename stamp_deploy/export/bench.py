@@ -122,15 +122,16 @@ def _model_latency(module: torch.nn.Module, spec: FeatureSpec, rate: float, runs
 
 
 def _http_ms(engine, entry, x, runs: int) -> float | None:
-    """Median KServe v2 round trip of ``bench00.adapter`` through ``stamp serve`` (None without tritonclient)."""
-    from ..runtime.server import StampServer
-
+    """Median KServe v2 REST round trip of ``bench00.adapter`` through ``stamp serve``'s server (KServe's ModelServer,
+    in this process; None without the serve extra or tritonclient). gRPC is measured by ``stamp bench serve``: a
+    gRPC client cannot share a process with KServe (docs/formats/serving.md)."""
     try:
         import tritonclient.http as http
+
+        from ..serve import StampServer
     except ImportError:
         return None
-    with StampServer(engine, port=0) as server:
-        server.start()
+    with StampServer(engine, http_port=0, grpc_port=None) as server:
         c = http.InferenceServerClient(url=server.url.split("://", 1)[1])
         inp = http.InferInput(entry.input.name, list(x.shape), "FP32")
         inp.set_data_from_numpy(x, binary_data=True)

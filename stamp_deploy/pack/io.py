@@ -35,7 +35,7 @@ __all__ = [
     "FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "INT8_TASK_TOLERANCE",
     "DType", "DTYPES", "MANIFEST_DTYPES", "dtype", "dtype_of_numpy", "dtype_of_onnx", "dtype_of_kserve",
     "Axis", "TensorIO", "ModelIO", "Twin", "PackIO", "FP32_PRECISION", "TWINS", "PRECISIONS",
-    "LOCAL_BEV", "PROTOCOL_BEV", "AGENT_INPUT", "AGENT_MODEL", "BATCH_AXIS", "AGENTS_AXIS", "MAX_AGENTS", "PAIR", "AGENT", "PACK_IO", "pack_io",
+    "LOCAL_BEV", "PROTOCOL_BEV", "SERVED_ROLES", "AGENT_INPUT", "AGENT_MODEL", "BATCH_AXIS", "AGENTS_AXIS", "MAX_AGENTS", "PAIR", "AGENT", "PACK_IO", "pack_io",
 ]
 
 # -- tolerances ------------------------------------------------------------------------------------
@@ -211,6 +211,7 @@ PAIR = PackIO(
     ),
     twins=TWINS,
 )
+SERVED_ROLES = PAIR.roles  # what `stamp serve` serves of a pack: adapter, reverter
 
 AGENTS_AXIS = Axis(0, "agents", 64)  # the fusion layer's stack of agents, ego first
 MAX_AGENTS = AGENTS_AXIS.max
