@@ -64,11 +64,12 @@ def format_losses(parts: dict) -> str:
 
 def split_scenes(split: str, n: int | None, root=None, seed: int = 0):
     """The first ``n`` scenes of ``split`` of the embedded world, generated first (with a progress bar) when the
-    split holds fewer; ``n`` None: every scene the split holds."""
-    from stamp_deploy.world.dataset import first_scenes
+    split holds fewer; ``n`` None: every scene the split holds, at least its standard size (generated when missing)."""
+    from stamp_deploy.world.dataset import SPLIT_SIZES, first_scenes
 
     if n is None:
-        return first_scenes(split, None, root=root, seed=seed)
+        with progress_bar(f"scenes of the {split} split", SPLIT_SIZES.get(split, 0)) as advance:
+            return first_scenes(split, None, root=root, seed=seed, progress=advance)
     if n < 1:
         raise ValueError(f"--samples must be at least 1, got {n} (leave it out for every scene of the split)")
     with progress_bar(f"scenes of the {split} split", n) as advance:

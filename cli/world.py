@@ -13,10 +13,10 @@ from rich.table import Table
 
 from stamp_deploy.world import DEFAULT_HALF_EXTENT
 
-from stamp_deploy.world.dataset import default_dataset
+from stamp_deploy.world.dataset import SPLIT_SIZES, default_dataset
 
 from .errors import clean_errors
-from .progress import progress_bar
+from .progress import progress_bar, split_scenes
 
 app = typer.Typer(help="The simulated collaborative world (the embedded default data) and OPV2V folders.", no_args_is_help=True)
 console = Console()
@@ -36,9 +36,9 @@ def _spec(half_extent: float, cells: int = 128):
 def generate(
     root: Optional[Path] = RootOpt,
     seed: int = SeedOpt,
-    train: int = typer.Option(800, help="Number of training samples."),
-    val: int = typer.Option(100, help="Number of validation samples."),
-    test: int = typer.Option(200, help="Number of test samples."),
+    train: int = typer.Option(SPLIT_SIZES["train"], help="Number of training samples."),
+    val: int = typer.Option(SPLIT_SIZES["val"], help="Number of validation samples."),
+    test: int = typer.Option(SPLIT_SIZES["test"], help="Number of test samples."),
     workers: int = typer.Option(2, help="Worker processes."),
 ) -> None:
     """Generate train/val/test splits as safetensors shards (resumes if interrupted)."""
@@ -74,9 +74,9 @@ def preview(
 
         scene = simulate_scene(seed)
     else:
-        from stamp_deploy.world.dataset import SceneShards
-
-        scene = SceneShards(default_dataset(root, dataset_seed), split)[index]
+        if index < 0:
+            raise ValueError(f"--index must be >= 0, got {index}")
+        scene = split_scenes(split, index + 1, root=root, seed=dataset_seed)[index]
     path = save_figure(draw_scene(scene, _spec(extent)), out)
     console.print(f"wrote {path} (scene {scene.scene_id}: {scene.num_agents} CAVs, {len(scene.vehicles)} vehicles)")
 
@@ -92,10 +92,9 @@ def stats(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the numbers as JSON."),
 ) -> None:
     """Does collaboration matter? Vehicles seen by the ego's own LiDAR vs. by any agent's."""
-    from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.stats import coverage
 
-    scenes = SceneShards(default_dataset(root, seed), split)
+    scenes = split_scenes(split, None, root=root, seed=seed)
     with progress_bar(f"measuring {split}", len(scenes)) as advance:
         result = coverage(scenes, _spec(extent), min_points=min_points, progress=advance)
     result["split"] = split
@@ -124,11 +123,12 @@ def to_opv2v(
     seed: int = SeedOpt,
 ) -> None:
     """Write simulated scenes in the OPV2V layout (yaml + binary .pcd + camera PNGs)."""
-    from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.opv2v import write_scene
 
-    scenes = SceneShards(default_dataset(root, seed), split)
-    n = min(limit, len(scenes))
+    if limit < 1:
+        raise ValueError(f"--limit must be >= 1, got {limit}")
+    scenes = split_scenes(split, limit, root=root, seed=seed)
+    n = len(scenes)
     with progress_bar("writing OPV2V", n) as advance:
         for i in range(n):
             write_scene(scenes[i], out, split)

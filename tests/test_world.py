@@ -160,7 +160,7 @@ def test_first_scenes_generates_what_is_missing_and_reads_what_is_there(tmp_path
     from stamp_deploy.world.simulate import WorldConfig
 
     with pytest.raises(DatasetError, match="no such split"):
-        first_scenes("val", root=tmp_path)  # all of a split: read only
+        first_scenes("val", root=tmp_path, generate=False)  # all of a split, read only
     with pytest.raises(DatasetError, match="no such split"):
         first_scenes("val", 1, root=tmp_path, generate=False)
     done: list[int] = []
@@ -177,8 +177,20 @@ def test_first_scenes_generates_what_is_missing_and_reads_what_is_there(tmp_path
     assert sum(done) == 1  # read, not generated again: the progress bar still completes
     assert [s.scene_id for s in again] == [made[0].scene_id]
     assert np.array_equal(again[0].vehicles, made[0].vehicles)
-    assert [s.scene_id for s in first_scenes("val", root=tmp_path)] == [s.scene_id for s in made]
+    assert [s.scene_id for s in first_scenes("val", root=tmp_path, generate=False)] == [s.scene_id for s in made]
     with pytest.raises(DatasetError, match="holds 2 scenes, 3 asked for"):
         first_scenes("val", 3, root=tmp_path, generate=False)
     with pytest.raises(ValueError, match="n must be >= 0"):
         first_scenes("val", -1, root=tmp_path)
+
+
+def test_all_of_a_split_is_at_least_its_standard_size(tmp_path, monkeypatch):
+    """Asking for every scene of a split that does not exist yet generates its standard size (here made 3 scenes),
+    so a command reading a whole split never stops at "no such split"; a split holding more is read as it is."""
+    from stamp_deploy.world import dataset
+
+    monkeypatch.setitem(dataset.SPLIT_SIZES, "val", 3)
+    done: list[int] = []
+    assert len(dataset.first_scenes("val", root=tmp_path, progress=done.append, workers=1)) == 3 and sum(done) == 3
+    dataset.first_scenes("val", 4, root=tmp_path, workers=1)
+    assert len(dataset.first_scenes("val", root=tmp_path)) == 4

@@ -31,6 +31,7 @@ from .simulate import WorldConfig, simulate_scene
 
 __all__ = [
     "SPLITS",
+    "SPLIT_SIZES",
     "DatasetError",
     "sample_seed",
     "default_root",
@@ -42,6 +43,7 @@ __all__ = [
 ]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
+SPLIT_SIZES = {"train": 800, "val": 100, "test": 200}  # each split's standard size (`stamp world generate`'s defaults)
 SHARD_SIZE = 50
 FORMAT_VERSION = 1
 
@@ -355,11 +357,13 @@ def first_scenes(
     split that holds enough is only read (nothing is written). With
     ``generate=False`` nothing is written and a split too short to read raises
     :class:`DatasetError` (a reader waiting for another process to generate).
-    With ``n`` None: every scene the split holds, read lazily (a
-    :class:`SceneShards`; nothing is generated, the split must exist).
+    With ``n`` None: every scene the split holds, at least its standard size
+    (:data:`SPLIT_SIZES`, generated when missing), read lazily (a :class:`SceneShards`).
     """
     data = default_dataset(root, seed)
     if n is None:
+        if split in SPLIT_SIZES and _held(data, split) < SPLIT_SIZES[split] and generate:
+            generate_split(data, split, SPLIT_SIZES[split], WorldConfig(), seed=seed, workers=workers, progress=progress)
         return SceneShards(data, split)
     if n < 0:
         raise ValueError(f"the first {n} scenes of {split!r}: n must be >= 0")
