@@ -92,7 +92,8 @@ def runtime(pack_dir: Optional[Path] = typer.Option(None, "--pack", help="A pack
     console.print(f"fp32 matrix product: {r['matmul_gflops_fp32']} GFLOP/s with {threads} threads", highlight=False)
     for role, m in r["models"].items():
         console.print(f"{role} {m['input']}: {m['gflop']} GFLOP, floor {m['floor_ms']} ms; onnxruntime {m['onnxruntime_fp32_ms']} ms "
-                      f"({m['onnxruntime_over_floor']}x floor), fp16 weights {m['onnxruntime_fp16_weights_ms']} ms, torch eager "
+                      f"({m['onnxruntime_over_floor']}x floor; as exported, before the rewrites: {m['onnxruntime_exported_ms']} ms, "
+                      f"{m['exported_over_floor']}x), fp16 weights {m['onnxruntime_fp16_weights_ms']} ms, torch eager "
                       f"{m['torch_eager_ms']} ms ({m['torch_over_onnxruntime']}x onnxruntime)", highlight=False)
     if "packs" in r:
         p = r["packs"]
@@ -191,9 +192,18 @@ def bandwidth(json_out: Optional[Path] = typer.Option(None, "--json", help="Writ
 
 def _runtime_markdown(r: dict, threads: int) -> str:
     lines = [f"| model at the paper's shapes ({threads} threads, fp32 matrix product {r['matmul_gflops_fp32']} GFLOP/s) | GFLOP "
-             "| floor ms | onnxruntime ms | × floor | fp16 weights ms | torch eager ms | torch / onnxruntime |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| floor ms | onnxruntime as exported ms | × floor | onnxruntime, pack graph ms | × floor | fp16 weights ms "
+             "| torch eager ms | torch / onnxruntime |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for role, m in r["models"].items():
-        lines.append(f"| {role} {m['input']} | {m['gflop']} | {m['floor_ms']} | {m['onnxruntime_fp32_ms']} | {m['onnxruntime_over_floor']} "
+        lines.append(f"| {role} {m['input']} | {m['gflop']} | {m['floor_ms']} | {m['onnxruntime_exported_ms']} | {m['exported_over_floor']} "
+                     f"| {m['onnxruntime_fp32_ms']} | {m['onnxruntime_over_floor']} "
                      f"| {m['onnxruntime_fp16_weights_ms']} | {m['torch_eager_ms']} | {m['torch_over_onnxruntime']} |")
+    ops = list(dict.fromkeys(op for m in r["models"].values() for op in m["profile"]))
+    lines += ["", "| where the pack graph's time goes (onnxruntime profiler, per operator type) | "
+              + " | ".join(f"{role} ms (share)" for role in r["models"]) + " |", "|---|" + "---:|" * len(r["models"])]
+    for op in ops:
+        cells = [f"{m['profile'][op]['ms']} ({m['profile'][op]['share']:.1%})" if op in m["profile"] else "—"
+                 for m in r["models"].values()]
+        lines.append(f"| {op} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

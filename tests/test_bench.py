@@ -31,5 +31,7 @@ def test_bench_pack_and_runtime_write_json(tmp_path, tiny_zoo, tiny_fit):
         m = rt["models"][role]
         assert m["floor_ms"] > 0 and m["onnxruntime_fp32_ms"] > 0 and m["torch_eager_ms"] > 0
         assert m["onnxruntime_over_floor"] == pytest.approx(m["onnxruntime_fp32_ms"] / m["floor_ms"], rel=0.02)
+        assert m["exported_over_floor"] == pytest.approx(m["onnxruntime_exported_ms"] / m["floor_ms"], rel=0.02)
+        assert "Conv" in m["profile"] and sum(p["share"] for p in m["profile"].values()) == pytest.approx(1.0, abs=0.01)
     p = rt["packs"]
     assert p["loaded"] == 4 and p["http_round_trip_ms"] > 0 and pack.name

@@ -181,3 +181,58 @@ def test_broadcast_codecs_and_byte_budgets(packs):
         engine.adapt("protocol", local, dtype="float16", codec="int8", **kw)
     with pytest.raises(EngineError, match="unknown codec 'zstd'"):
         engine.broadcast("protocol", local, codec="zstd", **kw)
+
+
+def test_the_pack_warps_in_its_graph_as_the_reference_warp_does(packs):
+    """reverter_warp (reverter + AffineGrid + GridSample, one onnxruntime call) equals the torch reverter followed by
+    F.grid_sample and the numpy reference warp, for warps that move cells off the grid and back."""
+    from warp_reference import warp_features_np
+
+    engine = Engine()
+    name = engine.load(packs["main"]).name
+    pair, _ = load_pair(packs["fit"])
+    spec = pair.local
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((3, 64, 64, 64), dtype=np.float32)
+    ego = np.array([2.0, 1.0, 0.0, 0.0, 10.0, 0.0])
+    poses = [[10.0, -5.0, 0.0, 0.0, 40.0, 0.0], [-20.0, 3.0, 0.0, 0.0, -150.0, 0.0], list(ego)]  # the last: the ego's own pose
+    theta = np.stack([bev_affine_theta(relative_transform(np.array(p), ego), spec, spec) for p in poses]).astype(np.float32)
+    got = engine.run(name, "reverter_warp", x, theta)
+    reverted = engine.run(name, "reverter", x)
+    with torch.no_grad():
+        ref = warp_features(pair.reverter(torch.from_numpy(x)), theta, (spec.height, spec.width)).numpy()
+    scale = np.abs(ref).max()
+    assert np.abs(got - ref).max() <= 1e-4 * scale
+    for k in range(3):
+        assert np.abs(got[k] - warp_features_np(reverted[k], theta[k], (spec.height, spec.width))).max() <= 1e-4 * scale
+    assert np.abs(got[2] - reverted[2]).max() <= 1e-4 * scale  # the identity warp leaves the map as it is
+    assert (np.abs(got[1]) < 1e-12).mean() > 0.05  # turned by 160 degrees and moved 22 m: part of the grid is empty
+    with pytest.raises(EngineError, match=r"takes 2 input\(s\) \(protocol_bev, theta\), got 1"):
+        engine.run(name, "reverter_warp", x)
+    with pytest.raises(EngineError, match=r"input theta must have shape \[-1, 2, 3\]"):
+        engine.run(name, "reverter_warp", x, theta[:2])
+    with pytest.raises(EngineError, match="input theta has NaN"):
+        engine.run(name, "reverter_warp", x, np.full_like(theta, np.nan))
+
+
+def test_receive_many_takes_the_messages_of_every_group_of_the_frame(packs):
+    """Messages of two groups, interleaved: each group reverted in one batch, the results in the order given,
+    each equal to receiving that message alone."""
+    engine = Engine()
+    engine.load(packs["main"])
+    engine.load(packs["other"])
+    rng = np.random.default_rng(5)
+    ego = [3.0, -2.0, 0.0, 0.0, 20.0, 0.0]
+    wires = []
+    for i, group in enumerate(["protocol", "other", "protocol", "other", "other"]):
+        local = rng.standard_normal((1, 96, 32, 32), dtype=np.float32)
+        pose = [4.0 * i, -3.0, 0.0, 0.0, 30.0 * i, 0.0]
+        wires.append(engine.adapt(group, local, sender=f"cav-{i}", pose=pose, timestamp=float(i)))
+    both = engine.receive_many(wires, ego)
+    assert both.shape == (5, 96, 32, 32)
+    for k, w in enumerate(wires):
+        assert np.abs(both[k] - engine.receive(w, ego)[0]).max() < 1e-5
+    with pytest.raises(EngineError, match="ego_pose must be 6 finite numbers"):
+        engine.receive_many(wires, [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0])
+    with pytest.raises(EngineError, match="no messages"):
+        engine.receive_many([], ego)

@@ -59,7 +59,9 @@ def _rewrite_model(pack: Path, file: str, model_or_bytes) -> None:
 
 def test_exported_pack_is_intact_and_matches_torch(pack, keys):
     manifest = require_intact(pack, trust=keys[1])
-    assert set(manifest.models) == {"adapter", "reverter", "adapter.fp16", "reverter.fp16"}
+    assert set(manifest.models) == {"adapter", "reverter", "reverter_warp", "adapter.fp16", "reverter.fp16", "reverter_warp.fp16"}
+    rw = manifest.models["reverter_warp"]
+    assert [(t.name, t.shape) for t in rw.inputs] == [("protocol_bev", [-1, 64, 64, 64]), ("theta", [-1, 2, 3])]
     a = manifest.models["adapter"]
     assert (a.input.name, a.output.name) == ("local_bev", "protocol_bev") and a.input.shape == [-1, 96, 32, 32]
     assert a.output.shape == [-1, 64, 64, 64] and a.opset == 20
@@ -73,6 +75,9 @@ def test_exported_pack_is_intact_and_matches_torch(pack, keys):
     assert report["ok"], report
     checks = report["models"]["adapter"]["checks"]
     assert checks["random batch 2"]["max_abs"] <= 1e-4 and checks["golden (recorded torch output)"]["max_abs"] <= 1e-4
+    warped = report["models"]["reverter_warp"]  # the warp in the graph, checked like every model of the pack
+    assert warped["tolerance"] == "max_rel <= 0.0001" and all(c["ok"] for c in warped["checks"].values())
+    assert set(warped["checks"]) == {"golden (recorded torch output)", "golden (rebuilt torch)", "random batch 1", "random batch 2"}
     assert report["models"]["reverter.fp16"]["checks"]["random batch 1"]["max_rel"] <= 1e-2
     assert max(manifest.fp16["task_metric"]["abs_difference"].values()) <= 0.005
 
@@ -137,7 +142,7 @@ def _custom_domain(p):
 
 def _shape_lie(p):
     m = json.loads((p / "manifest.json").read_text())
-    m["models"]["adapter"]["input"]["shape"] = [-1, 97, 32, 32]
+    m["models"]["adapter"]["inputs"][0]["shape"] = [-1, 97, 32, 32]
     m["models"]["adapter"]["input_spec"]["channels"] = 97
     (p / "manifest.json").write_text(json.dumps(m))
 

@@ -22,11 +22,11 @@ def pack8(tiny_fit, tiny_zoo, tmp_path_factory):
 
 def test_int8_twins_are_intact_quantized_and_recorded(pack8):
     m = require_intact(pack8)  # the integrity checks of every pack: default domain only, graphs match the manifest
-    assert set(m.models) == {"adapter", "reverter", "adapter.int8", "reverter.int8"}
+    assert set(m.models) == {"adapter", "reverter", "reverter_warp", "adapter.int8", "reverter.int8", "reverter_warp.int8"}
     for role in ("adapter", "reverter"):
         e32, e8 = m.models[role], m.models[f"{role}.int8"]
         assert e8.precision == "int8-qdq" and e8.file == f"{role}.int8.onnx" and e8.opset == e32.opset
-        assert (e8.input, e8.output) == (e32.input, e32.output)  # same float32 contract
+        assert (e8.inputs, e8.output) == (e32.inputs, e32.output)  # same float32 contract
         assert e8.size_bytes < e32.size_bytes and 0 < e8.num_parameters
         g = onnx.load(str(pack8 / e8.file))
         ops = {n.op_type for n in g.graph.node}
@@ -59,7 +59,7 @@ def test_engine_runs_the_int8_twins(pack8, tmp_path):
     plain = tmp_path / "plain"  # the same pack without its int8 twins
     shutil.copytree(pack8, plain)
     m = json.loads((plain / "manifest.json").read_text())
-    for key in ("adapter.int8", "reverter.int8"):
+    for key in ("adapter.int8", "reverter.int8", "reverter_warp.int8"):
         (plain / m["models"][key]["file"]).unlink()
         del m["files"][m["models"].pop(key)["file"]]
     m["int8"] = None
@@ -78,7 +78,7 @@ def test_verify_judges_int8_by_the_task_metric_and_reports_elementwise_too(pack8
     m = require_intact(pack8)
     report = parity_report(pack8, m)
     assert report["ok"]
-    for key in ("adapter.int8", "reverter.int8"):
+    for key in ("adapter.int8", "reverter.int8", "reverter_warp.int8"):
         r = report["models"][key]
         assert "task metric" in r["tolerance"] and all(d["ok"] is None and d["max_abs"] >= 0 for d in r["checks"].values())
     t = int8_task_report(pack8, m, scenes=2, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stamp_deploy.pack.agent_manifest import AgentManifest
-from stamp_deploy.pack.io import AGENT, DTYPES, PAIR, PRECISIONS, dtype_of_kserve, dtype_of_numpy, dtype_of_onnx, pack_io
+from stamp_deploy.pack.io import AGENT, DTYPES, PAIR, PRECISIONS, SERVED_ROLES, dtype_of_kserve, dtype_of_numpy, dtype_of_onnx, pack_io
 from stamp_deploy.pack.manifest import MANIFEST, Manifest, PackError, load_manifest
 from stamp_deploy.pack.triton import model_config, served_config, to_pbtxt, triton_config
 from stamp_deploy.spec import FeatureSpec
@@ -20,6 +20,11 @@ def _tensor(name, spec):
     return {"name": name, "dtype": "float32", "shape": [-1, *spec.shape]}
 
 
+def _inputs(io, spec):
+    """The manifest's inputs of a role: its feature map, and for reverter_warp the (batch, 2, 3) theta."""
+    return [_tensor(io.input.name, spec), *({"name": t.name, "dtype": "float32", "shape": [-1, *t.dims]} for t in io.inputs[1:])]
+
+
 def _manifest(twins=("fp16",)) -> dict:
     models, files = {}, {}
     for key, role, twin in PAIR.keys():
@@ -30,11 +35,11 @@ def _manifest(twins=("fp16",)) -> dict:
         file = PAIR.file(role, twin and twin.key)
         files[file] = H
         models[key] = {"file": file, "sha256": H, "size_bytes": 10, "opset": 20, "precision": PAIR.precision(twin and twin.key),
-                       "input": _tensor(io.input.name, src), "output": _tensor(io.output.name, dst),
+                       "inputs": _inputs(io, src), "output": _tensor(io.output.name, dst),
                        "input_spec": src.to_dict(), "output_spec": dst.to_dict(), "num_parameters": 5}
     files.update({"golden.safetensors": H, "source/pair.safetensors": H})
     return {
-        "schema_version": 1, "name": "protocol--a4", "group": "protocol", "created": "2026-01-01T00:00:00+00:00",
+        "schema_version": 2, "name": "protocol--a4", "group": "protocol", "created": "2026-01-01T00:00:00+00:00",
         "protocol": {"name": "protocol", "id": "stamp-sim", "version": "1.0", "weights_sha256": H, "feature_spec": PROTO.to_dict()},
         "agent": {"ref": "a4", "model_sha256": H, "feature_spec": LOCAL.to_dict(), "task": "dynamic_seg", "main_metric": "iou/vehicle"},
         "models": models, "files": files,
@@ -51,10 +56,13 @@ def _load(tmp_path, data):
 
 
 def test_pair_and_agent_descriptions():
-    assert PAIR.roles == ("adapter", "reverter") and pack_io("pair") is PAIR and pack_io("agent") is AGENT
-    a, r = PAIR.model("adapter"), PAIR.model("reverter")
+    assert PAIR.roles == ("adapter", "reverter", "reverter_warp") and pack_io("pair") is PAIR and pack_io("agent") is AGENT
+    assert PAIR.networks == SERVED_ROLES == ("adapter", "reverter")
+    a, r, rw = PAIR.model("adapter"), PAIR.model("reverter"), PAIR.model("reverter_warp")
     assert (a.input.name, a.output.name) == ("local_bev", "protocol_bev") == (r.output.name, r.input.name)
-    assert [k for k, _, _ in PAIR.keys()] == ["adapter", "reverter", "adapter.fp16", "reverter.fp16", "adapter.int8", "reverter.int8"]
+    assert [t.name for t in rw.inputs] == ["protocol_bev", "theta"] and rw.inputs[1].dims == (2, 3) and rw.composes == "reverter"
+    assert [k for k, _, _ in PAIR.keys()] == ["adapter", "reverter", "reverter_warp", "adapter.fp16", "reverter.fp16",
+                                               "reverter_warp.fp16", "adapter.int8", "reverter.int8", "reverter_warp.int8"]
     assert PAIR.file("reverter", "int8") == "reverter.int8.onnx" and PAIR.file("adapter") == "adapter.onnx"
     assert PRECISIONS == ("fp32", "fp16-weights", "int8-qdq")
     assert (PAIR.twin("fp16").rtol, PAIR.twin("fp16").task_tolerance, PAIR.twin("int8").rtol) == (1e-2, 0.005, None)
@@ -88,10 +96,16 @@ def test_manifest_holds_feature_specs_and_writes_what_it_read(tmp_path):
     (lambda d: d["models"]["adapter"]["input_spec"].pop("x_max"), "models.adapter.input_spec: missing field(s) x_max"),
     (lambda d: d["models"]["adapter"]["output_spec"].update(y_max=-40.0), "y_max (-40.0) must exceed y_min (-32.0)"),
     (lambda d: d["models"]["adapter.fp16"].update(precision="int8-qdq"), "models.adapter.fp16: precision 'int8-qdq', expected 'fp16-weights'"),
-    (lambda d: d["models"].update(bogus=d["models"]["adapter"]), "models: unknown entry 'bogus' (expected adapter, reverter and their .fp16/.int8 twins)"),
+    (lambda d: d["models"].update(bogus=d["models"]["adapter"]), "models: unknown entry 'bogus' (expected adapter, reverter, reverter_warp and their .fp16/.int8 twins)"),
     (lambda d: d["models"].update({"adapter.bf16": d["models"]["adapter"]}), "unknown entry 'adapter.bf16'"),
-    (lambda d: d["models"]["reverter"]["input"].update(name="local_bev"), "models.reverter: input/output must be named protocol_bev -> local_bev"),
-    (lambda d: d["models"]["reverter"]["input"].update(dtype="int8"), "models.reverter.input.dtype: Input should be 'float32' or 'float16'"),
+    (lambda d: d["models"]["reverter"]["inputs"][0].update(name="local_bev"), "models.reverter: inputs/output must be named protocol_bev -> local_bev"),
+    (lambda d: d["models"]["reverter"]["inputs"][0].update(dtype="int8"), "models.reverter.inputs.0.dtype: Input should be 'float32' or 'float16'"),
+    (lambda d: d["models"]["reverter_warp"]["inputs"].pop(), "models.reverter_warp: inputs/output must be named protocol_bev, theta -> local_bev"),
+    (lambda d: d["models"]["reverter_warp"]["inputs"][1].update(dtype="float16"), "models.reverter_warp: input theta dtype 'float16', expected one of float32"),
+    (lambda d: d["models"]["reverter_warp"]["inputs"][1].update(shape=[-1, 3, 3]), "models.reverter_warp: input theta shape [-1, 3, 3], expected [batch, 2, 3]"),
+    (lambda d: d.pop("models") and d.update(models={}), "models: missing 'adapter'"),
+    (lambda d: d["models"].pop("reverter_warp"), "models: missing 'reverter_warp'"),
+    (lambda d: d["models"].pop("reverter_warp.fp16"), "models: fp16 twins of adapter, reverter only; a pack holds the fp16 twin of every model"),
 ])
 def test_manifest_refuses_and_says_where(tmp_path, damage, message):
     data = _manifest()
@@ -124,8 +138,8 @@ def test_triton_pbtxt_and_served_json_are_one_config(tmp_path, batch):
     from tritonclient.grpc import model_config_pb2
 
     d = _manifest()
-    for t in ("input", "output"):
-        d["models"]["adapter"][t]["shape"][0] = batch
+    for t in (d["models"]["adapter"]["inputs"][0], d["models"]["adapter"]["output"]):
+        t["shape"][0] = batch
     entry = _load(tmp_path, d).models["adapter"]
     text = triton_config("p.adapter", entry)
     pb = text_format.Parse(text, model_config_pb2.ModelConfig())

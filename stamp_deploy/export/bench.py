@@ -7,8 +7,9 @@ import torch
 from ..cfa.translator import AdapterReverterPair
 from ..spec import FeatureSpec
 from .onnx_graph import count_parameters, export_module, fp16_weights
+from .optimize import optimize_graph
 
-__all__ = ["PAPER_LOCAL", "PAPER_PROTOCOL", "pack_size"]
+__all__ = ["PAPER_LOCAL", "PAPER_PROTOCOL", "pack_size", "op_profile", "conv_flops", "matmul_gflops", "runtime_bench"]
 
 PAPER_LOCAL = FeatureSpec.square(256, 64, 51.2)  # the paper's agent-1 feature (OPV2V range)
 PAPER_PROTOCOL = FeatureSpec.square(64, 128, 51.2)
@@ -23,7 +24,7 @@ def pack_size(local: FeatureSpec = PAPER_LOCAL, protocol: FeatureSpec = PAPER_PR
     out = {"local": local.to_dict(), "protocol": protocol.to_dict(), "hidden": hidden, "blocks": blocks, "kind": kind,
            "pair_parameters": pair.num_parameters(), "models": {}}
     for role, module, spec in (("adapter", pair.adapter, local), ("reverter", pair.reverter, protocol)):
-        g = export_module(module, torch.randn(2, spec.channels, spec.height, spec.width), "in", "out")
+        g = optimize_graph(export_module(module, torch.randn(2, spec.channels, spec.height, spec.width), "in", "out"))
         g16 = fp16_weights(g)
         out["models"][role] = {"fp32_bytes": len(g.SerializeToString()), "fp16_bytes": len(g16.SerializeToString()),
                                "stored_parameters": count_parameters(g), "torch_parameters": sum(p.numel() for p in module.parameters())}
@@ -99,25 +100,54 @@ def _pack_copies(pack_dir, out_dir, n: int) -> list:
     return out
 
 
+def op_profile(model: bytes, x, runs: int = 5) -> dict:
+    """Where a model's time goes: onnxruntime's profiler over ``runs`` runs on ``x``, per operator type of the
+    optimised graph (after onnxruntime's fusions and layout changes), ``{op: {"ms": per run, "share": of all}}``,
+    largest first."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from ..runtime.sessions import new_session
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sess = new_session(model, profile=str(Path(tmp) / "profile"))
+        for _ in range(runs + 1):
+            sess.run(None, {sess.get_inputs()[0].name: x})
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    per_op: dict[str, float] = {}
+    for e in events:
+        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+            op = e.get("args", {}).get("op_name", "?")
+            per_op[op] = per_op.get(op, 0.0) + e["dur"] / 1e3 / (runs + 1)
+    total = sum(per_op.values()) or 1.0
+    return {op: {"ms": round(ms, 2), "share": round(ms / total, 4)} for op, ms in sorted(per_op.items(), key=lambda kv: -kv[1])}
+
+
 def _model_latency(module: torch.nn.Module, spec: FeatureSpec, rate: float, runs: int) -> dict:
     """One model at batch 1: torch eager, onnxruntime fp32 and fp16-weight latency, against the compute floor at ``rate``."""
     from ..runtime.sessions import new_session
 
     x = torch.randn(1, spec.channels, spec.height, spec.width)
-    g = export_module(module, x, "in", "out")
-    s32, s16 = new_session(g.SerializeToString()), new_session(fp16_weights(g).SerializeToString())
+    exported = export_module(module, x, "in", "out")
+    g = optimize_graph(exported)  # what a pack ships
+    s0, s32 = new_session(exported.SerializeToString()), new_session(g.SerializeToString())
+    s16 = new_session(fp16_weights(g).SerializeToString())
     xn = x.numpy()
     flops = conv_flops(module, x)
     floor_ms = flops / (rate * 1e9) * 1e3
     with torch.inference_mode():
         eager = _median_ms(lambda: module(x), runs)
+    ort0 = _median_ms(lambda: s0.run(None, {"in": xn}), runs)
     ort32 = _median_ms(lambda: s32.run(None, {"in": xn}), runs)
     ort16 = _median_ms(lambda: s16.run(None, {"in": xn}), runs)
     return {
         "input": list(x.shape), "gflop": round(flops / 1e9, 3), "floor_ms": round(floor_ms, 2),
-        "torch_eager_ms": round(eager, 2), "onnxruntime_fp32_ms": round(ort32, 2), "onnxruntime_fp16_weights_ms": round(ort16, 2),
-        "onnxruntime_over_floor": round(ort32 / floor_ms, 2), "torch_over_onnxruntime": round(eager / ort32, 2),
-        "fp16_over_fp32": round(ort16 / ort32, 2),
+        "torch_eager_ms": round(eager, 2), "onnxruntime_exported_ms": round(ort0, 2), "onnxruntime_fp32_ms": round(ort32, 2),
+        "onnxruntime_fp16_weights_ms": round(ort16, 2), "exported_over_floor": round(ort0 / floor_ms, 2),
+        "onnxruntime_over_floor": round(ort32 / floor_ms, 2), "optimized_over_exported": round(ort32 / ort0, 3),
+        "torch_over_onnxruntime": round(eager / ort32, 2), "fp16_over_fp32": round(ort16 / ort32, 2),
+        "profile": op_profile(g.SerializeToString(), xn),
     }
 
 

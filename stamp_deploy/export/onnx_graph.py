@@ -6,6 +6,9 @@ example (a batch-1 example would specialise the axis to 1). The exporter's
 provenance annotations (stack traces, graph signature, node names, default
 attributes) are removed: they are not needed to run the model and would
 cost ~1 % of a pack's size.
+
+:func:`with_warp` composes a reverter graph (of any precision) with the warp
+into the receiver's frame, as ONNX operators: the pack's ``reverter_warp``.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import onnx
 import torch
 from onnx import helper, numpy_helper
 
-__all__ = ["OPSET", "export_module", "fp16_weights", "count_parameters"]
+__all__ = ["OPSET", "export_module", "fp16_weights", "count_parameters", "with_warp"]
 
 OPSET = 20
 _CONV_DEFAULTS = {"auto_pad": b"NOTSET", "group": 1}
@@ -107,5 +110,34 @@ def fp16_weights(model: onnx.ModelProto) -> onnx.ModelProto:
     nodes = list(g.node)
     del g.node[:]
     g.node.extend(casts + nodes)
+    onnx.checker.check_model(out, full_check=True)
+    return out
+
+
+def with_warp(reverter: onnx.ModelProto, theta: str = "theta") -> onnx.ModelProto:
+    """The reverter followed by the warp of its output into the receiver's frame, one graph.
+
+    A second input ``theta`` (batch, 2, 3), float32, is added: per map, the
+    affine map of normalised receiver-grid coordinates to normalised
+    sender-grid coordinates. ``AffineGrid`` turns it into a sampling grid over
+    the output's own (H, W) and ``GridSample`` samples the reverted map there:
+    bilinear, zero padding, ``align_corners=0``, as ``F.affine_grid`` +
+    ``F.grid_sample`` in :mod:`stamp_deploy.geometry.warp`. Input and output
+    names are kept; the reverter's nodes and weights are unchanged."""
+    out = onnx.ModelProto()
+    out.CopyFrom(reverter)
+    g = out.graph
+    (result,) = g.output
+    reverted = f"{result.name}.reverted"
+    for node in g.node:
+        node.output[:] = [reverted if o == result.name else o for o in node.output]
+    batch = g.input[0].type.tensor_type.shape.dim[0]
+    g.input.append(helper.make_tensor_value_info(theta, onnx.TensorProto.FLOAT, [batch.dim_param or batch.dim_value, 2, 3]))
+    size, grid = f"{result.name}.size", f"{result.name}.grid"
+    g.node.extend([
+        helper.make_node("Shape", [reverted], [size]),
+        helper.make_node("AffineGrid", [theta, size], [grid], align_corners=0),
+        helper.make_node("GridSample", [reverted, grid], [result.name], align_corners=0, mode="linear", padding_mode="zeros"),
+    ])
     onnx.checker.check_model(out, full_check=True)
     return out

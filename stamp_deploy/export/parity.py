@@ -1,6 +1,8 @@
 """Torch/ONNX parity of a pack: the numbers ``stamp verify`` reports.
 
-* golden samples: the ONNX models replay the recorded torch outputs;
+* golden samples: the ONNX models replay the recorded torch outputs
+  (``reverter_warp``: the torch reverter followed by ``F.grid_sample``, within
+  :data:`~stamp_deploy.pack.io.WARP_RTOL` of the largest magnitude, fp32);
 * rebuilt torch modules (from the pack's source weights) against onnxruntime
   on the golden inputs and on seeded random inputs at batch 1 and 2;
 * the fp16 twins against the fp32 torch modules, within :data:`FP16_RTOL`;
@@ -30,8 +32,10 @@ import torch
 from safetensors.numpy import load_file
 
 from ..cfa.translator import AdapterReverterPair
+from ..geometry.pose import bev_affine_theta, relative_transform
+from ..geometry.warp import warp_features
 from ..models.train import load_weights
-from ..pack.io import FP16_RTOL, FP32_ATOL, LOCAL_BEV, PROTOCOL_BEV, TASK_TOLERANCE
+from ..pack.io import FP16_RTOL, FP32_ATOL, LOCAL_BEV, PROTOCOL_BEV, TASK_TOLERANCE, WARP_RTOL
 from ..pack.manifest import Manifest
 from ..runtime.sessions import new_session
 
@@ -53,17 +57,55 @@ def rebuild_pair(pack_dir: Path, manifest: Manifest) -> AdapterReverterPair:
     return pair.eval()
 
 
-def _holds(diff: dict, precision: str) -> bool | None:
+def _holds(diff: dict, precision: str, warped: bool) -> bool | None:
     """Elementwise verdict; None for int8 twins (judged by the task metric instead)."""
     if precision == "int8-qdq":
         return None
-    return diff["max_abs"] <= FP32_ATOL if precision == "fp32" else diff["max_rel"] <= FP16_RTOL
+    if precision == "fp32":
+        return diff["max_rel"] <= WARP_RTOL if warped else diff["max_abs"] <= FP32_ATOL
+    return diff["max_rel"] <= FP16_RTOL
 
 
-def _tolerance(precision: str) -> str:
+def _tolerance(precision: str, warped: bool) -> str:
     if precision == "int8-qdq":
         return "reported only: judged by the task metric"
-    return f"max_abs <= {FP32_ATOL}" if precision == "fp32" else f"max_rel <= {FP16_RTOL}"
+    if precision == "fp32":
+        return f"max_rel <= {WARP_RTOL}" if warped else f"max_abs <= {FP32_ATOL}"
+    return f"max_rel <= {FP16_RTOL}"
+
+
+def _torch_model(pair: AdapterReverterPair, role: str):
+    """The torch reference of a pack role: ``fn(inputs as numpy arrays) -> numpy array``."""
+    if role == "reverter_warp":
+        spec = pair.local
+        return lambda x, theta: warp_features(pair.reverter(torch.from_numpy(x)), theta, (spec.height, spec.width)).numpy()
+    module = pair.adapter if role == "adapter" else pair.reverter
+    return lambda x: module(torch.from_numpy(x)).numpy()
+
+
+def _random_inputs(entry, batch: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Seeded random inputs of a model at ``batch``: N(0, 1) features; for ``theta``, random rigid warps."""
+    x = rng.standard_normal((batch, *entry.input.shape[1:]), dtype=np.float32)
+    if len(entry.inputs) == 1:
+        return [x]
+    spec = entry.output_spec
+    poses = [np.array([*rng.uniform(-20, 20, 2), 0.0, 0.0, rng.uniform(-180, 180), 0.0]) for _ in range(batch)]
+    theta = np.stack([bev_affine_theta(relative_transform(p, np.zeros(6)), spec, spec) for p in poses]).astype(np.float32)
+    return [x, theta]
+
+
+def _model_checks(sess, entry, reference, golden: dict, role: str, batches, rng) -> dict:
+    """A model's differences: golden samples (recorded and rebuilt torch) and seeded random inputs."""
+    names = [t.name for t in entry.inputs]
+    run = lambda xs: sess.run(None, dict(zip(names, xs)))[0]  # noqa: E731
+    xs = [golden[f"{role}.input"], *(golden[f"{role}.{n}"] for n in names[1:])]
+    out = run(xs)
+    checks = {"golden (recorded torch output)": difference(golden[f"{role}.output"], out),
+              "golden (rebuilt torch)": difference(reference(*xs), out)}
+    for b in batches:
+        r = _random_inputs(entry, b, rng)
+        checks[f"random batch {b}"] = difference(reference(*r), run(r))
+    return checks
 
 
 @torch.no_grad()
@@ -76,21 +118,13 @@ def parity_report(pack_dir: str | Path, manifest: Manifest, random_batches=(1, 2
     report: dict = {"models": {}, "ok": True}
     for key, entry in manifest.models.items():
         role = key.split(".")[0]
-        module = pair.adapter if role == "adapter" else pair.reverter
-        sess = new_session(pack_dir / entry.file)
-        checks = {}
-        x = golden[f"{role}.input"]
-        out = sess.run(None, {entry.input.name: x})[0]
-        checks["golden (recorded torch output)"] = difference(golden[f"{role}.output"], out)
-        checks["golden (rebuilt torch)"] = difference(module(torch.from_numpy(x)).numpy(), out)
+        warped = len(entry.inputs) > 1
         batches = random_batches if entry.input.shape[0] == -1 else (entry.input.shape[0],)
-        for b in batches:
-            r = rng.standard_normal((b, *entry.input.shape[1:]), dtype=np.float32)
-            checks[f"random batch {b}"] = difference(module(torch.from_numpy(r)).numpy(), sess.run(None, {entry.input.name: r})[0])
+        checks = _model_checks(new_session(pack_dir / entry.file), entry, _torch_model(pair, role), golden, role, batches, rng)
         for d in checks.values():
-            d["ok"] = _holds(d, entry.precision)
+            d["ok"] = _holds(d, entry.precision, warped)
             report["ok"] &= d["ok"] is not False
-        report["models"][key] = {"precision": entry.precision, "tolerance": _tolerance(entry.precision), "checks": checks}
+        report["models"][key] = {"precision": entry.precision, "tolerance": _tolerance(entry.precision, warped), "checks": checks}
     return report
 
 

@@ -28,7 +28,7 @@ import onnx
 from onnx import numpy_helper
 
 from ..pack.integrity import DEFAULT_DOMAINS
-from ..pack.io import INT8_TASK_TOLERANCE
+from ..pack.io import INT8_TASK_TOLERANCE, PAIR
 
 __all__ = ["INT8_TASK_TOLERANCE", "INT8_RECIPE", "calibration_features", "quantize_int8", "count_stored_values", "int8_bench"]
 
@@ -181,7 +181,7 @@ def _pack_int8(pack_dir: Path, m, runs: int) -> dict:
 
     golden = load_file(str(pack_dir / m.golden.file))
     out = {"pack": str(pack_dir), "models": {}, "task_metric": m.int8["task_metric"], "calibration": m.int8["calibration_data"]}
-    for role in ("adapter", "reverter"):
+    for role in PAIR.networks:
         e32, e8 = m.models[role], m.models[f"{role}.int8"]
         x = golden[f"{role}.input"][0:1]
         out["models"][role] = {"input": list(x.shape), **_timed((pack_dir / e32.file).read_bytes(),

@@ -21,7 +21,7 @@ import torch
 from safetensors.numpy import save_file
 
 from ..atomic import atomic_dir, sha256_file, write_bytes, write_text
-from ..pack.manifest import MANIFEST, PACK_NAME, Manifest, PackError
+from ..pack.manifest import MANIFEST, PACK_NAME, SCHEMA_VERSION, Manifest, PackError
 from ..pack.triton import triton_files
 from ..version import __version__
 from .make import FittedPair, PackModels
@@ -76,7 +76,7 @@ def _pack_files(tmp: Path, made: PackModels, fit_dir: Path) -> dict[str, str]:
 def _manifest_data(loaded: FittedPair, made: PackModels, name: str, group: str, files: dict[str, str]) -> dict:
     card, fit, agent, protocol = loaded.card, loaded.fit, loaded.agent, loaded.protocol
     return {
-        "schema_version": 1, "name": name, "group": group, "created": created_now(),
+        "schema_version": SCHEMA_VERSION, "name": name, "group": group, "created": created_now(),
         "protocol": {"name": card.name, "id": card.protocol["id"], "version": card.protocol["version"],
                      "weights_sha256": card.protocol["weights_sha256"], "feature_spec": protocol.feature_spec.to_dict()},
         "agent": {"ref": fit["agent"]["ref"], "model_sha256": fit["agent"]["sha256"], "feature_spec": agent.feature_spec.to_dict(),

@@ -94,7 +94,7 @@ def graph_io(value_info) -> tuple[str, str | None, list[int]]:
 
 def onnx_problems(path: Path, entry: ModelEntry, key: str) -> list[str]:
     """Inspect one group-pack ONNX file as data; never creates a session."""
-    return graph_problems(path, f"{entry.file} ({key})", entry.opset, [entry.input], [entry.output])
+    return graph_problems(path, f"{entry.file} ({key})", entry.opset, entry.inputs, [entry.output])
 
 
 def graph_problems(path: Path, where: str, opset: int, inputs: list, outputs: list) -> list[str]:

@@ -7,18 +7,29 @@ runtime checks and converts tensors with its one dtype map.
 
 ``"pair"`` (a group pack)::
 
-    adapter    local_bev    (batch, C, H, W) -> protocol_bev (batch, C', H', W')
-    reverter   protocol_bev (batch, C', H', W') -> local_bev (batch, C, H, W)
+    adapter        local_bev    (batch, C, H, W) -> protocol_bev (batch, C', H', W')
+    reverter       protocol_bev (batch, C', H', W') -> local_bev (batch, C, H, W)
+    reverter_warp  protocol_bev (batch, C', H', W'), theta (batch, 2, 3)
+                   -> local_bev (batch, C, H, W) warped into the receiver's frame
 
 each with optional ``fp16`` (fp16 weights, fp32 I/O) and ``int8`` (QDQ, fp32 I/O)
 twins, stored under the model keys ``adapter.fp16``, ``reverter.int8``, ...
+``reverter_warp`` is composed from the reverter of the same precision (its
+graph followed by ONNX ``AffineGrid`` + ``GridSample``: bilinear, zero padding,
+``align_corners=0``, the field's warp): what a receiving vehicle runs, one call
+per group and frame. ``theta`` is the 2x3 affine map of normalised ego-grid
+coordinates to normalised sender-grid coordinates
+(:func:`stamp_deploy.geometry.pose.bev_affine_theta`). The adapter and reverter
+are the pack's *networks* (:data:`SERVED_ROLES`: what a server serves and a
+Triton layout holds).
 
 ``"agent"`` (an agent pack)::
 
     fusion_decoder  features (agents, C, H, W) -> the head's raw outputs (names are the head's)
 
 Tolerances (why these values: :mod:`stamp_deploy.export.parity`): fp32 graphs
-within :data:`FP32_ATOL` absolute of torch; fp16-weight twins within
+within :data:`FP32_ATOL` absolute of torch (a warped graph within :data:`WARP_RTOL`
+of the largest reference magnitude); fp16-weight twins within
 :data:`FP16_RTOL` of the largest reference magnitude and, on the downstream
 task metric, within :data:`TASK_TOLERANCE` of the fp32 pack; int8 twins are
 judged by the task metric only, within :data:`INT8_TASK_TOLERANCE`.
@@ -32,16 +43,20 @@ from typing import Any, Iterator
 import numpy as np
 
 __all__ = [
-    "FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "INT8_TASK_TOLERANCE",
+    "FP32_ATOL", "FP16_RTOL", "WARP_RTOL", "TASK_TOLERANCE", "INT8_TASK_TOLERANCE",
     "DType", "DTYPES", "MANIFEST_DTYPES", "dtype", "dtype_of_numpy", "dtype_of_onnx", "dtype_of_kserve",
     "Axis", "TensorIO", "ModelIO", "Twin", "PackIO", "FP32_PRECISION", "TWINS", "PRECISIONS",
-    "LOCAL_BEV", "PROTOCOL_BEV", "SERVED_ROLES", "AGENT_INPUT", "AGENT_MODEL", "BATCH_AXIS", "AGENTS_AXIS", "MAX_AGENTS", "PAIR", "AGENT", "PACK_IO", "pack_io",
+    "LOCAL_BEV", "PROTOCOL_BEV", "THETA", "SERVED_ROLES", "AGENT_INPUT", "AGENT_MODEL", "BATCH_AXIS", "AGENTS_AXIS", "MAX_AGENTS", "PAIR", "AGENT", "PACK_IO", "pack_io",
 ]
 
 # -- tolerances ------------------------------------------------------------------------------------
 
 FP32_ATOL = 1e-4  # fp32 ONNX graph against torch: max absolute difference
 FP16_RTOL = 1e-2  # fp16-weight twin against fp32 torch: max difference / largest reference magnitude
+# A warped fp32 graph against torch: max difference / largest reference magnitude. Sample coordinates computed in
+# float32 by two implementations differ by ~1e-5 cells, so the difference grows with the map's local gradient
+# (measured ~1.3e-5 of the largest magnitude on N(0, 1) maps; float32 torch itself is as far from float64).
+WARP_RTOL = 1e-4
 TASK_TOLERANCE = 0.005  # fp16 twins: task metric against the fp32 pack
 INT8_TASK_TOLERANCE = 0.01  # int8 twins: task metric against the fp32 pack
 
@@ -108,22 +123,26 @@ class TensorIO:
     name: str | None
     dtypes: tuple[str, ...] = MANIFEST_DTYPES
     dynamic_axes: tuple[Axis, ...] = ()
+    dims: tuple[int, ...] | None = None  # fixed sizes of the axes after the first (None: those of a FeatureSpec)
 
 
 @dataclass(frozen=True)
 class ModelIO:
-    """One graph of a pack: its role (the model key without a twin suffix), file and tensors."""
+    """One graph of a pack: its role (the model key without a twin suffix), file and tensors.
+
+    ``composes``: the role whose graph (of the same precision) this one extends,
+    for a model made from another rather than exported from torch."""
 
     role: str
     file: str
     inputs: tuple[TensorIO, ...]
     outputs: tuple[TensorIO, ...]
+    composes: str | None = None
 
     @property
     def input(self) -> TensorIO:
-        """The single input (every pack graph has one)."""
-        (only,) = self.inputs
-        return only
+        """The first input: the feature map (every pack graph has one; ``reverter_warp`` also takes ``theta``)."""
+        return self.inputs[0]
 
     @property
     def output(self) -> TensorIO:
@@ -164,6 +183,11 @@ class PackIO:
     def roles(self) -> tuple[str, ...]:
         return tuple(m.role for m in self.models)
 
+    @property
+    def networks(self) -> tuple[str, ...]:
+        """The roles exported from torch (not composed from another model)."""
+        return tuple(m.role for m in self.models if m.composes is None)
+
     def model(self, role: str) -> ModelIO:
         for m in self.models:
             if m.role == role:
@@ -198,6 +222,7 @@ class PackIO:
 
 LOCAL_BEV = "local_bev"  # the agent's own BEV feature
 PROTOCOL_BEV = "protocol_bev"  # the same scene in the group's protocol space (what is broadcast)
+THETA = "theta"  # per received map, the 2x3 affine map of normalised ego-grid to sender-grid coordinates
 AGENT_INPUT = "features"
 AGENT_MODEL = "fusion_decoder.onnx"
 
@@ -208,10 +233,13 @@ PAIR = PackIO(
     models=(
         ModelIO("adapter", "adapter.onnx", (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),), (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH),)),
         ModelIO("reverter", "reverter.onnx", (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH),), (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),)),
+        ModelIO("reverter_warp", "reverter_warp.onnx",
+                (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH), TensorIO(THETA, ("float32",), _BATCH, dims=(2, 3))),
+                (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),), composes="reverter"),
     ),
     twins=TWINS,
 )
-SERVED_ROLES = PAIR.roles  # what `stamp serve` serves of a pack: adapter, reverter
+SERVED_ROLES = PAIR.networks  # what `stamp serve` serves of a pack and its Triton layout holds: adapter, reverter
 
 AGENTS_AXIS = Axis(0, "agents", 64)  # the fusion layer's stack of agents, ego first
 MAX_AGENTS = AGENTS_AXIS.max

@@ -5,10 +5,11 @@ A pack is a folder (its models' I/O as :data:`stamp_deploy.pack.io.PAIR` describ
     manifest.json            this schema (validated on write and on every load)
     adapter.onnx             input ``local_bev``    -> output ``protocol_bev``
     reverter.onnx            input ``protocol_bev`` -> output ``local_bev``
+    reverter_warp.onnx       inputs ``protocol_bev``, ``theta`` -> ``local_bev`` in the receiver's frame
     adapter.fp16.onnx        optional fp16 twins (fp16 weights, fp32 I/O)
     reverter.fp16.onnx
     adapter.int8.onnx        optional int8 twins (QDQ, per-channel int8 weights, uint8 activations; fp32 I/O)
-    reverter.int8.onnx
+    reverter.int8.onnx       (and reverter_warp.fp16.onnx, reverter_warp.int8.onnx with them)
     golden.safetensors       real input/output pairs from the test split
     source/pair.safetensors  the fitted pair's weights, for torch/ONNX parity checks
     triton/...               optional Triton model repository layout
@@ -17,6 +18,10 @@ A pack is a folder (its models' I/O as :data:`stamp_deploy.pack.io.PAIR` describ
 Every file but ``manifest.json`` and ``pack.sig`` is listed with its sha256 in
 ``files``; a loader refuses anything unlisted, missing or changed. Shapes use
 ``-1`` for the batch axis when it is dynamic.
+
+Schema version 2 lists every model's ``inputs`` (version 1 had one ``input``
+per model and no ``reverter_warp``; such packs are refused with the advice to
+export them again).
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ __all__ = [
     "load_manifest", "manifest_json_schema", "PACK_NAME", "pack_kind", "read_manifest_json",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MANIFEST = "manifest.json"
 SIGNATURE = "pack.sig"
 MAX_MANIFEST_BYTES = 1 << 20
@@ -70,8 +75,9 @@ class TensorInfo(_Strict):
     @field_validator("shape")
     @classmethod
     def _shape(cls, v: list[int]) -> list[int]:
-        if len(v) != 4 or any(d == 0 or d < -1 for d in v) or any(d == -1 for d in v[1:]):
-            raise ValueError(f"expected [batch, C, H, W] with batch -1 (dynamic) or > 0, got {v}")
+        if len(v) < 2 or any(d == 0 or d < -1 for d in v) or any(d == -1 for d in v[1:]):
+            raise ValueError(f"expected [batch, ...] (e.g. [batch, C, H, W]) with batch -1 (dynamic) or > 0 and "
+                             f"the other sizes > 0, got {v}")
         return v
 
 
@@ -83,11 +89,16 @@ class ModelEntry(_Strict):
     # fp16-weights: fp16 initializers cast to fp32; I/O and compute fp32. int8-qdq: onnxruntime static
     # quantization (QuantizeLinear/DequantizeLinear around int8 operators); I/O fp32
     precision: Literal[PRECISIONS]
-    input: TensorInfo
+    inputs: list[TensorInfo] = Field(min_length=1)
     output: TensorInfo
     input_spec: FeatureSpec
     output_spec: FeatureSpec
     num_parameters: int = Field(ge=0)
+
+    @property
+    def input(self) -> TensorInfo:
+        """The first input: the feature map."""
+        return self.inputs[0]
 
 
 class Identity(_Strict):
@@ -117,6 +128,18 @@ class Source(_Strict):
     pair: dict  # AdapterReverterPair.config()
 
 
+def _check_io(key: str, m: "ModelEntry", io) -> None:
+    """A model entry's tensors against its role's I/O description (names, dtypes, fixed sizes)."""
+    want = ([t.name for t in io.inputs], io.output.name)
+    if ([t.name for t in m.inputs], m.output.name) != want:
+        raise ValueError(f"models.{key}: inputs/output must be named {', '.join(want[0])} -> {want[1]}")
+    for side, t, d in [*((f"input {t.name}", t, d) for t, d in zip(m.inputs, io.inputs)), ("output", m.output, io.output)]:
+        if t.dtype not in d.dtypes:
+            raise ValueError(f"models.{key}: {side} dtype {t.dtype!r}, expected one of {', '.join(d.dtypes)}")
+        if d.dims is not None and tuple(t.shape[1:]) != d.dims:
+            raise ValueError(f"models.{key}: {side} shape {t.shape}, expected [batch, {', '.join(map(str, d.dims))}]")
+
+
 def check_file_entries(v: dict[str, str]) -> dict[str, str]:
     """``files`` of a manifest: relative paths inside the pack, each with a sha256."""
     for path, digest in v.items():
@@ -129,7 +152,7 @@ def check_file_entries(v: dict[str, str]) -> dict[str, str]:
 
 
 class Manifest(_Strict):
-    schema_version: Literal[1]
+    schema_version: Literal[2]
     name: PackName
     group: str
     created: str
@@ -164,13 +187,12 @@ class Manifest(_Strict):
                 raise ValueError(f"models.{key}: precision {m.precision!r}, expected {PAIR.precision(twin)!r}")
             if self.files.get(m.file) != m.sha256:
                 raise ValueError(f"models.{key}: file {m.file!r} is not listed in files with the same sha256")
-            io = PAIR.model(role)
-            want = (io.input.name, io.output.name)
-            if (m.input.name, m.output.name) != want:
-                raise ValueError(f"models.{key}: input/output must be named {want[0]} -> {want[1]}")
-            for side, t, allowed in (("input", m.input, io.input.dtypes), ("output", m.output, io.output.dtypes)):
-                if t.dtype not in allowed:
-                    raise ValueError(f"models.{key}: {side} dtype {t.dtype!r}, expected one of {', '.join(allowed)}")
+            _check_io(key, m, PAIR.model(role))
+        for twin in PAIR.twins:
+            have = [role for role in ROLES if PAIR.key(role, twin.key) in self.models]
+            if have and len(have) != len(ROLES):
+                raise ValueError(f"models: {twin.key} twins of {', '.join(have)} only; a pack holds the {twin.key} twin "
+                                 f"of every model ({', '.join(ROLES)}) or of none")
         for f in (self.golden.file, self.source.file):
             if f not in self.files:
                 raise ValueError(f"{f!r} is not listed in files")
@@ -196,8 +218,9 @@ def read_manifest_json(pack_dir: str | Path) -> dict:
         data = json.loads(path.read_bytes())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PackError(f"{path}: not JSON ({exc})") from None
-    if isinstance(data, dict) and data.get("schema_version") != SCHEMA_VERSION:
-        raise PackError(f"{path}: schema_version {data.get('schema_version')!r}, this stamp reads {SCHEMA_VERSION}")
+    if isinstance(data, dict) and data.get("schema_version") != SCHEMA_VERSION and data.get("kind", "pair") == "pair":
+        raise PackError(f"{path}: schema_version {data.get('schema_version')!r}, this stamp reads {SCHEMA_VERSION} "
+                        f"(export the pack again with this stamp)")
     if not isinstance(data, dict):
         raise PackError(f"{path}: not a JSON object")
     return data

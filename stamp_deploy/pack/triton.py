@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .io import PAIR, dtype
+from .io import SERVED_ROLES, dtype
 from .manifest import ModelEntry, TensorInfo
 
 __all__ = ["TRITON_DIR", "MAX_BATCH", "PLATFORM", "model_config", "served_config", "to_pbtxt", "triton_config", "triton_files"]
@@ -94,7 +94,7 @@ def triton_config(model_name: str, entry: ModelEntry) -> str:
 def triton_files(pack_name: str, models: dict[str, ModelEntry]) -> dict[str, tuple[str, str | None]]:
     """{relative path: (config text, None) or (None, source model file)} for the fp32 adapter and reverter."""
     out: dict[str, tuple[str | None, str | None]] = {}
-    for role in PAIR.roles:
+    for role in SERVED_ROLES:
         name = f"{pack_name}.{role}"
         out[f"{TRITON_DIR}/{name}/config.pbtxt"] = (triton_config(name, models[role]), None)
         out[f"{TRITON_DIR}/{name}/1/model.onnx"] = (None, models[role].file)

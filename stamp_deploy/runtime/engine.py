@@ -2,9 +2,10 @@
 
 A vehicle belongs to one or more collaboration groups and holds one pack per
 group. For each group the engine turns the vehicle's local BEV feature into a
-broadcast message (adapter) and a received message back into a local feature
-in the ego's frame (reverter, then a warp by the relative pose over the
-FeatureSpec's metric extent).
+broadcast message (adapter) and received messages back into local features in
+the ego's frame: the pack's ``reverter_warp``, the reverter and the warp by the
+relative pose over the FeatureSpec's metric extent in one onnxruntime call per
+group and frame (:meth:`Engine.receive_many`, messages of several groups at once).
 
 Messages are encoded by the codec the sender asks for, under an optional byte
 budget per message (:mod:`stamp_deploy.runtime.compress` picks the densest
@@ -30,7 +31,6 @@ import numpy as np
 import onnxruntime as ort
 
 from ..atomic import sha256_bytes
-from ..geometry.grid import warp_features_np
 from ..geometry.pose import bev_affine_theta, relative_transform
 from ..pack.integrity import require_intact
 from ..pack.io import DTYPES, MANIFEST_DTYPES, PAIR
@@ -163,21 +163,20 @@ class Engine:
             return {p.group for p in self._packs.values()}
 
     # -- running -----------------------------------------------------------------------------
-    def run(self, name: str, role: str, x: np.ndarray) -> np.ndarray:
-        """Run a pack's ``adapter`` or ``reverter`` on (N, C, H, W) input, checked against the manifest."""
+    def run(self, name: str, role: str, x: np.ndarray, *more: np.ndarray) -> np.ndarray:
+        """Run a pack's ``adapter``, ``reverter`` or ``reverter_warp`` on (N, C, H, W) input (``reverter_warp``:
+        and (N, 2, 3) ``theta``), each input checked against the manifest."""
         pack = self.pack(name)
         if role not in pack.sessions:
-            raise EngineError(f"pack {name!r} has no model {role!r} (adapter, reverter)")
+            raise EngineError(f"pack {name!r} has no model {role!r} ({', '.join(pack.sessions)})")
         entry = pack.entries[role]
-        want = entry.input
-        if not isinstance(x, np.ndarray) or x.dtype != DTYPES[want.dtype].numpy:
-            raise EngineError(f"{name}.{role}: input {want.name} must be {want.dtype}, got "
-                              f"{x.dtype if isinstance(x, np.ndarray) else type(x).__name__}")
-        if x.ndim != 4 or list(x.shape[1:]) != want.shape[1:] or (want.shape[0] != -1 and x.shape[0] != want.shape[0]) or x.shape[0] < 1:
-            raise EngineError(f"{name}.{role}: input {want.name} must have shape {want.shape} (-1: any batch), got {list(x.shape)}")
-        if not np.isfinite(x).all():
-            raise EngineError(f"{name}.{role}: input {want.name} has NaN or infinite values")
-        return pack.sessions[role].run(None, {want.name: x})[0]
+        arrays = (x, *more)
+        if len(arrays) != len(entry.inputs):
+            raise EngineError(f"{name}.{role}: takes {len(entry.inputs)} input(s) "
+                              f"({', '.join(t.name for t in entry.inputs)}), got {len(arrays)}")
+        for a, want in zip(arrays, entry.inputs):
+            _check_input(f"{name}.{role}", a, want, x.shape[0] if isinstance(x, np.ndarray) and x.ndim else None)
+        return pack.sessions[role].run(None, {t.name: a for t, a in zip(entry.inputs, arrays)})[0]
 
     def broadcast(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
                   codec: str = "fp16", budget_bytes: int | None = None, threshold: float | None = None,
@@ -232,25 +231,38 @@ class Engine:
         return self.receive_many([message], ego_pose)
 
     def receive_many(self, messages: Sequence[bytes], ego_pose: Sequence[float]) -> np.ndarray:
-        """Several messages of one group reverted in one batch and warped into the ego's frame: (N, C, H, W)."""
+        """Messages of one frame, of any of this vehicle's groups, as local features in the ego's frame:
+        (N, C, H, W) in the order given. Each group's messages are reverted and warped in one batched call
+        of its pack's ``reverter_warp``."""
         if not messages:
             raise EngineError("no messages to receive")
         try:
             msgs = [decode(m) for m in messages]
         except MessageError as exc:
             raise EngineError(f"malformed message: {exc}") from None
-        packs = {self.check_message(m).name for m in msgs}
-        if len(packs) != 1:
-            raise EngineError(f"receive_many takes messages of one group, got groups {sorted({m.group for m in msgs})}")
-        pack = self.pack(packs.pop())
-        x = np.concatenate([m.feature.astype(np.float32) for m in msgs])
-        local = self.run(pack.name, "reverter", x)
-        spec = pack.local_spec
-        out = np.empty_like(local)
+        ego = np.asarray(ego_pose, dtype=np.float64)
+        if ego.shape != (6,) or not np.isfinite(ego).all():
+            raise EngineError(f"ego_pose must be 6 finite numbers (x, y, z, roll, yaw, pitch), got {list(np.ravel(ego))}")
+        by_pack: dict[str, list[int]] = {}
         for k, m in enumerate(msgs):
-            theta = bev_affine_theta(relative_transform(np.asarray(m.pose), np.asarray(ego_pose, dtype=np.float64)), spec, spec)
-            out[k] = warp_features_np(local[k], theta, (spec.height, spec.width))
+            by_pack.setdefault(self.check_message(m).name, []).append(k)
+        out: np.ndarray | None = None
+        for name, idx in by_pack.items():
+            local = self._revert_warp(self.pack(name), [msgs[k] for k in idx], ego)
+            if out is None:
+                out = np.empty((len(msgs), *local.shape[1:]), np.float32)
+            elif local.shape[1:] != out.shape[1:]:
+                raise EngineError(f"group {self.pack(name).group!r} reverts to local shape {list(local.shape[1:])}, another "
+                                  f"group of this frame to {list(out.shape[1:])}: one receive_many call per local feature")
+            out[idx] = local
         return out
+
+    def _revert_warp(self, pack: LoadedPack, msgs: list[Message], ego: np.ndarray) -> np.ndarray:
+        """One group's messages through its ``reverter_warp``: one batched onnxruntime call."""
+        spec = pack.local_spec
+        x = np.concatenate([m.feature.astype(np.float32, copy=False) for m in msgs])
+        theta = np.stack([bev_affine_theta(relative_transform(np.asarray(m.pose), ego), spec, spec) for m in msgs])
+        return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
     # -- the vehicle's own fusion and decoder ----------------------------------------------
     def load_agent(self, pack_dir: str | Path, trust: str | Path | None = None) -> FusionDecoderSession:
@@ -272,3 +284,15 @@ class Engine:
             return self._agent.run(features)
         except ValueError as exc:
             raise EngineError(str(exc)) from None
+
+
+def _check_input(where: str, a, want, batch: int | None) -> None:
+    """One input of a pack model against its manifest entry: dtype, shape (batch as the first input's), finite."""
+    if not isinstance(a, np.ndarray) or a.dtype != DTYPES[want.dtype].numpy:
+        raise EngineError(f"{where}: input {want.name} must be {want.dtype}, got {a.dtype if isinstance(a, np.ndarray) else type(a).__name__}")
+    if (a.ndim != len(want.shape) or list(a.shape[1:]) != want.shape[1:] or a.shape[0] < 1
+            or (want.shape[0] != -1 and a.shape[0] != want.shape[0]) or (batch is not None and a.shape[0] != batch)):
+        raise EngineError(f"{where}: input {want.name} must have shape {want.shape} (-1: any batch, the same for every "
+                          f"input), got {list(a.shape)}")
+    if not np.isfinite(a).all():
+        raise EngineError(f"{where}: input {want.name} has NaN or infinite values")

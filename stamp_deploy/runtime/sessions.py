@@ -44,10 +44,15 @@ def global_pool_threads() -> int | None:
 
 
 def new_session(model: bytes | str | Path, threads: int = 1,
-                optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL) -> ort.InferenceSession:
-    """A CPU session on the global pool if there is one, else with ``threads`` of its own."""
+                optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+                profile: str | None = None) -> ort.InferenceSession:
+    """A CPU session on the global pool if there is one, else with ``threads`` of its own. ``profile``: a file
+    prefix for onnxruntime's profiler (per-node times; ``end_profiling()`` returns the JSON file)."""
     opts = ort.SessionOptions()
     opts.graph_optimization_level = optimization
+    if profile is not None:
+        opts.enable_profiling = True
+        opts.profile_file_prefix = profile
     if _POOL_THREADS is not None:
         opts.use_per_session_threads = False
         opts.add_session_config_entry("session.use_env_allocators", "1")

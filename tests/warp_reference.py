@@ -1,6 +1,5 @@
-"""NumPy twin of ``affine_grid`` + ``grid_sample`` (bilinear, zero padding,
-``align_corners=False``), for the torch-free runtime. Equal to
-:func:`stamp_deploy.geometry.warp.warp_features` up to float rounding.
+"""NumPy twin of ``affine_grid`` + ``grid_sample`` (bilinear, zero padding, ``align_corners=False``): a
+reference for the engine's ``reverter_warp`` graph in the tests (the engine warps in onnxruntime).
 """
 
 from __future__ import annotations
