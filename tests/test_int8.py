@@ -70,6 +70,36 @@ def test_engine_runs_the_int8_twins(pack8, tmp_path):
         Engine(precision="bf16")
 
 
+def test_the_engine_checks_int8_twins_on_the_cpu_that_loads_them(pack8, tmp_path):
+    """The golden error of every int8 twin, measured at export with the CPU named, is measured again on load: above
+    the manifest's tolerance the twins are refused with the reason, or replaced by the fp32 models when told to."""
+    import shutil
+
+    check = require_intact(pack8).int8["golden_check"]
+    keys = {"adapter.int8", "reverter.int8", "reverter_warp.int8"}
+    assert set(check["max_rel"]) == set(check["load_tolerance"]) == keys and "core" in check["cpu"]
+    assert all(check["load_tolerance"][k] >= 1.1 * check["max_rel"][k] for k in keys)
+    assert Engine(precision="int8").load(pack8).fallback is None  # holds on this CPU (AVX2 without VNNI included)
+
+    strict = tmp_path / "strict"
+    shutil.copytree(pack8, strict)
+    m = json.loads((strict / "manifest.json").read_text())
+    m["int8"]["golden_check"]["load_tolerance"]["reverter.int8"] = 1e-9
+    (strict / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(PackError, match=r"int8 twins refused on this CPU: reverter.int8 error [0-9.e-]+ of the largest "
+                                        r"output > 1e-09 \(measured on .*core"):
+        Engine(precision="int8").load(strict)
+    pack = Engine(precision="int8", int8_fallback="fp32").load(strict)
+    assert pack.fallback.startswith("int8 twins refused on this CPU, running fp32: reverter.int8 error")
+    assert {e.precision for e in pack.entries.values()} == {"fp32"}
+    del m["int8"]["golden_check"]
+    (strict / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(PackError, match="records no golden check of its int8 twins"):
+        Engine(precision="int8").load(strict)
+    with pytest.raises(EngineError, match="int8_fallback 'fp16'"):
+        Engine(precision="int8", int8_fallback="fp16")
+
+
 def test_verify_judges_int8_by_the_task_metric_and_reports_elementwise_too(pack8, tiny_zoo, monkeypatch):
     from typer.testing import CliRunner
 

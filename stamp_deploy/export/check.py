@@ -3,7 +3,10 @@
 A twin is judged by the downstream task metric against the fp32 models on
 test scenes handed in, within its pack kind's tolerance
 (:data:`stamp_deploy.pack.io.TWINS`: 0.005 for fp16 twins, 0.01 for int8
-ones); one beyond it refuses the export with a :class:`PackError`.
+ones); one beyond it refuses the export with a :class:`PackError`. An int8
+twin's golden error on this CPU is recorded too (:func:`record_golden_check`),
+so the engine can check it again on the CPU that loads it
+(:mod:`stamp_deploy.runtime.golden`).
 """
 
 from __future__ import annotations
@@ -12,10 +15,12 @@ from typing import Sequence
 
 from ..pack.io import PAIR
 from ..pack.manifest import PackError
+from ..runtime.golden import cpu_record, golden_error, load_tolerance
+from ..runtime.sessions import new_session
 from .make import FittedPair, PackModels
 from .parity import task_comparison
 
-__all__ = ["check_twin"]
+__all__ = ["check_twin", "record_golden_check"]
 
 
 def check_twin(made: PackModels, twin: str, loaded: FittedPair, scenes: Sequence, reference: dict | None = None) -> dict:
@@ -35,3 +40,16 @@ def check_twin(made: PackModels, twin: str, loaded: FittedPair, scenes: Sequence
         raise PackError(f"{twin} twins change the task metric by {worst:.4f} (> {tolerance}) on {len(scenes)} test scenes: {deltas}")
     made.records[twin]["task_metric"] = {k: v for k, v in cmp.items() if k != "ok"}
     return made.records[twin]["task_metric"]
+
+
+def record_golden_check(made: PackModels, twin: str) -> dict:
+    """Each ``twin`` model's golden error on this CPU (against the recorded fp32 torch outputs) and the tolerance
+    a loading CPU is held to, recorded as the twin's ``golden_check`` in ``made.records`` and returned."""
+    error, tolerance = {}, {}
+    for role in PAIR.roles:
+        key = PAIR.key(role, twin)
+        names = [vi.name for vi in made.graphs[key].graph.input]
+        error[key] = round(golden_error(new_session(made.blobs[key]), made.golden, role, names), 6)
+        tolerance[key] = round(load_tolerance(error[key]), 6)
+    made.records[twin]["golden_check"] = {"cpu": cpu_record(), "max_rel": error, "load_tolerance": tolerance}
+    return made.records[twin]["golden_check"]

@@ -16,7 +16,7 @@ from ..atomic import sha256_file
 from ..cfa.job import fit_dir_name
 from ..pack.manifest import Manifest, PackError, load_manifest
 from ..world.dataset import first_scenes
-from .check import check_twin
+from .check import check_twin, record_golden_check
 from .make import load_fitted_pair, make_pack, make_twin
 from .quantize import calibration_features
 from .write import check_pack_name, check_sign_key, write_pack
@@ -64,6 +64,7 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
         make_twin(made, "int8", calibration_features(loaded.agent, loaded.protocol, first_scenes("train", calib_scenes, root, seed)))
         stage("int8 task metric against fp32")
         check_twin(made, "int8", loaded, test[:task_scenes], reference=fp32_metrics)
+        record_golden_check(made, "int8")
     out_dir = Path(out_dir) if out_dir is not None else PACKS_ROOT / name
     return write_pack(out_dir, loaded, made, name, group, triton=triton, sign_key=sign_key, stage=stage)
 

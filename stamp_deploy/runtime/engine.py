@@ -40,6 +40,7 @@ from .codecs import DTYPE_CODECS
 from .compress import Encoding, compress
 from .message import Message, MessageError, decode
 from .fusion import FusionDecoderSession
+from .golden import cpu_record, golden_error
 from .sessions import new_session, use_global_pool
 
 __all__ = ["Engine", "LoadedPack", "EngineError", "Broadcast", "PRECISIONS"]
@@ -63,8 +64,9 @@ class EngineError(ValueError):
 class LoadedPack:
     manifest: Manifest
     path: Path
-    sessions: dict[str, ort.InferenceSession]  # "adapter", "reverter" (fp32, or the fp16/int8 twins when asked)
+    sessions: dict[str, ort.InferenceSession]  # "adapter", "reverter", "reverter_warp" (fp32, or the fp16/int8 twins when asked)
     entries: dict[str, ModelEntry]
+    fallback: str | None = None  # why the fp32 models run instead of the int8 twins asked for
 
     @property
     def name(self) -> str:
@@ -88,13 +90,18 @@ class Engine:
 
     ``precision`` picks the models run from each pack: ``fp32``, or the
     ``fp16`` or ``int8`` twins (``fp16=True`` is the same as ``precision="fp16"``).
+    ``int8_fallback="fp32"``: a pack whose int8 twins fail their check on this
+    CPU runs its fp32 models instead of being refused.
     """
 
     def __init__(self, threads: int = 2, trust: str | Path | None = None, fp16: bool = False,
                  optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-                 precision: str | None = None):
+                 precision: str | None = None, int8_fallback: str | None = None):
         if precision is not None and precision not in PRECISIONS:
             raise EngineError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+        if int8_fallback not in (None, "fp32"):
+            raise EngineError(f"int8_fallback {int8_fallback!r}: expected None (refuse) or 'fp32'")
+        self.int8_fallback = int8_fallback
         if fp16 and precision not in (None, "fp16"):
             raise EngineError(f"fp16=True contradicts precision={precision!r}")
         self.precision = precision or ("fp16" if fp16 else "fp32")
@@ -114,24 +121,40 @@ class Engine:
         return new_session(data, optimization=self.optimization)
 
     def load(self, pack_dir: str | Path, trust: str | Path | None = None) -> LoadedPack:
-        """Check and load a pack; replaces a loaded pack of the same name. One pack per group."""
+        """Check and load a pack; replaces a loaded pack of the same name. One pack per group.
+
+        int8 twins are checked on this CPU first (:mod:`.golden`): one whose golden error exceeds the
+        tolerance its manifest records is refused, or with ``int8_fallback="fp32"`` replaced by the
+        pack's fp32 models (``LoadedPack.fallback`` says why)."""
         pack_dir = Path(pack_dir)
         manifest = require_intact(pack_dir, trust or self.trust)
-        suffix = PRECISIONS[self.precision]
-        entries = {}
-        for role in PAIR.roles:
-            key = role + suffix
-            if key not in manifest.models:
-                raise PackError(f"{pack_dir}: no {key} model (export it with --{self.precision})")
-            entries[role] = manifest.models[key]
-        sessions = {role: self._session(pack_dir, e) for role, e in entries.items()}
-        pack = LoadedPack(manifest, pack_dir, sessions, entries)
+        entries, sessions = self._models(pack_dir, manifest, PRECISIONS[self.precision])
+        fallback = None
+        if self.precision == "int8":
+            problem = _int8_problem(pack_dir, manifest, entries, sessions)
+            if problem is not None and self.int8_fallback is None:
+                raise PackError(f"{pack_dir}: int8 twins refused on this CPU: {problem}; load it with "
+                                "Engine(precision='int8', int8_fallback='fp32') or export it without --int8")
+            if problem is not None:
+                fallback = f"int8 twins refused on this CPU, running fp32: {problem}"
+                entries, sessions = self._models(pack_dir, manifest, PRECISIONS["fp32"])
+        pack = LoadedPack(manifest, pack_dir, sessions, entries, fallback)
         with self._lock:
             clash = next((p for p in self._packs.values() if p.group == pack.group and p.name != pack.name), None)
             if clash is not None:
                 raise EngineError(f"{pack_dir}: group {pack.group!r} is already served by pack {clash.name!r}; unload it first")
             self._packs[pack.name] = pack
         return pack
+
+    def _models(self, pack_dir: Path, manifest: Manifest, suffix: str) -> tuple[dict, dict]:
+        """(entries, sessions) by role of the models with key suffix ``suffix`` ("" for fp32, ".int8", ...)."""
+        entries = {}
+        for role in PAIR.roles:
+            key = role + suffix
+            if key not in manifest.models:
+                raise PackError(f"{pack_dir}: no {key} model (export it with --{suffix[1:] or 'fp32'})")
+            entries[role] = manifest.models[key]
+        return entries, {role: self._session(pack_dir, e) for role, e in entries.items()}
 
     def unload(self, name: str) -> None:
         with self._lock:
@@ -296,3 +319,30 @@ def _check_input(where: str, a, want, batch: int | None) -> None:
                           f"input), got {list(a.shape)}")
     if not np.isfinite(a).all():
         raise EngineError(f"{where}: input {want.name} has NaN or infinite values")
+
+
+def _int8_problem(pack_dir: Path, manifest: Manifest, entries: dict[str, ModelEntry],
+                  sessions: dict[str, ort.InferenceSession]) -> str | None:
+    """Why the int8 twins may not run on this CPU (their golden error above the manifest's tolerance), or None."""
+    from safetensors.numpy import load
+
+    check = (manifest.int8 or {}).get("golden_check")
+    if not isinstance(check, dict) or not isinstance(check.get("load_tolerance"), dict):
+        return "the manifest records no golden check of its int8 twins (export it again with this stamp)"
+    data = (pack_dir / manifest.golden.file).read_bytes()
+    if sha256_bytes(data) != manifest.files[manifest.golden.file]:
+        raise PackError(f"{pack_dir / manifest.golden.file}: changed while loading (sha256 mismatch)")
+    golden = load(data)
+    worst = []
+    for role, entry in entries.items():
+        key = f"{role}.int8"
+        tolerance = check["load_tolerance"].get(key)
+        if not isinstance(tolerance, (int, float)):
+            return f"no load tolerance for {key} in the manifest"
+        err = golden_error(sessions[role], golden, role, [t.name for t in entry.inputs])
+        if not err <= tolerance:
+            worst.append(f"{key} error {err:.4g} of the largest output > {tolerance:.4g}")
+    if worst:
+        return (f"{'; '.join(worst)} (measured on {cpu_record()}; the export measured "
+                f"{', '.join(f'{k} {v:.4g}' for k, v in check.get('max_rel', {}).items())} on {check.get('cpu', 'an unknown CPU')})")
+    return None
