@@ -64,7 +64,7 @@ def format_losses(parts: dict) -> str:
 
 def split_scenes(split: str, n: int | None, root=None, seed: int = 0):
     """The first ``n`` scenes of ``split`` of the embedded world, generated first (with a progress bar) when the
-    split holds fewer; ``n`` None: every scene the split holds, at least its standard size (generated when missing)."""
+    split holds fewer; ``n`` None: every scene the split holds (its standard size, generated, when it does not exist)."""
     from stamp_deploy.world.dataset import SPLIT_SIZES, first_scenes
 
     if n is None:

@@ -184,9 +184,9 @@ def test_first_scenes_generates_what_is_missing_and_reads_what_is_there(tmp_path
         first_scenes("val", -1, root=tmp_path)
 
 
-def test_all_of_a_split_is_at_least_its_standard_size(tmp_path, monkeypatch):
+def test_all_of_a_split_that_does_not_exist_is_its_standard_size(tmp_path, monkeypatch):
     """Asking for every scene of a split that does not exist yet generates its standard size (here made 3 scenes),
-    so a command reading a whole split never stops at "no such split"; a split holding more is read as it is."""
+    so a command reading a whole split never stops at "no such split"; a split that exists is read as it is."""
     from stamp_deploy.world import dataset
 
     monkeypatch.setitem(dataset.SPLIT_SIZES, "val", 3)
@@ -194,3 +194,5 @@ def test_all_of_a_split_is_at_least_its_standard_size(tmp_path, monkeypatch):
     assert len(dataset.first_scenes("val", root=tmp_path, progress=done.append, workers=1)) == 3 and sum(done) == 3
     dataset.first_scenes("val", 4, root=tmp_path, workers=1)
     assert len(dataset.first_scenes("val", root=tmp_path)) == 4
+    dataset.first_scenes("test", 2, root=tmp_path, workers=1)
+    assert len(dataset.first_scenes("test", root=tmp_path)) == 2  # what was generated, not topped up to 200

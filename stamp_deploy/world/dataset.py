@@ -357,12 +357,13 @@ def first_scenes(
     split that holds enough is only read (nothing is written). With
     ``generate=False`` nothing is written and a split too short to read raises
     :class:`DatasetError` (a reader waiting for another process to generate).
-    With ``n`` None: every scene the split holds, at least its standard size
-    (:data:`SPLIT_SIZES`, generated when missing), read lazily (a :class:`SceneShards`).
+    With ``n`` None: every scene the split holds, read lazily (a
+    :class:`SceneShards`); a split that does not exist yet is generated at its
+    standard size (:data:`SPLIT_SIZES`) first.
     """
     data = default_dataset(root, seed)
     if n is None:
-        if split in SPLIT_SIZES and _held(data, split) < SPLIT_SIZES[split] and generate:
+        if split in SPLIT_SIZES and _held(data, split) == 0 and generate:
             generate_split(data, split, SPLIT_SIZES[split], WorldConfig(), seed=seed, workers=workers, progress=progress)
         return SceneShards(data, split)
     if n < 0:
