@@ -75,7 +75,8 @@ def test_generate_stats_and_opv2v_round_trip(tmp_path):
     assert r.returncode == 2 and png.name in r.stderr and "Traceback" not in r.stderr
 
 
-def test_missing_dataset_is_a_clear_error(tmp_path):
-    r = run("world", "stats", "--root", str(tmp_path / "nowhere"))
-    assert r.returncode == 2
-    assert "stamp world generate" in r.stderr and "Traceback" not in r.stderr
+def test_an_unknown_split_is_a_clear_error(tmp_path):
+    """A missing split is generated (every command that reads one does); a split the world does not have is a one-line error."""
+    r = run("world", "stats", "--root", str(tmp_path), "--split", "holdout")
+    assert r.returncode == 2 and "unknown split 'holdout'; expected one of train, val, test" in r.stderr
+    assert "Traceback" not in r.stderr and not any(tmp_path.iterdir())

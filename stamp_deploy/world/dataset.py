@@ -362,14 +362,14 @@ def first_scenes(
     standard size (:data:`SPLIT_SIZES`) first.
     """
     data = default_dataset(root, seed)
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
     if n is None:
-        if split in SPLIT_SIZES and _held(data, split) == 0 and generate:
+        if _held(data, split) == 0 and generate:
             generate_split(data, split, SPLIT_SIZES[split], WorldConfig(), seed=seed, workers=workers, progress=progress)
         return SceneShards(data, split)
     if n < 0:
         raise ValueError(f"the first {n} scenes of {split!r}: n must be >= 0")
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
     if generate and _held(data, split) < n:
         generate_split(data, split, n, WorldConfig(), seed=seed, workers=workers, progress=progress)
     elif generate and progress is not None:
