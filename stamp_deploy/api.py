@@ -12,7 +12,7 @@ with a temporary working folder and data root)::
     ...                   epochs=1, train_samples=2, val_samples=2, hidden=16, blocks=1)
     >>> manifest = sd.export_pack(fit, "packs/agent4")
     >>> sorted(manifest.models)
-    ['adapter', 'reverter']
+    ['adapter', 'reverter', 'reverter_warp']
     >>> sd.verify_pack("packs/agent4")["ok"]
     True
     >>> engine = sd.open_engine("packs/agent4")

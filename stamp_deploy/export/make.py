@@ -65,6 +65,7 @@ class PackModels:
     golden_split: str
     specs: dict[str, tuple]  # role -> (input FeatureSpec, output FeatureSpec)
     graphs: dict[str, onnx.ModelProto] = field(default_factory=dict)
+    exported: dict[str, onnx.ModelProto] = field(default_factory=dict)  # role -> the network as exported, before the rewrites
     blobs: dict[str, bytes] = field(default_factory=dict)
     entries: dict[str, dict] = field(default_factory=dict)
     records: dict[str, dict] = field(default_factory=dict)
@@ -156,8 +157,8 @@ def export_pair(pair: AdapterReverterPair, golden: dict[str, np.ndarray], golden
         io = PAIR.model(role)
         axis = io.input.dynamic_axes[0]
         example = torch.from_numpy(golden[f"{role}.input"])
-        graph = export_module(module, example, io.input.name, io.output.name, axis=axis.name, max_axis=axis.max)
-        made.add(role, None, optimize_graph(graph))
+        made.exported[role] = export_module(module, example, io.input.name, io.output.name, axis=axis.name, max_axis=axis.max)
+        made.add(role, None, optimize_graph(made.exported[role]))
     made.compose()
     return made
 
@@ -168,15 +169,16 @@ def make_twin(made: PackModels, twin: str, calibration: dict[str, list[np.ndarra
 
     fp16: the same graphs with fp16 weights. int8: QDQ graphs calibrated on
     ``calibration`` (``{role: [features]}`` from :func:`.quantize.calibration_features`
-    over scenes of ``calibration_split``), which only int8 twins take."""
+    over scenes of ``calibration_split``), which only int8 twins take; they quantize the networks as exported
+    (onnxruntime's quantizer does not read the rewritten graphs' ``Resize`` with ``axes``)."""
     PAIR.twin(twin)  # a KeyError naming the known twins
     if twin == "int8" and calibration is None:
         raise ValueError("int8 twins need calibration features (quantize.calibration_features)")
     if twin != "int8" and calibration is not None:
         raise ValueError(f"{twin} twins take no calibration features")
     for role in PAIR.networks:
-        fp32 = made.graphs[PAIR.key(role)]
-        made.add(role, twin, fp16_weights(fp32) if calibration is None else quantize_int8(fp32, calibration[role]))
+        made.add(role, twin, fp16_weights(made.graphs[PAIR.key(role)]) if calibration is None
+                 else quantize_int8(made.exported[role], calibration[role]))
     made.compose(twin)
     if calibration is None:
         made.records[twin] = dict(FP16_RECIPE)
