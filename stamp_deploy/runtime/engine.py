@@ -283,7 +283,7 @@ class Engine:
     def _revert_warp(self, pack: LoadedPack, msgs: list[Message], ego: np.ndarray) -> np.ndarray:
         """One group's messages through its ``reverter_warp``: one batched onnxruntime call."""
         spec = pack.local_spec
-        x = np.concatenate([m.feature.astype(np.float32, copy=False) for m in msgs])
+        x = np.concatenate([m.feature for m in msgs], dtype=np.float32)  # one pass: cast while stacking
         theta = np.stack([bev_affine_theta(relative_transform(np.asarray(m.pose), ego), spec, spec) for m in msgs])
         return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
