@@ -37,6 +37,7 @@ from ..geometry.warp import warp_features
 from ..models.train import load_weights
 from ..pack.io import FP16_RTOL, FP32_ATOL, LOCAL_BEV, PROTOCOL_BEV, TASK_TOLERANCE, WARP_RTOL
 from ..pack.manifest import Manifest
+from ..runtime.golden import golden_feeds
 from ..runtime.sessions import new_session
 
 __all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "difference", "parity_report", "task_metrics", "task_comparison",
@@ -98,7 +99,7 @@ def _model_checks(sess, entry, reference, golden: dict, role: str, batches, rng)
     """A model's differences: golden samples (recorded and rebuilt torch) and seeded random inputs."""
     names = [t.name for t in entry.inputs]
     run = lambda xs: sess.run(None, dict(zip(names, xs)))[0]  # noqa: E731
-    xs = [golden[f"{role}.input"], *(golden[f"{role}.{n}"] for n in names[1:])]
+    xs = list(golden_feeds(golden, role, names).values())
     out = run(xs)
     checks = {"golden (recorded torch output)": difference(golden[f"{role}.output"], out),
               "golden (rebuilt torch)": difference(reference(*xs), out)}
