@@ -15,7 +15,8 @@ from typing import Sequence
 
 from ..pack.io import PAIR
 from ..pack.manifest import PackError
-from ..runtime.golden import cpu_record, golden_error, load_tolerance
+from ..results import machine_summary
+from ..runtime.golden import golden_error, load_tolerance
 from ..runtime.sessions import new_session
 from .make import FittedPair, PackModels
 from .parity import task_comparison
@@ -51,5 +52,5 @@ def record_golden_check(made: PackModels, twin: str) -> dict:
         names = [vi.name for vi in made.graphs[key].graph.input]
         error[key] = round(golden_error(new_session(made.blobs[key]), made.golden, role, names), 6)
         tolerance[key] = round(load_tolerance(error[key]), 6)
-    made.records[twin]["golden_check"] = {"cpu": cpu_record(), "max_rel": error, "load_tolerance": tolerance}
+    made.records[twin]["golden_check"] = {"cpu": machine_summary(), "max_rel": error, "load_tolerance": tolerance}
     return made.records[twin]["golden_check"]

@@ -35,12 +35,13 @@ from ..geometry.pose import bev_affine_theta, relative_transform
 from ..pack.integrity import require_intact
 from ..pack.io import DTYPES, MANIFEST_DTYPES, PAIR
 from ..pack.manifest import Manifest, ModelEntry, PackError
+from ..results import machine_summary
 from ..spec import FeatureSpec
 from .codecs import DTYPE_CODECS
 from .compress import Encoding, compress
 from .message import Message, MessageError, decode
 from .fusion import FusionDecoderSession
-from .golden import cpu_record, golden_error
+from .golden import golden_error
 from .sessions import new_session, use_global_pool
 
 __all__ = ["Engine", "LoadedPack", "EngineError", "Broadcast", "PRECISIONS"]
@@ -266,16 +267,17 @@ class Engine:
         ego = np.asarray(ego_pose, dtype=np.float64)
         if ego.shape != (6,) or not np.isfinite(ego).all():
             raise EngineError(f"ego_pose must be 6 finite numbers (x, y, z, roll, yaw, pitch), got {list(np.ravel(ego))}")
-        by_pack: dict[str, list[int]] = {}
+        by_pack: dict[str, tuple[LoadedPack, list[int]]] = {}
         for k, m in enumerate(msgs):
-            by_pack.setdefault(self.check_message(m).name, []).append(k)
+            pack = self.check_message(m)
+            by_pack.setdefault(pack.name, (pack, []))[1].append(k)
         out: np.ndarray | None = None
-        for name, idx in by_pack.items():
-            local = self._revert_warp(self.pack(name), [msgs[k] for k in idx], ego)
+        for pack, idx in by_pack.values():
+            local = self._revert_warp(pack, [msgs[k] for k in idx], ego)
             if out is None:
                 out = np.empty((len(msgs), *local.shape[1:]), np.float32)
             elif local.shape[1:] != out.shape[1:]:
-                raise EngineError(f"group {self.pack(name).group!r} reverts to local shape {list(local.shape[1:])}, another "
+                raise EngineError(f"group {pack.group!r} reverts to local shape {list(local.shape[1:])}, another "
                                   f"group of this frame to {list(out.shape[1:])}: one receive_many call per local feature")
             out[idx] = local
         return out
@@ -343,6 +345,6 @@ def _int8_problem(pack_dir: Path, manifest: Manifest, entries: dict[str, ModelEn
         if not err <= tolerance:
             worst.append(f"{key} error {err:.4g} of the largest output > {tolerance:.4g}")
     if worst:
-        return (f"{'; '.join(worst)} (measured on {cpu_record()}; the export measured "
+        return (f"{'; '.join(worst)} (measured on {machine_summary()}; the export measured "
                 f"{', '.join(f'{k} {v:.4g}' for k, v in check.get('max_rel', {}).items())} on {check.get('cpu', 'an unknown CPU')})")
     return None

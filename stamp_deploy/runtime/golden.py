@@ -19,9 +19,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ..results import machine_summary
-
-__all__ = ["LOAD_MARGIN", "LOAD_FLOOR", "golden_feeds", "golden_error", "load_tolerance", "cpu_record"]
+__all__ = ["LOAD_MARGIN", "LOAD_FLOOR", "golden_feeds", "golden_error", "load_tolerance"]
 
 # With 7-bit weights (reduce_range) no int16 pair sum saturates, so the integer arithmetic is the same on every x86
 # CPU; what may differ is the float rounding of scales and the order of float sums, ~1e-6 of the output. A twin is
@@ -47,7 +45,3 @@ def load_tolerance(export_error: float) -> float:
     """The largest error a loading CPU may measure for a twin that measured ``export_error`` at export."""
     return export_error * LOAD_MARGIN + LOAD_FLOOR
 
-
-def cpu_record() -> str:
-    """The CPU of this check, as the manifest records it (model, cores, AVX2 / AVX-512 / VNNI)."""
-    return machine_summary()
