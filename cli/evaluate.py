@@ -131,8 +131,8 @@ def robust(
     fits: Optional[Path] = typer.Option(None, "--fits", help="Folder with one `stamp fit-adapter` output per agent "
                                         "(default exports/fits/protocol)."),
     agents: List[str] = typer.Option([], "--agent", help="Agents of the setting (default: the zoo's four)."),
-    fault: List[str] = typer.Option([], "--fault", help="A fault: a built-in name (noise, amplify, zeros, stale, replay, shift, "
-                                    "wrong-pose) or package.module:factory (see stamp_deploy.evaluate.faults); default: "
+    fault: List[str] = typer.Option([], "--fault", help="A fault: a built-in name (noise, amplify, zeros, stale, replay, shift, wrong-pose, "
+                                    "pgd) or package.module:factory (see stamp_deploy.evaluate.faults); default: "
                                     "every built-in."),
     faulty: List[str] = typer.Option([], "--faulty", help="The sender types made faulty in turn (default: every agent)."),
     split: str = typer.Option("test", help="Split to evaluate on."),
@@ -147,6 +147,8 @@ def robust(
     decisions: Optional[Path] = typer.Option(None, "--decisions", help="Write every guard decision, one JSON line per "
                                              "message (fault, reason, scores)."),
     results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Keep the state after every scene in this file; "
+                                              "the same command continues an interrupted run from it."),
 ) -> None:
     """Faulty and malicious senders: non-collab vs. STAMP vs. STAMP + guard, per faulty sender type, fault, ego and noise."""
     from stamp_deploy.evaluate.robust import evaluate_robust, robust_checks, robust_markdown, robust_setting
@@ -157,7 +159,7 @@ def robust(
     scenes = split_scenes(split, samples, root=root, seed=seed)
     with progress_bar("robustness evaluation", len(scenes)) as advance:
         log = [] if decisions else None
-        result = evaluate_robust(rs, scenes, sigmas=noise, seed=seed, progress=advance, log=log)
+        result = evaluate_robust(rs, scenes, sigmas=noise, seed=seed, progress=advance, log=log, checkpoint=checkpoint)
     if decisions:
         import json
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 from rich.console import Console
@@ -29,6 +29,9 @@ def export(
     golden: int = typer.Option(2, help="Golden samples (test-split scenes) recorded for `stamp verify`."),
     task_scenes: int = typer.Option(50, help="Test scenes on which the fp16/int8 twins' task metric is compared (on 20, "
                                     "one or two boxes move a camera agent's AP by 0.01)."),
+    guard_member: List[Path] = typer.Option([], "--guard-member", help="The fit folder of another member of the group "
+                                            "(repeatable): the guard is calibrated on the group's messages (default: on the "
+                                            "protocol model's and this pair's)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed."),
 ) -> None:
@@ -39,7 +42,7 @@ def export(
         raise ValueError(f"--format {fmt!r}: expected onnx or triton")
     m = export_pack(fit_dir, out, name=name, group=group, fp16=fp16, int8=int8, calib_scenes=calib_scenes,
                     triton=fmt == "triton", sign_key=sign_key,
-                    golden_samples=golden, task_scenes=task_scenes, root=root, seed=seed,
+                    golden_samples=golden, task_scenes=task_scenes, guard_members=guard_member, root=root, seed=seed,
                     stage=lambda msg: console.print(f"[dim]{msg}...[/]"))
     sizes = {k: e.size_bytes for k, e in m.models.items()}
     fp32 = sizes["adapter"] + sizes["reverter"]

@@ -72,7 +72,8 @@ def test_a_malformed_profile_is_refused_with_the_field_named():
     good = GuardProfile(spread=[0.0] * 4, gain_range=[-1.0, 1.0], min_smoothness=0.1, min_agreement=0.0).to_dict()
     assert GuardProfile.from_dict(good).gain_range == [-1.0, 1.0]
     for bad, match in (({**good, "gain_range": [1.0, -1.0]}, "low <= high"), ({**good, "spread": []}, "finite"),
-                       ({**good, "min_agreement": float("nan")}, "finite"), ({**good, "extra": 1}, "extra")):
+                       ({**good, "min_agreement": float("nan")}, "finite"), ({**good, "extra": 1}, "extra"),
+                       ({k: v for k, v in good.items() if k != "version"}, "version 1, .* export the pack again")):
         with pytest.raises(ValueError, match=match):
             GuardProfile.from_dict(bad, "pack x")
     with pytest.raises(ValueError, match="4 channels"):
@@ -110,3 +111,11 @@ def test_the_engine_runs_the_packs_guard_and_says_why_it_refused(tmp_path):
     assert not v.accepted and v.reason == "guard:gain" and v.guard.gain > guard.profile.gain_range[1]
     with pytest.raises(Exception, match="own must be"):
         ego.receive_frame([good.wire], EGO, own=np.zeros((1, 3, 16, 16), np.float32))
+    # the consensus test: against the ego's own view through the pack (its map adapted and reverted); a neighbour
+    # that sends the ego's own map from where the ego stands agrees with it, one that sends another map does not
+    same = ego.receive_frame([good.wire], EGO, own=local).verdicts[0].guard
+    view = ego.run("g--random", "reverter", ego.run("g--random", "adapter", local))[0]
+    assert same.agreement > 0.99 and same.overlap == 1.0
+    assert same.agreement == pytest.approx(agreement(view, ego.receive_many([good.wire], EGO)[0])[0], abs=1e-6)
+    other = sender.broadcast("g", smooth_field(rng, LOCAL.shape)[None], sender="cav-3", pose=EGO, timestamp=2.0, codec="fp32")
+    assert ego.receive_frame([other.wire], EGO, own=local).verdicts[0].guard.agreement < 0.5

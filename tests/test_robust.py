@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from stamp_deploy.cfa.fit import FitRecipe
 from stamp_deploy.cfa.job import fit_adapter
-from stamp_deploy.evaluate.faults import BUILTIN, resolve_fault
+from stamp_deploy.evaluate.faults import BUILTIN, FaultContext, Outgoing, resolve_fault
 
 USER = "tests.test_agent_models:make_user_model"
 A4 = "agent4-lidar-pillars-pyramid-dynamic"
@@ -52,14 +52,14 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
     out = tmp_path / "robust.json"
     r = CliRunner().invoke(app, ["eval", "robust", "--fits", str(fits), "--agent", USER, "--agent", A4, "--fault", HALVED,
-                                 "--fault", "stale", "--fault", "amplify", "--samples", "2", "--noise", "0",
+                                 "--fault", "stale", "--fault", "amplify", "--fault", "pgd", "--samples", "2", "--noise", "0",
                                  "--guard-scenes", "1", "--root", str(tiny_zoo["root"]), "--json", str(out),
                                  "--decisions", str(tmp_path / "decisions.jsonl")])
     assert r.exit_code == 0, r.output
     data = json.loads(out.read_text())
     block = data["results"]["sigma=0.0"]
-    assert set(block) == {"none", USER, A4} and data["faults"] == ["halved", "stale", "amplify"]
-    assert list(block["none"]) == ["none"] and list(block[A4]) == ["halved", "stale", "amplify"]
+    assert set(block) == {"none", USER, A4} and data["faults"] == ["halved", "stale", "amplify", "pgd"]
+    assert list(block["none"]) == ["none"] and list(block[A4]) == ["halved", "stale", "amplify", "pgd"]
     for faulty, per_fault in block.items():
         for rows in per_fault.values():
             assert list(rows) == ["non-collab", "STAMP", "STAMP + guard"]
@@ -69,10 +69,83 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
     stale = decisions["stale"]["faulty"]
     assert stale["messages"] >= 1 and stale["by"] == {"stale": stale["messages"]}  # the freshness window refuses them all
     assert decisions["halved"]["faulty"]["messages"] > stale["messages"]  # the first scene has no previous message to replay
+    assert decisions["pgd"]["faulty"]["messages"] == decisions["halved"]["faulty"]["messages"]
     assert "none" in decisions and decisions["none"]["clean"]["messages"] >= 1
     assert set(data["guards"]) == {USER, A4} and "gain_range" in data["guards"][A4]
+    assert data["guards"][A4]["calibration"]["reference"] == "the messages of 2 members' adapters"
     assert "STAMP + guard" in r.output and "halved" in r.output
     log = [json.loads(line) for line in (tmp_path / "decisions.jsonl").read_text().splitlines()]
     assert len(log) == sum(k["messages"] for per_fault in decisions.values() for k in per_fault.values())
     assert all(r["reason"] == "stale" and r["age_s"] > 0.2 for r in log if r["fault"] == "stale")
     assert all("gain" in r and "agreement" in r for r in log if r["fault"] == "halved")
+
+
+def test_the_pgd_fault_raises_the_protocol_models_loss_within_its_bound(tiny_zoo):
+    """A compromised member's message, optimised against the published protocol model on the receiver's view."""
+    import numpy as np
+    import torch
+
+    from stamp_deploy.models.agent import FeatureBatch
+    from stamp_deploy.world.dataset import first_scenes
+    from stamp_deploy.world.loader import collate_scenes
+    from stamp_deploy.zoo.registry import load_model
+
+    proto = load_model("protocol", tiny_zoo["zoo"]).eval()
+    batch = collate_scenes(first_scenes("test", 1, tiny_zoo["root"]))
+    poses = batch.lidar_pose.numpy()
+    with torch.no_grad():
+        f = proto.encode(batch)
+    msg, receiver = Outgoing(f[1:2], poses[1], 0.0, "cav-1"), Outgoing(f[0:1], poses[0], 0.0, "cav-0")
+    ctx = FaultContext(0, None, torch.Generator().manual_seed(0), proto.feature_spec, proto, receiver, batch, 1)
+    bad = BUILTIN["pgd"](msg, ctx)
+    sub, targets = FeatureBatch.of_agents(batch, [0, 1]), proto.head.targets(batch.scenes, [0], [[1]])
+
+    def loss(m):
+        with torch.no_grad():
+            return float(proto.head.loss(proto.decode(proto.fuse(torch.cat([f[0:1], m]), sub, poses[:2])), targets)[0])
+
+    std = f[1:2].flatten(2).std(2, unbiased=False)[..., None, None]
+    assert bad.feature.shape == msg.feature.shape and bad.pose is msg.pose and bad.timestamp == msg.timestamp
+    assert bool(((bad.feature - msg.feature).abs() <= 0.3 * std + 1e-5).all())  # within 0.3 std per channel
+    assert loss(bad.feature) > loss(msg.feature)
+    with pytest.raises(ValueError, match="needs the protocol model"):
+        BUILTIN["pgd"](msg, FaultContext(0, None, torch.Generator(), proto.feature_spec))
+    assert np.isfinite(loss(bad.feature))
+
+
+def test_an_export_calibrates_its_guard_on_the_groups_members_when_given_their_fits(fits, tiny_zoo, tmp_path):
+    from stamp_deploy.export.exporter import export_pack
+
+    a4, user = fits / A4, fits / USER.replace(":", ".")
+    common = dict(golden_samples=1, guard_scenes=1, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+    alone = export_pack(a4, tmp_path / "alone", **common).guard
+    group = export_pack(a4, tmp_path / "group", guard_members=[user, a4], **common).guard
+    assert alone["calibration"]["reference"] == "the protocol model's and the ego's own adapter's messages"
+    assert group["calibration"]["reference"] == "the messages of 2 members' adapters"  # a4 itself counted once
+    assert group["calibration"]["margins"]["agreement"] < alone["calibration"]["margins"]["agreement"]
+
+
+def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_result(fits, tiny_zoo, tmp_path, monkeypatch):
+    from stamp_deploy.evaluate.robust import evaluate_robust, robust_setting
+    from stamp_deploy.world.dataset import first_scenes
+
+    monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
+    rs = robust_setting(fits=fits, agents=[USER, A4], faults=["amplify", "replay"], guard_scenes=1, root=tiny_zoo["root"])
+    scenes = first_scenes("test", 2, tiny_zoo["root"])
+    whole_log, part_log, ckpt = [], [], tmp_path / "robust.ckpt"
+    whole = evaluate_robust(rs, scenes, sigmas=(0.0,), log=whole_log)
+
+    def stop_after_first(n):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        evaluate_robust(rs, scenes, sigmas=(0.0,), log=part_log, checkpoint=ckpt, progress=stop_after_first)
+    assert ckpt.exists() and len(part_log) < len(whole_log)
+    resumed_log, seen = [], []
+    resumed = evaluate_robust(rs, scenes, sigmas=(0.0,), log=resumed_log, checkpoint=ckpt, progress=seen.append)
+    assert seen == [1, 1]  # the first scene counted from the checkpoint, the second evaluated
+    strip = lambda r: {k: v for k, v in r.items() if k != "guard"} | {"decisions": r["guard"]["decisions"]}  # noqa: E731
+    assert strip(resumed) == strip(whole)  # timings aside, the same result
+    assert [{k: v for k, v in r.items()} for r in resumed_log] == whole_log
+    with pytest.raises(ValueError, match="written by another run"):
+        evaluate_robust(rs, scenes, sigmas=(0.0, 0.4), checkpoint=ckpt)

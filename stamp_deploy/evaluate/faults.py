@@ -9,9 +9,10 @@ nothing::
 ``msg`` holds the sender's protocol feature (its adapter's output, a (1, C',
 H', W') tensor in the group's protocol space) and the header it would carry
 (pose, timestamp); ``ctx`` what the sender knows besides: the scene, its
-previous message, a seeded random generator, the protocol's FeatureSpec. A
-fault must not change ``msg`` in place (build a new one with
-:func:`dataclasses.replace`).
+previous message, a seeded random generator, the protocol's FeatureSpec, and
+what a member of the group can know of the receiver: the published protocol
+model and the receiver's own broadcast. A fault must not change ``msg`` in
+place (build a new one with :func:`dataclasses.replace`).
 
 On the command line a fault is a built-in name (:data:`BUILTIN`) or
 ``package.module:factory``: ``factory()`` returns the fault callable (its
@@ -36,6 +37,10 @@ Built-ins (the faults of a failed sensor, a broken pack or a compromised member)
 ``replay``      the previous scene's feature under the current header (a member replaying)
 ``shift``       the feature moved by 8 cells along x (misregistered, zeros shifted in)
 ``wrong-pose``  the right feature under a header pose 4 m and 10 degrees off
+``pgd``         a compromised member: its message optimised by projected gradient ascent (Tu et al. 2021) to
+                maximise the protocol model's detection loss on the receiver's view (the receiver's broadcast fused
+                with it; the targets: what the sender itself sees), 5 sign steps within 0.3 standard deviations
+                per channel, the default bound of ``stamp bench adversarial`` (:func:`make_pgd` for others)
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from typing import Callable, Protocol
 import numpy as np
 import torch
 
-__all__ = ["Outgoing", "FaultContext", "Fault", "BUILTIN", "resolve_fault", "fault_name", "SCENE_PERIOD_S"]
+__all__ = ["Outgoing", "FaultContext", "Fault", "BUILTIN", "resolve_fault", "fault_name", "make_pgd", "SCENE_PERIOD_S"]
 
 SCENE_PERIOD_S = 1.0  # the evaluation's clock: scene i is captured at i seconds, so a previous scene's message is stale
 
@@ -70,6 +75,10 @@ class FaultContext:
     previous: Outgoing | None  # the clean message this CAV sent in the previous scene (None for the first scene)
     generator: torch.Generator  # seeded per (scene, sender): the same fault draws the same noise in every row
     protocol_spec: object  # the group's protocol FeatureSpec
+    protocol: object | None = None  # the group's published protocol model (encode, fuse, decode, head)
+    receiver: Outgoing | None = None  # the receiving ego's own broadcast: its protocol feature and pose
+    batch: object | None = None  # the scene as collated, the ego CAV 0 (what a fusion of it needs)
+    index: int = 0  # the sender's CAV in ``batch``
 
 
 class Fault(Protocol):
@@ -111,8 +120,35 @@ def wrong_pose(msg: Outgoing, ctx: FaultContext) -> Outgoing:
     return replace(msg, pose=pose)
 
 
+def make_pgd(epsilon: float = 0.3, steps: int = 5) -> Fault:
+    """The ``pgd`` fault with bound ``epsilon`` (units of the clean message's per-channel std) and ``steps`` sign
+    steps (:class:`~.adversarial.AttackRecipe`); the random start is drawn from the context's generator."""
+    from ..models.agent import FeatureBatch
+    from .adversarial import AttackRecipe, channel_scale, pgd_perturb
+
+    recipe = AttackRecipe(epsilon=epsilon, steps=steps)
+
+    def pgd(msg: Outgoing, ctx: FaultContext) -> Outgoing:
+        if ctx.protocol is None or ctx.receiver is None or ctx.batch is None:
+            raise ValueError("fault pgd needs the protocol model, the receiver's broadcast and the scene in its context")
+        proto, ego = ctx.protocol, ctx.receiver.feature
+        sub = FeatureBatch.of_agents(ctx.batch, [0, ctx.index])
+        poses = np.stack([ctx.receiver.pose, msg.pose])
+        targets = proto.head.targets(ctx.batch.scenes, [0], [[ctx.index]])  # what the sender itself sees
+
+        def objective(m: torch.Tensor) -> torch.Tensor:
+            return proto.head.loss(proto.decode(proto.fuse(torch.cat([ego, m]), sub, poses)), targets)[0]
+
+        bad = pgd_perturb(msg.feature, objective, recipe.epsilon, recipe.steps, recipe.step, channel_scale(msg.feature),
+                          random_start=recipe.random_start, generator=ctx.generator)
+        return replace(msg, feature=bad)
+
+    pgd.name = "pgd" if (epsilon, steps) == (0.3, 5) else f"pgd-eps{epsilon:g}-steps{steps}"
+    return pgd
+
+
 BUILTIN: dict[str, Fault] = {"noise": noise, "amplify": amplify, "zeros": zeros, "stale": stale, "replay": replay,
-                             "shift": shift, "wrong-pose": wrong_pose}
+                             "shift": shift, "wrong-pose": wrong_pose, "pgd": make_pgd()}
 
 
 def resolve_fault(ref: str) -> tuple[str, Fault]:

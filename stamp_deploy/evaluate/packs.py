@@ -29,7 +29,8 @@ def engines_for(fit_dirs: dict[str, dict[str, Path]], packs_root: str | Path, ro
     engines: dict[str, Engine] = {}
     for group, members in fit_dirs.items():
         for agent, fit_dir in members.items():
-            pack_dir = ensure_pack(fit_dir, packs_root, agent, group, precision, root=root, seed=seed, say=say)
+            others = [d for a, d in members.items() if a != agent]  # the group's traffic calibrates the pack's guard
+            pack_dir = ensure_pack(fit_dir, packs_root, agent, group, precision, root=root, seed=seed, say=say, members=others)
             # an evaluation replays the same synthetic scenes: unsigned messages stamped 0.0, each sent to several egos
             engines.setdefault(agent, Engine(precision=precision, accept_unsigned=True, freshness_s=None)).load(pack_dir)
     for agent, model in (agents or {}).items():

@@ -26,20 +26,24 @@ The evaluation's clock: scene ``i`` is captured at ``i`` seconds
 
 from __future__ import annotations
 
+import json
+import pickle
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
+from ..atomic import sha256_bytes, write_bytes
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
 from ..models.runner import noisy_poses, plain_metrics
-from ..runtime.guard import Guard, saliency
+from ..runtime.guard import Guard
 from ..runtime.trust import FRESHNESS_WINDOW_S, is_fresh
 from ..world.loader import collate_scenes
-from ..export.guard_profile import GUARD_SCENES, calibrate_guard, in_ego_frame
+from ..export.guard_profile import GUARD_SCENES, calibrate_guard, in_ego_frame, own_view
 from ..world.dataset import first_scenes
 from .faults import BUILTIN, SCENE_PERIOD_S, FaultContext, Outgoing, resolve_fault
 from .hetero import HeteroSetting, assign_types
@@ -59,6 +63,7 @@ class RobustSetting:
     guards: dict[str, Guard]  # ego -> its guard (the profile of its pack)
     faults: dict  # label -> fault callable
     faulty: list[str] = field(default_factory=list)  # the sender types made faulty in turn (default: every agent)
+    protocol: object | None = None  # the group's protocol model (what a compromised member attacks)
 
     def pairs(self) -> dict:
         return next(iter(self.setting.pairs.values()))
@@ -114,10 +119,10 @@ class _Scene:
     def outgoing(self, t: str, k: int, s: float) -> Outgoing:
         return Outgoing(self.protocol(t, k), self.poses[s][k].copy(), self.now, f"cav-{k}")
 
-    def context(self, t: str, k: int) -> FaultContext:
+    def context(self, t: str, k: int, receiver: Outgoing) -> FaultContext:
         g = torch.Generator().manual_seed(hash((self.seed, self.si, k)) % (2**31))
         spec = self.rs.pairs()[t].protocol
-        return FaultContext(self.si, self.previous.get(k), g, spec)
+        return FaultContext(self.si, self.previous.get(k), g, spec, self.rs.protocol, receiver, self.batch, k)
 
 
 @dataclass(frozen=True)
@@ -126,7 +131,7 @@ class _Ego:
 
     guard: Guard
     own: torch.Tensor  # (1, C, H, W), its own local map
-    own_saliency: np.ndarray  # saliency of ``own``: once for all its messages
+    view: np.ndarray  # (C, H, W), its own view through its pair (once for all its messages)
     pose: np.ndarray
     spec: object  # its local FeatureSpec
 
@@ -138,7 +143,7 @@ def _judge(ego: _Ego, tally: _Tally, local: torch.Tensor, msg: Outgoing, now: fl
         return "stale", {"age_s": now - msg.timestamp}
     warped = in_ego_frame(ego.own, local, np.stack([ego.pose, msg.pose]), ego.spec)
     t = time.perf_counter()
-    j = ego.guard.judge(msg.feature[0].numpy(), ego.own[0].numpy(), warped, ego.own_saliency)
+    j = ego.guard.judge(msg.feature[0].numpy(), ego.view, warped)
     tally.guard_s += time.perf_counter() - t
     tally.judged += 1
     return j.reason, {k: v for k, v in j.to_dict().items() if k not in ("accepted", "reason")}
@@ -149,12 +154,12 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
     rs, model = sc.rs, sc.rs.setting.agents[ego]
     types = assign_types(sc.names, ego, len(sc.batch.lidar_pose), sc.si)
     own = sc.feats[ego][0:1]
-    reverter, mine = rs.pairs()[ego].reverter, saliency(own[0].numpy())
+    reverter, view = rs.pairs()[ego].reverter, own_view(rs.pairs()[ego], own)[0].numpy()
     sub = FeatureBatch.of_agents(sc.batch, [0])
     alone = model.predict(model.decode(model.fuse(own, sub, sc.poses[sigmas[0]][:1])))
     for s in sigmas:
         ego_pose = sc.poses[s][0]
-        judge = _Ego(rs.guards[ego], own, mine, ego_pose, model.feature_spec)
+        judge = _Ego(rs.guards[ego], own, view, ego_pose, model.feature_spec)
         clean = {}
         for k in range(1, len(types)):
             msg = sc.outgoing(types[k], k, s)
@@ -183,10 +188,11 @@ def _faulty_rows(sc: _Scene, ego: str, types, faulty: str, label: str, s: float,
     """STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``."""
     rs, model = sc.rs, sc.rs.setting.agents[ego]
     reverter, fault, own, ego_pose = rs.pairs()[ego].reverter, rs.faults[label], judge.own, judge.pose
+    receiver = Outgoing(sc.protocol(ego, 0), ego_pose, sc.now, "cav-0")  # the ego's own broadcast
     received, kept = [], []
     for k, (msg, local, why, _) in clean.items():
         if types[k] == faulty:
-            bad = fault(msg, sc.context(faulty, k))
+            bad = fault(msg, sc.context(faulty, k, receiver))
             if bad is None:
                 continue  # the fault sent nothing
             local = reverter(bad.feature)
@@ -219,13 +225,15 @@ def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:
 @torch.no_grad()
 def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float] = (0.0, 0.4), seed: int = 0,
                     egos: Sequence[str] | None = None, progress: Callable[[int], None] | None = None,
-                    log: list | None = None) -> dict:
+                    log: list | None = None, checkpoint: str | Path | None = None) -> dict:
     """``{"sigma=S": {faulty type: {fault: {row: {ego: metrics}}}}, "guard": {...}}`` on ``scenes``.
 
     The faulty type ``none`` holds the clean setting (fault ``none``). An ego is never scored under faults
     of its own type (none of its neighbours runs it). ``log``: a list that receives one record per judged
     message (noise level, fault, whether the message was faulty, the reason it was refused or None, scene,
-    ego, sender, its type and the guard's scores)."""
+    ego, sender, its type and the guard's scores). ``checkpoint``: a file that keeps the state after every
+    scene (written atomically); a run of the same setting, faults, scenes and noise levels continues from it
+    (a checkpoint of another run is refused)."""
     names = list(rs.setting.agents)
     egos = list(egos or names)
     faulty = rs.faulty or names
@@ -236,16 +244,51 @@ def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float]
         p.eval()
     accs = {s: {f: {label: {row: {e: rs.setting.agents[e].metric() for e in egos if e != f} for row in ROWS}
                     for label in ([CLEAN] if f == CLEAN else rs.faults)} for f in [CLEAN] + faulty} for s in sigmas}
-    tally, previous = _Tally(log=log), {}
-    for si, scene in enumerate(scenes):
-        sc = _Scene(rs, si, scene, sigmas, seed, previous)
+    key = _run_key(rs, len(scenes), sigmas, seed, egos)
+    state = {"key": key, "done": 0, "accs": accs, "tally": _Tally(log=log), "previous": {}}
+    if checkpoint is not None:
+        state = _resume(Path(checkpoint), state, log)
+    accs, tally = state["accs"], state["tally"]
+    if progress and state["done"]:
+        progress(state["done"])
+    for si in range(state["done"], len(scenes)):
+        sc = _Scene(rs, si, scenes[si], sigmas, seed, state["previous"])
         for ego in egos:
             _score_ego(sc, ego, sigmas, accs, tally)
-        previous = {k: Outgoing(sc.protocol(t, k), sc.poses[sigmas[0]][k].copy(), sc.now, f"cav-{k}")
-                    for (t, k) in reversed(list(sc._protocol))}  # each CAV's message of this scene (its first type's)
+        state["previous"] = {k: Outgoing(sc.protocol(t, k), sc.poses[sigmas[0]][k].copy(), sc.now, f"cav-{k}")
+                             for (t, k) in reversed(list(sc._protocol))}  # each CAV's message of this scene (its first type's)
+        state["done"] = si + 1
+        if checkpoint is not None:
+            write_bytes(checkpoint, pickle.dumps(state))
         if progress:
             progress(1)
     return _result(accs, tally, sigmas, rs)
+
+
+def _run_key(rs: RobustSetting, n: int, sigmas, seed: int, egos) -> str:
+    """What a checkpoint must have been written by: the agents, their guards (which depend on the pairs), the
+    faults, the faulty types, the egos, the number of scenes, the noise levels and the seed."""
+    what = {"agents": list(rs.setting.agents), "guards": {k: g.profile.to_dict() for k, g in rs.guards.items()},
+            "faults": list(rs.faults), "faulty": list(rs.faulty), "egos": list(egos), "scenes": n,
+            "sigmas": [float(s) for s in sigmas], "seed": seed}
+    return sha256_bytes(json.dumps(what, sort_keys=True).encode())
+
+
+def _resume(path: Path, fresh: dict, log: list | None) -> dict:
+    """The state in checkpoint ``path`` when it was written by this run (``fresh["key"]``), else ``fresh``."""
+    if not path.exists():
+        return fresh
+    try:
+        state = pickle.loads(path.read_bytes())  # the user's own file, written by this function's caller
+    except Exception as exc:  # noqa: BLE001 - a truncated or foreign file: say which
+        raise ValueError(f"checkpoint {path}: unreadable ({type(exc).__name__}); remove it to start again") from None
+    if not isinstance(state, dict) or state.get("key") != fresh["key"]:
+        raise ValueError(f"checkpoint {path}: written by another run (setting, faults, scenes or noise levels "
+                         "differ); remove it or give another --checkpoint")
+    if log is not None:  # the caller's list receives the decisions logged before the interruption
+        log[:] = state["tally"].log or []
+        state["tally"].log = log
+    return state
 
 
 def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] = (), faulty: Sequence[str] = (),
@@ -253,7 +296,8 @@ def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] 
                    say: Callable[[str], None] | None = None) -> RobustSetting:
     """The setting of ``stamp eval robust``: the pairs in ``fits`` (default ``exports/fits/protocol``), the faults
     named (default: every built-in) and each ego's guard, calibrated exactly as its pack's export calibrates it
-    (:func:`~stamp_deploy.export.guard_profile.calibrate_guard` on the first ``guard_scenes`` validation scenes)."""
+    (:func:`~stamp_deploy.export.guard_profile.calibrate_guard` on the first ``guard_scenes`` validation scenes, the
+    reference traffic every member's messages, as a pack exported with the group's fits is)."""
     say = say or (lambda msg: None)
     run = hetero_setting(fits=fits, agents=agents, root=root, seed=seed, say=say)
     setting = run.setting
@@ -266,11 +310,11 @@ def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] 
 
     protocol = load_model(next(iter(setting.pairs)))
     val = first_scenes("val", guard_scenes, root, seed)
-    guards = {}
+    guards, members = {}, [(model, pairs[name]) for name, model in setting.agents.items()]
     for name, model in setting.agents.items():
-        say(f"guard of {name}: calibrating on {len(val)} validation scenes")
-        guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val))
-    return RobustSetting(setting, guards, resolved, list(faulty))
+        say(f"guard of {name}: calibrating on the group's messages of {len(val)} validation scenes")
+        guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val, members=members))
+    return RobustSetting(setting, guards, resolved, list(faulty), protocol.eval())
 
 
 def robust_markdown(result: dict, main_metrics: dict[str, str], title: str = "Faulty senders") -> str:

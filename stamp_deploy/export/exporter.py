@@ -10,11 +10,12 @@ when a pack is missing or stale.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 from ..atomic import sha256_file
 from ..cfa.job import fit_dir_name
 from ..pack.manifest import Manifest, PackError, load_manifest
+from ..runtime.guard import PROFILE_VERSION
 from ..world.dataset import first_scenes
 from .check import check_twin, record_golden_check
 from .guard_profile import GUARD_SCENES, calibrate_guard
@@ -34,7 +35,8 @@ def default_pack_name(agent_ref: str, group: str) -> str:
 def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: str | None = None, group: str | None = None,
                 fp16: bool = False, int8: bool = False, calib_scenes: int = 32, triton: bool = False,
                 sign_key: str | Path | None = None, golden_samples: int = 2, task_scenes: int = 50,
-                guard_scenes: int = GUARD_SCENES, root: str | Path | None = None, seed: int = 0, zoo=None, stage: Callable[[str], None] | None = None) -> Manifest:
+                guard_scenes: int = GUARD_SCENES, guard_members: Sequence[str | Path] = (), root: str | Path | None = None,
+                seed: int = 0, zoo=None, stage: Callable[[str], None] | None = None) -> Manifest:
     """Export the pair in ``fit_dir`` as a pack in ``out_dir`` (default ``exports/packs/NAME``); returns its manifest.
 
     ``group`` names the collaboration group the pack is for (default: the
@@ -44,7 +46,10 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
     (:mod:`.quantize`), calibrated on ``calib_scenes`` training scenes; their
     task metric must be within 0.01 of the fp32 pack's. The guard against
     faulty senders is calibrated on ``guard_scenes`` validation scenes
-    (:mod:`.guard_profile`) and its profile recorded in the manifest. The
+    (:mod:`.guard_profile`) and its profile recorded in the manifest: on the
+    messages of this pair and of the group's other members' pairs, the fit
+    folders ``guard_members``, when given; otherwise on the protocol model's
+    and this pair's. The
     scenes are the embedded world's (``root``, ``seed``), generated where missing.
     """
     stage = stage or (lambda msg: None)
@@ -60,8 +65,8 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
     if guard_scenes < 1:
         raise ValueError(f"guard_scenes must be >= 1, got {guard_scenes}")
     stage(f"guard profile from {guard_scenes} validation scenes")
-    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair,
-                                first_scenes("val", guard_scenes, root, seed)).to_dict()
+    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, first_scenes("val", guard_scenes, root, seed),
+                                 members=_guard_members(loaded, guard_members, zoo)).to_dict()
     fp32_metrics = None  # measured once, by the first twin's check
     if fp16:
         stage("fp16 twins and their task metric")
@@ -85,20 +90,39 @@ def pack_current(pack_dir: str | Path, fit_dir: str | Path, precision: str = "fp
         return False
     if precision != "fp32" and f"adapter.{precision}" not in m.models:
         return False
-    if m.guard is None:
-        return False  # exported before packs recorded the guard's profile
+    if m.guard is None or m.guard.get("version", 1) != PROFILE_VERSION:
+        return False  # exported before packs recorded the guard's profile, or a profile of older tests
     return m.files.get(m.source.file) == sha256_file(Path(fit_dir) / "pair.safetensors")
 
 
 def ensure_pack(fit_dir: str | Path, packs_root: str | Path, agent: str, group: str, precision: str = "fp32",
-                root=None, seed: int = 0, say: Callable[[str], None] | None = None) -> Path:
+                root=None, seed: int = 0, say: Callable[[str], None] | None = None, members: Sequence[str | Path] = ()) -> Path:
     """``packs_root/GROUP--AGENT``: the pack of the pair in ``fit_dir`` with the models of ``precision``
-    (``fp32``, ``fp16`` or ``int8``), exported first when missing or stale (told to ``say``)."""
+    (``fp32``, ``fp16`` or ``int8``), exported first when missing or stale (told to ``say``); ``members``: the
+    fit folders of the group's other members, whose messages calibrate the pack's guard."""
     name = default_pack_name(agent, group)
     pack_dir = Path(packs_root) / name
     if not pack_current(pack_dir, fit_dir, precision):
         twins = "" if precision == "fp32" else f" with {precision} twins"
         (say or (lambda msg: None))(f"exporting {fit_dir}{twins} -> {pack_dir}")
         export_pack(fit_dir, pack_dir, name=name, group=group, fp16=precision == "fp16", int8=precision == "int8",
-                    root=root, seed=seed)
+                    guard_members=members, root=root, seed=seed)
     return pack_dir
+
+
+def _guard_members(loaded, fit_dirs: Sequence[str | Path], zoo) -> list:
+    """``(agent model, pair)`` of this pair and of the fits ``fit_dirs`` (the group's other members), each checked
+    to be fitted against the same protocol; empty without ``fit_dirs``."""
+    if not fit_dirs:
+        return []
+    members, mine = [(loaded.agent, loaded.pair)], Path(loaded.fit_dir).resolve()
+    for d in fit_dirs:
+        if Path(d).resolve() == mine:
+            continue
+        other = load_fitted_pair(d, zoo)
+        if other.fit["protocol"]["weights_sha256"] != loaded.fit["protocol"]["weights_sha256"]:
+            raise ValueError(f"guard member {d}: fitted against protocol {other.fit['protocol']['name']!r} "
+                             f"({other.fit['protocol']['weights_sha256'][:12]}), this pair against "
+                             f"{loaded.fit['protocol']['name']!r} ({loaded.fit['protocol']['weights_sha256'][:12]})")
+        members.append((other.agent, other.pair))
+    return members

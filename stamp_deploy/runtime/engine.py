@@ -64,7 +64,7 @@ from .compress import Encoding, compress
 from .message import Message, MessageError
 from .fusion import FusionDecoderSession
 from .golden import golden_error
-from .guard import Guard, GuardProfile, Judgement, saliency
+from .guard import Guard, GuardProfile, Judgement
 from .sessions import new_session, use_global_pool
 from .trust import Credential, GroupTrust, Identity, Refusal, RevocationList, TrustError, Verified
 
@@ -422,7 +422,8 @@ class Engine:
 
         Then the guard of each message's pack (:mod:`.guard`, its profile in the manifest) judges every
         authenticated message: the plausibility of its protocol feature and, with ``own`` (the ego's own local
-        map, (1, C, H, W)), its agreement with the ego's view; a message it refuses is left out (reason
+        map, (1, C, H, W)), its agreement with the ego's own view through the group's pair (``own`` adapted and
+        reverted by the pack, once per group and frame); a message it refuses is left out (reason
         ``guard:gain``, ``guard:smoothness`` or ``guard:agreement``) and every verdict carries its scores."""
         ego, now = self._ego(ego_pose), self._now(now)
         verdicts: list[Verdict | None] = [None] * len(messages)
@@ -440,7 +441,7 @@ class Engine:
             verdicts[k] = Verdict(k, v.message.sender, v.message.group, True, "accepted", how)
         if kept:
             features = self._revert_all([v.message for _, v, _ in kept], [p for _, _, p in kept], ego)
-            features, kept = _guarded(features, kept, verdicts, own)
+            features, kept = self._guarded(features, kept, verdicts, own)
         else:
             shapes = {p.local_spec.shape for p in self.packs.values()}
             features = np.zeros((0, *shapes.pop()) if len(shapes) == 1 else (0,), np.float32)
@@ -482,6 +483,28 @@ class Engine:
         theta = np.stack([bev_affine_theta(relative_transform(np.asarray(m.pose), ego), spec, spec) for m in msgs])
         return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
+    def _guarded(self, features: np.ndarray, kept: list, verdicts: list, own: np.ndarray | None) -> tuple[np.ndarray, list]:
+        """The authenticated messages' features and entries the guards of their packs accept; verdicts updated."""
+        if own is not None:
+            own = np.asarray(own, dtype=np.float32)
+            if own.ndim != 4 or own.shape[0] != 1 or own.shape[1:] != features.shape[1:] or not np.isfinite(own).all():
+                raise EngineError(f"own must be the ego's finite local map of shape [1, {', '.join(map(str, features.shape[1:]))}], "
+                                  f"got {list(own.shape)}")
+        keep, views = [], {}
+        for i, (k, v, pack) in enumerate(kept):
+            if pack.guard is None:
+                keep.append(i)
+                continue
+            if own is not None and pack.name not in views:  # the ego's own view through this group's pair
+                views[pack.name] = self.run(pack.name, "reverter", self.run(pack.name, "adapter", own))[0]
+            j = pack.guard.judge(v.message.feature[0], views.get(pack.name), None if own is None else features[i])
+            old = verdicts[k]
+            verdicts[k] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
+                                  text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})", guard=j)
+            if j.accepted:
+                keep.append(i)
+        return features[keep], [kept[i] for i in keep]
+
     # -- the vehicle's own fusion and decoder ----------------------------------------------
     def load_agent(self, pack_dir: str | Path, trust: str | Path | None = None) -> FusionDecoderSession:
         """Check and load the vehicle's agent pack (its fusion layer + decoder); replaces a loaded one."""
@@ -512,27 +535,6 @@ def _guard(pack_dir: Path, manifest: Manifest) -> Guard | None:
         return Guard(GuardProfile.from_dict(manifest.guard, f"{pack_dir}: manifest guard"))
     except ValueError as exc:
         raise PackError(str(exc)) from None
-
-
-def _guarded(features: np.ndarray, kept: list, verdicts: list, own: np.ndarray | None) -> tuple[np.ndarray, list]:
-    """The authenticated messages' features and entries the guards of their packs accept; verdicts updated."""
-    if own is not None:
-        own = np.asarray(own, dtype=np.float32)
-        if own.ndim != 4 or own.shape[0] != 1 or own.shape[1:] != features.shape[1:] or not np.isfinite(own).all():
-            raise EngineError(f"own must be the ego's finite local map of shape [1, {', '.join(map(str, features.shape[1:]))}], "
-                              f"got {list(own.shape)}")
-    keep, mine = [], None if own is None else saliency(own[0])  # the ego's saliency: once for the frame
-    for i, (k, v, pack) in enumerate(kept):
-        if pack.guard is None:
-            keep.append(i)
-            continue
-        j = pack.guard.judge(v.message.feature[0], None if own is None else own[0], None if own is None else features[i], mine)
-        old = verdicts[k]
-        verdicts[k] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
-                              text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})", guard=j)
-        if j.accepted:
-            keep.append(i)
-    return features[keep], [kept[i] for i in keep]
 
 
 def _refused(r: Refusal, index: int | None) -> MessageRefused:

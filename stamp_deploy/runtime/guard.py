@@ -16,17 +16,24 @@ ego can know, in two tests:
    not.
 2. **Consensus** with the ego's own view, in the spirit of ROBOSAC: where the
    neighbour's map (reverted and warped into the ego's frame, as it would be
-   fused) overlaps the ego's own, the two *saliency maps* (each cell's distance
-   from the map's background, the per-channel mean; on every other cell of
-   each axis, which keeps the test cheap beside the reverter) must agree: their
-   Pearson correlation over the overlap must reach the calibrated floor. A
-   replayed, misregistered or fabricated map puts its objects where the ego
-   sees none. With too little overlap the consensus test abstains.
+   fused) overlaps the ego's, the two maps' *detail* must agree. The ego's
+   side is its own view through the same pair (its adapter's protocol
+   feature, reverted: what the ego would receive from a neighbour standing
+   where it stands), so both maps carry the same reverter's signature and
+   differ only by what each vehicle saw. Detail is what is left of a map
+   after subtracting its local mean over :data:`DETAIL_CELLS` cells (the
+   objects and edges, not each sensor's slow fall-off with range), computed
+   on 2 x 2 pooled cells, which keeps the test cheap beside the reverter; the
+   Pearson correlation of the two details over the overlap must reach the
+   calibrated floor. A replayed, misregistered or fabricated map puts its
+   objects where the ego sees none. With too little overlap the consensus
+   test abstains.
 
-Thresholds are calibrated at export time on clean messages (the protocol
-model's and the ego's own adapter's features of real scenes, and the ego's
-agreement with them), with margins that keep false refusals rare; every
-decision returns its scores so the engine and the evaluation log them.
+Thresholds are calibrated at export time on clean messages of real scenes (the
+group members' adapters' features when the export is given the group's fits,
+else the protocol model's and the ego's own adapter's; and the ego's agreement
+with them), with margins that keep false refusals rare; every decision returns
+its scores so the engine and the evaluation log them.
 """
 
 from __future__ import annotations
@@ -36,10 +43,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["GuardProfile", "Judgement", "Guard", "plausibility", "agreement", "saliency"]
+__all__ = ["GuardProfile", "Judgement", "Guard", "plausibility", "agreement", "detail", "DETAIL_CELLS", "PROFILE_VERSION"]
 
 _EPS = 1e-6
-STRIDE = 2  # the consensus test looks at every STRIDE-th cell of each axis
+PROFILE_VERSION = 2  # 2: the consensus test compares detail against the ego's own view (1: saliency, own map)
+POOL = 2  # the consensus test works on POOL x POOL cell means
+DETAIL_CELLS = 9  # the local mean the consensus test subtracts: over this many cells of each axis (at full resolution)
 
 
 @dataclass(frozen=True)
@@ -49,15 +58,20 @@ class GuardProfile:
     spread: list[float]  # per protocol channel: mean over reference messages of log(spatial std + eps)
     gain_range: list[float]  # [low, high]: refuse a gain outside (gain: mean over channels of log spread minus the reference)
     min_smoothness: float  # refuse below: mean neighbour-cell correlation of the channels
-    min_agreement: float  # refuse below: saliency correlation with the ego's own map over the overlap
+    min_agreement: float  # refuse below: correlation of the detail of the ego's own view and the neighbour's map over the overlap
     min_overlap: float = 0.1  # fraction of the ego's grid the neighbour must cover for the consensus test to judge
     calibration: dict = field(default_factory=dict)  # how it was measured: split, scenes, messages, quantiles
+    version: int = PROFILE_VERSION  # what the thresholds are thresholds of (:data:`PROFILE_VERSION`)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "guard profile") -> "GuardProfile":
+        version = data.get("version", 1) if isinstance(data, dict) else None
+        if version != PROFILE_VERSION:
+            raise ValueError(f"{where}: version {version}, this engine's guard reads version {PROFILE_VERSION} "
+                             "(its tests changed): export the pack again")
         try:
             profile = cls(**data)
         except TypeError as exc:
@@ -99,35 +113,54 @@ def plausibility(protocol_bev: np.ndarray, spread: np.ndarray) -> tuple[float, f
     return gain, smooth
 
 
-def _cells(x: np.ndarray) -> np.ndarray:
-    """(C, K): the map's channels at every STRIDE-th cell of each axis."""
-    x = np.asarray(x)
-    return np.ascontiguousarray(x[:, ::STRIDE, ::STRIDE], dtype=np.float32).reshape(x.shape[0], -1)
+def _pooled(x: np.ndarray) -> np.ndarray:
+    """(C, H // POOL, W // POOL): POOL x POOL means of a (C, H, W) map (a ragged last row or column left out);
+    a map smaller than POOL cells as it is."""
+    x = np.asarray(x, dtype=np.float32)
+    h, w = x.shape[1] // POOL, x.shape[2] // POOL
+    if not h or not w:
+        return x
+    out = np.zeros((x.shape[0], h, w), np.float32)
+    for i in range(POOL):
+        for j in range(POOL):
+            out += x[:, i : h * POOL : POOL, j : w * POOL : POOL]
+    return out * (1.0 / POOL**2)
 
 
-def saliency(x: np.ndarray) -> np.ndarray:
-    """(K,): at every STRIDE-th cell of each axis of a (C, H, W) map, its distance from the map's background (the
-    per-channel mean), over channels."""
-    c = _cells(x)
-    d = c - c.mean(1, keepdims=True)
-    return np.sqrt(np.einsum("ck,ck->k", d, d))
+def _box_sum(x: np.ndarray, k: int) -> np.ndarray:
+    """Sums over the k x k box centred on every cell of the last two axes (zeros outside; k odd): k shifted
+    additions along each axis."""
+    p, (h, w), lead = k // 2, x.shape[-2:], [(0, 0)] * (x.ndim - 2)
+    rows = np.pad(x, lead + [(p, p), (0, 0)])
+    rows = sum(rows[..., i : i + h, :] for i in range(k))
+    cols = np.pad(rows, lead + [(0, 0), (p, p)])
+    return sum(cols[..., i : i + w] for i in range(k))
 
 
-def agreement(own: np.ndarray, neighbour: np.ndarray, own_saliency: np.ndarray | None = None) -> tuple[float | None, float]:
-    """(saliency correlation over the overlap or None when constant, overlap fraction) of two (C, H, W) maps
-    in the ego's frame; the overlap is where the neighbour's warped map is not empty. ``own_saliency``:
-    ``saliency(own)`` when already computed (one per frame for all its messages)."""
-    cells = _cells(neighbour)
-    covered = np.abs(cells).sum(0) > _EPS
+def detail(x: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """(C, K): a (C, H, W) map less its local mean over the covered cells of a box of :data:`DETAIL_CELLS` // POOL
+    pooled cells, at the K covered cells (``covered``: (H, W) boolean, on the map's pooled grid)."""
+    k = max(3, DETAIL_CELLS // POOL) | 1
+    m = covered.astype(np.float32)
+    mean = _box_sum(x * m, k) / np.maximum(_box_sum(m, k), 1.0)
+    return (x - mean)[:, covered]
+
+
+def agreement(view: np.ndarray, neighbour: np.ndarray) -> tuple[float | None, float]:
+    """(correlation of the two maps' detail over the overlap or None when constant, overlap fraction) of two
+    (C, H, W) maps in the ego's frame: ``view``, the ego's own view through the group's pair (its protocol
+    feature reverted), and ``neighbour``, a neighbour's reverted map warped into the ego's frame. The overlap is
+    where the warped map is not empty."""
+    a, b = _pooled(view), _pooled(neighbour)
+    covered = np.abs(b).sum(0) > _EPS
     frac = float(covered.mean())
     if covered.sum() < 4:
         return None, frac
-    d = cells - cells.mean(1, keepdims=True)
-    mine = saliency(own) if own_saliency is None else own_saliency
-    a, b = mine[covered], np.sqrt(np.einsum("ck,ck->k", d, d))[covered]
-    a, b = a - a.mean(), b - b.mean()
-    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-    return (float((a * b).sum()) / den if den > _EPS else None), frac
+    da, db = detail(a, covered), detail(b, covered)
+    da -= da.mean(1, keepdims=True)
+    db -= db.mean(1, keepdims=True)
+    den = math.sqrt(float(np.einsum("ck,ck->", da, da)) * float(np.einsum("ck,ck->", db, db)))
+    return (float(np.einsum("ck,ck->", da, db)) / den if den > _EPS else None), frac
 
 
 class Guard:
@@ -137,17 +170,16 @@ class Guard:
         self.profile = profile
         self._spread = np.asarray(profile.spread, dtype=np.float32)
 
-    def judge(self, protocol_bev: np.ndarray, own: np.ndarray | None = None, neighbour: np.ndarray | None = None,
-              own_saliency: np.ndarray | None = None) -> Judgement:
+    def judge(self, protocol_bev: np.ndarray, view: np.ndarray | None = None, neighbour: np.ndarray | None = None) -> Judgement:
         """Decide on one message: its (C', H', W') protocol feature, and (for the consensus test) the ego's own
-        (C, H, W) local map with the neighbour's reverted map warped into the ego's frame (``own_saliency``:
-        :func:`saliency` of ``own``, computed once for the frame's messages)."""
+        view through the group's pair (its own protocol feature reverted, (C, H, W)) with the neighbour's
+        reverted map warped into the ego's frame."""
         p = self.profile
         x = np.asarray(protocol_bev)
         if x.ndim != 3 or x.shape[0] != len(self._spread):
             raise ValueError(f"guard: protocol feature of shape {list(x.shape)}, the profile has {len(self._spread)} channels")
         gain, smooth = plausibility(x, self._spread)
-        agree, overlap = (None, None) if own is None or neighbour is None else agreement(own, neighbour, own_saliency)
+        agree, overlap = (None, None) if view is None or neighbour is None else agreement(view, neighbour)
         reason = None
         if not p.gain_range[0] <= gain <= p.gain_range[1]:
             reason = "gain"

@@ -31,25 +31,24 @@ import numpy as np
 from cryptography.hazmat.primitives.asymmetric import ec
 
 from ..results import machine_summary
-from .guard import Guard, GuardProfile, saliency
+from .guard import Guard, GuardProfile
 from .message import Message, decode, encode
 from .trust import GroupTrust, Identity, issue_credential
 
 __all__ = ["PAPER_MESSAGE", "trust_bench"]
 
 PAPER_MESSAGE = (1, 64, 64, 64)  # the paper's protocol feature map on the wire
-PAPER_LOCAL = (256, 64, 64)  # the paper's local feature map (what the guard's consensus compares)
+PAPER_LOCAL = (256, 64, 64)  # the paper's local feature map (the guard's consensus compares two)
 TARGETS = {"sign_ms": 1.0, "verify_ms": 1.0, "bytes_added": 300}
 
 
 def _guard_ms(feature: np.ndarray, runs: int) -> float:
     """Median ms of one guard decision with its consensus test (a profile that accepts everything: every test runs)."""
     rng = np.random.default_rng(1)
-    own = rng.standard_normal(PAPER_LOCAL, dtype=np.float32)
-    neighbour = own + rng.standard_normal(PAPER_LOCAL, dtype=np.float32)
+    view = rng.standard_normal(PAPER_LOCAL, dtype=np.float32)
+    neighbour = view + rng.standard_normal(PAPER_LOCAL, dtype=np.float32)
     guard = Guard(GuardProfile(spread=[0.0] * feature.shape[0], gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0))
-    mine = saliency(own)  # once per frame, in the engine
-    return _median_ms(lambda i: guard.judge(feature, own, neighbour, mine), runs)
+    return _median_ms(lambda i: guard.judge(feature, view, neighbour), runs)
 
 
 def _median_ms(fn: Callable[[int], object], runs: int) -> float:
