@@ -148,7 +148,8 @@ def robust(
                                              "message (fault, reason, scores)."),
     results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Keep the state after every scene in this file; "
-                                              "the same command continues an interrupted run from it."),
+                                              "the same command continues an interrupted run from it (with --samples "
+                                              "equal to the scenes it holds: their result at once)."),
 ) -> None:
     """Faulty and malicious senders: non-collab vs. STAMP vs. STAMP + guard, per faulty sender type, fault, ego and noise."""
     from stamp_deploy.evaluate.robust import evaluate_robust, robust_checks, robust_markdown, robust_setting

@@ -146,6 +146,12 @@ def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_result(fit
     assert seen == [1, 1]  # the first scene counted from the checkpoint, the second evaluated
     strip = lambda r: {k: v for k, v in r.items() if k != "guard"} | {"decisions": r["guard"]["decisions"]}  # noqa: E731
     assert strip(resumed) == strip(whole)  # timings aside, the same result
-    assert [{k: v for k, v in r.items()} for r in resumed_log] == whole_log
+    assert resumed_log == whole_log
+    first = evaluate_robust(rs, scenes[:1], sigmas=(0.0,))
+    with pytest.raises(KeyboardInterrupt):  # a fresh checkpoint of one scene, then: the result of that scene at once
+        evaluate_robust(rs, scenes, sigmas=(0.0,), checkpoint=tmp_path / "one.ckpt", progress=stop_after_first)
+    assert strip(evaluate_robust(rs, scenes[:1], sigmas=(0.0,), checkpoint=tmp_path / "one.ckpt")) == strip(first)
+    with pytest.raises(ValueError, match="holds 2 scenes, more than the 1 asked"):
+        evaluate_robust(rs, scenes[:1], sigmas=(0.0,), checkpoint=ckpt)
     with pytest.raises(ValueError, match="written by another run"):
         evaluate_robust(rs, scenes, sigmas=(0.0, 0.4), checkpoint=ckpt)

@@ -232,8 +232,10 @@ def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float]
     of its own type (none of its neighbours runs it). ``log``: a list that receives one record per judged
     message (noise level, fault, whether the message was faulty, the reason it was refused or None, scene,
     ego, sender, its type and the guard's scores). ``checkpoint``: a file that keeps the state after every
-    scene (written atomically); a run of the same setting, faults, scenes and noise levels continues from it
-    (a checkpoint of another run is refused)."""
+    scene (written atomically); a run of the same setting, faults and noise levels continues from it, over
+    the same first scenes (``scenes`` must be the same list's first scenes, as ``first_scenes`` gives
+    them): a longer run goes on, a run of exactly as many scenes as it holds returns their result at once (a
+    checkpoint of another run, or of more scenes than asked, is refused)."""
     names = list(rs.setting.agents)
     egos = list(egos or names)
     faulty = rs.faulty or names
@@ -244,10 +246,13 @@ def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float]
         p.eval()
     accs = {s: {f: {label: {row: {e: rs.setting.agents[e].metric() for e in egos if e != f} for row in ROWS}
                     for label in ([CLEAN] if f == CLEAN else rs.faults)} for f in [CLEAN] + faulty} for s in sigmas}
-    key = _run_key(rs, len(scenes), sigmas, seed, egos)
+    key = _run_key(rs, sigmas, seed, egos)
     state = {"key": key, "done": 0, "accs": accs, "tally": _Tally(log=log), "previous": {}}
     if checkpoint is not None:
         state = _resume(Path(checkpoint), state, log)
+        if state["done"] > len(scenes):
+            raise ValueError(f"checkpoint {checkpoint}: holds {state['done']} scenes, more than the {len(scenes)} asked; "
+                             f"ask for {state['done']} or more")
     accs, tally = state["accs"], state["tally"]
     if progress and state["done"]:
         progress(state["done"])
@@ -265,11 +270,11 @@ def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float]
     return _result(accs, tally, sigmas, rs)
 
 
-def _run_key(rs: RobustSetting, n: int, sigmas, seed: int, egos) -> str:
+def _run_key(rs: RobustSetting, sigmas, seed: int, egos) -> str:
     """What a checkpoint must have been written by: the agents, their guards (which depend on the pairs), the
-    faults, the faulty types, the egos, the number of scenes, the noise levels and the seed."""
+    faults, the faulty types, the egos, the noise levels and the seed."""
     what = {"agents": list(rs.setting.agents), "guards": {k: g.profile.to_dict() for k, g in rs.guards.items()},
-            "faults": list(rs.faults), "faulty": list(rs.faulty), "egos": list(egos), "scenes": n,
+            "faults": list(rs.faults), "faulty": list(rs.faulty), "egos": list(egos),
             "sigmas": [float(s) for s in sigmas], "seed": seed}
     return sha256_bytes(json.dumps(what, sort_keys=True).encode())
 
@@ -283,8 +288,8 @@ def _resume(path: Path, fresh: dict, log: list | None) -> dict:
     except Exception as exc:  # noqa: BLE001 - a truncated or foreign file: say which
         raise ValueError(f"checkpoint {path}: unreadable ({type(exc).__name__}); remove it to start again") from None
     if not isinstance(state, dict) or state.get("key") != fresh["key"]:
-        raise ValueError(f"checkpoint {path}: written by another run (setting, faults, scenes or noise levels "
-                         "differ); remove it or give another --checkpoint")
+        raise ValueError(f"checkpoint {path}: written by another run (setting, faults or noise levels differ); "
+                         "remove it or give another --checkpoint")
     if log is not None:  # the caller's list receives the decisions logged before the interruption
         log[:] = state["tally"].log or []
         state["tally"].log = log
