@@ -112,6 +112,23 @@ def _raw(server, method, path, body=b"", headers=None):
         conn.close()
 
 
+def _announce(server, path, length: int, headers: dict):
+    """Send only the head of a POST announcing a body of ``length`` bytes, and read the answer: a server that
+    judges the body by its Content-Length answers without reading it (sending the body too would race the
+    server's close against the client's last writes)."""
+    host, port = server["rest"].split(":")
+    conn = http.client.HTTPConnection(host, int(port), timeout=60)
+    try:
+        conn.putrequest("POST", path)
+        for k, v in {**headers, "Content-Length": str(length)}.items():
+            conn.putheader(k, v)
+        conn.endheaders()
+        r = conn.getresponse()
+        return r.status, r.read()
+    finally:
+        conn.close()
+
+
 def _binary_request(x, name, datatype="FP32", shape=None, size=None, extra=b""):
     raw = x.tobytes()
     head = json.dumps({"inputs": [{"name": name, "datatype": datatype, "shape": shape or list(x.shape),
@@ -318,7 +335,8 @@ def test_repository_unload_load_and_the_body_limit(packs, engine):
         assert h.is_model_ready(f"{name}.adapter") and h.is_model_ready(f"{name}.reverter")
         assert np.array_equal(_grpc_infer(server, f"{name}.adapter", "adapter", x), engine.run(name, "adapter", x))
         big = _x(engine, name, "reverter")  # 1 MiB of tensor and its JSON header: over the limit
-        status, _, data = _raw(server, "POST", f"/v2/models/{name}.reverter/infer", *_binary_request(big, "protocol_bev"))
+        body, headers = _binary_request(big, "protocol_bev")
+        status, data = _announce(server, f"/v2/models/{name}.reverter/infer", len(body), headers)
         assert status == 413 and "limit" in json.loads(data)["error"]
         assert h.is_server_live()
     finally:
