@@ -117,5 +117,10 @@ def test_the_engine_runs_the_packs_guard_and_says_why_it_refused(tmp_path):
     view = ego.run("g--random", "reverter", ego.run("g--random", "adapter", local))[0]
     assert same.agreement > 0.99 and same.overlap == 1.0
     assert same.agreement == pytest.approx(agreement(view, ego.receive_many([good.wire], EGO)[0])[0], abs=1e-6)
+    # the ego's broadcast already ran its adapter: given that protocol feature, the same view and the same score
+    broadcast = ego.receive_frame([good.wire], EGO, own_protocol=ego.run("g--random", "adapter", local)).verdicts[0].guard
+    assert broadcast.agreement == pytest.approx(same.agreement, abs=1e-6)
+    with pytest.raises(Exception, match="own_protocol must be finite"):
+        ego.receive_frame([good.wire], EGO, own_protocol=np.full((1, *PROTO.shape), np.nan, np.float32))
     other = sender.broadcast("g", smooth_field(rng, LOCAL.shape)[None], sender="cav-3", pose=EGO, timestamp=2.0, codec="fp32")
     assert ego.receive_frame([other.wire], EGO, own=local).verdicts[0].guard.agreement < 0.5

@@ -415,7 +415,7 @@ class Engine:
         return self._revert_all([v.message for v in verified], packs, ego)
 
     def receive_frame(self, messages: Sequence[bytes], ego_pose: Sequence[float], now: float | None = None,
-                      own: np.ndarray | None = None) -> Reception:
+                      own: np.ndarray | None = None, own_protocol: np.ndarray | None = None) -> Reception:
         """Messages of one frame, each accepted or refused on its own: the accepted ones reverted and warped as
         :meth:`receive_many` does (``features``, in the order given; (0, C, H, W) when none is), and a
         :class:`Verdict` for every message. A bad message never raises; a bad ``ego_pose``, ``now`` or ``own`` does.
@@ -423,7 +423,8 @@ class Engine:
         Then the guard of each message's pack (:mod:`.guard`, its profile in the manifest) judges every
         authenticated message: the plausibility of its protocol feature and, with ``own`` (the ego's own local
         map, (1, C, H, W)), its agreement with the ego's own view through the group's pair (``own`` adapted and
-        reverted by the pack, once per group and frame); a message it refuses is left out (reason
+        reverted by the pack, once per group and frame; ``own_protocol``, the ego's own protocol feature as its
+        broadcast computed it, saves the adapter's run: it is only reverted); a message it refuses is left out (reason
         ``guard:gain``, ``guard:smoothness`` or ``guard:agreement``) and every verdict carries its scores."""
         ego, now = self._ego(ego_pose), self._now(now)
         verdicts: list[Verdict | None] = [None] * len(messages)
@@ -441,7 +442,7 @@ class Engine:
             verdicts[k] = Verdict(k, v.message.sender, v.message.group, True, "accepted", how)
         if kept:
             features = self._revert_all([v.message for _, v, _ in kept], [p for _, _, p in kept], ego)
-            features, kept = self._guarded(features, kept, verdicts, own)
+            features, kept = self._guarded(features, kept, verdicts, own, own_protocol)
         else:
             shapes = {p.local_spec.shape for p in self.packs.values()}
             features = np.zeros((0, *shapes.pop()) if len(shapes) == 1 else (0,), np.float32)
@@ -483,7 +484,8 @@ class Engine:
         theta = np.stack([bev_affine_theta(relative_transform(np.asarray(m.pose), ego), spec, spec) for m in msgs])
         return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
-    def _guarded(self, features: np.ndarray, kept: list, verdicts: list, own: np.ndarray | None) -> tuple[np.ndarray, list]:
+    def _guarded(self, features: np.ndarray, kept: list, verdicts: list, own: np.ndarray | None,
+                 own_protocol: np.ndarray | None = None) -> tuple[np.ndarray, list]:
         """The authenticated messages' features and entries the guards of their packs accept; verdicts updated."""
         if own is not None:
             own = np.asarray(own, dtype=np.float32)
@@ -495,15 +497,29 @@ class Engine:
             if pack.guard is None:
                 keep.append(i)
                 continue
-            if own is not None and pack.name not in views:  # the ego's own view through this group's pair
-                views[pack.name] = self.run(pack.name, "reverter", self.run(pack.name, "adapter", own))[0]
-            j = pack.guard.judge(v.message.feature[0], views.get(pack.name), None if own is None else features[i])
+            if pack.name not in views:  # the ego's own view through this group's pair, once per group
+                views[pack.name] = self._own_view(pack.name, own, own_protocol)
+            view = views[pack.name]
+            j = pack.guard.judge(v.message.feature[0], view, None if view is None else features[i])
             old = verdicts[k]
             verdicts[k] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
                                   text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})", guard=j)
             if j.accepted:
                 keep.append(i)
         return features[keep], [kept[i] for i in keep]
+
+    def _own_view(self, name: str, own: np.ndarray | None, own_protocol: np.ndarray | None) -> np.ndarray | None:
+        """(C, H, W): the ego's own protocol feature (given, or its local map ``own`` adapted) reverted by pack
+        ``name``; None without either."""
+        if own_protocol is not None:
+            protocol = np.asarray(own_protocol, dtype=np.float32)
+            if not np.isfinite(protocol).all():
+                raise EngineError("own_protocol must be finite")
+        elif own is not None:
+            protocol = self.run(name, "adapter", own)
+        else:
+            return None
+        return self.run(name, "reverter", protocol)[0]
 
     # -- the vehicle's own fusion and decoder ----------------------------------------------
     def load_agent(self, pack_dir: str | Path, trust: str | Path | None = None) -> FusionDecoderSession:
