@@ -154,7 +154,7 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
     rs, model = sc.rs, sc.rs.setting.agents[ego]
     types = assign_types(sc.names, ego, len(sc.batch.lidar_pose), sc.si)
     own = sc.feats[ego][0:1]
-    reverter, view = rs.pairs()[ego].reverter, own_view(rs.pairs()[ego], own)[0].numpy()
+    reverter, view = rs.pairs()[ego].reverter, own_view(rs.pairs()[ego], sc.protocol(ego, 0))[0].numpy()
     sub = FeatureBatch.of_agents(sc.batch, [0])
     alone = model.predict(model.decode(model.fuse(own, sub, sc.poses[sigmas[0]][:1])))
     for s in sigmas:

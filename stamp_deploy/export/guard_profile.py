@@ -60,10 +60,10 @@ def in_ego_frame(own: torch.Tensor, local: torch.Tensor, poses: np.ndarray, spec
     return warp_to_ego(torch.cat([own, local]), poses, 0, spec)[1].numpy()
 
 
-def own_view(pair, local: torch.Tensor) -> torch.Tensor:
-    """The ego's own view through its pair: its local map ``local`` (1, C, H, W) adapted to the protocol and
-    reverted, what the guard's consensus test compares a neighbour's reverted map with."""
-    return pair.reverter(pair.adapter(local))
+def own_view(pair, own_protocol: torch.Tensor) -> torch.Tensor:
+    """The ego's own view through its pair: its own protocol feature ``own_protocol`` (1, C', H', W', its adapter's
+    output, as it broadcasts it) reverted, what the guard's consensus test compares a neighbour's reverted map with."""
+    return pair.reverter(own_protocol)
 
 
 @torch.no_grad()
@@ -80,11 +80,12 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
         batch = collate_scenes([scene])
         poses = batch.lidar_pose.numpy()
         local = agent.encode(batch)
-        view = own_view(pair, local[0:1])[0].numpy()
+        adapted = pair.adapter(local)
+        view = own_view(pair, adapted[0:1])[0].numpy()
         if members:
             sent = [p.adapter(a.encode(batch)) for a, p in members]
         else:
-            sent = [protocol.encode(batch), pair.adapter(local)]
+            sent = [protocol.encode(batch), adapted]
         messages += [m[k].numpy() for m in sent for k in range(len(local))]
         for k in range(1, len(local)):
             for m in sent:
