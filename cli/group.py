@@ -69,33 +69,38 @@ def credential(
     group: str = typer.Option(..., "--group", help="The group the member is admitted to."),
     member: str = typer.Option(..., "--member", help="The member's id: the sender its messages name."),
     member_key: Path = typer.Option(..., "--member-key", help="The member's public key (NAME.pub of `stamp keys generate`)."),
-    pack: Optional[Path] = typer.Option(None, "--pack", help="A pack of the group: the protocol id and version are its."),
+    pack: Optional[Path] = typer.Option(None, "--pack", help="The member's pack of the group: the protocol id and version "
+                                        "and the model it runs are its."),
     protocol_id: Optional[str] = typer.Option(None, "--protocol-id", help="The protocol id (instead of --pack)."),
     protocol_version: Optional[str] = typer.Option(None, "--protocol-version", help="The protocol version (with --protocol-id)."),
+    model: Optional[str] = typer.Option(None, "--model", help="The model the member runs, its pack's agent ref (with "
+                                        "--protocol-id; from --pack otherwise)."),
     days: Optional[float] = typer.Option(None, "--days", help="Valid for this many days from --not-before (default 30)."),
     not_after: Optional[str] = typer.Option(None, "--not-after", help="Valid until this ISO 8601 time (instead of --days; "
                                             "UTC unless it names a zone)."),
     not_before: Optional[str] = typer.Option(None, "--not-before", help="Valid from this ISO 8601 time (default now)."),
     out: Path = typer.Option(..., "--out", help="The credential file to write (binary, about 150 bytes)."),
 ) -> None:
-    """Issue an admitted member its credential: its public key, group, protocol and validity, signed by the group's
-    authority. The member's engine sends it with every message (Engine.identify)."""
+    """Issue an admitted member its credential: its public key, group, protocol, the model it runs and validity,
+    signed by the group's authority. The member's engine sends it with every message (Engine.identify); receivers'
+    guards judge its messages by that model's calibration."""
     import time
 
     from stamp_deploy.atomic import write_bytes
     from stamp_deploy.runtime.trust import issue_credential, read_credential
 
-    if pack is not None and (protocol_id or protocol_version):
-        raise ValueError("give --pack or --protocol-id/--protocol-version, not both")
+    if pack is not None and (protocol_id or protocol_version or model):
+        raise ValueError("give --pack or --protocol-id/--protocol-version/--model, not both")
     if pack is not None:
         from stamp_deploy.pack.manifest import load_manifest
 
         manifest = load_manifest(pack)
         if manifest.group != group:
             raise ValueError(f"{pack}: a pack of group {manifest.group!r}, not {group!r}")
-        protocol_id, protocol_version = manifest.protocol.id, manifest.protocol.version
-    elif not (protocol_id and protocol_version):
-        raise ValueError("the protocol: give --pack PACK_DIR, or both --protocol-id and --protocol-version")
+        protocol_id, protocol_version, model = manifest.protocol.id, manifest.protocol.version, manifest.agent.ref
+    elif not (protocol_id and protocol_version and model):
+        raise ValueError("the protocol and model: give --pack PACK_DIR (the member's pack), or --protocol-id, "
+                         "--protocol-version and --model")
     if days is not None and not_after is not None:
         raise ValueError("give --days or --not-after, not both")
     start = _iso_seconds("--not-before", not_before) if not_before else time.time()
@@ -106,10 +111,11 @@ def credential(
         if not span > 0:
             raise ValueError(f"--days must be > 0, got {days}")
         end = start + span * 86400.0
-    data = issue_credential(authority_key, member_key, member, group, protocol_id, protocol_version, start, end)
+    data = issue_credential(authority_key, member_key, member, group, protocol_id, protocol_version, start, end, model=model)
     write_bytes(out, data)
     c = read_credential(data)
-    console.print(f"credential {c.id} for {member!r} in group {group!r} ({protocol_id} v{protocol_version}), valid "
+    console.print(f"credential {c.id} for {member!r} in group {group!r} ({protocol_id} v{protocol_version}, model "
+                  f"{model}), valid "
                   f"{_iso(c.not_before_ms)} to {_iso(c.not_after_ms)}: wrote {out} ({len(data)} bytes)", highlight=False, soft_wrap=True)
 
 

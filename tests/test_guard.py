@@ -11,7 +11,7 @@ from stamp_deploy.cfa.translator import AdapterReverterPair
 from stamp_deploy.export.guard_profile import profile_from
 from stamp_deploy.export.frame import random_pack
 from stamp_deploy.runtime.engine import Engine
-from stamp_deploy.runtime.guard import Guard, GuardProfile, agreement
+from stamp_deploy.runtime.guard import Guard, GuardProfile, agreement, message_theta, warp_map
 from stamp_deploy.spec import FeatureSpec
 
 LOCAL, PROTO = FeatureSpec.square(8, 16, 32.0), FeatureSpec.square(4, 16, 32.0)
@@ -51,21 +51,41 @@ def test_a_real_like_message_passes_and_each_fault_is_refused_for_its_reason(gua
 
 def test_the_consensus_test_refuses_a_map_that_disagrees_with_the_egos_own_view(guard):
     rng = np.random.default_rng(2)
-    message = smooth_field(rng, PROTO.shape)
-    own = smooth_field(rng, LOCAL.shape)
-    same = own + 0.3 * smooth_field(rng, LOCAL.shape)  # the neighbour sees what the ego sees
-    assert guard.judge(message, own, same).accepted
+    own = smooth_field(rng, PROTO.shape)  # the ego's own protocol feature
+    same = own + 0.3 * smooth_field(rng, PROTO.shape)  # a neighbour where the ego stands sees what the ego sees
+    here = message_theta(EGO, EGO, PROTO)
+    assert guard.judge(same, own, here).accepted
     moved = np.zeros_like(same)
-    moved[:, :, 8:] = same[:, :, :-8]  # misregistered by eight cells
-    other = smooth_field(rng, LOCAL.shape)  # another scene (a replay)
+    moved[:, :, 4:] = same[:, :, :-4]  # misregistered by four cells
+    other = smooth_field(rng, PROTO.shape)  # another scene (a replay)
     for bad in (moved, other):
-        j = guard.judge(message, own, bad)
+        j = guard.judge(bad, own, here)
         assert j.reason == "agreement" and j.agreement < 0.5
-    empty = np.zeros_like(same)
-    empty[:, :1, :1] = 1.0  # almost no overlap: the consensus test abstains
-    assert guard.judge(message, own, empty).accepted and guard.judge(message, own, empty).overlap < 0.1
-    a, overlap = agreement(own, same)
+    # the same map under a header pose 16 m (four cells) off: warped by what the header claims, it lands where the
+    # ego sees other things
+    assert guard.judge(same, own, message_theta([16.0, 0, 0, 0, 0, 0], EGO, PROTO)).reason == "agreement"
+    far = message_theta([58.0, 58.0, 0, 0, 0, 0], EGO, PROTO)  # almost no overlap: the consensus test abstains
+    assert guard.judge(other, own, far).accepted and guard.judge(other, own, far).overlap < 0.1
+    a, overlap = agreement(own, same, here)
     assert a > 0.8 and overlap == 1.0
+
+
+def test_the_guards_warp_is_the_fields_warp():
+    """The consensus test's numpy warp samples as torch's affine_grid + grid_sample (bilinear, zeros,
+    align_corners=False) do with the same theta, which is how the ego's fusion warps."""
+    import torch
+
+    from stamp_deploy.geometry.warp import warp_features
+
+    rng = np.random.default_rng(5)
+    x = smooth_field(rng, (3, 12, 20))
+    spec = FeatureSpec(3, 12, 20, -24.0, -40.0, 24.0, 40.0)
+    for pose in ([0.0] * 6, [3.3, -1.7, 0, 0, 17.0, 0], [-9.0, 5.0, 0, 0, -95.0, 0]):
+        theta = message_theta(pose, [1.0, 0.5, 0, 0, 4.0, 0], spec)
+        mine, covered = warp_map(x, theta)
+        torch_warp = warp_features(torch.from_numpy(x[None]), theta[None], (12, 20))[0].numpy()
+        assert np.abs(mine - torch_warp).max() < 1e-5
+        assert covered.any() and not np.abs(mine[:, ~covered]).max() > 0.5 * np.abs(x).max()
 
 
 def test_a_malformed_profile_is_refused_with_the_field_named():
@@ -111,16 +131,55 @@ def test_the_engine_runs_the_packs_guard_and_says_why_it_refused(tmp_path):
     assert not v.accepted and v.reason == "guard:gain" and v.guard.gain > guard.profile.gain_range[1]
     with pytest.raises(Exception, match="own must be"):
         ego.receive_frame([good.wire], EGO, own=np.zeros((1, 3, 16, 16), np.float32))
-    # the consensus test: against the ego's own view through the pack (its map adapted and reverted); a neighbour
-    # that sends the ego's own map from where the ego stands agrees with it, one that sends another map does not
+    # the consensus test, before any reverter: the message warped by its header's pose against the ego's own
+    # protocol feature (its map through the pack's adapter); a neighbour sending the ego's own map from where the
+    # ego stands agrees with it, one that sends another map does not
     same = ego.receive_frame([good.wire], EGO, own=local).verdicts[0].guard
-    view = ego.run("g--random", "reverter", ego.run("g--random", "adapter", local))[0]
     assert same.agreement > 0.99 and same.overlap == 1.0
-    assert same.agreement == pytest.approx(agreement(view, ego.receive_many([good.wire], EGO)[0])[0], abs=1e-6)
-    # the ego's broadcast already ran its adapter: given that protocol feature, the same view and the same score
-    broadcast = ego.receive_frame([good.wire], EGO, own_protocol=ego.run("g--random", "adapter", local)).verdicts[0].guard
+    assert same.agreement == pytest.approx(agreement(protocol[0], protocol[0], message_theta(EGO, EGO, PROTO))[0], abs=1e-6)
+    # the ego's broadcast already ran its adapter: given that protocol feature, the same score
+    broadcast = ego.receive_frame([good.wire], EGO, own_protocol=protocol).verdicts[0].guard
     assert broadcast.agreement == pytest.approx(same.agreement, abs=1e-6)
-    with pytest.raises(Exception, match="own_protocol must be finite"):
+    with pytest.raises(Exception, match="own_protocol must be the ego's finite protocol feature"):
         ego.receive_frame([good.wire], EGO, own_protocol=np.full((1, *PROTO.shape), np.nan, np.float32))
     other = sender.broadcast("g", smooth_field(rng, LOCAL.shape)[None], sender="cav-3", pose=EGO, timestamp=2.0, codec="fp32")
     assert ego.receive_frame([other.wire], EGO, own=local).verdicts[0].guard.agreement < 0.5
+
+
+def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(tmp_path):
+    """Two members send the same disagreeing map; the profile holds a strict floor for one model only: the member
+    whose credential names that model is refused, the other judged by the group's floor and fused."""
+    import torch
+
+    from stamp_deploy.pack.signing import generate_keys
+    from stamp_deploy.runtime.trust import issue_credential
+
+    pair = AdapterReverterPair(LOCAL, PROTO, hidden=8, blocks=1).eval()
+    rng = np.random.default_rng(4)
+    with torch.no_grad():
+        refs = [pair.adapter(torch.from_numpy(smooth_field(rng, LOCAL.shape)[None]))[0].numpy() for _ in range(8)]
+    profile = replace(profile_of(refs, min_agreement=-1.0), model_agreement={"strict-model": 0.9})
+    assert Guard(GuardProfile.from_dict(profile.to_dict())).profile == profile
+    pack = random_pack(tmp_path / "g", pair, "g--random", "g", guard=profile)
+    ego = Engine(threads=1, freshness_s=None)
+    ego.load(pack)
+    authority, authority_pub = generate_keys(tmp_path / "keys", "authority")
+    ego.trust_group("g", authority_pub)
+    local, other = smooth_field(rng, LOCAL.shape)[None], smooth_field(rng, LOCAL.shape)[None]
+    wires = []
+    for i, model in enumerate(("random", "strict-model")):
+        key, pub = generate_keys(tmp_path / "keys", f"cav-{i + 1}")
+        cred = tmp_path / f"cav-{i + 1}.cred"
+        cred.write_bytes(issue_credential(authority, pub, f"cav-{i + 1}", "g", "random", "0", 0, 4e9, model=model))
+        sender = Engine(threads=1)
+        sender.load(pack)
+        sender.identify("g", key, cred)
+        wires.append(sender.broadcast("g", other, sender=f"cav-{i + 1}", pose=EGO, timestamp=1.0, codec="fp32").wire)
+    frame = ego.receive_frame(wires, EGO, now=1.0, own=local)
+    lenient, strict = frame.verdicts
+    assert lenient.accepted and lenient.guard.floor == -1.0 and frame.accepted == [0]
+    assert not strict.accepted and strict.reason == "guard:agreement" and strict.guard.floor == 0.9
+    assert strict.guard.agreement == pytest.approx(lenient.guard.agreement, abs=1e-6)
+    for floors, words in (({"m": float("inf")}, "finite"), ({"": 0.1}, "model_agreement"), ([0.1], "model_agreement")):
+        with pytest.raises(ValueError, match=words):
+            GuardProfile.from_dict({**profile.to_dict(), "model_agreement": floors}, "pack x")

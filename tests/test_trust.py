@@ -61,7 +61,7 @@ def world(tmp_path_factory):
     for member, group in (("cav-1", "g1"), ("cav-2", "g2")):
         creds[member] = base / f"{member}.cred"
         creds[member].write_bytes(issue_credential(keys[f"{group}-authority"][0], keys[member][1], member, group,
-                                                   *PROTOCOL, NOW - DAY, NOW + DAY))
+                                                   *PROTOCOL, NOW - DAY, NOW + DAY, model="random"))
     return {"base": base, "packs": packs, "keys": keys, "creds": creds}
 
 
@@ -86,7 +86,7 @@ def _identity(world, member="cav-1", group="g1", authority=None, protocol=PROTOC
     """An identity of ``member``'s real key with a credential issued as asked (by default: its group's authority)."""
     key = world["keys"][member]
     cred = issue_credential(authority or world["keys"][f"{group}-authority"][0], key[1], member, group, *protocol,
-                            not_before, not_after)
+                            not_before, not_after, model="random")
     return Identity(key[0], cred)
 
 
@@ -103,10 +103,11 @@ def _refusal(engine: Engine, data: bytes, now: float = NOW) -> MessageRefused:
 
 def test_a_credential_is_compact_strict_and_named_by_its_signed_content():
     authority, member = _key(), _key()
-    cred = issue_credential(authority, member.public_key(), "cav-7", "protocol", "stamp-sim", "1.0", NOW, NOW + DAY)
+    cred = issue_credential(authority, member.public_key(), "cav-7", "protocol", "stamp-sim", "1.0", NOW, NOW + DAY,
+                            model="agent1-lidar-voxel-attn-det")
     c = read_credential(cred)
-    assert (c.member, c.group, c.protocol_id, c.protocol_version) == ("cav-7", "protocol", "stamp-sim", "1.0")
-    assert len(cred) == 130 + len("cav-7protocolstamp-sim1.0") and cred[:5] == b"STCR\x01"
+    assert (c.member, c.group, c.protocol_id, c.protocol_version, c.model) == ("cav-7", "protocol", "stamp-sim", "1.0", "agent1-lidar-voxel-attn-det")
+    assert len(cred) == 131 + len("cav-7protocolstamp-sim1.0" + "agent1-lidar-voxel-attn-det") and cred[:5] == b"STCR\x02"
     assert (c.not_before_ms, c.not_after_ms) == (int(NOW * 1000), int((NOW + DAY) * 1000))
     assert c.public_key == member.public_key().public_bytes(serialization.Encoding.X962,
                                                             serialization.PublicFormat.CompressedPoint)
@@ -120,10 +121,11 @@ def test_a_credential_is_compact_strict_and_named_by_its_signed_content():
     bad = {
         "trailing": cred + b"\x00",
         "truncated": cred[:-1],
-        "version": cred[:4] + b"\x02" + cred[5:],
+        "version": cred[:4] + b"\x03" + cred[5:],
+        "version 1": cred[:4] + b"\x01" + cred[5:],  # names no model
         "magic": b"XTCR" + cred[4:],
         "empty string": cred[:5] + b"\x00" + cred[6:],
-        "point": cred[:34] + b"\x04" + cred[35:],  # after the magic, version and 4 + 25 bytes of strings
+        "point": cred[:62] + b"\x04" + cred[63:],  # after the magic, version and 5 + 52 bytes of strings
         "utf-8": cred[:6] + b"\xff" + cred[7:],
     }
     for what, data in bad.items():
@@ -131,18 +133,19 @@ def test_a_credential_is_compact_strict_and_named_by_its_signed_content():
             read_credential(data)
         assert info.value.reason == "bad-credential", what
     with pytest.raises(TrustError, match="must be after not_before"):
-        issue_credential(authority, member.public_key(), "cav-7", "g", "p", "1", NOW, NOW)
+        issue_credential(authority, member.public_key(), "cav-7", "g", "p", "1", NOW, NOW, model="random")
     with pytest.raises(TrustError, match="1 to 255 bytes"):
-        issue_credential(authority, member.public_key(), "x" * 256, "g", "p", "1", NOW, NOW + 1)
+        issue_credential(authority, member.public_key(), "x" * 256, "g", "p", "1", NOW, NOW + 1, model="random")
 
 
 def test_the_envelope_adds_under_300_bytes_and_is_told_apart_from_a_v1_message():
     authority, member = _key(), _key()
-    cred = issue_credential(authority, member.public_key(), "cav-7", "protocol", "stamp-sim", "1.0", NOW, NOW + DAY)
+    cred = issue_credential(authority, member.public_key(), "cav-7", "protocol", "stamp-sim", "1.0", NOW, NOW + DAY,
+                            model="agent1-lidar-voxel-attn-det")
     identity = Identity(member, cred)
     wire = encode(Message("stamp-sim", "1.0", "protocol", "cav-7", NOW, (0.0,) * 6, np.zeros((1, 64, 64, 64), np.float16)))
     signed = identity.sign(wire)
-    assert len(signed) - len(wire) == identity.overhead == envelope_overhead(cred) == 226 < 300
+    assert len(signed) - len(wire) == identity.overhead == envelope_overhead(cred) == 254 < 300
     assert is_signed(signed) and not is_signed(wire)
     assert signed[:5] == b"STSG\x01" and int.from_bytes(signed[5:7], "little") == len(cred)
     assert signed[7 : 7 + len(cred)] == cred and signed[7 + len(cred) : -64] == wire
@@ -274,7 +277,7 @@ def test_revocation_lists_are_signed_sequenced_and_never_rolled_back(tmp_path):
     authority, rogue = _key(), _key()
     trust = GroupTrust()
     trust.trust("g", authority.public_key())
-    creds = [issue_credential(authority, _key().public_key(), f"cav-{i}", "g", "p", "1", NOW - DAY, NOW + DAY)
+    creds = [issue_credential(authority, _key().public_key(), f"cav-{i}", "g", "p", "1", NOW - DAY, NOW + DAY, model="random")
              for i in range(2)]
     crl = tmp_path / "g.crl"
     rl1, changed = revoke(crl, authority, creds[0], NOW)
@@ -302,7 +305,7 @@ def test_revocation_lists_are_signed_sequenced_and_never_rolled_back(tmp_path):
 
 def test_a_cached_credential_is_still_checked_for_expiry_and_revocation(tmp_path):
     authority, member = _key(), _key()
-    cred = issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", NOW - DAY, NOW + 10)
+    cred = issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", NOW - DAY, NOW + 10, model="random")
     identity = Identity(member, cred)
     trust = GroupTrust()
     trust.trust("g", authority.public_key())
@@ -323,7 +326,7 @@ def test_a_cached_credential_is_still_checked_for_expiry_and_revocation(tmp_path
 
 def test_the_replay_cache_is_bounded_and_never_forgets_into_acceptance():
     authority, member = _key(), _key()
-    identity = Identity(member, issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", 0, NOW + DAY))
+    identity = Identity(member, issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", 0, NOW + DAY, model="random"))
     trust = GroupTrust(window_s=0.2, skew_s=0.05, replay_capacity=3)
     trust.trust("g", authority.public_key())
     msgs = [identity.sign(encode(Message("p", "1", "g", "cav-1", NOW + 0.01 * i, (0.0,) * 6,
@@ -343,7 +346,7 @@ def test_the_replay_cache_is_bounded_and_never_forgets_into_acceptance():
 def _property_world():
     authority, member, other = _key(), _key(), _key()
     make = lambda key, name: Identity(key, issue_credential(authority, key.public_key(), name, "g", "p", "1",  # noqa: E731
-                                                            NOW - DAY, NOW + DAY))
+                                                            NOW - DAY, NOW + DAY, model="random"))
     a, b = make(member, "cav-1"), make(other, "cav-2")
     feature = np.random.default_rng(0).standard_normal((1, 2, 4, 4)).astype(np.float16)
     msg = lambda ident, name, ts: ident.sign(encode(Message("p", "1", "g", name, ts, (1.0,) * 6, feature)))  # noqa: E731
@@ -407,7 +410,7 @@ def test_group_authority_credential_and_revoke_commands(world, tmp_path):
     out = runner.invoke(app, [*args, "--pack", str(world["packs"]["g1"]), "--days", "2"])
     assert out.exit_code == 0, out.output
     c = read_credential(cred.read_bytes())
-    assert (c.member, c.group, (c.protocol_id, c.protocol_version)) == ("cav-5", "g1", PROTOCOL)
+    assert (c.member, c.group, (c.protocol_id, c.protocol_version), c.model) == ("cav-5", "g1", PROTOCOL, "random")
     assert abs((c.not_after_ms - c.not_before_ms) / 1000 - 2 * DAY) < 1
     engine = Engine(threads=1, freshness_s=60.0)  # the real clock (the credential is valid now), a slow machine's window
     engine.load(world["packs"]["g1"])
@@ -429,14 +432,15 @@ def test_group_authority_credential_and_revoke_commands(world, tmp_path):
     assert info.value.reason == "revoked"
     for extra, words in (
         (["--pack", str(world["packs"]["g2"])], "a pack of group 'g2', not 'g1'"),
-        (["--protocol-id", "random"], "both --protocol-id and --protocol-version"),
-        (["--protocol-id", "p", "--protocol-version", "1", "--not-after", "yesterday"], "not an ISO 8601 time"),
-        (["--protocol-id", "p", "--protocol-version", "1", "--not-after", "2001-01-01"], "must be after not_before"),
+        (["--protocol-id", "random", "--protocol-version", "1"], "--protocol-version and --model"),
+        (["--pack", str(world["packs"]["g1"]), "--model", "m"], "not both"),
+        (["--protocol-id", "p", "--protocol-version", "1", "--model", "m", "--not-after", "yesterday"], "not an ISO 8601 time"),
+        (["--protocol-id", "p", "--protocol-version", "1", "--model", "m", "--not-after", "2001-01-01"], "must be after not_before"),
     ):
         out = runner.invoke(app, [*args, *extra])
         assert out.exit_code == 2 and words in out.output and "Traceback" not in out.output, out.output
     out = runner.invoke(app, ["group", "credential", "--authority", str(pub), "--group", "g1", "--member", "x",
-                              "--member-key", str(pub), "--protocol-id", "p", "--protocol-version", "1",
+                              "--member-key", str(pub), "--protocol-id", "p", "--protocol-version", "1", "--model", "m",
                               "--out", str(tmp_path / "x.cred")])
     assert out.exit_code == 2 and "not an unencrypted PEM private key" in out.output
 

@@ -40,10 +40,10 @@ from ..atomic import sha256_bytes, write_bytes
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
 from ..models.runner import noisy_poses, plain_metrics
-from ..runtime.guard import Guard
+from ..runtime.guard import Guard, message_theta
 from ..runtime.trust import FRESHNESS_WINDOW_S, is_fresh
 from ..world.loader import collate_scenes
-from ..export.guard_profile import GUARD_SCENES, calibrate_guard, in_ego_frame, own_view
+from ..export.guard_profile import GUARD_SCENES, calibrate_guard
 from ..world.dataset import first_scenes
 from .faults import BUILTIN, SCENE_PERIOD_S, FaultContext, Outgoing, resolve_fault
 from .hetero import HeteroSetting, assign_types
@@ -131,19 +131,18 @@ class _Ego:
 
     guard: Guard
     own: torch.Tensor  # (1, C, H, W), its own local map
-    view: np.ndarray  # (C, H, W), its own view through its pair (once for all its messages)
+    protocol: np.ndarray  # (C', H', W'), its own protocol feature (its adapter's output, as it broadcasts it)
     pose: np.ndarray
-    spec: object  # its local FeatureSpec
+    spec: object  # the group's protocol FeatureSpec
 
 
-def _judge(ego: _Ego, tally: _Tally, local: torch.Tensor, msg: Outgoing, now: float) -> tuple[str | None, dict]:
-    """(Why the ego refuses ``msg`` (reverted to ``local``): ``stale`` or the guard's reason, None when it fuses it;
-    the decision's scores)."""
+def _judge(ego: _Ego, tally: _Tally, msg: Outgoing, model: str, now: float) -> tuple[str | None, dict]:
+    """(Why the ego refuses ``msg``, sent by a CAV running ``model`` (what its credential names): ``stale`` or the
+    guard's reason, None when it fuses it; the decision's scores)."""
     if not is_fresh(msg.timestamp, now):
         return "stale", {"age_s": now - msg.timestamp}
-    warped = in_ego_frame(ego.own, local, np.stack([ego.pose, msg.pose]), ego.spec)
     t = time.perf_counter()
-    j = ego.guard.judge(msg.feature[0].numpy(), ego.view, warped)
+    j = ego.guard.judge(msg.feature[0].numpy(), ego.protocol, message_theta(msg.pose, ego.pose, ego.spec), model)
     tally.guard_s += time.perf_counter() - t
     tally.judged += 1
     return j.reason, {k: v for k, v in j.to_dict().items() if k not in ("accepted", "reason")}
@@ -154,12 +153,12 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
     rs, model = sc.rs, sc.rs.setting.agents[ego]
     types = assign_types(sc.names, ego, len(sc.batch.lidar_pose), sc.si)
     own = sc.feats[ego][0:1]
-    reverter, view = rs.pairs()[ego].reverter, own_view(rs.pairs()[ego], sc.protocol(ego, 0))[0].numpy()
+    reverter, protocol = rs.pairs()[ego].reverter, sc.protocol(ego, 0)[0].numpy()
     sub = FeatureBatch.of_agents(sc.batch, [0])
     alone = model.predict(model.decode(model.fuse(own, sub, sc.poses[sigmas[0]][:1])))
     for s in sigmas:
         ego_pose = sc.poses[s][0]
-        judge = _Ego(rs.guards[ego], own, view, ego_pose, model.feature_spec)
+        judge = _Ego(rs.guards[ego], own, protocol, ego_pose, rs.pairs()[ego].protocol)
         clean = {}
         for k in range(1, len(types)):
             msg = sc.outgoing(types[k], k, s)
@@ -167,7 +166,7 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
             local = reverter(msg.feature)
             tally.reverter_s += time.perf_counter() - t0
             tally.messages += 1
-            clean[k] = (msg, local, *_judge(judge, tally, local, msg, sc.now))  # (.., .., reason, scores)
+            clean[k] = (msg, local, *_judge(judge, tally, msg, types[k], sc.now))  # (.., .., reason, scores)
         stamp = _fuse_predict(model, sc.batch, own, [(k, loc, m.pose) for k, (m, loc, _, _) in clean.items()], ego_pose)
         kept = [(k, loc, m.pose) for k, (m, loc, why, _) in clean.items() if why is None]
         guarded = stamp if len(kept) == len(clean) else _fuse_predict(model, sc.batch, own, kept, ego_pose)
@@ -196,7 +195,7 @@ def _faulty_rows(sc: _Scene, ego: str, types, faulty: str, label: str, s: float,
             if bad is None:
                 continue  # the fault sent nothing
             local = reverter(bad.feature)
-            why, scores = _judge(judge, tally, local, bad, sc.now)
+            why, scores = _judge(judge, tally, bad, faulty, sc.now)
             tally.add(s, label, True, why, {"scene": sc.si, "ego": ego, "sender": bad.sender, "type": faulty, **scores})
             msg = bad
         received.append((k, local, msg.pose))
@@ -315,7 +314,7 @@ def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] 
 
     protocol = load_model(next(iter(setting.pairs)))
     val = first_scenes("val", guard_scenes, root, seed)
-    guards, members = {}, [(model, pairs[name]) for name, model in setting.agents.items()]
+    guards, members = {}, {name: (model, pairs[name]) for name, model in setting.agents.items()}
     for name, model in setting.agents.items():
         say(f"guard of {name}: calibrating on the group's messages of {len(val)} validation scenes")
         guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val, members=members))

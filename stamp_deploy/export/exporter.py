@@ -110,12 +110,12 @@ def ensure_pack(fit_dir: str | Path, packs_root: str | Path, agent: str, group: 
     return pack_dir
 
 
-def _guard_members(loaded, fit_dirs: Sequence[str | Path], zoo) -> list:
-    """``(agent model, pair)`` of this pair and of the fits ``fit_dirs`` (the group's other members), each checked
-    to be fitted against the same protocol; empty without ``fit_dirs``."""
+def _guard_members(loaded, fit_dirs: Sequence[str | Path], zoo) -> dict:
+    """``{agent ref: (agent model, pair)}`` of this pair and of the fits ``fit_dirs`` (the group's other members), each
+    checked to be fitted against the same protocol; empty without ``fit_dirs``."""
     if not fit_dirs:
-        return []
-    members, mine = [(loaded.agent, loaded.pair)], Path(loaded.fit_dir).resolve()
+        return {}
+    members, mine = {loaded.fit["agent"]["ref"]: (loaded.agent, loaded.pair)}, Path(loaded.fit_dir).resolve()
     for d in fit_dirs:
         if Path(d).resolve() == mine:
             continue
@@ -124,5 +124,5 @@ def _guard_members(loaded, fit_dirs: Sequence[str | Path], zoo) -> list:
             raise ValueError(f"guard member {d}: fitted against protocol {other.fit['protocol']['name']!r} "
                              f"({other.fit['protocol']['weights_sha256'][:12]}), this pair against "
                              f"{loaded.fit['protocol']['name']!r} ({loaded.fit['protocol']['weights_sha256'][:12]})")
-        members.append((other.agent, other.pair))
+        members[other.fit["agent"]["ref"]] = (other.agent, other.pair)
     return members

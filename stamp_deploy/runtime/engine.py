@@ -64,7 +64,7 @@ from .compress import Encoding, compress
 from .message import Message, MessageError
 from .fusion import FusionDecoderSession
 from .golden import golden_error
-from .guard import Guard, GuardProfile, Judgement
+from .guard import Guard, GuardProfile, Judgement, message_theta
 from .sessions import new_session, use_global_pool
 from .trust import Credential, GroupTrust, Identity, Refusal, RevocationList, TrustError, Verified
 
@@ -420,11 +420,12 @@ class Engine:
         :meth:`receive_many` does (``features``, in the order given; (0, C, H, W) when none is), and a
         :class:`Verdict` for every message. A bad message never raises; a bad ``ego_pose``, ``now`` or ``own`` does.
 
-        Then the guard of each message's pack (:mod:`.guard`, its profile in the manifest) judges every
-        authenticated message: the plausibility of its protocol feature and, with ``own`` (the ego's own local
-        map, (1, C, H, W)), its agreement with the ego's own view through the group's pair (``own`` adapted and
-        reverted by the pack, once per group and frame; ``own_protocol``, the ego's own protocol feature as its
-        broadcast computed it, saves the adapter's run: it is only reverted); a message it refuses is left out (reason
+        Then, before any reverter runs, the guard of each message's pack (:mod:`.guard`, its profile in the
+        manifest) judges every authenticated message: the plausibility of its protocol feature and, with
+        ``own_protocol`` (the ego's own protocol feature, (1, C', H', W'), as its broadcast computed it) or ``own``
+        (the ego's local map, (1, C, H, W), adapted by each message's pack once per frame), the agreement of the
+        message, warped by the pose its header claims, with it, against the floor of the model its credential
+        names (the group's floor for an unsigned message); a message it refuses is never reverted (reason
         ``guard:gain``, ``guard:smoothness`` or ``guard:agreement``) and every verdict carries its scores."""
         ego, now = self._ego(ego_pose), self._now(now)
         verdicts: list[Verdict | None] = [None] * len(messages)
@@ -440,9 +441,9 @@ class Engine:
             kept.append((k, v, pack))
             how = f"signed, credential {v.credential.id[:16]}" if v.credential is not None else "unsigned"
             verdicts[k] = Verdict(k, v.message.sender, v.message.group, True, "accepted", how)
+        kept = self._guarded(kept, verdicts, ego, own, own_protocol)
         if kept:
             features = self._revert_all([v.message for _, v, _ in kept], [p for _, _, p in kept], ego)
-            features, kept = self._guarded(features, kept, verdicts, own, own_protocol)
         else:
             shapes = {p.local_spec.shape for p in self.packs.values()}
             features = np.zeros((0, *shapes.pop()) if len(shapes) == 1 else (0,), np.float32)
@@ -484,42 +485,40 @@ class Engine:
         theta = np.stack([bev_affine_theta(relative_transform(np.asarray(m.pose), ego), spec, spec) for m in msgs])
         return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
-    def _guarded(self, features: np.ndarray, kept: list, verdicts: list, own: np.ndarray | None,
-                 own_protocol: np.ndarray | None = None) -> tuple[np.ndarray, list]:
-        """The authenticated messages' features and entries the guards of their packs accept; verdicts updated."""
-        if own is not None:
-            own = np.asarray(own, dtype=np.float32)
-            if own.ndim != 4 or own.shape[0] != 1 or own.shape[1:] != features.shape[1:] or not np.isfinite(own).all():
-                raise EngineError(f"own must be the ego's finite local map of shape [1, {', '.join(map(str, features.shape[1:]))}], "
-                                  f"got {list(own.shape)}")
-        keep, views = [], {}
-        for i, (k, v, pack) in enumerate(kept):
+    def _guarded(self, kept: list, verdicts: list, ego: np.ndarray, own: np.ndarray | None,
+                 own_protocol: np.ndarray | None) -> list:
+        """The authenticated messages' entries the guards of their packs accept; verdicts updated."""
+        out, mine = [], {}
+        for k, v, pack in kept:
             if pack.guard is None:
-                keep.append(i)
+                out.append((k, v, pack))
                 continue
-            if pack.name not in views:  # the ego's own view through this group's pair, once per group
-                views[pack.name] = self._own_view(pack.name, own, own_protocol)
-            view = views[pack.name]
-            j = pack.guard.judge(v.message.feature[0], view, None if view is None else features[i])
+            if pack.name not in mine:  # the ego's own protocol feature in this group, once per frame
+                mine[pack.name] = self._own_protocol(pack, own, own_protocol)
+            theta = None if mine[pack.name] is None else message_theta(v.message.pose, ego, pack.protocol_spec)
+            model = None if v.credential is None else v.credential.model  # what the authority admitted it as
+            j = pack.guard.judge(v.message.feature[0], mine[pack.name], theta, model)
             old = verdicts[k]
             verdicts[k] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
                                   text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})", guard=j)
             if j.accepted:
-                keep.append(i)
-        return features[keep], [kept[i] for i in keep]
+                out.append((k, v, pack))
+        return out
 
-    def _own_view(self, name: str, own: np.ndarray | None, own_protocol: np.ndarray | None) -> np.ndarray | None:
-        """(C, H, W): the ego's own protocol feature (given, or its local map ``own`` adapted) reverted by pack
-        ``name``; None without either."""
+    def _own_protocol(self, pack: LoadedPack, own: np.ndarray | None, own_protocol: np.ndarray | None) -> np.ndarray | None:
+        """(C', H', W'): the ego's own protocol feature in ``pack``'s group (given, or its local map ``own`` through
+        the pack's adapter); None without either."""
         if own_protocol is not None:
-            protocol = np.asarray(own_protocol, dtype=np.float32)
-            if not np.isfinite(protocol).all():
-                raise EngineError("own_protocol must be finite")
+            x, want, name = own_protocol, pack.protocol_spec.shape, "own_protocol"
         elif own is not None:
-            protocol = self.run(name, "adapter", own)
+            x, want, name = own, pack.local_spec.shape, "own"
         else:
             return None
-        return self.run(name, "reverter", protocol)[0]
+        x = np.asarray(x, dtype=np.float32)
+        if x.shape != (1, *want) or not np.isfinite(x).all():
+            raise EngineError(f"{name} must be the ego's finite {'protocol feature' if name == 'own_protocol' else 'local map'} "
+                              f"of shape [1, {', '.join(map(str, want))}] for group {pack.group!r}, got {list(x.shape)}")
+        return (x if name == "own_protocol" else self.run(pack.name, "adapter", x))[0]
 
     # -- the vehicle's own fusion and decoder ----------------------------------------------
     def load_agent(self, pack_dir: str | Path, trust: str | Path | None = None) -> FusionDecoderSession:

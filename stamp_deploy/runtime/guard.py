@@ -15,25 +15,37 @@ ego can know, in two tests:
    cells, averaged over channels), which real BEV features have and noise has
    not.
 2. **Consensus** with the ego's own view, in the spirit of ROBOSAC: where the
-   neighbour's map (reverted and warped into the ego's frame, as it would be
-   fused) overlaps the ego's, the two maps' *detail* must agree. The ego's
-   side is its own view through the same pair (its adapter's protocol
-   feature, reverted: what the ego would receive from a neighbour standing
-   where it stands), so both maps carry the same reverter's signature and
-   differ only by what each vehicle saw. Detail is what is left of a map
-   after subtracting its local mean over :data:`DETAIL_CELLS` cells (the
-   objects and edges, not each sensor's slow fall-off with range), computed
-   on 2 x 2 pooled cells, which keeps the test cheap beside the reverter; the
-   Pearson correlation of the two details over the overlap must reach the
-   calibrated floor. A replayed, misregistered or fabricated map puts its
-   objects where the ego sees none. With too little overlap the consensus
-   test abstains.
+   neighbour's protocol feature, warped into the ego's frame by the pose its
+   header claims, overlaps the ego's own protocol feature (what its adapter
+   broadcasts), the two maps' *detail* must agree. Both live in the group's
+   protocol space, the one space every member's adapter was fitted to, and
+   differ only by what each vehicle saw; the test runs before any reverter.
+   Detail is what is left of a map after subtracting its local mean over
+   :data:`DETAIL_CELLS` cells (the objects and edges, not each sensor's slow
+   fall-off with range), computed on 2 x 2 pooled cells, which keeps the test
+   cheap beside the reverter; the Pearson correlation of the two details over
+   the overlap must reach the calibrated floor. A replayed, misregistered or
+   fabricated map puts its objects where the ego sees none. With too little
+   overlap the consensus test abstains. The floor is the sender's model's
+   (the model its credential names) when the profile was calibrated on that
+   model's traffic: members' adapters agree with the ego to different
+   degrees (on the embedded world's test scenes, a LiDAR detector's messages
+   agreed with another LiDAR detector ego up to twice as well as a camera's
+   did), and one floor for all lets the best-agreeing model's misregistered
+   messages through. Why the protocol space: on 16 of the embedded world's
+   test scenes with the demo's pairs, with a floor per ego and sender model at
+   the 10 % quantile of the clean agreements, it refused 90 % of the shifted
+   maps and 84 % of the wrongly posed ones, where comparing the reverted maps
+   in the ego's local space refused 73 % and 66 %.
 
 Thresholds are calibrated at export time on clean messages of real scenes (the
 group members' adapters' features when the export is given the group's fits,
 else the protocol model's and the ego's own adapter's; and the ego's agreement
 with them), with margins that keep false refusals rare; every decision returns
-its scores so the engine and the evaluation log them.
+its scores so the engine and the evaluation log them. The warp is the field's
+(``affine_grid`` and bilinear ``grid_sample`` with zero padding and
+align_corners=False) in numpy, :func:`warp_map`, so the engine and the torch
+evaluation judge with the same code.
 """
 
 from __future__ import annotations
@@ -43,10 +55,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["GuardProfile", "Judgement", "Guard", "plausibility", "agreement", "detail", "DETAIL_CELLS", "PROFILE_VERSION"]
+from ..geometry.pose import bev_affine_theta, relative_transform
+
+__all__ = ["GuardProfile", "Judgement", "Guard", "plausibility", "agreement", "detail", "warp_map", "message_theta",
+           "DETAIL_CELLS", "PROFILE_VERSION"]
 
 _EPS = 1e-6
-PROFILE_VERSION = 2  # 2: the consensus test compares detail against the ego's own view (1: saliency, own map)
+PROFILE_VERSION = 3  # 3: consensus in the protocol space (2: reverted maps against the ego's own view, 1: saliency)
 POOL = 2  # the consensus test works on POOL x POOL cell means
 DETAIL_CELLS = 9  # the local mean the consensus test subtracts: over this many cells of each axis (at full resolution)
 
@@ -58,8 +73,9 @@ class GuardProfile:
     spread: list[float]  # per protocol channel: mean over reference messages of log(spatial std + eps)
     gain_range: list[float]  # [low, high]: refuse a gain outside (gain: mean over channels of log spread minus the reference)
     min_smoothness: float  # refuse below: mean neighbour-cell correlation of the channels
-    min_agreement: float  # refuse below: correlation of the detail of the ego's own view and the neighbour's map over the overlap
+    min_agreement: float  # refuse below: correlation of the detail of the ego's own protocol feature and the neighbour's, over the overlap
     min_overlap: float = 0.1  # fraction of the ego's grid the neighbour must cover for the consensus test to judge
+    model_agreement: dict = field(default_factory=dict)  # sender model (its credential's) -> its own min_agreement
     calibration: dict = field(default_factory=dict)  # how it was measured: split, scenes, messages, quantiles
     version: int = PROFILE_VERSION  # what the thresholds are thresholds of (:data:`PROFILE_VERSION`)
 
@@ -79,7 +95,10 @@ class GuardProfile:
         band = profile.gain_range
         if not isinstance(band, list) or len(band) != 2:
             raise ValueError(f"{where}: gain_range must be [low, high]")
-        numbers = [*band, profile.min_smoothness, profile.min_agreement, profile.min_overlap, *profile.spread]
+        floors = profile.model_agreement
+        if not isinstance(floors, dict) or not all(isinstance(k, str) and k for k in floors):
+            raise ValueError(f"{where}: model_agreement must map model refs to floors")
+        numbers = [*band, profile.min_smoothness, profile.min_agreement, profile.min_overlap, *profile.spread, *floors.values()]
         if not profile.spread or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers) or band[0] > band[1]:
             raise ValueError(f"{where}: every threshold and spread must be a finite number, gain_range low <= high")
         return profile
@@ -95,6 +114,7 @@ class Judgement:
     smoothness: float
     agreement: float | None
     overlap: float | None
+    floor: float | None = None  # the agreement floor applied: the sender model's, else the group's
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -146,13 +166,40 @@ def detail(x: np.ndarray, covered: np.ndarray) -> np.ndarray:
     return (x - mean)[:, covered]
 
 
-def agreement(view: np.ndarray, neighbour: np.ndarray) -> tuple[float | None, float]:
+def warp_map(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the (C, H, W) map ``x`` warped by the 2x3 ``theta`` onto a grid of its own size, (H, W) boolean: the cells
+    whose sample falls inside ``x``): ``affine_grid`` and bilinear ``grid_sample`` with zero padding and
+    align_corners=False, as :func:`stamp_deploy.geometry.pose.bev_affine_theta` means its theta."""
+    x = np.asarray(x, dtype=np.float32)
+    t = np.asarray(theta, dtype=np.float64).reshape(2, 3)
+    c, h, w = x.shape
+    u, v = np.meshgrid((2 * np.arange(w) + 1) / w - 1, (2 * np.arange(h) + 1) / h - 1)
+    su, sv = t[0, 0] * u + t[0, 1] * v + t[0, 2], t[1, 0] * u + t[1, 1] * v + t[1, 2]
+    ix, iy = ((su + 1) * w - 1) / 2, ((sv + 1) * h - 1) / 2
+    x0, y0 = np.floor(ix).astype(np.int64), np.floor(iy).astype(np.int64)
+    fx, fy = (ix - x0).astype(np.float32), (iy - y0).astype(np.float32)
+    out = np.zeros_like(x)
+    for dy, dx, weight in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
+        yy, xx = y0 + dy, x0 + dx
+        ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
+        out[:, ok] += x[:, yy[ok], xx[ok]] * weight[ok]
+    return out, (np.abs(su) <= 1) & (np.abs(sv) <= 1)
+
+
+def message_theta(sender_pose, ego_pose, spec) -> np.ndarray:
+    """The 2x3 warp of a protocol feature (grid ``spec``, a FeatureSpec) sent from ``sender_pose`` into the frame of
+    the ego at ``ego_pose`` (6 numbers each): what the consensus test warps a message by."""
+    rel = relative_transform(np.asarray(sender_pose, dtype=np.float64), np.asarray(ego_pose, dtype=np.float64))
+    return bev_affine_theta(rel, spec, spec)
+
+
+def agreement(own: np.ndarray, neighbour: np.ndarray, theta: np.ndarray) -> tuple[float | None, float]:
     """(correlation of the two maps' detail over the overlap or None when constant, overlap fraction) of two
-    (C, H, W) maps in the ego's frame: ``view``, the ego's own view through the group's pair (its protocol
-    feature reverted), and ``neighbour``, a neighbour's reverted map warped into the ego's frame. The overlap is
-    where the warped map is not empty."""
-    a, b = _pooled(view), _pooled(neighbour)
-    covered = np.abs(b).sum(0) > _EPS
+    (C, H, W) protocol features: ``own``, the ego's (its adapter's output), and ``neighbour``, a neighbour's as
+    sent, warped into the ego's frame by ``theta`` (2x3, :func:`message_theta` of the pose its header claims). The
+    overlap is where the warped map samples the neighbour's grid."""
+    a = _pooled(own)
+    b, covered = warp_map(_pooled(neighbour), theta)
     frac = float(covered.mean())
     if covered.sum() < 4:
         return None, frac
@@ -170,21 +217,26 @@ class Guard:
         self.profile = profile
         self._spread = np.asarray(profile.spread, dtype=np.float32)
 
-    def judge(self, protocol_bev: np.ndarray, view: np.ndarray | None = None, neighbour: np.ndarray | None = None) -> Judgement:
+    def judge(self, protocol_bev: np.ndarray, own: np.ndarray | None = None, theta: np.ndarray | None = None,
+              model: str | None = None) -> Judgement:
         """Decide on one message: its (C', H', W') protocol feature, and (for the consensus test) the ego's own
-        view through the group's pair (its own protocol feature reverted, (C, H, W)) with the neighbour's
-        reverted map warped into the ego's frame."""
+        protocol feature ``own`` (C', H', W') with ``theta``, the 2x3 warp of the message into the ego's frame (the
+        :func:`message_theta` of the pose its header claims). ``model``: the model the sender runs, as its credential
+        names it; its messages must reach that model's floor when the profile has one, else the group's."""
         p = self.profile
         x = np.asarray(protocol_bev)
         if x.ndim != 3 or x.shape[0] != len(self._spread):
             raise ValueError(f"guard: protocol feature of shape {list(x.shape)}, the profile has {len(self._spread)} channels")
         gain, smooth = plausibility(x, self._spread)
-        agree, overlap = (None, None) if view is None or neighbour is None else agreement(view, neighbour)
+        if own is not None and np.shape(own) != x.shape:
+            raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, the message {list(x.shape)}")
+        agree, overlap = (None, None) if own is None or theta is None else agreement(own, x, theta)
         reason = None
         if not p.gain_range[0] <= gain <= p.gain_range[1]:
             reason = "gain"
         elif not smooth >= p.min_smoothness:
             reason = "smoothness"
-        elif agree is not None and overlap >= p.min_overlap and not agree >= p.min_agreement:
+        floor = p.model_agreement.get(model, p.min_agreement) if isinstance(model, str) else p.min_agreement
+        if reason is None and agree is not None and overlap >= p.min_overlap and not agree >= floor:
             reason = "agreement"
-        return Judgement(reason is None, reason, gain, smooth, agree, overlap)
+        return Judgement(reason is None, reason, gain, smooth, agree, overlap, None if agree is None else floor)

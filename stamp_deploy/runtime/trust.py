@@ -3,8 +3,8 @@
 In the manner of IEEE 1609.2 and ETSI TS 103 097 (ECDSA over NIST P-256 with
 SHA-256, every primitive from the ``cryptography`` package): each collaboration
 group has an *authority* key pair; the authority issues every admitted member a
-*credential* (the member's public key, group, protocol id and version and a
-validity period, signed by the authority) and may revoke it in a signed
+*credential* (the member's public key, group, protocol id and version, the
+model it runs and a validity period, signed by the authority) and may revoke it in a signed
 *revocation list*. A member signs every message it broadcasts; the signature
 and its credential travel with the message in a *signed envelope* around the
 version-1 message of :mod:`stamp_deploy.runtime.message`. A receiver
@@ -23,26 +23,29 @@ first 8 bytes of SHA-256 of the authority's public key as DER
 SubjectPublicKeyInfo (uncompressed point, what ``openssl ec -pubout -outform
 DER`` writes): the HashedId8 of IEEE 1609.2.
 
-Credential (format version 1)
+Credential (format version 2)
 =============================
 
 ::
 
     offset  size     content
     0       4        magic: the ASCII bytes "STCR"
-    4       1        version: 1 (:data:`CREDENTIAL_VERSION`); a reader refuses others
+    4       1        version: 2 (:data:`CREDENTIAL_VERSION`); a reader refuses others
     5       1 + n1   member: n1 (unsigned 8-bit, 1..255), then n1 bytes of UTF-8: the member's id,
                      which is its messages' ``sender``
     .       1 + n2   group, the same way
     .       1 + n3   protocol_id, the same way
     .       1 + n4   protocol_version, the same way
+    .       1 + n5   model, the same way: the model the member runs (its pack's agent ref, the
+                     manifest's ``agent.ref``), as the authority admitted it; the receiving guard
+                     judges its messages by that model's calibration
     .       33       the member's public key: a SEC1 compressed P-256 point (0x02 or 0x03, then x)
     .       8        not_before: signed 64-bit integer, milliseconds since the Unix epoch (UTC)
     .       8        not_after: the same; not_before <= not_after
     .       8        the authority key id
     .       64       the authority's signature (r || s, low S) over every preceding byte
 
-A credential is ``130 + n1 + n2 + n3 + n4`` bytes long, nothing may follow its
+A credential is ``131 + n1 + n2 + n3 + n4 + n5`` bytes long, nothing may follow its
 signature, and its strings are valid UTF-8 (no lone surrogates). It is valid
 at time ``t`` when ``not_before <= t <= not_after`` (``t`` in milliseconds).
 Its *id* (:func:`credential_id`, what a revocation list names) is the SHA-256
@@ -65,8 +68,8 @@ Signed message envelope (format version 1)
 A version-1 message starts with its header length, an unsigned 64-bit integer
 of at most 64 KiB, so its bytes 3 to 7 are zero; the envelope's byte 3 (``G``)
 is not, so the first 4 bytes tell the two apart (:func:`is_signed`). The
-envelope adds ``71 + L`` bytes to the message (226 for a credential with
-25 bytes of strings). M is what remains after the credential and before the
+envelope adds ``71 + L`` bytes to the message (254 for a credential with
+52 bytes of strings, a zoo agent's ref among them). M is what remains after the credential and before the
 signature, and must be a whole valid message.
 
 Revocation list (format version 1)
@@ -178,7 +181,7 @@ __all__ = [
 ]
 
 CREDENTIAL_MAGIC = b"STCR"
-CREDENTIAL_VERSION = 1
+CREDENTIAL_VERSION = 2  # 2: the credential names the member's model (1 did not)
 ENVELOPE_MAGIC = b"STSG"
 ENVELOPE_VERSION = 1
 REVOCATIONS_FORMAT = "stamp-revocations"
@@ -190,12 +193,12 @@ SIGNATURE_BYTES = 64
 POINT_BYTES = 33
 _TIME = 8  # bytes of not_before / not_after
 _ENVELOPE_PREFIX = 7  # magic, version, credential length
-_MIN_CREDENTIAL = 4 + 1 + 4 * 2 + POINT_BYTES + 2 * _TIME + KEY_ID_BYTES + SIGNATURE_BYTES  # four 1-byte strings
+_MIN_CREDENTIAL = 4 + 1 + 5 * 2 + POINT_BYTES + 2 * _TIME + KEY_ID_BYTES + SIGNATURE_BYTES  # five 1-byte strings
 _MAX_SAFE = 2**53 - 1
 FRESHNESS_WINDOW_S = 0.2  # how old a message may be, by default
 CLOCK_SKEW_S = 0.05  # the clock skew allowed both ways, by default
 _N = 0xFFFFFFFF00000000FFFFFFFFFFFFFFFFBCE6FAADA7179E84F3B9CAC2FC632551  # the order of P-256
-_STRINGS = ("member", "group", "protocol_id", "protocol_version")
+_STRINGS = ("member", "group", "protocol_id", "protocol_version", "model")
 _BODY_KEYS = ("format", "version", "group", "authority", "sequence", "issued_ms", "revoked")
 
 REASONS = {
@@ -329,6 +332,7 @@ class Credential:
     group: str
     protocol_id: str
     protocol_version: str
+    model: str  # the model the member runs (its pack's agent ref)
     public_key: bytes  # SEC1 compressed point, 33 bytes
     not_before_ms: int
     not_after_ms: int
@@ -354,16 +358,17 @@ class Credential:
 
 
 def issue_credential(authority_private_key: Any, member_public_key: Any, member: str, group: str, protocol_id: str,
-                     protocol_version: str, not_before: float, not_after: float) -> bytes:
+                     protocol_version: str, not_before: float, not_after: float, *, model: str) -> bytes:
     """A credential (bytes, see the module docstring) for ``member``'s key, signed by the group's authority.
 
     The keys are key objects, PEM bytes or PEM file paths; ``not_before`` and
-    ``not_after`` are seconds since the Unix epoch (stored as milliseconds)."""
+    ``not_after`` are seconds since the Unix epoch (stored as milliseconds); ``model`` is the model the member
+    runs (its pack's agent ref)."""
     authority = load_private_key(authority_private_key)
     point = load_public_key(member_public_key).public_bytes(serialization.Encoding.X962,
                                                             serialization.PublicFormat.CompressedPoint)
     parts = [CREDENTIAL_MAGIC, bytes([CREDENTIAL_VERSION])]
-    for name, value in zip(_STRINGS, (member, group, protocol_id, protocol_version)):
+    for name, value in zip(_STRINGS, (member, group, protocol_id, protocol_version, model)):
         parts.append(_string_field(name, value))
     start, end = _ms("not_before", not_before), _ms("not_after", not_after)
     if end <= start:
@@ -407,7 +412,8 @@ def read_credential(data: Any) -> Credential:
     if raw[:4] != CREDENTIAL_MAGIC:
         _bad(f"credential must start with {CREDENTIAL_MAGIC!r}, got {show(raw[:4])}")
     if raw[4] != CREDENTIAL_VERSION:
-        _bad(f"unknown credential version {raw[4]} (this reader knows {CREDENTIAL_VERSION})")
+        _bad(f"unknown credential version {raw[4]} (this reader knows {CREDENTIAL_VERSION}"
+             f"{'; a version-1 credential names no model: issue it again' if raw[4] == 1 else ''})")
     pos, strings = 5, []
     for name in _STRINGS:
         n = raw[pos]
@@ -436,8 +442,8 @@ def read_credential(data: Any) -> Credential:
     pos += 2 * _TIME
     key_id = raw[pos : pos + KEY_ID_BYTES]
     signature = raw[pos + KEY_ID_BYTES :]
-    member, group, protocol_id, protocol_version = strings
-    return Credential(member, group, protocol_id, protocol_version, point, start, end, key_id, signature,
+    member, group, protocol_id, protocol_version, model = strings
+    return Credential(member, group, protocol_id, protocol_version, model, point, start, end, key_id, signature,
                       _sha256(raw[:-SIGNATURE_BYTES]).hex(), raw)
 
 

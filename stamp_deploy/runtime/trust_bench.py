@@ -14,9 +14,9 @@ otherwise, with keys and a credential made in memory
   ``verify``, the decode of the message, its header against the credential, freshness and the replay cache;
 * ``decode``: the plain decode of the unsigned message, for comparison;
 * ``bytes_added``: what the signed envelope adds (credential and signature);
-* ``guard``: :meth:`~stamp_deploy.runtime.guard.Guard.judge` of the message's feature with the ego's own map and the
-  neighbour's reverted map at the paper's local shape (256, 64, 64): the per-message guard after the revert
-  (plausibility and consensus), to set beside the reverter's time of ``stamp bench frame``.
+* ``guard``: :meth:`~stamp_deploy.runtime.guard.Guard.judge` of the message's feature against the ego's own
+  protocol feature, warped by a header pose 3 m and 7 degrees off the ego's: the per-message guard before the
+  revert (plausibility and consensus), to set beside the reverter's time of ``stamp bench frame``.
 
 Times are medians over ``runs`` (``first_runs`` for ``first_verify``), in
 milliseconds, on the CPU named in the report.
@@ -31,24 +31,25 @@ import numpy as np
 from cryptography.hazmat.primitives.asymmetric import ec
 
 from ..results import machine_summary
-from .guard import Guard, GuardProfile
+from ..spec import FeatureSpec
+from .guard import Guard, GuardProfile, message_theta
 from .message import Message, decode, encode
 from .trust import GroupTrust, Identity, issue_credential
 
 __all__ = ["PAPER_MESSAGE", "trust_bench"]
 
 PAPER_MESSAGE = (1, 64, 64, 64)  # the paper's protocol feature map on the wire
-PAPER_LOCAL = (256, 64, 64)  # the paper's local feature map (the guard's consensus compares two)
+BENCH_MODEL = "agent1-lidar-voxel-attn-det"  # a zoo agent's ref: the credential's model, as long as the zoo's names
 TARGETS = {"sign_ms": 1.0, "verify_ms": 1.0, "bytes_added": 300}
 
 
 def _guard_ms(feature: np.ndarray, runs: int) -> float:
     """Median ms of one guard decision with its consensus test (a profile that accepts everything: every test runs)."""
-    rng = np.random.default_rng(1)
-    view = rng.standard_normal(PAPER_LOCAL, dtype=np.float32)
-    neighbour = view + rng.standard_normal(PAPER_LOCAL, dtype=np.float32)
-    guard = Guard(GuardProfile(spread=[0.0] * feature.shape[0], gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0))
-    return _median_ms(lambda i: guard.judge(feature, view, neighbour), runs)
+    own = feature.astype(np.float32) + np.random.default_rng(1).standard_normal(feature.shape, dtype=np.float32)
+    c, h, w = feature.shape
+    theta = message_theta([3.0, 1.0, 0, 0, 7.0, 0], [0.0] * 6, FeatureSpec(c, h, w, -0.2 * h, -0.2 * w, 0.2 * h, 0.2 * w))
+    guard = Guard(GuardProfile(spread=[0.0] * c, gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0))
+    return _median_ms(lambda i: guard.judge(feature, own, theta), runs)
 
 
 def _median_ms(fn: Callable[[int], object], runs: int) -> float:
@@ -68,7 +69,8 @@ def trust_bench(runs: int = 200, first_runs: int = 50, shape: tuple[int, ...] = 
     authority, member = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
     t0 = time.time()
     group, sender, protocol = "protocol", "cav-7", ("stamp-sim", "1.0")
-    credential = issue_credential(authority, member.public_key(), sender, group, *protocol, t0 - 60, t0 + 86400)
+    credential = issue_credential(authority, member.public_key(), sender, group, *protocol, t0 - 60, t0 + 86400,
+                                  model=BENCH_MODEL)
     identity = Identity(member, credential)
     feature = np.random.default_rng(0).standard_normal(shape).astype(dtype)
 
