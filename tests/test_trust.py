@@ -263,7 +263,7 @@ def test_receive_frame_keeps_the_good_messages_and_reports_the_bad(world):
         (0, True, "accepted"), (1, False, "bad-signature"), (2, True, "accepted"), (3, False, "stale"),
         (4, False, "replayed"), (5, False, "unsigned")]
     assert (r.verdicts[1].sender, r.verdicts[1].group, r.verdicts[5].sender) == ("cav-1", "g1", None)
-    assert all(v.score is None for v in r.verdicts) and [v.index for v in r.refused] == [1, 3, 4, 5]
+    assert [v.index for v in r.refused] == [1, 3, 4, 5]
     none = _receiver(world).receive_frame([b"junk"], EGO)
     assert none.accepted == [] and none.features.shape == (0, *LOCAL.shape)
     with pytest.raises(EngineError, match="ego_pose"):

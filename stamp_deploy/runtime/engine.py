@@ -107,7 +107,7 @@ class Verdict:
 
     ``sender`` and ``group``: what the message claims, when that much could be
     read; ``reason``: ``"accepted"`` or the refusal's code; ``text``: the
-    details; ``score``: left for a per-message check after the revert (None)."""
+    details; ``guard``: the guard's judgement with its scores."""
 
     index: int
     sender: str | None
@@ -115,7 +115,6 @@ class Verdict:
     accepted: bool
     reason: str
     text: str
-    score: float | None = None
     guard: Judgement | None = None  # the guard's decision and scores, when it judged the message
 
 
