@@ -79,7 +79,7 @@ def credential(
     not_after: Optional[str] = typer.Option(None, "--not-after", help="Valid until this ISO 8601 time (instead of --days; "
                                             "UTC unless it names a zone)."),
     not_before: Optional[str] = typer.Option(None, "--not-before", help="Valid from this ISO 8601 time (default now)."),
-    out: Path = typer.Option(..., "--out", help="The credential file to write (binary, about 150 bytes)."),
+    out: Path = typer.Option(..., "--out", help="The credential file to write (binary, about 180 bytes)."),
 ) -> None:
     """Issue an admitted member its credential: its public key, group, protocol, the model it runs and validity,
     signed by the group's authority. The member's engine sends it with every message (Engine.identify); receivers'
