@@ -22,8 +22,9 @@ what the reference shows, by margins:
   ``model_agreement`` the same of each member model's own messages, the floor
   for a sender whose credential names that model) or
   :data:`AGREEMENT_MARGIN_ALONE` (on the ego's own reference: on the embedded
-  world's test scenes, the other members' messages agreed with each ego by up
-  to 0.15 less than its own reference did at the 2 % quantile). The 10 %
+  world's test scenes, with the consensus test of profile version 2, the other
+  members' messages agreed with each ego by up to 0.15 less than its own
+  reference did at the 2 % quantile; not measured again for version 3). The 10 %
   quantile, not a rarer one: a clean message that agrees so little with the
   ego's own view adds little to its fusion (in ``stamp eval robust`` on the
   embedded world, refusing the quarter of clean messages that agreed least

@@ -53,7 +53,6 @@ import numpy as np
 import onnxruntime as ort
 
 from ..atomic import sha256_bytes
-from ..geometry.pose import bev_affine_theta, relative_transform
 from ..pack.integrity import require_intact
 from ..pack.io import DTYPES, MANIFEST_DTYPES, PAIR
 from ..pack.manifest import Manifest, ModelEntry, PackError
@@ -481,7 +480,7 @@ class Engine:
         """One group's messages through its ``reverter_warp``: one batched onnxruntime call."""
         spec = pack.local_spec
         x = np.concatenate([m.feature for m in msgs], dtype=np.float32)  # one pass: cast while stacking
-        theta = np.stack([bev_affine_theta(relative_transform(np.asarray(m.pose), ego), spec, spec) for m in msgs])
+        theta = np.stack([message_theta(m.pose, ego, spec) for m in msgs])
         return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
     def _guarded(self, kept: list, verdicts: list, ego: np.ndarray, own: np.ndarray | None,

@@ -32,11 +32,12 @@ ego can know, in two tests:
    degrees (on the embedded world's test scenes, a LiDAR detector's messages
    agreed with another LiDAR detector ego up to twice as well as a camera's
    did), and one floor for all lets the best-agreeing model's misregistered
-   messages through. Why the protocol space: on 16 of the embedded world's
-   test scenes with the demo's pairs, with a floor per ego and sender model at
-   the 10 % quantile of the clean agreements, it refused 90 % of the shifted
-   maps and 84 % of the wrongly posed ones, where comparing the reverted maps
-   in the ego's local space refused 73 % and 66 %.
+   messages through. Why the protocol space: it is where the members'
+   messages are comparable without a reverter's own signature on them, and in
+   an exploratory probe on 16 test scenes it separated shifted and wrongly
+   posed maps from clean ones better than the reverted maps in the ego's local
+   space did; what the test catches is measured by ``stamp eval robust``
+   (docs/results.md, section robust).
 
 Thresholds are calibrated at export time on clean messages of real scenes (the
 group members' adapters' features when the export is given the group's fits,
@@ -187,8 +188,9 @@ def warp_map(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def message_theta(sender_pose, ego_pose, spec) -> np.ndarray:
-    """The 2x3 warp of a protocol feature (grid ``spec``, a FeatureSpec) sent from ``sender_pose`` into the frame of
-    the ego at ``ego_pose`` (6 numbers each): what the consensus test warps a message by."""
+    """The 2x3 warp of a BEV map on grid ``spec`` (a FeatureSpec) sent from ``sender_pose`` into the frame of the ego
+    at ``ego_pose`` (6 numbers each): what the consensus test warps a message by (on the protocol grid) and the
+    engine's ``reverter_warp`` its reverted map (on the local grid)."""
     rel = relative_transform(np.asarray(sender_pose, dtype=np.float64), np.asarray(ego_pose, dtype=np.float64))
     return bev_affine_theta(rel, spec, spec)
 
