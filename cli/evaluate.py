@@ -138,7 +138,7 @@ def robust(
     split: str = typer.Option("test", help="Split to evaluate on."),
     samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
     noise: List[float] = typer.Option([0.0, 0.4], "--noise", help="Pose-noise sigma(s)."),
-    guard_scenes: int = typer.Option(16, "--guard-scenes", help="Validation scenes each ego's guard is calibrated on (as its "
+    guard_scenes: int = typer.Option(32, "--guard-scenes", help="Validation scenes each ego's guard is calibrated on (as its "
                                      "pack's export does)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise)."),

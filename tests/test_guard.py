@@ -183,3 +183,36 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
     for floors, words in (({"m": float("inf")}, "finite"), ({"": 0.1}, "model_agreement"), ([0.1], "model_agreement")):
         with pytest.raises(ValueError, match=words):
             GuardProfile.from_dict({**profile.to_dict(), "model_agreement": floors}, "pack x")
+
+
+def test_a_models_floor_refuses_misregistered_messages_as_far_as_the_egos_gain_from_clean_ones_affords():
+    from stamp_deploy.export.guard_profile import CLEAN_BUDGET, FLOORS, choose_floor
+
+    clean = np.linspace(0.2, 0.6, 99)  # clean messages agree with the ego; misregistered ones do not
+    wrong = np.linspace(-0.1, 0.15, 99)
+    # a gain the calibration cannot put at risk: the lowest floor that refuses every misregistered message
+    assert choose_floor(clean, wrong, gain=0.001, harmless=False) == min(f for f in FLOORS if f > wrong.max())
+    # misregistered messages that do no harm are never refused for it
+    assert choose_floor(clean, wrong, gain=0.001, harmless=True) == FLOORS[0] == -1.0
+    # an ego that owes its neighbours much: a floor must not refuse more clean messages than the budget allows,
+    # and refusing none of the calibration's is no proof that it refuses none on the road (k + 1 of n + 1)
+    gain = 5 * CLEAN_BUDGET  # a floor may refuse at most a fifth
+    low = np.concatenate([np.full(30, 0.01), clean])  # 30 of 129 clean messages agree little
+    floor = choose_floor(low, wrong, gain=gain, harmless=False)
+    assert (np.sum(low < floor) + 1) / (len(low) + 1) * gain <= CLEAN_BUDGET
+    assert floor == max(f for f in FLOORS if (np.sum(low < f) + 1) / (len(low) + 1) * gain <= CLEAN_BUDGET)
+    assert choose_floor(clean[:20], wrong, gain=22 * CLEAN_BUDGET, harmless=False) == FLOORS[0]  # 1/21 too many
+    # messages that lower the ego even clean may all be refused
+    assert choose_floor(clean, np.linspace(0.0, 0.7, 99), gain=-0.01, harmless=False) == FLOORS[-1] > 1.0
+
+
+def test_a_misregistered_header_is_moved_within_the_threats_range_of_cells():
+    from stamp_deploy.export.guard_profile import MISREGISTRATION_CELLS, misregistered
+
+    rng, pose = np.random.default_rng(0), np.array([10.0, -5.0, 1.5, 0.0, 30.0, 0.0])
+    cell = (PROTO.x_max - PROTO.x_min) / PROTO.height
+    moved = np.array([misregistered(pose, PROTO, rng) for _ in range(200)])
+    d = np.hypot(*(moved[:, :2] - pose[:2]).T) / cell
+    assert MISREGISTRATION_CELLS[0] <= d.min() and d.max() <= MISREGISTRATION_CELLS[1]
+    assert np.array_equal(moved[:, 2:], np.tile(pose[2:], (200, 1)))  # height and angles as sent
+    assert len({np.sign(v).tobytes() for v in moved[:, :2] - pose[:2]}) == 4  # every direction drawn

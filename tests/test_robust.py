@@ -155,3 +155,23 @@ def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_result(fit
         evaluate_robust(rs, scenes[:1], sigmas=(0.0,), checkpoint=ckpt)
     with pytest.raises(ValueError, match="written by another run"):
         evaluate_robust(rs, scenes, sigmas=(0.0, 0.4), checkpoint=ckpt)
+
+
+def test_the_guard_chooses_each_member_models_floor_by_what_its_messages_do_to_the_egos_task(fits, tiny_zoo, monkeypatch):
+    from stamp_deploy.export.guard_profile import FLOORS, MISREGISTRATIONS
+    from stamp_deploy.evaluate.robust import robust_setting
+
+    monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
+    rs = robust_setting(fits=fits, agents=[USER, A4], faults=["shift"], guard_scenes=8, root=tiny_zoo["root"])
+    for ego, guard in rs.guards.items():
+        p = guard.profile
+        assert set(p.model_agreement) == {USER, A4}, ego  # both members' models sent enough messages
+        for ref, floor in p.model_agreement.items():
+            record = p.calibration["model_agreement"][ref]
+            chosen = record["chosen"]
+            assert floor in FLOORS and chosen["metric"] == rs.setting.agents[ego].main_metric
+            assert {"alone", "all", "all_misregistered"} <= set(chosen)
+            assert chosen["misregistered"]["agreements"] >= record["agreements"]  # several headers drawn per message
+            assert MISREGISTRATIONS > 1
+            if floor == FLOORS[0]:
+                assert chosen["refused"]["clean"] == 0.0  # the lowest floor refuses no message

@@ -39,7 +39,7 @@ import torch
 from ..atomic import sha256_bytes, write_bytes
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
-from ..models.runner import noisy_poses, plain_metrics
+from ..models.runner import fuse_predict, noisy_poses, plain_metrics
 from ..runtime.guard import Guard, message_theta
 from ..runtime.trust import FRESHNESS_WINDOW_S, is_fresh
 from ..world.loader import collate_scenes
@@ -88,15 +88,6 @@ class _Tally:
         if reason is not None:
             c["refused"] += 1
             c["by"][reason] = c["by"].get(reason, 0) + 1
-
-
-def _fuse_predict(model, batch, own: torch.Tensor, received: list, ego_pose: np.ndarray):
-    """The ego's prediction fusing ``received`` ((cav, local feature, header pose) each) after its own feature."""
-    keep = [0] + [k for k, _, _ in received]
-    x = torch.cat([own] + [f for _, f, _ in received])
-    poses = np.stack([ego_pose] + [p for _, _, p in received])
-    sub = FeatureBatch.of_agents(batch, keep)
-    return model.predict(model.decode(model.fuse(x, sub, poses))), sub
 
 
 class _Scene:
@@ -167,9 +158,9 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
             tally.reverter_s += time.perf_counter() - t0
             tally.messages += 1
             clean[k] = (msg, local, *_judge(judge, tally, msg, types[k], sc.now))  # (.., .., reason, scores)
-        stamp = _fuse_predict(model, sc.batch, own, [(k, loc, m.pose) for k, (m, loc, _, _) in clean.items()], ego_pose)
+        stamp = fuse_predict(model, sc.batch, own, [(k, loc, m.pose) for k, (m, loc, _, _) in clean.items()], ego_pose)
         kept = [(k, loc, m.pose) for k, (m, loc, why, _) in clean.items() if why is None]
-        guarded = stamp if len(kept) == len(clean) else _fuse_predict(model, sc.batch, own, kept, ego_pose)
+        guarded = stamp if len(kept) == len(clean) else fuse_predict(model, sc.batch, own, kept, ego_pose)
         for k, (m, _, why, scores) in clean.items():
             tally.add(s, CLEAN, False, why, {"scene": sc.si, "ego": ego, "sender": m.sender, "type": types[k], **scores})
         for faulty in [CLEAN] + [f for f in rs.faulty if f != ego]:
@@ -201,8 +192,8 @@ def _faulty_rows(sc: _Scene, ego: str, types, faulty: str, label: str, s: float,
         received.append((k, local, msg.pose))
         if why is None:
             kept.append((k, local, msg.pose))
-    stamp = _fuse_predict(model, sc.batch, own, received, ego_pose)
-    return {"STAMP": stamp, "STAMP + guard": stamp if len(kept) == len(received) else _fuse_predict(model, sc.batch, own, kept, ego_pose)}
+    stamp = fuse_predict(model, sc.batch, own, received, ego_pose)
+    return {"STAMP": stamp, "STAMP + guard": stamp if len(kept) == len(received) else fuse_predict(model, sc.batch, own, kept, ego_pose)}
 
 
 def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:

@@ -17,19 +17,36 @@ what the reference shows, by margins:
   :data:`GAIN_MARGIN_HIGH` above (a factor 1.5);
 * ``min_smoothness``: :data:`SMOOTHNESS_FACTOR` times the smallest reference
   smoothness (white noise has none);
-* ``min_agreement``: the :data:`AGREEMENT_QUANTILE` quantile of the reference
-  agreements less :data:`AGREEMENT_MARGIN` (on the members' traffic; and in
-  ``model_agreement`` the same of each member model's own messages, the floor
-  for a sender whose credential names that model) or
+* ``min_agreement``: the floor for a sender whose model the profile does not
+  know, the :data:`AGREEMENT_QUANTILE` quantile of the reference agreements
+  less :data:`AGREEMENT_MARGIN` (on the members' traffic) or
   :data:`AGREEMENT_MARGIN_ALONE` (on the ego's own reference: on the embedded
   world's test scenes, with the consensus test of profile version 2, the other
   members' messages agreed with each ego by up to 0.15 less than its own
-  reference did at the 2 % quantile; not measured again for version 3). The 10 %
-  quantile, not a rarer one: a clean message that agrees so little with the
-  ego's own view adds little to its fusion (in ``stamp eval robust`` on the
-  embedded world, refusing the quarter of clean messages that agreed least
-  moved no ego's metric down by more than 0.004), while misregistered and
-  replayed maps sit in that tail.
+  reference did at the 2 % quantile; not measured again for version 3);
+* ``model_agreement``: on the members' traffic, each member model's own floor
+  (the floor for a sender whose credential names it), chosen by what that
+  model's messages do to the ego's own task (:func:`choose_floor`). With every
+  neighbour of the calibration scenes running the model, the ego's main metric
+  is measured alone, fusing all its messages, and fusing them all
+  misregistered (:data:`MISREGISTRATIONS` headers per message, each
+  :data:`MISREGISTRATION_CELLS` protocol cells off in a random direction); the
+  agreements of the clean and of the misregistered messages give each floor of
+  :data:`FLOORS` its refusal rates. A floor that refuses a share r of clean
+  messages costs the ego about r times its gain from them; r is estimated by
+  Laplace's rule of succession, so that no floor passes for free only because
+  few calibration messages fell below it, and must keep the cost within
+  :data:`CLEAN_BUDGET`. Of the floors that do, the lowest that refuses the most
+  misregistered messages; none when misregistered messages leave the ego at
+  what it sees alone. The reason: one quantile for every (ego, model) fits none
+  of them. On the embedded world's test scenes, with the 10 % quantile less
+  0.02 for every model, the camera ego lost 0.014 AP@0.5 on clean traffic (it
+  sees little alone, and the LiDAR messages that agree least with its view are
+  those it needs most), while the road-segmentation ego, which gains nothing
+  from a LiDAR detector's messages, ended 0.023 mIoU below what it sees alone
+  under that detector's shifted maps. The consequence: an ego that owes its
+  neighbours most of what it sees (the camera) cannot afford the consensus
+  test on its own view's word; its guard keeps the plausibility tests.
 """
 
 from __future__ import annotations
@@ -40,13 +57,15 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
+from ..models.runner import fuse_predict, plain_metrics
 from ..runtime.guard import GuardProfile, agreement, message_theta, plausibility
 from ..world.loader import collate_scenes
 
-__all__ = ["calibrate_guard", "profile_from", "GUARD_SCENES", "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR",
+__all__ = ["calibrate_guard", "profile_from", "choose_floor", "misregistered", "FLOORS", "CLEAN_BUDGET",
+           "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "GUARD_SCENES", "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR",
            "AGREEMENT_QUANTILE", "AGREEMENT_MARGIN", "AGREEMENT_MARGIN_ALONE", "MODEL_AGREEMENTS", "MIN_OVERLAP"]
 
-GUARD_SCENES = 16  # validation scenes an export calibrates the guard on
+GUARD_SCENES = 32  # validation scenes an export calibrates the guard on
 GAIN_MARGIN_LOW = math.log(8.0)
 GAIN_MARGIN_HIGH = math.log(1.5)
 SMOOTHNESS_FACTOR = 0.5
@@ -55,6 +74,15 @@ AGREEMENT_MARGIN = 0.02
 AGREEMENT_MARGIN_ALONE = 0.15
 MIN_OVERLAP = 0.1
 MODEL_AGREEMENTS = 10  # reference agreements a member model needs for a floor of its own
+# The floors a member model's messages may be judged at, lowest first: every message fused (a correlation is at
+# least -1), ..., none that the consensus test judges (a correlation is at most 1).
+FLOORS = (-1.0, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.12, 0.14, 0.16, 0.18, 0.2, 0.25, 0.3, 0.35,
+          0.4, 0.5, 1.01)
+CLEAN_BUDGET = 0.003  # what a model's floor may cost the ego's main metric on clean traffic (refused share x gain)
+PROTECTION_TOLERANCE = 0.002  # misregistered messages that leave the ego within this of alone do no harm
+DETECTION_TOLERANCE = 0.0  # how much less often than the best affordable floor the floor taken may refuse them
+MISREGISTRATION_CELLS = (4.0, 12.0)  # the threat a floor is chosen against: the header pose this many protocol cells off
+MISREGISTRATIONS = 3  # misregistered headers drawn per calibration message
 
 
 @torch.no_grad()
@@ -63,11 +91,14 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
 
     ``members``: ``{model ref: (agent model, pair)}`` of every member model of the group (this pair's own included
     when its type sends too): their adapters' messages of every CAV are the reference traffic the thresholds are set
-    on, and each model's own agreements give it its own floor. Without them the reference is what the ego alone
-    owns: the protocol model's features and its own adapter's."""
+    on, and each model's floor is chosen by what it costs and saves the ego's task on these scenes
+    (:func:`choose_floor`). Without them the reference is what the ego alone owns: the protocol model's features and
+    its own adapter's."""
     if not scenes:
         raise ValueError("the guard needs at least one calibration scene")
     messages, agreements = [], {}
+    trial = _FloorTrial(agent, pair) if members else None
+    rng = np.random.default_rng(0)
     for scene in scenes:
         batch = collate_scenes([scene])
         poses = batch.lidar_pose.numpy()
@@ -75,42 +106,127 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
         own = adapted[0].numpy()
         if members:
             sent = [(ref, p.adapter(a.encode(batch))) for ref, (a, p) in members.items()]
+            trial.begin(batch, poses, [[misregistered(p, pair.protocol, rng) for p in poses] for _ in range(MISREGISTRATIONS)])
         else:  # no model floors: this reference is not a member model's traffic
             sent = [(None, protocol.encode(batch)), (None, adapted)]
         messages += [m[k].numpy() for _, m in sent for k in range(len(adapted))]
-        for k in range(1, len(adapted)):
-            theta = message_theta(poses[k], poses[0], pair.protocol)
-            for ref, m in sent:
-                a, overlap = agreement(own, m[k].numpy(), theta)
+        for ref, m in sent:
+            for k in range(1, len(adapted)):
+                a, overlap = agreement(own, m[k].numpy(), message_theta(poses[k], poses[0], pair.protocol))
                 if a is not None and overlap >= MIN_OVERLAP:
                     agreements.setdefault(ref, []).append(a)
+            if trial is not None:
+                trial.add(ref, m, own)
     reference = f"the messages of {len(members)} members' adapters" if members else "the protocol model's and the ego's own adapter's messages"
+    chosen = trial.floors({ref: v for ref, v in agreements.items() if ref and len(v) >= MODEL_AGREEMENTS}) if trial else None
     return profile_from(messages, agreements, {"split": split, "scenes": len(scenes), "reference": reference},
-                        AGREEMENT_MARGIN if members else AGREEMENT_MARGIN_ALONE)
+                        AGREEMENT_MARGIN if members else AGREEMENT_MARGIN_ALONE, chosen)
+
+
+def misregistered(pose, spec, rng: np.random.Generator) -> np.ndarray:
+    """``pose`` (6 numbers) moved by :data:`MISREGISTRATION_CELLS` cells of grid ``spec`` (a length drawn in that
+    range, a direction drawn at random): the misregistered header a floor is chosen against."""
+    cell = (spec.x_max - spec.x_min) / spec.height
+    d, phi = rng.uniform(*MISREGISTRATION_CELLS) * cell, rng.uniform(0.0, 2 * math.pi)
+    out = np.asarray(pose, dtype=np.float64).copy()
+    out[:2] += (d * math.cos(phi), d * math.sin(phi))
+    return out
+
+
+def choose_floor(clean: Sequence[float], misplaced: Sequence[float], gain: float, harmless: bool) -> float:
+    """The floor of :data:`FLOORS` for one sender model's messages, from their agreements with the ego on the
+    calibration scenes, ``clean`` (at their true poses) and ``misplaced`` (misregistered headers), what fusing
+    them all gains the ego's main metric over the ego alone (``gain``) and whether fusing them all misregistered
+    leaves the ego at what it sees alone (``harmless``). A floor refusing a share r of clean messages costs the
+    ego about r x gain; r is taken as (k + 1) / (n + 1) for k of the n clean agreements below the floor (Laplace's
+    rule of succession: no floor is free for want of a calibration message below it). The affordable floors cost
+    at most :data:`CLEAN_BUDGET`, the lowest (which refuses nothing) always. Of those, the lowest that refuses the
+    misregistered messages within :data:`DETECTION_TOLERANCE` as often as the best of them; the lowest when
+    misregistered messages do no harm."""
+    if harmless or not len(misplaced):
+        return FLOORS[0]
+    c, m = np.asarray(clean, dtype=np.float64), np.asarray(misplaced, dtype=np.float64)
+    refused = lambda v, f: float(np.mean(v < f)) if len(v) else 0.0  # noqa: E731
+    share = lambda f: (np.sum(c < f) + 1) / (len(c) + 1)  # noqa: E731
+    affordable = [FLOORS[0]] + [f for f in FLOORS[1:] if share(f) * max(gain, 0.0) <= CLEAN_BUDGET]
+    best = max(refused(m, f) for f in affordable)
+    return min(f for f in affordable if refused(m, f) >= best - DETECTION_TOLERANCE)
+
+
+class _FloorTrial:
+    """What each member model's messages do to the ego's task on the calibration scenes (every neighbour running
+    that model, reverted by the ego's reverter): the ego's main metric alone, fusing them all at their true poses
+    and fusing them all misregistered; and their agreements with the ego when misregistered."""
+
+    def __init__(self, agent, pair):
+        self.agent, self.pair = agent, pair
+        self.accs: dict = {}  # (model ref, "clean"|"misplaced") -> metric accumulator
+        self.misplaced: dict = {}  # model ref -> agreements of its misregistered messages
+        self.alone = agent.metric()
+
+    def begin(self, batch, poses, wrong) -> None:
+        """A scene: its batch, true poses and :data:`MISREGISTRATIONS` sets of misregistered ones."""
+        self.batch, self.poses, self.wrong = batch, poses, wrong
+        self.own = self.agent.encode(batch)[0:1]
+        self.agent.update_metric(self.alone, *fuse_predict(self.agent, batch, self.own, [], poses[0]))
+
+    def add(self, ref, sent: torch.Tensor, own_protocol: np.ndarray) -> None:
+        """Model ``ref``'s messages ``sent`` (every CAV's) on this scene."""
+        local = [self.pair.reverter(sent[k : k + 1]) for k in range(1, len(sent))]
+        for kind, sets in (("clean", [self.poses]), ("misplaced", self.wrong)):
+            for poses in sets:
+                received = [(k, local[k - 1], poses[k]) for k in range(1, len(sent))]
+                self.agent.update_metric(self.accs.setdefault((ref, kind), self.agent.metric()),
+                                         *fuse_predict(self.agent, self.batch, self.own, received, self.poses[0]))
+        for poses in self.wrong:
+            for k in range(1, len(sent)):
+                a, overlap = agreement(own_protocol, sent[k].numpy(), message_theta(poses[k], self.poses[0], self.pair.protocol))
+                if a is not None and overlap >= MIN_OVERLAP:
+                    self.misplaced.setdefault(ref, []).append(a)
+
+    def floors(self, agreements: Mapping) -> dict:
+        """``{model ref: (floor, what it measured)}`` for the models of ``agreements`` (their clean agreements)."""
+        key = self.agent.main_metric
+        value = lambda acc: round(float(plain_metrics(acc.compute())[key]), 4)  # noqa: E731
+        alone, out = value(self.alone), {}
+        for ref, clean in sorted(agreements.items()):
+            together, misplaced = value(self.accs[(ref, "clean")]), value(self.accs[(ref, "misplaced")])
+            wrong = self.misplaced.get(ref, [])
+            floor = choose_floor(clean, wrong, together - alone, misplaced >= alone - PROTECTION_TOLERANCE)
+            out[ref] = (floor, {"metric": key, "alone": alone, "all": together, "all_misregistered": misplaced,
+                                "misregistered": {"agreements": len(wrong), **_quantiles(wrong)},
+                                "refused": {"clean": round(float(np.mean(np.asarray(clean) < floor)), 4),
+                                            "misregistered": round(float(np.mean(np.asarray(wrong) < floor)), 4) if wrong else None}})
+        return out
 
 
 def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
-                 agreement_margin: float = AGREEMENT_MARGIN) -> GuardProfile:
+                 agreement_margin: float = AGREEMENT_MARGIN, model_floors: Mapping | None = None) -> GuardProfile:
     """The profile of reference protocol features ``messages`` ((C, H, W) each) and reference ``agreements`` (a
     list, or ``{model ref: list}``: a model with at least :data:`MODEL_AGREEMENTS` of them gets its own floor; the
     key None holds agreements of no model), by the margins above (``agreement_margin`` below the agreements'
-    quantile); ``calibration`` (where they came from) is recorded with their quantiles."""
+    quantile); ``calibration`` (where they came from) is recorded with their quantiles. ``model_floors``: ``{model
+    ref: (floor, what it measured)}`` chosen by the ego's task (:func:`choose_floor`), in place of the models'
+    quantile floors."""
     by_model = agreements if isinstance(agreements, dict) else {None: list(agreements)}
     pooled = [a for v in by_model.values() for a in v]
     spread = np.mean([np.log(m.reshape(m.shape[0], -1).std(1) + 1e-6) for m in messages], axis=0)
     gains, smooths = zip(*(plausibility(m, spread) for m in messages))
     floor = lambda v: round(float(np.quantile(v, AGREEMENT_QUANTILE)) - agreement_margin, 6)  # noqa: E731
     models = {ref: v for ref, v in by_model.items() if ref and len(v) >= MODEL_AGREEMENTS}
+    chosen = dict(model_floors or {})
+    model_floor = {ref: round(float(chosen[ref][0]), 6) if ref in chosen else floor(v) for ref, v in sorted(models.items())}
     return GuardProfile(
         spread=[round(float(v), 6) for v in spread],
         gain_range=[round(min(gains) - GAIN_MARGIN_LOW, 6), round(max(gains) + GAIN_MARGIN_HIGH, 6)],
         min_smoothness=round(SMOOTHNESS_FACTOR * min(smooths), 6),
         min_agreement=floor(pooled) if pooled else -1.0,
         min_overlap=MIN_OVERLAP,
-        model_agreement={ref: floor(v) for ref, v in sorted(models.items())},
+        model_agreement=model_floor,
         calibration={**calibration, "messages": len(messages), "agreements": len(pooled),
                      "gain": _quantiles(gains), "smoothness": _quantiles(smooths), "agreement": _quantiles(pooled),
-                     "model_agreement": {ref: {"agreements": len(v), **_quantiles(v)} for ref, v in sorted(models.items())},
+                     "model_agreement": {ref: {"agreements": len(v), **_quantiles(v), **({"chosen": chosen[ref][1]} if ref in chosen else {})}
+                                         for ref, v in sorted(models.items())},
                      "margins": {"gain_low": GAIN_MARGIN_LOW, "gain_high": GAIN_MARGIN_HIGH, "smoothness_factor": SMOOTHNESS_FACTOR,
                                  "agreement_quantile": AGREEMENT_QUANTILE, "agreement": agreement_margin}},
     )

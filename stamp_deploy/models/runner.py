@@ -10,8 +10,9 @@ import torch
 from ..geometry.pose import PoseNoise
 from ..geometry.warp import resize_features
 from ..world.loader import collate_scenes
+from .agent import FeatureBatch
 
-__all__ = ["noisy_poses", "evaluate_model", "scene_features", "plain_metrics"]
+__all__ = ["noisy_poses", "evaluate_model", "scene_features", "plain_metrics", "fuse_predict"]
 
 
 def scene_features(model, batch, neighbour_model=None) -> torch.Tensor:
@@ -30,6 +31,16 @@ def scene_features(model, batch, neighbour_model=None) -> torch.Tensor:
     mixed = other.clone()
     mixed[egos] = own[egos]
     return mixed
+
+
+def fuse_predict(model, batch, own: torch.Tensor, received: Sequence, ego_pose: np.ndarray):
+    """(The prediction, the agents' batch) of ``model`` on agent 0 of the one-scene ``batch`` fusing ``received``
+    ((agent index, local feature (1, C, H, W), header pose) each) after its own feature ``own`` (1, C, H, W)."""
+    keep = [0] + [k for k, _, _ in received]
+    x = torch.cat([own] + [f for _, f, _ in received])
+    poses = np.stack([ego_pose] + [p for _, _, p in received])
+    sub = FeatureBatch.of_agents(batch, keep)
+    return model.predict(model.decode(model.fuse(x, sub, poses))), sub
 
 
 def noisy_poses(batch, noise: PoseNoise) -> np.ndarray:

@@ -32,7 +32,8 @@ ego can know, in two tests:
    degrees (on the embedded world's test scenes, a LiDAR detector's messages
    agreed with another LiDAR detector ego up to twice as well as a camera's
    did), and one floor for all lets the best-agreeing model's misregistered
-   messages through. Why the protocol space: it is where the members'
+   messages through; each model's floor is chosen at export by what it costs
+   and saves the ego's own task (:mod:`stamp_deploy.export.guard_profile`). Why the protocol space: it is where the members'
    messages are comparable without a reverter's own signature on them, and in
    an exploratory probe on 16 test scenes it separated shifted and wrongly
    posed maps from clean ones better than the reverted maps in the ego's local
