@@ -22,11 +22,14 @@ def demo(
     test_samples: int = typer.Option(40, help="Test scenes of the heterogeneous evaluation."),
     noise: List[float] = typer.Option([0.0, 0.4], "--noise", help="Pose-noise sigma(s)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
+    guard_scenes: Optional[int] = typer.Option(None, "--guard-scenes", min=1, help="Validation scenes each pack's guard "
+                                               "is calibrated on (default: as `stamp export` calibrates it)."),
 ) -> None:
     """The whole product in minutes: fit four pairs, export and verify packs, serve one, evaluate through onnxruntime."""
     from stamp_deploy.demo import run_demo
 
     summary = run_demo(out, train_samples=train_samples, epochs=epochs, test_samples=test_samples, sigmas=tuple(noise), root=root,
+                       **({} if guard_scenes is None else {"guard_scenes": guard_scenes}),
                        say=lambda m: console.print(m, highlight=False, soft_wrap=True), stage=progress_bar)
     console.print(summary["table"])
     w = summary["wall_s"]

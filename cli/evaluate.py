@@ -138,8 +138,8 @@ def robust(
     split: str = typer.Option("test", help="Split to evaluate on."),
     samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
     noise: List[float] = typer.Option([0.0, 0.4], "--noise", help="Pose-noise sigma(s)."),
-    guard_scenes: int = typer.Option(32, "--guard-scenes", help="Validation scenes each ego's guard is calibrated on (as its "
-                                     "pack's export does)."),
+    guard_scenes: Optional[int] = typer.Option(None, "--guard-scenes", min=1, help="Validation scenes each ego's guard is "
+                                               "calibrated on (default: as its pack's export does)."),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
@@ -155,7 +155,8 @@ def robust(
     from stamp_deploy.evaluate.robust import evaluate_robust, robust_checks, robust_markdown, robust_setting
 
     say = lambda m: console.print(m, highlight=False)  # noqa: E731
-    rs = robust_setting(fits=fits, agents=agents, faults=fault, faulty=faulty, guard_scenes=guard_scenes, root=root, seed=seed,
+    rs = robust_setting(fits=fits, agents=agents, faults=fault, faulty=faulty, root=root, seed=seed,
+                        **({} if guard_scenes is None else {"guard_scenes": guard_scenes}),
                         say=say)
     scenes = split_scenes(split, samples, root=root, seed=seed)
     with progress_bar("robustness evaluation", len(scenes)) as advance:

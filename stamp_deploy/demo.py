@@ -33,6 +33,7 @@ from .evaluate.hetero import HeteroSetting, evaluate_hetero
 from .evaluate.packs import engines_for
 from .evaluate.report import hetero_markdown, row_difference
 from .export.agent_pack import agent_parity_report
+from .export.guard_profile import GUARD_SCENES
 from .export.parity import parity_report
 from .pack.integrity import require_intact
 from .world.dataset import first_scenes
@@ -114,11 +115,11 @@ def _verify_agent_pack(agent, say: Callable[[str], None]) -> dict:
 
 
 def _export_and_verify(agents, protocol: str, fits: dict[str, Path], out: Path, root, seed: int,
-                       say: Callable[[str], None]) -> tuple[dict, dict, dict]:
+                       say: Callable[[str], None], guard_scenes: int = GUARD_SCENES) -> tuple[dict, dict, dict]:
     """Step 2: export the packs and one engine per agent, verify them; returns (models, engines, verified)."""
     models = {n: load_model(n) for n in agents}
     engines = engines_for({protocol: fits}, out / "packs", root=root, seed=seed, say=lambda m: None,
-                          agents=models, agents_root=out / "agents")
+                          agents=models, agents_root=out / "agents", guard_scenes=guard_scenes)
     verified = {}
     for name, engine in engines.items():
         pack = next(iter(engine.packs.values()))
@@ -174,8 +175,10 @@ def run_demo(
     seed: int = 0,
     say: Callable[[str], None] | None = None,
     stage: Callable | None = None,
+    guard_scenes: int = GUARD_SCENES,
 ) -> dict:
-    """Run the demo; returns its summary (also written to ``out/demo.json``)."""
+    """Run the demo; returns its summary (also written to ``out/demo.json``). ``guard_scenes``: the validation
+    scenes each pack's guard is calibrated on."""
     say = say or (lambda msg: None)
     out = Path(out)
     t0 = time.perf_counter()
@@ -191,7 +194,7 @@ def run_demo(
 
     say("2/4 exporting and verifying the packs")
     t = time.perf_counter()
-    models, engines, verified = _export_and_verify(agents, protocol, fits, out, root, seed, say)
+    models, engines, verified = _export_and_verify(agents, protocol, fits, out, root, seed, say, guard_scenes)
     timings["export_verify"] = time.perf_counter() - t
 
     say("3/4 serving one vehicle's pack on 127.0.0.1 and calling it as a KServe v2 client")

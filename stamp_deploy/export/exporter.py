@@ -96,17 +96,19 @@ def pack_current(pack_dir: str | Path, fit_dir: str | Path, precision: str = "fp
 
 
 def ensure_pack(fit_dir: str | Path, packs_root: str | Path, agent: str, group: str, precision: str = "fp32",
-                root=None, seed: int = 0, say: Callable[[str], None] | None = None, members: Sequence[str | Path] = ()) -> Path:
+                root=None, seed: int = 0, say: Callable[[str], None] | None = None, members: Sequence[str | Path] = (),
+                guard_scenes: int = GUARD_SCENES) -> Path:
     """``packs_root/GROUP--AGENT``: the pack of the pair in ``fit_dir`` with the models of ``precision``
     (``fp32``, ``fp16`` or ``int8``), exported first when missing or stale (told to ``say``); ``members``: the
-    fit folders of the group's other members, whose messages calibrate the pack's guard."""
+    fit folders of the group's other members, whose messages calibrate the pack's guard on ``guard_scenes``
+    validation scenes."""
     name = default_pack_name(agent, group)
     pack_dir = Path(packs_root) / name
     if not pack_current(pack_dir, fit_dir, precision):
         twins = "" if precision == "fp32" else f" with {precision} twins"
         (say or (lambda msg: None))(f"exporting {fit_dir}{twins} -> {pack_dir}")
         export_pack(fit_dir, pack_dir, name=name, group=group, fp16=precision == "fp16", int8=precision == "int8",
-                    guard_members=members, root=root, seed=seed)
+                    guard_scenes=guard_scenes, guard_members=members, root=root, seed=seed)
     return pack_dir
 
 
