@@ -62,8 +62,8 @@ from ..runtime.guard import GuardProfile, agreement, message_theta, plausibility
 from ..world.loader import collate_scenes
 
 __all__ = ["calibrate_guard", "profile_from", "choose_floor", "misregistered", "FLOORS", "CLEAN_BUDGET",
-           "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "GUARD_SCENES", "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR",
-           "AGREEMENT_QUANTILE", "AGREEMENT_MARGIN", "AGREEMENT_MARGIN_ALONE", "MODEL_AGREEMENTS", "MIN_OVERLAP"]
+           "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "GUARD_SCENES",
+           "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR", "AGREEMENT_QUANTILE", "AGREEMENT_MARGIN", "AGREEMENT_MARGIN_ALONE", "MODEL_AGREEMENTS", "MIN_OVERLAP"]
 
 GUARD_SCENES = 32  # validation scenes an export calibrates the guard on
 GAIN_MARGIN_LOW = math.log(8.0)
@@ -193,10 +193,10 @@ class _FloorTrial:
             together, misplaced = value(self.accs[(ref, "clean")]), value(self.accs[(ref, "misplaced")])
             wrong = self.misplaced.get(ref, [])
             floor = choose_floor(clean, wrong, together - alone, misplaced >= alone - PROTECTION_TOLERANCE)
+            rate = lambda v: round(float(np.mean(np.asarray(v) < floor)), 4) if len(v) else None  # noqa: E731
             out[ref] = (floor, {"metric": key, "alone": alone, "all": together, "all_misregistered": misplaced,
                                 "misregistered": {"agreements": len(wrong), **_quantiles(wrong)},
-                                "refused": {"clean": round(float(np.mean(np.asarray(clean) < floor)), 4),
-                                            "misregistered": round(float(np.mean(np.asarray(wrong) < floor)), 4) if wrong else None}})
+                                "refused": {"clean": rate(clean), "misregistered": rate(wrong)}})
         return out
 
 
@@ -225,7 +225,8 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
         model_agreement=model_floor,
         calibration={**calibration, "messages": len(messages), "agreements": len(pooled),
                      "gain": _quantiles(gains), "smoothness": _quantiles(smooths), "agreement": _quantiles(pooled),
-                     "model_agreement": {ref: {"agreements": len(v), **_quantiles(v), **({"chosen": chosen[ref][1]} if ref in chosen else {})}
+                     "model_agreement": {ref: {"agreements": len(v), **_quantiles(v),
+                                               **({"chosen": chosen[ref][1]} if ref in chosen else {})}
                                          for ref, v in sorted(models.items())},
                      "margins": {"gain_low": GAIN_MARGIN_LOW, "gain_high": GAIN_MARGIN_HIGH, "smoothness_factor": SMOOTHNESS_FACTOR,
                                  "agreement_quantile": AGREEMENT_QUANTILE, "agreement": agreement_margin}},
