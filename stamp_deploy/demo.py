@@ -118,7 +118,7 @@ def _export_and_verify(agents, protocol: str, fits: dict[str, Path], out: Path, 
                        say: Callable[[str], None], guard_scenes: int = GUARD_SCENES) -> tuple[dict, dict, dict]:
     """Step 2: export the packs and one engine per agent, verify them; returns (models, engines, verified)."""
     models = {n: load_model(n) for n in agents}
-    engines = engines_for({protocol: fits}, out / "packs", root=root, seed=seed, say=lambda m: None,
+    engines = engines_for({protocol: fits}, out / "packs", root=root, seed=seed, say=lambda m: say(f"    {m}"),
                           agents=models, agents_root=out / "agents", guard_scenes=guard_scenes)
     verified = {}
     for name, engine in engines.items():

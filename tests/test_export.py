@@ -246,12 +246,13 @@ def test_ensure_pack_exports_only_a_missing_or_stale_pack(fit_dir, tiny_zoo, tmp
     from safetensors.numpy import load_file, save_file
 
     from stamp_deploy.export.exporter import ensure_pack, pack_current
+    from stamp_deploy.export.guard_profile import GUARD_SCENES
 
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
     said: list[str] = []
     kw = dict(root=tiny_zoo["root"], say=said.append)
     d = ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw)
-    assert d == tmp_path / "packs" / f"g--{A4}" and load_manifest(d).group == "g" and said == [f"exporting {fit_dir} -> {d}"]
+    assert d == tmp_path / "packs" / f"g--{A4}" and load_manifest(d).group == "g" and said == [f"exporting {fit_dir} -> {d}; its guard calibrated on {GUARD_SCENES} validation scenes"]
     before = (d / "manifest.json").stat().st_mtime_ns
     assert ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw) == d and len(said) == 1  # current: left as it is
     assert (d / "manifest.json").stat().st_mtime_ns == before
@@ -261,6 +262,6 @@ def test_ensure_pack_exports_only_a_missing_or_stale_pack(fit_dir, tiny_zoo, tmp
     weights = load_file(str(refit / "pair.safetensors"))
     first = next(iter(weights))
     save_file({**weights, first: weights[first] + 1}, str(refit / "pair.safetensors"))
-    assert ensure_pack(refit, tmp_path / "packs", A4, "g", **kw) == d and said[1] == f"exporting {refit} -> {d}"
+    assert ensure_pack(refit, tmp_path / "packs", A4, "g", **kw) == d and said[1].startswith(f"exporting {refit} -> {d};")
     m = load_manifest(d)
     assert m.files[m.source.file] == sha256_file(refit / "pair.safetensors") and pack_current(d, refit)

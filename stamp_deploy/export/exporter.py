@@ -106,7 +106,7 @@ def ensure_pack(fit_dir: str | Path, packs_root: str | Path, agent: str, group: 
     pack_dir = Path(packs_root) / name
     if not pack_current(pack_dir, fit_dir, precision):
         twins = "" if precision == "fp32" else f" with {precision} twins"
-        (say or (lambda msg: None))(f"exporting {fit_dir}{twins} -> {pack_dir}")
+        (say or (lambda msg: None))(f"exporting {fit_dir}{twins} -> {pack_dir}; its guard calibrated on {guard_scenes} validation scenes")
         export_pack(fit_dir, pack_dir, name=name, group=group, fp16=precision == "fp16", int8=precision == "int8",
                     guard_scenes=guard_scenes, guard_members=members, root=root, seed=seed)
     return pack_dir
