@@ -102,19 +102,18 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
     for scene in scenes:
         batch = collate_scenes([scene])
         poses = batch.lidar_pose.numpy()
-        adapted = pair.adapter(agent.encode(batch))
+        local = agent.encode(batch)
+        adapted = pair.adapter(local)
         own = adapted[0].numpy()
         if members:
             sent = [(ref, p.adapter(a.encode(batch))) for ref, (a, p) in members.items()]
-            trial.begin(batch, poses, [[misregistered(p, pair.protocol, rng) for p in poses] for _ in range(MISREGISTRATIONS)])
+            wrong = [[misregistered(p, pair.protocol, rng) for p in poses] for _ in range(MISREGISTRATIONS)]
+            trial.begin(batch, local[0:1], poses, wrong)
         else:  # no model floors: this reference is not a member model's traffic
             sent = [(None, protocol.encode(batch)), (None, adapted)]
         messages += [m[k].numpy() for _, m in sent for k in range(len(adapted))]
         for ref, m in sent:
-            for k in range(1, len(adapted)):
-                a, overlap = agreement(own, m[k].numpy(), message_theta(poses[k], poses[0], pair.protocol))
-                if a is not None and overlap >= MIN_OVERLAP:
-                    agreements.setdefault(ref, []).append(a)
+            agreements.setdefault(ref, []).extend(_agreements(own, m, poses, poses[0], pair.protocol))
             if trial is not None:
                 trial.add(ref, m, own)
     reference = f"the messages of {len(members)} members' adapters" if members else "the protocol model's and the ego's own adapter's messages"
@@ -153,6 +152,17 @@ def choose_floor(clean: Sequence[float], misplaced: Sequence[float], gain: float
     return min(f for f in affordable if refused(m, f) >= best - DETECTION_TOLERANCE)
 
 
+def _agreements(own: np.ndarray, sent: torch.Tensor, poses, ego_pose, spec) -> list[float]:
+    """The agreements with the ego's protocol feature ``own`` of the messages ``sent`` by CAVs 1.. (their header poses
+    ``poses[k]``) that overlap it by at least :data:`MIN_OVERLAP`."""
+    out = []
+    for k in range(1, len(sent)):
+        a, overlap = agreement(own, sent[k].numpy(), message_theta(poses[k], ego_pose, spec))
+        if a is not None and overlap >= MIN_OVERLAP:
+            out.append(a)
+    return out
+
+
 class _FloorTrial:
     """What each member model's messages do to the ego's task on the calibration scenes (every neighbour running
     that model, reverted by the ego's reverter): the ego's main metric alone, fusing them all at their true poses
@@ -164,10 +174,10 @@ class _FloorTrial:
         self.misplaced: dict = {}  # model ref -> agreements of its misregistered messages
         self.alone = agent.metric()
 
-    def begin(self, batch, poses, wrong) -> None:
-        """A scene: its batch, true poses and :data:`MISREGISTRATIONS` sets of misregistered ones."""
-        self.batch, self.poses, self.wrong = batch, poses, wrong
-        self.own = self.agent.encode(batch)[0:1]
+    def begin(self, batch, own: torch.Tensor, poses, wrong) -> None:
+        """A scene: its batch, the ego's local feature ``own`` (1, C, H, W), true poses and :data:`MISREGISTRATIONS`
+        sets of misregistered ones."""
+        self.batch, self.own, self.poses, self.wrong = batch, own, poses, wrong
         self.agent.update_metric(self.alone, *fuse_predict(self.agent, batch, self.own, [], poses[0]))
 
     def add(self, ref, sent: torch.Tensor, own_protocol: np.ndarray) -> None:
@@ -179,10 +189,7 @@ class _FloorTrial:
                 self.agent.update_metric(self.accs.setdefault((ref, kind), self.agent.metric()),
                                          *fuse_predict(self.agent, self.batch, self.own, received, self.poses[0]))
         for poses in self.wrong:
-            for k in range(1, len(sent)):
-                a, overlap = agreement(own_protocol, sent[k].numpy(), message_theta(poses[k], self.poses[0], self.pair.protocol))
-                if a is not None and overlap >= MIN_OVERLAP:
-                    self.misplaced.setdefault(ref, []).append(a)
+            self.misplaced.setdefault(ref, []).extend(_agreements(own_protocol, sent, poses, self.poses[0], self.pair.protocol))
 
     def floors(self, agreements: Mapping) -> dict:
         """``{model ref: (floor, what it measured)}`` for the models of ``agreements`` (their clean agreements)."""
