@@ -29,7 +29,8 @@ def trust(runs: int = typer.Option(200, help="Timed messages per measurement (me
     console.print(f"sign {ms['sign']:.3f} ms; verify {ms['verify']:.3f} ms with the credential cached, "
                   f"{ms['first_verify']:.3f} ms for a new credential; accept (verify, decode, freshness, replay) "
                   f"{ms['accept']:.3f} ms against the plain decode's {ms['decode']:.3f} ms; the guard (before the "
-                  f"revert) {ms['guard']:.3f} ms at the message's shape; on {r['cpu']}", highlight=False, soft_wrap=True)
+                  f"revert) {ms['guard']:.3f} ms per message at the message's shape, in a frame of {r['guard_frame']} "
+                  f"members of as many models; on {r['cpu']}", highlight=False, soft_wrap=True)
     for name, t in r["targets"].items():
         console.print(f"  {name}: {t['measured']} against < {t['target']}: {'met' if t['met'] else 'MISSED'}", highlight=False, soft_wrap=True)
     write_json_report(json_out, r)

@@ -229,14 +229,13 @@ def test_make_check_write_take_scenes_of_ones_own_and_give_what_export_pack_give
     assert not (tmp_path / "steps").exists()
     cmp = check_twin(made, "fp16", loaded, scenes)
     assert cmp["scenes"] == 2 and cmp["tolerance"] == 0.005 and set(cmp) >= {"fp32", "fp16", "abs_difference"}
-    from stamp_deploy.export.guard_profile import GUARD_SCENES, calibrate_guard
+    from stamp_deploy.export.guard_profile import calibrate_guard
 
-    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair,
-                                 first_scenes("val", GUARD_SCENES, root=tiny_zoo["root"])).to_dict()
+    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, first_scenes("val", 4, root=tiny_zoo["root"])).to_dict()
     steps = write_pack(tmp_path / "steps", loaded, made, "steps", "protocol")
-    assert steps.guard is not None and steps.guard["calibration"]["scenes"] == GUARD_SCENES
+    assert steps.guard is not None and steps.guard["calibration"]["scenes"] == 4
     whole = export_pack(fit_dir, tmp_path / "whole", name="steps", fp16=True, golden_samples=1, task_scenes=2,
-                        root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+                        guard_scenes=4, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
     assert steps.model_dump(exclude={"created"}) == whole.model_dump(exclude={"created"})
     for f in whole.files:
         assert (tmp_path / "steps" / f).read_bytes() == (tmp_path / "whole" / f).read_bytes(), f
@@ -246,13 +245,11 @@ def test_ensure_pack_exports_only_a_missing_or_stale_pack(fit_dir, tiny_zoo, tmp
     from safetensors.numpy import load_file, save_file
 
     from stamp_deploy.export.exporter import ensure_pack, pack_current
-    from stamp_deploy.export.guard_profile import GUARD_SCENES
-
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
     said: list[str] = []
-    kw = dict(root=tiny_zoo["root"], say=said.append)
+    kw = dict(root=tiny_zoo["root"], say=said.append, guard_scenes=3)
     d = ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw)
-    assert d == tmp_path / "packs" / f"g--{A4}" and load_manifest(d).group == "g" and said == [f"exporting {fit_dir} -> {d}; its guard calibrated on {GUARD_SCENES} validation scenes"]
+    assert d == tmp_path / "packs" / f"g--{A4}" and load_manifest(d).group == "g" and said == [f"exporting {fit_dir} -> {d}; its guard calibrated on 3 validation scenes"]
     before = (d / "manifest.json").stat().st_mtime_ns
     assert ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw) == d and len(said) == 1  # current: left as it is
     assert (d / "manifest.json").stat().st_mtime_ns == before

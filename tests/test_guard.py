@@ -148,7 +148,8 @@ def test_the_engine_runs_the_packs_guard_and_says_why_it_refused(tmp_path):
 
 def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(tmp_path):
     """Two members send the same disagreeing map; the profile holds a strict floor for one model only: the member
-    whose credential names that model is refused, the other judged by the group's floor and fused."""
+    whose credential names that model is refused, the other judged by the group's floor and fused. With witness
+    floors, the members' messages are each other's witnesses."""
     import torch
 
     from stamp_deploy.pack.signing import generate_keys
@@ -166,15 +167,16 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
     authority, authority_pub = generate_keys(tmp_path / "keys", "authority")
     ego.trust_group("g", authority_pub)
     local, other = smooth_field(rng, LOCAL.shape)[None], smooth_field(rng, LOCAL.shape)[None]
-    wires = []
+    senders = []
     for i, model in enumerate(("random", "strict-model")):
         key, pub = generate_keys(tmp_path / "keys", f"cav-{i + 1}")
         cred = tmp_path / f"cav-{i + 1}.cred"
         cred.write_bytes(issue_credential(authority, pub, f"cav-{i + 1}", "g", "random", "0", 0, 4e9, model=model))
-        sender = Engine(threads=1)
-        sender.load(pack)
-        sender.identify("g", key, cred)
-        wires.append(sender.broadcast("g", other, sender=f"cav-{i + 1}", pose=EGO, timestamp=1.0, codec="fp32").wire)
+        senders.append(Engine(threads=1))
+        senders[-1].load(pack)
+        senders[-1].identify("g", key, cred)
+    send = lambda i, x, t=1.0: senders[i].broadcast("g", x, sender=f"cav-{i + 1}", pose=EGO, timestamp=t, codec="fp32").wire  # noqa: E731
+    wires = [send(0, other), send(1, other)]
     frame = ego.receive_frame(wires, EGO, now=1.0, own=local)
     lenient, strict = frame.verdicts
     assert lenient.accepted and lenient.guard.floor == -1.0 and frame.accepted == [0]
@@ -183,27 +185,87 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
     for floors, words in (({"m": float("inf")}, "finite"), ({"": 0.1}, "model_agreement"), ([0.1], "model_agreement")):
         with pytest.raises(ValueError, match=words):
             GuardProfile.from_dict({**profile.to_dict(), "model_agreement": floors}, "pack x")
+    # with witness floors, the engine judges a frame's messages together: the two members, of two models, send the
+    # same map (which the ego's own view does not confirm), and each vouches for the other; a third map, sent by the
+    # second member beside the first's, confirms nothing, and both are refused
+    witnessed = replace(profile, model_agreement={}, model_witness={"random": 0.9, "strict-model": 0.9})
+    ego = Engine(threads=1, freshness_s=None)
+    ego.load(random_pack(tmp_path / "w", pair, "g--random", "g", guard=witnessed))
+    ego.trust_group("g", authority_pub)
+    both = ego.receive_frame([send(0, other, 2.0), send(1, other, 2.0)], EGO, now=2.0, own=local)
+    assert both.accepted == [0, 1] and all(v.guard.witness > 0.99 > v.guard.agreement for v in both.verdicts)
+    apart = ego.receive_frame([send(0, other, 3.0), send(1, smooth_field(rng, LOCAL.shape)[None], 3.0)], EGO, now=3.0, own=local)
+    assert apart.accepted == [] and [v.reason for v in apart.verdicts] == ["guard:witnesses"] * 2
+    assert apart.verdicts[0].guard.witness_floor == 0.9 and "refused by the guard (witnesses)" in apart.verdicts[0].text
+    alone = ego.receive_frame([send(0, other, 4.0)], EGO, now=4.0, own=local).verdicts[0]
+    assert alone.accepted and alone.guard.witness is None  # no witness: judged by the group's floor (-1)
 
 
 def test_a_models_floor_refuses_misregistered_messages_as_far_as_the_egos_gain_from_clean_ones_affords():
-    from stamp_deploy.export.guard_profile import CLEAN_BUDGET, FLOORS, choose_floor
+    from stamp_deploy.export.guard_profile import CLEAN_BUDGET, FLOORS, choose_floors
 
-    clean = np.linspace(0.2, 0.6, 99)  # clean messages agree with the ego; misregistered ones do not
-    wrong = np.linspace(-0.1, 0.15, 99)
+    unwitnessed = lambda v: [(float(a), None) for a in v]  # noqa: E731 - scores of messages no other model overlaps
+    clean = unwitnessed(np.linspace(0.2, 0.6, 99))  # clean messages agree with the ego; misregistered ones do not
+    wrong = unwitnessed(np.linspace(-0.1, 0.15, 99))
     # a gain the calibration cannot put at risk: the lowest floor that refuses every misregistered message
-    assert choose_floor(clean, wrong, gain=0.001, harmless=False) == min(f for f in FLOORS if f > wrong.max())
+    assert choose_floors(clean, wrong, gain=0.001, harmless=False) == (min(f for f in FLOORS if f > 0.15), None)
     # misregistered messages that do no harm are never refused for it
-    assert choose_floor(clean, wrong, gain=0.001, harmless=True) == FLOORS[0] == -1.0
+    assert choose_floors(clean, wrong, gain=0.001, harmless=True) == (FLOORS[0], None) == (-1.0, None)
     # an ego that owes its neighbours much: a floor must not refuse more clean messages than the budget allows,
     # and refusing none of the calibration's is no proof that it refuses none on the road (k + 1 of n + 1)
     gain = 5 * CLEAN_BUDGET  # a floor may refuse at most a fifth
-    low = np.concatenate([np.full(30, 0.01), clean])  # 30 of 129 clean messages agree little
-    floor = choose_floor(low, wrong, gain=gain, harmless=False)
-    assert (np.sum(low < floor) + 1) / (len(low) + 1) * gain <= CLEAN_BUDGET
-    assert floor == max(f for f in FLOORS if (np.sum(low < f) + 1) / (len(low) + 1) * gain <= CLEAN_BUDGET)
-    assert choose_floor(clean[:20], wrong, gain=22 * CLEAN_BUDGET, harmless=False) == FLOORS[0]  # 1/21 too many
+    low = [(0.01, None)] * 30 + clean  # 30 of 129 clean messages agree little
+    a = np.array([x for x, _ in low])
+    floor, witness = choose_floors(low, wrong, gain=gain, harmless=False)
+    assert witness is None and (np.sum(a < floor) + 1) / (len(a) + 1) * gain <= CLEAN_BUDGET
+    assert floor == max(f for f in FLOORS if (np.sum(a < f) + 1) / (len(a) + 1) * gain <= CLEAN_BUDGET)
+    assert choose_floors(clean[:20], wrong, gain=22 * CLEAN_BUDGET, harmless=False) == (FLOORS[0], None)  # 1/21 too many
     # messages that lower the ego even clean may all be refused
-    assert choose_floor(clean, np.linspace(0.0, 0.7, 99), gain=-0.01, harmless=False) == FLOORS[-1] > 1.0
+    assert choose_floors(clean, unwitnessed(np.linspace(0.0, 0.7, 99)), gain=-0.01, harmless=False)[0] == FLOORS[-1] > 1.0
+
+
+def test_witnesses_give_an_ego_that_sees_little_a_floor_its_gain_affords():
+    """A camera-like ego: its own view agrees little with clean and misregistered messages alike, so no agreement
+    floor is affordable; another model's message over the same cells agrees with the clean ones only."""
+    from stamp_deploy.export.guard_profile import CLEAN_BUDGET, choose_floors
+    from stamp_deploy.runtime.guard import consensus_refusal
+
+    rng = np.random.default_rng(0)
+    own_clean, own_wrong = rng.uniform(-0.05, 0.2, 300), rng.uniform(-0.1, 0.15, 900)
+    clean = [(float(a), float(w)) for a, w in zip(own_clean, rng.uniform(0.15, 0.6, 300))]
+    wrong = [(float(a), float(w)) for a, w in zip(own_wrong, rng.uniform(-0.2, 0.1, 900))]
+    alone = choose_floors([(a, None) for a, _ in clean], [(a, None) for a, _ in wrong], gain=0.4, harmless=False)
+    assert alone == (-1.0, None)  # on its own view's word, every floor refuses too many clean messages
+    floor, witness = choose_floors(clean, wrong, gain=0.4, harmless=False)
+    refused = lambda v: [consensus_refusal(a, 1.0, w, floor, witness, 0.1) for a, w in v]  # noqa: E731
+    assert witness is not None and all(r is None for r in refused(clean))  # 1/301 x 0.4 is within the budget
+    assert 1 / 301 * 0.4 <= CLEAN_BUDGET and np.mean([r == "witnesses" for r in refused(wrong)]) > 0.6
+
+
+def test_a_message_is_believed_when_the_egos_view_or_another_models_message_vouches_for_it(guard):
+    rng = np.random.default_rng(3)
+    scene = smooth_field(rng, PROTO.shape)  # what is there
+    own = smooth_field(rng, PROTO.shape)  # an ego that sees little of it
+    here = message_theta(EGO, EGO, PROTO)
+    witnessed = replace(guard.profile, min_agreement=-1.0, model_witness={"a": 0.5, "b": 0.5})
+    g = Guard(witnessed)
+    right = scene + 0.3 * smooth_field(rng, PROTO.shape)
+    wrong = np.zeros_like(right)
+    wrong[:, :, 4:] = right[:, :, :-4]  # misregistered by four cells
+    other = scene + 0.3 * smooth_field(rng, PROTO.shape)  # another member's map of the same cells
+    ok, witness = g.decide([g.view(right, here, "a"), g.view(other, here, "b")], own)
+    assert ok.accepted and ok.witness > 0.5 and witness.accepted
+    bad, witness = g.decide([g.view(wrong, here, "a"), g.view(other, here, "b")], own)
+    assert bad.reason == "witnesses" and bad.witness < 0.5 and bad.witness_floor == 0.5
+    assert witness.reason == "witnesses"  # each is the other's only witness: the ego's view vouches for neither
+    # a sender of the same model is no independent witness, nor is an implausible message
+    for peer in (g.view(other, here, "a"), g.view(5 * other, here, "b")):
+        alone = g.decide([g.view(wrong, here, "a"), peer], own)[0]
+        assert alone.accepted and alone.witness is None
+    # the ego's own view vouches for a message no witness confirms
+    mine = g.decide([g.view(right, here, "a"), g.view(smooth_field(rng, PROTO.shape), here, "b")], right)[0]
+    assert mine.accepted and mine.agreement > 0.5 > mine.witness
+    assert g.judge(wrong, own, here, "a").accepted  # judged alone, nothing witnesses it: its floor is -1
 
 
 def test_a_misregistered_header_is_moved_within_the_threats_range_of_cells():

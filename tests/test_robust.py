@@ -173,5 +173,9 @@ def test_the_guard_chooses_each_member_models_floor_by_what_its_messages_do_to_t
             assert {"alone", "all", "all_misregistered"} <= set(chosen)
             assert chosen["misregistered"]["agreements"] >= record["agreements"]  # several headers drawn per message
             assert MISREGISTRATIONS > 1
-            if floor == FLOORS[0]:
+            # two member models: each message's witnesses are the other CAVs' messages of the other model
+            assert chosen["witness_floor"] == p.model_witness.get(ref) and chosen["witness_floor"] in (None, *FLOORS)
+            assert chosen["messages"]["misregistered"] == MISREGISTRATIONS * chosen["messages"]["clean"]
+            assert 0 < chosen["witnessed"]["clean"] <= chosen["messages"]["clean"]
+            if floor == FLOORS[0] and ref not in p.model_witness:
                 assert chosen["refused"]["clean"] == 0.0  # the lowest floor refuses no message

@@ -40,11 +40,10 @@ from ..atomic import sha256_bytes, write_bytes
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
 from ..models.runner import fuse_predict, noisy_poses, plain_metrics
-from ..runtime.guard import Guard, message_theta
+from ..runtime.guard import Guard, View, message_theta
 from ..runtime.trust import FRESHNESS_WINDOW_S, is_fresh
 from ..world.loader import collate_scenes
-from ..export.guard_profile import GUARD_SCENES, calibrate_guard
-from ..world.dataset import first_scenes
+from ..export.guard_profile import GUARD_SCENES, calibrate_guard, calibration_scenes
 from .faults import BUILTIN, SCENE_PERIOD_S, FaultContext, Outgoing, resolve_fault
 from .hetero import HeteroSetting, assign_types
 from .setting import hetero_setting
@@ -127,16 +126,26 @@ class _Ego:
     spec: object  # the group's protocol FeatureSpec
 
 
-def _judge(ego: _Ego, tally: _Tally, msg: Outgoing, model: str, now: float) -> tuple[str | None, dict]:
-    """(Why the ego refuses ``msg``, sent by a CAV running ``model`` (what its credential names): ``stale`` or the
-    guard's reason, None when it fuses it; the decision's scores)."""
+def _view(ego: _Ego, msg: Outgoing, model: str, now: float) -> View | None:
+    """The guard's view of ``msg``, sent by a CAV running ``model`` (what its credential names); None when it is older
+    than the freshness window (refused as stale before the guard, as the engine refuses it)."""
     if not is_fresh(msg.timestamp, now):
-        return "stale", {"age_s": now - msg.timestamp}
-    t = time.perf_counter()
-    j = ego.guard.judge(msg.feature[0].numpy(), ego.protocol, message_theta(msg.pose, ego.pose, ego.spec), model)
-    tally.guard_s += time.perf_counter() - t
-    tally.judged += 1
-    return j.reason, {k: v for k, v in j.to_dict().items() if k not in ("accepted", "reason")}
+        return None
+    return ego.guard.view(msg.feature[0].numpy(), message_theta(msg.pose, ego.pose, ego.spec), model)
+
+
+def _decide(ego: _Ego, frame: list[tuple[Outgoing, View | None]], now: float) -> list[tuple[str | None, dict]]:
+    """(Why the ego refuses each message of one frame: ``stale`` or the guard's reason, None when it fuses it; the
+    decision's scores), the fresh ones judged together (each the others' witness)."""
+    judged = iter(ego.guard.decide([v for _, v in frame if v is not None], ego.protocol))
+    out = []
+    for msg, v in frame:
+        if v is None:
+            out.append(("stale", {"age_s": now - msg.timestamp}))
+            continue
+        j = next(judged)
+        out.append((j.reason, {k: x for k, x in j.to_dict().items() if k not in ("accepted", "reason")}))
+    return out
 
 
 def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
@@ -157,11 +166,17 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
             local = reverter(msg.feature)
             tally.reverter_s += time.perf_counter() - t0
             tally.messages += 1
-            clean[k] = (msg, local, *_judge(judge, tally, msg, types[k], sc.now))  # (.., .., reason, scores)
-        stamp = fuse_predict(model, sc.batch, own, [(k, loc, m.pose) for k, (m, loc, _, _) in clean.items()], ego_pose)
-        kept = [(k, loc, m.pose) for k, (m, loc, why, _) in clean.items() if why is None]
+            clean[k] = (msg, local, None)
+        t0 = time.perf_counter()  # the guard's time: every message of a frame viewed and judged from scratch
+        clean = {k: (m, loc, _view(judge, m, types[k], sc.now)) for k, (m, loc, _) in clean.items()}
+        decisions = dict(zip(clean, _decide(judge, [(m, v) for m, _, v in clean.values()], sc.now)))
+        tally.guard_s += time.perf_counter() - t0
+        tally.judged += len(clean)
+        stamp = fuse_predict(model, sc.batch, own, [(k, loc, m.pose) for k, (m, loc, _) in clean.items()], ego_pose)
+        kept = [(k, loc, m.pose) for k, (m, loc, _) in clean.items() if decisions[k][0] is None]
         guarded = stamp if len(kept) == len(clean) else fuse_predict(model, sc.batch, own, kept, ego_pose)
-        for k, (m, _, why, scores) in clean.items():
+        for k, (m, _, _) in clean.items():
+            why, scores = decisions[k]
             tally.add(s, CLEAN, False, why, {"scene": sc.si, "ego": ego, "sender": m.sender, "type": types[k], **scores})
         for faulty in [CLEAN] + [f for f in rs.faulty if f != ego]:
             for label in ([CLEAN] if faulty == CLEAN else rs.faults):
@@ -175,23 +190,26 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
 
 def _faulty_rows(sc: _Scene, ego: str, types, faulty: str, label: str, s: float, clean: dict, judge: _Ego,
                  tally: _Tally) -> dict:
-    """STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``."""
+    """STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``; the guard judges the
+    frame as it arrives (a faulty message is every other message's possible witness)."""
     rs, model = sc.rs, sc.rs.setting.agents[ego]
     reverter, fault, own, ego_pose = rs.pairs()[ego].reverter, rs.faults[label], judge.own, judge.pose
     receiver = Outgoing(sc.protocol(ego, 0), ego_pose, sc.now, "cav-0")  # the ego's own broadcast
-    received, kept = [], []
-    for k, (msg, local, why, _) in clean.items():
+    frame = {}  # k -> (message, local, view), as received
+    for k, (msg, local, view) in clean.items():
         if types[k] == faulty:
             bad = fault(msg, sc.context(faulty, k, receiver))
             if bad is None:
                 continue  # the fault sent nothing
-            local = reverter(bad.feature)
-            why, scores = _judge(judge, tally, bad, faulty, sc.now)
-            tally.add(s, label, True, why, {"scene": sc.si, "ego": ego, "sender": bad.sender, "type": faulty, **scores})
-            msg = bad
-        received.append((k, local, msg.pose))
-        if why is None:
-            kept.append((k, local, msg.pose))
+            msg, local, view = bad, reverter(bad.feature), _view(judge, bad, faulty, sc.now)
+        frame[k] = (msg, local, view)
+    decisions = dict(zip(frame, _decide(judge, [(m, v) for m, _, v in frame.values()], sc.now)))
+    for k, (msg, _, _) in frame.items():
+        if types[k] == faulty:
+            why, scores = decisions[k]
+            tally.add(s, label, True, why, {"scene": sc.si, "ego": ego, "sender": msg.sender, "type": faulty, **scores})
+    received = [(k, local, msg.pose) for k, (msg, local, _) in frame.items()]
+    kept = [(k, local, msg.pose) for k, (msg, local, _) in frame.items() if decisions[k][0] is None]
     stamp = fuse_predict(model, sc.batch, own, received, ego_pose)
     return {"STAMP": stamp, "STAMP + guard": stamp if len(kept) == len(received) else fuse_predict(model, sc.batch, own, kept, ego_pose)}
 
@@ -291,8 +309,9 @@ def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] 
                    say: Callable[[str], None] | None = None) -> RobustSetting:
     """The setting of ``stamp eval robust``: the pairs in ``fits`` (default ``exports/fits/protocol``), the faults
     named (default: every built-in) and each ego's guard, calibrated exactly as its pack's export calibrates it
-    (:func:`~stamp_deploy.export.guard_profile.calibrate_guard` on the first ``guard_scenes`` validation scenes, the
-    reference traffic every member's messages, as a pack exported with the group's fits is)."""
+    (:func:`~stamp_deploy.export.guard_profile.calibrate_guard`, its floor trial on the first ``guard_scenes``
+    validation scenes and the consensus scores on :func:`~stamp_deploy.export.guard_profile.calibration_scenes`,
+    the reference traffic every member's messages, as a pack exported with the group's fits is)."""
     say = say or (lambda msg: None)
     run = hetero_setting(fits=fits, agents=agents, root=root, seed=seed, say=say)
     setting = run.setting
@@ -304,11 +323,11 @@ def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] 
     from ..zoo.registry import load_model
 
     protocol = load_model(next(iter(setting.pairs)))
-    val = first_scenes("val", guard_scenes, root, seed)
+    val = calibration_scenes(guard_scenes, True, root, seed)
     guards, members = {}, {name: (model, pairs[name]) for name, model in setting.agents.items()}
     for name, model in setting.agents.items():
         say(f"guard of {name}: calibrating on the group's messages of {len(val)} validation scenes")
-        guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val, members=members))
+        guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val, members=members, trial_scenes=guard_scenes))
     return RobustSetting(setting, guards, resolved, list(faulty), protocol.eval())
 
 

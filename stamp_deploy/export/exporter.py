@@ -18,7 +18,7 @@ from ..pack.manifest import Manifest, PackError, load_manifest
 from ..runtime.guard import PROFILE_VERSION
 from ..world.dataset import first_scenes
 from .check import check_twin, record_golden_check
-from .guard_profile import GUARD_SCENES, calibrate_guard
+from .guard_profile import GUARD_SCENES, calibrate_guard, calibration_scenes
 from .make import load_fitted_pair, make_pack, make_twin
 from .quantize import calibration_features
 from .write import check_pack_name, check_sign_key, write_pack
@@ -48,8 +48,9 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
     faulty senders is calibrated on ``guard_scenes`` validation scenes
     (:mod:`.guard_profile`) and its profile recorded in the manifest: on the
     messages of this pair and of the group's other members' pairs, the fit
-    folders ``guard_members``, when given; otherwise on the protocol model's
-    and this pair's. The
+    folders ``guard_members``, when given (their consensus scores on
+    :data:`~.guard_profile.SCORE_SCENES` times as many); otherwise on the
+    protocol model's and this pair's. The
     scenes are the embedded world's (``root``, ``seed``), generated where missing.
     """
     stage = stage or (lambda msg: None)
@@ -62,11 +63,10 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
         raise ValueError(f"calib_scenes must be >= 1, got {calib_scenes}")
     test = first_scenes("test", max(golden_samples, task_scenes if fp16 or int8 else 0), root, seed)
     made = make_pack(loaded, test[:golden_samples], stage)
-    if guard_scenes < 1:
-        raise ValueError(f"guard_scenes must be >= 1, got {guard_scenes}")
-    stage(f"guard profile from {guard_scenes} validation scenes")
-    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, first_scenes("val", guard_scenes, root, seed),
-                                 members=_guard_members(loaded, guard_members, zoo)).to_dict()
+    members = _guard_members(loaded, guard_members, zoo)
+    val = calibration_scenes(guard_scenes, bool(members), root, seed)
+    stage(f"guard profile from {len(val)} validation scenes")
+    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, val, members=members, trial_scenes=guard_scenes).to_dict()
     fp32_metrics = None  # measured once, by the first twin's check
     if fp16:
         stage("fp16 twins and their task metric")

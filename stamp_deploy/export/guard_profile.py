@@ -24,29 +24,39 @@ what the reference shows, by margins:
   world's test scenes, with the consensus test of profile version 2, the other
   members' messages agreed with each ego by up to 0.15 less than its own
   reference did at the 2 % quantile; not measured again for version 3);
-* ``model_agreement``: on the members' traffic, each member model's own floor
-  (the floor for a sender whose credential names it), chosen by what that
-  model's messages do to the ego's own task (:func:`choose_floor`). With every
+* ``model_agreement`` and ``model_witness``: on the members' traffic, each
+  member model's own floors (for a sender whose credential names it: the
+  consensus test's, and the witness test's when the model's messages have
+  witnesses), chosen together by what that model's messages do to the ego's own
+  task (:func:`choose_floors`). With every
   neighbour of the calibration scenes running the model, the ego's main metric
   is measured alone, fusing all its messages, and fusing them all
   misregistered (:data:`MISREGISTRATIONS` headers per message, each
-  :data:`MISREGISTRATION_CELLS` protocol cells off in a random direction); the
-  agreements of the clean and of the misregistered messages give each floor of
-  :data:`FLOORS` its refusal rates. A floor that refuses a share r of clean
-  messages costs the ego about r times its gain from them; r is estimated by
-  Laplace's rule of succession, so that no floor passes for free only because
-  few calibration messages fell below it, and must keep the cost within
-  :data:`CLEAN_BUDGET`. Of the floors that do, the lowest that refuses the most
-  misregistered messages; none when misregistered messages leave the ego at
-  what it sees alone. The reason: one quantile for every (ego, model) fits none
+  :data:`MISREGISTRATION_CELLS` protocol cells off in a random direction), on
+  the first ``guard_scenes`` scenes (the trial's). The consensus scores of the clean and
+  of the misregistered messages, on every calibration scene (each message's
+  agreement with the ego, and its witness score against the other CAVs'
+  messages, each CAV running another member model in turn, as the evaluation's
+  traffic does), give each pair of floors of :data:`FLOORS` its refusal rates
+  (by :func:`~stamp_deploy.runtime.guard.consensus_refusal`, the guard's own
+  rule). Floors that refuse a share r of clean messages cost the ego about r
+  times its gain from them; r is estimated by Laplace's rule of succession, so
+  that no floor passes for free only because few calibration messages fell
+  below it, and must keep the cost within :data:`CLEAN_BUDGET`: an ego that
+  gains 0.4 from a model can afford a refusal only on more than 130 of its
+  messages, which is why the scores are gathered on :data:`SCORE_SCENES` times
+  as many scenes as the trial (:func:`calibration_scenes`). Of the floors that do, those that refuse the most misregistered
+  messages, the ones refusing fewest clean messages among them; none when
+  misregistered messages leave the ego at what it sees alone. The reason: one
+  quantile for every (ego, model) fits none
   of them. On the embedded world's test scenes, with the 10 % quantile less
   0.02 for every model, the camera ego lost 0.014 AP@0.5 on clean traffic (it
   sees little alone, and the LiDAR messages that agree least with its view are
   those it needs most), while the road-segmentation ego, which gains nothing
   from a LiDAR detector's messages, ended 0.023 mIoU below what it sees alone
-  under that detector's shifted maps. The consequence: an ego that owes its
-  neighbours most of what it sees (the camera) cannot afford the consensus
-  test on its own view's word; its guard keeps the plausibility tests.
+  under that detector's shifted maps. An ego that owes its neighbours most of
+  what it sees (the camera) cannot afford the consensus test on its own
+  view's word; the witnesses give it a test it can afford.
 """
 
 from __future__ import annotations
@@ -58,14 +68,17 @@ import numpy as np
 import torch
 
 from ..models.runner import fuse_predict, plain_metrics
-from ..runtime.guard import GuardProfile, agreement, message_theta, plausibility
+from ..runtime.guard import GuardProfile, agreement, best_witness, consensus_refusal, message_theta, plausibility, warp_pooled
+from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
 
-__all__ = ["calibrate_guard", "profile_from", "choose_floor", "misregistered", "FLOORS", "CLEAN_BUDGET",
+__all__ = ["calibrate_guard", "profile_from", "choose_floors", "misregistered", "FLOORS", "CLEAN_BUDGET",
            "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "GUARD_SCENES",
+           "SCORE_SCENES", "calibration_scenes",
            "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR", "AGREEMENT_QUANTILE", "AGREEMENT_MARGIN", "AGREEMENT_MARGIN_ALONE", "MODEL_AGREEMENTS", "MIN_OVERLAP"]
 
-GUARD_SCENES = 32  # validation scenes an export calibrates the guard on
+GUARD_SCENES = 32  # validation scenes an export calibrates the guard on (with members: the floor trial's)
+SCORE_SCENES = 3  # with members, the consensus scores are gathered on this many times as many validation scenes
 GAIN_MARGIN_LOW = math.log(8.0)
 GAIN_MARGIN_HIGH = math.log(1.5)
 SMOOTHNESS_FACTOR = 0.5
@@ -85,21 +98,30 @@ MISREGISTRATION_CELLS = (4.0, 12.0)  # the threat a floor is chosen against: the
 MISREGISTRATIONS = 3  # misregistered headers drawn per calibration message
 
 
+def calibration_scenes(guard_scenes: int, members: bool, root=None, seed: int = 0) -> list:
+    """The validation scenes a guard is calibrated on: the first ``guard_scenes``, times :data:`SCORE_SCENES` with
+    the group's ``members`` (the trial is the first ``guard_scenes`` of them)."""
+    if guard_scenes < 1:
+        raise ValueError(f"guard_scenes must be >= 1, got {guard_scenes}")
+    return first_scenes("val", guard_scenes * (SCORE_SCENES if members else 1), root, seed)
+
+
 @torch.no_grad()
-def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val", members: Mapping | None = None) -> GuardProfile:
+def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val", members: Mapping | None = None,
+                    trial_scenes: int | None = None) -> GuardProfile:
     """The guard profile of ``pair`` (``agent``'s, against ``protocol``) from ``scenes`` of ``split``.
 
     ``members``: ``{model ref: (agent model, pair)}`` of every member model of the group (this pair's own included
     when its type sends too): their adapters' messages of every CAV are the reference traffic the thresholds are set
-    on, and each model's floor is chosen by what it costs and saves the ego's task on these scenes
-    (:func:`choose_floor`). Without them the reference is what the ego alone owns: the protocol model's features and
-    its own adapter's."""
+    on, and each model's floors are chosen by what its messages cost and save the ego's task on the first
+    ``trial_scenes`` scenes (None: all) and by their consensus scores on all of them (:func:`choose_floors`). Without them the
+    reference is what the ego alone owns: the protocol model's features and its own adapter's."""
     if not scenes:
         raise ValueError("the guard needs at least one calibration scene")
     messages, agreements = [], {}
     trial = _FloorTrial(agent, pair) if members else None
     rng = np.random.default_rng(0)
-    for scene in scenes:
+    for si, scene in enumerate(scenes):
         batch = collate_scenes([scene])
         poses = batch.lidar_pose.numpy()
         local = agent.encode(batch)
@@ -108,18 +130,21 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
         if members:
             sent = [(ref, p.adapter(a.encode(batch))) for ref, (a, p) in members.items()]
             wrong = [[misregistered(p, pair.protocol, rng) for p in poses] for _ in range(MISREGISTRATIONS)]
-            trial.begin(batch, local[0:1], poses, wrong)
+            trial.scores(dict(sent), own, poses, wrong, si, pair.protocol)
+            if trial_scenes is None or si < trial_scenes:
+                trial.begin(batch, local[0:1], poses, wrong)
+                for ref, m in sent:
+                    trial.add(ref, m)
         else:  # no model floors: this reference is not a member model's traffic
             sent = [(None, protocol.encode(batch)), (None, adapted)]
         messages += [m[k].numpy() for _, m in sent for k in range(len(adapted))]
         for ref, m in sent:
             agreements.setdefault(ref, []).extend(_agreements(own, m, poses, poses[0], pair.protocol))
-            if trial is not None:
-                trial.add(ref, m, own)
     reference = f"the messages of {len(members)} members' adapters" if members else "the protocol model's and the ego's own adapter's messages"
     chosen = trial.floors({ref: v for ref, v in agreements.items() if ref and len(v) >= MODEL_AGREEMENTS}) if trial else None
-    return profile_from(messages, agreements, {"split": split, "scenes": len(scenes), "reference": reference},
-                        AGREEMENT_MARGIN if members else AGREEMENT_MARGIN_ALONE, chosen)
+    calibration = {"split": split, "scenes": len(scenes), "reference": reference,
+                   **({"trial_scenes": min(trial_scenes or len(scenes), len(scenes))} if members else {})}
+    return profile_from(messages, agreements, calibration, AGREEMENT_MARGIN if members else AGREEMENT_MARGIN_ALONE, chosen)
 
 
 def misregistered(pose, spec, rng: np.random.Generator) -> np.ndarray:
@@ -132,24 +157,36 @@ def misregistered(pose, spec, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
-def choose_floor(clean: Sequence[float], misplaced: Sequence[float], gain: float, harmless: bool) -> float:
-    """The floor of :data:`FLOORS` for one sender model's messages, from their agreements with the ego on the
-    calibration scenes, ``clean`` (at their true poses) and ``misplaced`` (misregistered headers), what fusing
-    them all gains the ego's main metric over the ego alone (``gain``) and whether fusing them all misregistered
-    leaves the ego at what it sees alone (``harmless``). A floor refusing a share r of clean messages costs the
-    ego about r x gain; r is taken as (k + 1) / (n + 1) for k of the n clean agreements below the floor (Laplace's
-    rule of succession: no floor is free for want of a calibration message below it). The affordable floors cost
-    at most :data:`CLEAN_BUDGET`, the lowest (which refuses nothing) always. Of those, the lowest that refuses the
-    misregistered messages within :data:`DETECTION_TOLERANCE` as often as the best of them; the lowest when
-    misregistered messages do no harm."""
+def choose_floors(clean: Sequence, misplaced: Sequence, gain: float, harmless: bool) -> tuple[float, float | None]:
+    """(agreement floor, witness floor or None: no witness test) of :data:`FLOORS` for one sender model's messages,
+    from their consensus scores on the calibration scenes, ``clean`` (at their true poses) and ``misplaced``
+    (misregistered headers), each an (agreement with the ego over at least :data:`MIN_OVERLAP` or None, witness
+    score or None) pair; ``gain``, what fusing them all gains the ego's main metric over the ego alone, and
+    ``harmless``, whether fusing them all misregistered leaves the ego at what it sees alone. Floors refusing a
+    share r of clean messages (by :func:`~stamp_deploy.runtime.guard.consensus_refusal`) cost the ego about r x
+    gain; r is taken as (k + 1) / (n + 1) for k of the n clean messages judged (Laplace's rule of succession: no
+    floor is free for want of a calibration message below it). The affordable floors cost at most
+    :data:`CLEAN_BUDGET`, the lowest (which refuse nothing) always. Of those, the ones that refuse misregistered
+    messages within :data:`DETECTION_TOLERANCE` as often as the best of them and, among these, refuse the fewest
+    clean ones (then the lowest); the lowest when misregistered messages do no harm."""
+    lowest = (FLOORS[0], None)
+    clean = [s for s in clean if s[0] is not None or s[1] is not None]
     if harmless or not len(misplaced):
-        return FLOORS[0]
-    c, m = np.asarray(clean, dtype=np.float64), np.asarray(misplaced, dtype=np.float64)
-    refused = lambda v, f: float(np.mean(v < f)) if len(v) else 0.0  # noqa: E731
-    share = lambda f: (np.sum(c < f) + 1) / (len(c) + 1)  # noqa: E731
-    affordable = [FLOORS[0]] + [f for f in FLOORS[1:] if share(f) * max(gain, 0.0) <= CLEAN_BUDGET]
-    best = max(refused(m, f) for f in affordable)
-    return min(f for f in affordable if refused(m, f) >= best - DETECTION_TOLERANCE)
+        return lowest
+    trials = []
+    for w in (None, *FLOORS):
+        for rank, f in enumerate(FLOORS):
+            k = _refusals(clean, f, w)
+            if (f, w) == lowest or (k + 1) / (len(clean) + 1) * max(gain, 0.0) <= CLEAN_BUDGET:
+                trials.append((_refusals(misplaced, f, w) / len(misplaced), k, rank + (0 if w is None else 1 + FLOORS.index(w)), (f, w)))
+    best = max(t[0] for t in trials)
+    return min((t for t in trials if t[0] >= best - DETECTION_TOLERANCE), key=lambda t: (t[1], t[2]))[3]
+
+
+def _refusals(scores: Sequence, floor: float, witness_floor: float | None) -> int:
+    """How many of the (agreement, witness score) pairs ``scores`` the consensus rule refuses at these floors."""
+    return sum(consensus_refusal(a, None if a is None else 1.0, None if witness_floor is None else w, floor,
+                                 -1.0 if witness_floor is None else witness_floor, MIN_OVERLAP) is not None for a, w in scores)
 
 
 def _agreements(own: np.ndarray, sent: torch.Tensor, poses, ego_pose, spec) -> list[float]:
@@ -164,47 +201,78 @@ def _agreements(own: np.ndarray, sent: torch.Tensor, poses, ego_pose, spec) -> l
 
 
 class _FloorTrial:
-    """What each member model's messages do to the ego's task on the calibration scenes (every neighbour running
-    that model, reverted by the ego's reverter): the ego's main metric alone, fusing them all at their true poses
-    and fusing them all misregistered; and their agreements with the ego when misregistered."""
+    """What each member model's messages do to the ego's task on the trial scenes (every neighbour running that
+    model, reverted by the ego's reverter): the ego's main metric alone, fusing them all at their true poses and
+    fusing them all misregistered; and the consensus scores of its messages, clean and misregistered, on every
+    calibration scene."""
 
     def __init__(self, agent, pair):
         self.agent, self.pair = agent, pair
         self.accs: dict = {}  # (model ref, "clean"|"misplaced") -> metric accumulator
-        self.misplaced: dict = {}  # model ref -> agreements of its misregistered messages
+        self.clean: dict = {}  # model ref -> (agreement, witness) of its clean messages
+        self.misplaced: dict = {}  # model ref -> (agreement, witness) of its misregistered messages
         self.alone = agent.metric()
 
     def begin(self, batch, own: torch.Tensor, poses, wrong) -> None:
-        """A scene: its batch, the ego's local feature ``own`` (1, C, H, W), true poses and :data:`MISREGISTRATIONS`
-        sets of misregistered ones."""
+        """A trial scene: its batch, the ego's local feature ``own`` (1, C, H, W), true poses and
+        :data:`MISREGISTRATIONS` sets of misregistered ones."""
         self.batch, self.own, self.poses, self.wrong = batch, own, poses, wrong
         self.agent.update_metric(self.alone, *fuse_predict(self.agent, batch, self.own, [], poses[0]))
 
-    def add(self, ref, sent: torch.Tensor, own_protocol: np.ndarray) -> None:
-        """Model ``ref``'s messages ``sent`` (every CAV's) on this scene."""
+    def add(self, ref, sent: torch.Tensor) -> None:
+        """Model ``ref``'s messages ``sent`` (every CAV's) on this trial scene."""
         local = [self.pair.reverter(sent[k : k + 1]) for k in range(1, len(sent))]
         for kind, sets in (("clean", [self.poses]), ("misplaced", self.wrong)):
             for poses in sets:
                 received = [(k, local[k - 1], poses[k]) for k in range(1, len(sent))]
                 self.agent.update_metric(self.accs.setdefault((ref, kind), self.agent.metric()),
                                          *fuse_predict(self.agent, self.batch, self.own, received, self.poses[0]))
-        for poses in self.wrong:
-            self.misplaced.setdefault(ref, []).extend(_agreements(own_protocol, sent, poses, self.poses[0], self.pair.protocol))
+
+    def scores(self, sent: Mapping, own: np.ndarray, poses, wrong, si: int, spec) -> None:
+        """The consensus scores of every member model's messages on scene ``si`` (``sent``: model ref -> every CAV's
+        messages): against the ego's ``own`` protocol feature, and against witnesses, CAV j running the
+        ((j + si) mod M)-th of the M other member models."""
+        n, refs = len(poses), list(sent)
+        thetas = [message_theta(poses[k], poses[0], spec) for k in range(n)]
+        views = {(ref, k): warp_pooled(sent[ref][k].numpy(), thetas[k]) for ref in refs for k in range(1, n)}
+        for ref in refs:
+            others = [r for r in refs if r != ref]
+            for k in range(1, n):
+                x = sent[ref][k].numpy()
+                witnesses = [views[(others[(j + si) % len(others)], j)] for j in range(1, n) if j != k] if others else []
+                self.clean.setdefault(ref, []).append(_scores(own, x, thetas[k], views[(ref, k)], witnesses))
+                for header in wrong:
+                    theta = message_theta(header[k], poses[0], spec)
+                    self.misplaced.setdefault(ref, []).append(_scores(own, x, theta, warp_pooled(x, theta), witnesses))
 
     def floors(self, agreements: Mapping) -> dict:
-        """``{model ref: (floor, what it measured)}`` for the models of ``agreements`` (their clean agreements)."""
+        """``{model ref: (floor, witness floor or None, what it measured)}`` for the models of ``agreements``."""
         key = self.agent.main_metric
         value = lambda acc: round(float(plain_metrics(acc.compute())[key]), 4)  # noqa: E731
         alone, out = value(self.alone), {}
-        for ref, clean in sorted(agreements.items()):
+        for ref in sorted(agreements):
             together, misplaced = value(self.accs[(ref, "clean")]), value(self.accs[(ref, "misplaced")])
-            wrong = self.misplaced.get(ref, [])
-            floor = choose_floor(clean, wrong, together - alone, misplaced >= alone - PROTECTION_TOLERANCE)
-            rate = lambda v: round(float(np.mean(np.asarray(v) < floor)), 4) if len(v) else None  # noqa: E731
-            out[ref] = (floor, {"metric": key, "alone": alone, "all": together, "all_misregistered": misplaced,
-                                "misregistered": {"agreements": len(wrong), **_quantiles(wrong)},
-                                "refused": {"clean": rate(clean), "misregistered": rate(wrong)}})
+            clean, wrong = self.clean.get(ref, []), self.misplaced.get(ref, [])
+            floor, witness = choose_floors(clean, wrong, together - alone, misplaced >= alone - PROTECTION_TOLERANCE)
+            rate = lambda v: round(_refusals(v, floor, witness) / len(v), 4) if len(v) else None  # noqa: E731
+            witnessed = lambda v: sum(w is not None for _, w in v)  # noqa: E731
+            out[ref] = (floor, witness, {"metric": key, "alone": alone, "all": together, "all_misregistered": misplaced,
+                                         "witness_floor": witness,
+                                         "messages": {"clean": len(clean), "misregistered": len(wrong)},
+                                         "witnessed": {"clean": witnessed(clean), "misregistered": witnessed(wrong)},
+                                         "misregistered": {"agreements": sum(a is not None for a, _ in wrong),
+                                                           **_quantiles(a for a, _ in wrong if a is not None)},
+                                         "witness": {"clean": _quantiles(w for _, w in clean if w is not None),
+                                                     "misregistered": _quantiles(w for _, w in wrong if w is not None)},
+                                         "refused": {"clean": rate(clean), "misregistered": rate(wrong)}})
         return out
+
+
+def _scores(own: np.ndarray, x: np.ndarray, theta, view, witnesses) -> tuple[float | None, float | None]:
+    """(agreement of message ``x`` under header warp ``theta`` with the ego's ``own`` protocol feature, None below
+    :data:`MIN_OVERLAP`; its best witness among ``witnesses``, its pooled warp being ``view``)."""
+    a, overlap = agreement(own, x, theta)
+    return (a if a is not None and overlap >= MIN_OVERLAP else None), best_witness(*view, witnesses, MIN_OVERLAP)
 
 
 def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
@@ -213,8 +281,8 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
     list, or ``{model ref: list}``: a model with at least :data:`MODEL_AGREEMENTS` of them gets its own floor; the
     key None holds agreements of no model), by the margins above (``agreement_margin`` below the agreements'
     quantile); ``calibration`` (where they came from) is recorded with their quantiles. ``model_floors``: ``{model
-    ref: (floor, what it measured)}`` chosen by the ego's task (:func:`choose_floor`), in place of the models'
-    quantile floors."""
+    ref: (floor, witness floor or None, what it measured)}`` chosen by the ego's task (:func:`choose_floors`), in
+    place of the models' quantile floors."""
     by_model = agreements if isinstance(agreements, dict) else {None: list(agreements)}
     pooled = [a for v in by_model.values() for a in v]
     spread = np.mean([np.log(m.reshape(m.shape[0], -1).std(1) + 1e-6) for m in messages], axis=0)
@@ -230,10 +298,11 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
         min_agreement=floor(pooled) if pooled else -1.0,
         min_overlap=MIN_OVERLAP,
         model_agreement=model_floor,
+        model_witness={ref: round(float(chosen[ref][1]), 6) for ref in sorted(models) if ref in chosen and chosen[ref][1] is not None},
         calibration={**calibration, "messages": len(messages), "agreements": len(pooled),
                      "gain": _quantiles(gains), "smoothness": _quantiles(smooths), "agreement": _quantiles(pooled),
                      "model_agreement": {ref: {"agreements": len(v), **_quantiles(v),
-                                               **({"chosen": chosen[ref][1]} if ref in chosen else {})}
+                                               **({"chosen": chosen[ref][2]} if ref in chosen else {})}
                                          for ref, v in sorted(models.items())},
                      "margins": {"gain_low": GAIN_MARGIN_LOW, "gain_high": GAIN_MARGIN_HIGH, "smoothness_factor": SMOOTHNESS_FACTOR,
                                  "agreement_quantile": AGREEMENT_QUANTILE, "agreement": agreement_margin}},

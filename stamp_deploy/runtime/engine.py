@@ -423,8 +423,10 @@ class Engine:
         ``own_protocol`` (the ego's own protocol feature, (1, C', H', W'), as its broadcast computed it) or ``own``
         (the ego's local map, (1, C, H, W), adapted by each message's pack once per frame), the agreement of the
         message, warped by the pose its header claims, with it, against the floor of the model its credential
-        names (the group's floor for an unsigned message); a message it refuses is never reverted (reason
-        ``guard:gain``, ``guard:smoothness`` or ``guard:agreement``) and every verdict carries its scores."""
+        names (the group's floor for an unsigned message), and its witnesses: the frame's other messages of the
+        group, from senders of other models, that pass the plausibility tests; a message it refuses is never
+        reverted (reason ``guard:gain``, ``guard:smoothness``, ``guard:agreement`` or ``guard:witnesses``) and
+        every verdict carries its scores."""
         ego, now = self._ego(ego_pose), self._now(now)
         verdicts: list[Verdict | None] = [None] * len(messages)
         kept: list[tuple[int, Verified, LoadedPack]] = []
@@ -485,23 +487,28 @@ class Engine:
 
     def _guarded(self, kept: list, verdicts: list, ego: np.ndarray, own: np.ndarray | None,
                  own_protocol: np.ndarray | None) -> list:
-        """The authenticated messages' entries the guards of their packs accept; verdicts updated."""
-        out, mine = [], {}
-        for k, v, pack in kept:
+        """The authenticated messages' entries the guards of their packs accept; verdicts updated. A group's messages
+        are judged together: each is the others' witness (:meth:`Guard.decide`)."""
+        by_pack: dict[str, list] = {}
+        for entry in kept:
+            by_pack.setdefault(entry[2].name, []).append(entry)
+        accepted = set()
+        for entries in by_pack.values():
+            pack = entries[0][2]
             if pack.guard is None:
-                out.append((k, v, pack))
+                accepted.update(k for k, _, _ in entries)
                 continue
-            if pack.name not in mine:  # the ego's own protocol feature in this group, once per frame
-                mine[pack.name] = self._own_protocol(pack, own, own_protocol)
-            theta = None if mine[pack.name] is None else message_theta(v.message.pose, ego, pack.protocol_spec)
-            model = None if v.credential is None else v.credential.model  # what the authority admitted it as
-            j = pack.guard.judge(v.message.feature[0], mine[pack.name], theta, model)
-            old = verdicts[k]
-            verdicts[k] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
-                                  text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})", guard=j)
-            if j.accepted:
-                out.append((k, v, pack))
-        return out
+            mine = self._own_protocol(pack, own, own_protocol)  # the ego's own protocol feature in this group
+            views = [pack.guard.view(v.message.feature[0], None if mine is None else message_theta(v.message.pose, ego, pack.protocol_spec),
+                                     None if v.credential is None else v.credential.model)  # what the authority admitted it as
+                     for _, v, _ in entries]
+            for (k, _, _), j in zip(entries, pack.guard.decide(views, mine)):
+                old = verdicts[k]
+                verdicts[k] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
+                                      text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})", guard=j)
+                if j.accepted:
+                    accepted.add(k)
+        return [entry for entry in kept if entry[0] in accepted]
 
     def _own_protocol(self, pack: LoadedPack, own: np.ndarray | None, own_protocol: np.ndarray | None) -> np.ndarray | None:
         """(C', H', W'): the ego's own protocol feature in ``pack``'s group (given, or its local map ``own`` through

@@ -2,7 +2,7 @@
 
 A correctly signed, well-formed message can still carry garbage: a failed
 sensor, a corrupted pack, a compromised member. The guard decides from what the
-ego can know, in two tests:
+ego can know, in three tests:
 
 1. **Plausibility** of the protocol feature (the payload) against the group's
    protocol statistics, measured at export time on real scenes and recorded in
@@ -39,6 +39,30 @@ ego can know, in two tests:
    posed maps from clean ones better than the reverted maps in the ego's local
    space did; what the test catches is measured by ``stamp eval robust``
    (docs/results.md, section robust).
+3. **Witnesses**: the consensus of ROBOSAC is among the collaborators, not
+   only with the ego. Where a message overlaps, inside the ego's grid, the
+   message of another member that runs *another* model (its credential names
+   it; a fault of a model's pack or software is shared by all its senders, so
+   they are no independent witnesses of each other), the two maps' detail is
+   correlated over the cells both cover, as in the consensus test; the
+   message's *witness* score is the best such correlation. A witnessed
+   message is believed when the ego's own view or a witness vouches for it:
+   the better of its agreement and its witness score must reach the sender
+   model's witness floor (an unwitnessed one is judged by the consensus test
+   alone, at that model's agreement floor). An ego that sees little itself (a
+   camera beside LiDAR senders) cannot tell a misregistered LiDAR map from a
+   good one on its own view's word, but two LiDAR maps of the same street
+   agree where both are right: on the embedded world's test scenes, at pose
+   noise 0.4, a clean LiDAR detector's message reached 0.08 or more with the
+   camera's view or a witness, a map shifted 8 cells at most 0.077 (40 scenes,
+   24 witnessed messages of each). Only messages that pass the plausibility
+   tests witness.
+
+A message is judged with the others of its frame (:meth:`Guard.decide`):
+each is first made a :class:`View` (its plausibility scores and its pooled map
+warped into the ego's frame, computed once), then every test reads the views.
+:func:`consensus_refusal` is the one rule the engine, the evaluation and the
+export's calibration apply to the consensus scores.
 
 Thresholds are calibrated at export time on clean messages of real scenes (the
 group members' adapters' features when the export is given the group's fits,
@@ -59,11 +83,11 @@ import numpy as np
 
 from ..geometry.pose import bev_affine_theta, relative_transform
 
-__all__ = ["GuardProfile", "Judgement", "Guard", "plausibility", "agreement", "detail", "warp_map", "message_theta",
-           "DETAIL_CELLS", "PROFILE_VERSION"]
+__all__ = ["GuardProfile", "Judgement", "View", "Guard", "plausibility", "agreement", "detail", "warp_map",
+           "message_theta", "consensus_refusal", "best_witness", "warp_pooled", "DETAIL_CELLS", "PROFILE_VERSION"]
 
 _EPS = 1e-6
-PROFILE_VERSION = 3  # 3: consensus in the protocol space (2: reverted maps against the ego's own view, 1: saliency)
+PROFILE_VERSION = 4  # 4: witnesses (3: consensus in the protocol space; 2: reverted maps against the ego's view; 1: saliency)
 POOL = 2  # the consensus test works on POOL x POOL cell means
 DETAIL_CELLS = 9  # the local mean the consensus test subtracts: over this many cells of each axis (at full resolution)
 
@@ -78,6 +102,7 @@ class GuardProfile:
     min_agreement: float  # refuse below: correlation of the detail of the ego's own protocol feature and the neighbour's, over the overlap
     min_overlap: float = 0.1  # fraction of the ego's grid the neighbour must cover for the consensus test to judge
     model_agreement: dict = field(default_factory=dict)  # sender model (its credential's) -> its own min_agreement
+    model_witness: dict = field(default_factory=dict)  # sender model -> the floor of its witness score (absent: no test)
     calibration: dict = field(default_factory=dict)  # how it was measured: split, scenes, messages, quantiles
     version: int = PROFILE_VERSION  # what the thresholds are thresholds of (:data:`PROFILE_VERSION`)
 
@@ -97,10 +122,13 @@ class GuardProfile:
         band = profile.gain_range
         if not isinstance(band, list) or len(band) != 2:
             raise ValueError(f"{where}: gain_range must be [low, high]")
-        floors = profile.model_agreement
-        if not isinstance(floors, dict) or not all(isinstance(k, str) and k for k in floors):
-            raise ValueError(f"{where}: model_agreement must map model refs to floors")
-        numbers = [*band, profile.min_smoothness, profile.min_agreement, profile.min_overlap, *profile.spread, *floors.values()]
+        floors = []
+        for name in ("model_agreement", "model_witness"):
+            table = getattr(profile, name)
+            if not isinstance(table, dict) or not all(isinstance(k, str) and k for k in table):
+                raise ValueError(f"{where}: {name} must map model refs to floors")
+            floors += list(table.values())
+        numbers = [*band, profile.min_smoothness, profile.min_agreement, profile.min_overlap, *profile.spread, *floors]
         if not profile.spread or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers) or band[0] > band[1]:
             raise ValueError(f"{where}: every threshold and spread must be a finite number, gain_range low <= high")
         return profile
@@ -111,12 +139,14 @@ class Judgement:
     """One message's decision and its scores (None: the test did not run)."""
 
     accepted: bool
-    reason: str | None  # "gain", "smoothness", "agreement", or None when accepted
+    reason: str | None  # "gain", "smoothness", "agreement", "witnesses", or None when accepted
     gain: float
     smoothness: float
     agreement: float | None
     overlap: float | None
     floor: float | None = None  # the agreement floor applied: the sender model's, else the group's
+    witness: float | None = None  # the best agreement with another model's message over their common overlap
+    witness_floor: float | None = None  # the witness floor applied (None: the test did not judge)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -196,21 +226,51 @@ def message_theta(sender_pose, ego_pose, spec) -> np.ndarray:
     return bev_affine_theta(rel, spec, spec)
 
 
+def _correlation(a: np.ndarray, b: np.ndarray, covered: np.ndarray) -> float | None:
+    """The Pearson correlation of the :func:`detail` of two pooled (C, H, W) maps over ``covered`` (None: constant)."""
+    da, db = detail(a, covered), detail(b, covered)
+    da -= da.mean(1, keepdims=True)
+    db -= db.mean(1, keepdims=True)
+    den = math.sqrt(float(np.einsum("ck,ck->", da, da)) * float(np.einsum("ck,ck->", db, db)))
+    return float(np.einsum("ck,ck->", da, db)) / den if den > _EPS else None
+
+
+def _overlap_correlation(a: np.ndarray, b: np.ndarray, covered: np.ndarray) -> tuple[float | None, float]:
+    """(:func:`_correlation` over ``covered``, None with fewer than 4 cells; the covered fraction of the grid)."""
+    return (None if covered.sum() < 4 else _correlation(a, b, covered)), float(covered.mean())
+
+
 def agreement(own: np.ndarray, neighbour: np.ndarray, theta: np.ndarray) -> tuple[float | None, float]:
     """(correlation of the two maps' detail over the overlap or None when constant, overlap fraction) of two
     (C, H, W) protocol features: ``own``, the ego's (its adapter's output), and ``neighbour``, a neighbour's as
     sent, warped into the ego's frame by ``theta`` (2x3, :func:`message_theta` of the pose its header claims). The
     overlap is where the warped map samples the neighbour's grid."""
-    a = _pooled(own)
     b, covered = warp_map(_pooled(neighbour), theta)
-    frac = float(covered.mean())
-    if covered.sum() < 4:
-        return None, frac
-    da, db = detail(a, covered), detail(b, covered)
-    da -= da.mean(1, keepdims=True)
-    db -= db.mean(1, keepdims=True)
-    den = math.sqrt(float(np.einsum("ck,ck->", da, da)) * float(np.einsum("ck,ck->", db, db)))
-    return (float(np.einsum("ck,ck->", da, db)) / den if den > _EPS else None), frac
+    return _overlap_correlation(_pooled(own), b, covered)
+
+
+def consensus_refusal(agree: float | None, overlap: float | None, witness: float | None, floor: float,
+                      witness_floor: float, min_overlap: float) -> str | None:
+    """Why the consensus tests refuse a plausible message, None when they do not. Witnessed (``witness`` not None):
+    "witnesses" when neither its agreement with the ego's view (over an overlap of at least ``min_overlap``) nor
+    its witness score reaches ``witness_floor``; else "agreement" when that agreement is below ``floor``. The one
+    rule the guard and its calibration (:mod:`stamp_deploy.export.guard_profile`) apply."""
+    own = agree if agree is not None and overlap is not None and overlap >= min_overlap else None
+    if witness is not None:
+        return None if max(witness, -math.inf if own is None else own) >= witness_floor else "witnesses"
+    return "agreement" if own is not None and not own >= floor else None
+
+
+@dataclass(frozen=True)
+class View:
+    """One message as the guard sees it: its plausibility scores, the model its sender runs (its credential's; None:
+    unknown), and its pooled protocol map warped into the ego's frame with the cells it covers (None: no pose)."""
+
+    gain: float
+    smoothness: float
+    model: str | None = None
+    warped: np.ndarray | None = None
+    covered: np.ndarray | None = None
 
 
 class Guard:
@@ -220,26 +280,75 @@ class Guard:
         self.profile = profile
         self._spread = np.asarray(profile.spread, dtype=np.float32)
 
-    def judge(self, protocol_bev: np.ndarray, own: np.ndarray | None = None, theta: np.ndarray | None = None,
-              model: str | None = None) -> Judgement:
-        """Decide on one message: its (C', H', W') protocol feature, and (for the consensus test) the ego's own
-        protocol feature ``own`` (C', H', W') with ``theta``, the 2x3 warp of the message into the ego's frame (the
-        :func:`message_theta` of the pose its header claims). ``model``: the model the sender runs, as its credential
-        names it; its messages must reach that model's floor when the profile has one, else the group's."""
-        p = self.profile
+    def view(self, protocol_bev: np.ndarray, theta: np.ndarray | None = None, model: str | None = None) -> View:
+        """The :class:`View` of one message: its (C', H', W') protocol feature, ``theta`` the 2x3 warp into the ego's
+        frame (the :func:`message_theta` of the pose its header claims; None: no consensus tests) and ``model`` the
+        model its credential names."""
         x = np.asarray(protocol_bev)
         if x.ndim != 3 or x.shape[0] != len(self._spread):
             raise ValueError(f"guard: protocol feature of shape {list(x.shape)}, the profile has {len(self._spread)} channels")
         gain, smooth = plausibility(x, self._spread)
-        if own is not None and np.shape(own) != x.shape:
-            raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, the message {list(x.shape)}")
-        agree, overlap = (None, None) if own is None or theta is None else agreement(own, x, theta)
-        reason = None
-        if not p.gain_range[0] <= gain <= p.gain_range[1]:
-            reason = "gain"
-        elif not smooth >= p.min_smoothness:
-            reason = "smoothness"
-        floor = p.model_agreement.get(model, p.min_agreement) if isinstance(model, str) else p.min_agreement
-        if reason is None and agree is not None and overlap >= p.min_overlap and not agree >= floor:
-            reason = "agreement"
-        return Judgement(reason is None, reason, gain, smooth, agree, overlap, None if agree is None else floor)
+        warped, covered = (None, None) if theta is None else warp_pooled(x, theta)
+        return View(gain, smooth, model if isinstance(model, str) and model else None, warped, covered)
+
+    def decide(self, views: list[View], own: np.ndarray | None = None) -> list[Judgement]:
+        """The judgements of one frame's messages (their :meth:`view`), with the ego's own protocol feature ``own``
+        (C', H', W'; None: no consensus with the ego's view): each message's witnesses are the others that pass the
+        plausibility tests and whose senders run another known model."""
+        mine = None if own is None else _pooled(own)
+        for v in views:
+            if mine is not None and v.warped is not None and mine.shape != v.warped.shape:
+                raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
+                                 f"a message pools to {list(v.warped.shape)} (the ego's {list(mine.shape)})")
+        plausible = [self._implausible(v) is None for v in views]
+        return [self._judge(i, views, plausible, mine) for i in range(len(views))]
+
+    def judge(self, protocol_bev: np.ndarray, own: np.ndarray | None = None, theta: np.ndarray | None = None,
+              model: str | None = None) -> Judgement:
+        """Decide on one message alone (no witnesses): its (C', H', W') protocol feature, and (for the consensus test)
+        the ego's own protocol feature ``own`` (C', H', W') with ``theta``, the 2x3 warp of the message into the ego's
+        frame (the :func:`message_theta` of the pose its header claims). ``model``: the model the sender runs, as its
+        credential names it; its messages must reach that model's floor when the profile has one, else the group's."""
+        if own is not None and np.shape(own) != np.shape(protocol_bev):
+            raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
+                             f"the message {list(np.shape(protocol_bev))}")
+        return self.decide([self.view(protocol_bev, theta, model)], own)[0]
+
+    def _implausible(self, v: View) -> str | None:
+        p = self.profile
+        if not p.gain_range[0] <= v.gain <= p.gain_range[1]:
+            return "gain"
+        return None if v.smoothness >= p.min_smoothness else "smoothness"
+
+    def _judge(self, i: int, views: list[View], plausible: list[bool], mine: np.ndarray | None) -> Judgement:
+        p, v = self.profile, views[i]
+        agree, overlap = (None, None) if mine is None or v.warped is None else _overlap_correlation(mine, v.warped, v.covered)
+        floor = p.model_agreement.get(v.model, p.min_agreement) if v.model else p.min_agreement
+        witness_floor = p.model_witness.get(v.model) if v.model else None
+        witness = None
+        if witness_floor is not None and v.warped is not None:
+            others = [w for j, w in enumerate(views) if j != i and plausible[j] and w.model and w.model != v.model
+                      and w.warped is not None]
+            witness = best_witness(v.warped, v.covered, [(w.warped, w.covered) for w in others], p.min_overlap)
+        reason = self._implausible(v) or consensus_refusal(agree, overlap, witness, floor, -1.0 if witness_floor is None
+                                                           else witness_floor, p.min_overlap)
+        return Judgement(reason is None, reason, v.gain, v.smoothness, agree, overlap, None if agree is None else floor,
+                         witness, None if witness is None else witness_floor)
+
+
+def warp_pooled(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A (C, H, W) protocol feature pooled as the consensus tests pool it and warped by ``theta`` (2x3) into the
+    ego's frame, with the cells it covers: what :func:`best_witness` compares."""
+    return warp_map(_pooled(x), theta)
+
+
+def best_witness(warped: np.ndarray, covered: np.ndarray, witnesses, min_overlap: float) -> float | None:
+    """The best :func:`_correlation` of one pooled, warped message ``warped`` (its ``covered`` cells) with the
+    ``witnesses`` ((warped, covered) each, in the same frame) over the cells both cover, among those that cover at
+    least ``min_overlap`` of the grid together; None without one."""
+    best = None
+    for other, theirs in witnesses:
+        r, frac = _overlap_correlation(warped, other, covered & theirs)
+        if r is not None and frac >= min_overlap and (best is None or r > best):
+            best = r
+    return best

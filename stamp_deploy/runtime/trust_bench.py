@@ -14,9 +14,10 @@ otherwise, with keys and a credential made in memory
   ``verify``, the decode of the message, its header against the credential, freshness and the replay cache;
 * ``decode``: the plain decode of the unsigned message, for comparison;
 * ``bytes_added``: what the signed envelope adds (credential and signature);
-* ``guard``: :meth:`~stamp_deploy.runtime.guard.Guard.judge` of the message's feature against the ego's own
-  protocol feature, warped by a header pose 3 m and 7 degrees off the ego's: the per-message guard before the
-  revert (plausibility and consensus), to set beside the reverter's time of ``stamp bench frame``.
+* ``guard``: the guard's decision per message of a frame of :data:`GUARD_FRAME` messages from senders of as many
+  models (:meth:`~stamp_deploy.runtime.guard.Guard.decide` after each message's view), each warped by a header pose a
+  few metres and degrees off the ego's: plausibility, consensus with the ego's own protocol feature and witnesses,
+  before the revert, to set beside the reverter's time of ``stamp bench frame``.
 
 Times are medians over ``runs`` (``first_runs`` for ``first_verify``), in
 milliseconds, on the CPU named in the report.
@@ -41,15 +42,22 @@ __all__ = ["PAPER_MESSAGE", "trust_bench"]
 PAPER_MESSAGE = (1, 64, 64, 64)  # the paper's protocol feature map on the wire
 BENCH_MODEL = "agent1-lidar-voxel-attn-det"  # a zoo agent's ref: the credential's model, as long as the zoo's names
 TARGETS = {"sign_ms": 1.0, "verify_ms": 1.0, "bytes_added": 300}
+GUARD_FRAME = 3  # messages of a frame the guard's time is measured on (each from another model: every test runs)
 
 
-def _guard_ms(feature: np.ndarray, runs: int) -> float:
-    """Median ms of one guard decision with its consensus test (a profile that accepts everything: every test runs)."""
-    own = feature.astype(np.float32) + np.random.default_rng(1).standard_normal(feature.shape, dtype=np.float32)
+def _guard_ms(feature: np.ndarray, runs: int, frame: int = GUARD_FRAME) -> float:
+    """Median ms per message of the guard's decision on a frame of ``frame`` messages of as many models (each the
+    others' witness), every test run (a profile that accepts everything): their views, then :meth:`Guard.decide`."""
+    rng = np.random.default_rng(1)
+    own = feature.astype(np.float32) + rng.standard_normal(feature.shape, dtype=np.float32)
     c, h, w = feature.shape
-    theta = message_theta([3.0, 1.0, 0, 0, 7.0, 0], [0.0] * 6, FeatureSpec(c, h, w, -0.2 * h, -0.2 * w, 0.2 * h, 0.2 * w))
-    guard = Guard(GuardProfile(spread=[0.0] * c, gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0))
-    return _median_ms(lambda i: guard.judge(feature, own, theta), runs)
+    spec = FeatureSpec(c, h, w, -0.2 * h, -0.2 * w, 0.2 * h, 0.2 * w)
+    thetas = [message_theta([3.0 + i, 1.0 - i, 0, 0, 7.0 * (i + 1), 0], [0.0] * 6, spec) for i in range(frame)]
+    models = [f"model-{i}" for i in range(frame)]
+    guard = Guard(GuardProfile(spread=[0.0] * c, gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0,
+                               model_witness={m: -1.0 for m in models}))
+    judge = lambda i: guard.decide([guard.view(feature, t, m) for t, m in zip(thetas, models)], own)  # noqa: E731
+    return _median_ms(judge, runs) / frame
 
 
 def _median_ms(fn: Callable[[int], object], runs: int) -> float:
@@ -102,6 +110,7 @@ def trust_bench(runs: int = 200, first_runs: int = 50, shape: tuple[int, ...] = 
         "credential_bytes": len(credential),
         "runs": runs,
         "first_runs": first_runs,
+        "guard_frame": GUARD_FRAME,
         "ms": {
             "sign": _median_ms(lambda i: identity.sign(wires[i]), runs),
             "verify": _median_ms(lambda i: trust.authenticate(signed[i], t0 + i * 1e-3), runs),
