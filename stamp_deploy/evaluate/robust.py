@@ -327,7 +327,8 @@ def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] 
     guards, members = {}, {name: (model, pairs[name]) for name, model in setting.agents.items()}
     for name, model in setting.agents.items():
         say(f"guard of {name}: calibrating on the group's messages of {len(val)} validation scenes")
-        guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val, members=members, trial_scenes=guard_scenes))
+        guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val, members=members,
+                                             trial_scenes=guard_scenes))
     return RobustSetting(setting, guards, resolved, list(faulty), protocol.eval())
 
 

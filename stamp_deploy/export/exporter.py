@@ -66,7 +66,8 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
     members = _guard_members(loaded, guard_members, zoo)
     val = calibration_scenes(guard_scenes, bool(members), root, seed)
     stage(f"guard profile from {len(val)} validation scenes")
-    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, val, members=members, trial_scenes=guard_scenes).to_dict()
+    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, val, members=members,
+                                 trial_scenes=guard_scenes).to_dict()
     fp32_metrics = None  # measured once, by the first twin's check
     if fp16:
         stage("fp16 twins and their task metric")

@@ -174,11 +174,11 @@ def choose_floors(clean: Sequence, misplaced: Sequence, gain: float, harmless: b
     if harmless or not len(misplaced):
         return lowest
     trials = []
-    for w in (None, *FLOORS):
+    for wrank, w in enumerate((None, *FLOORS)):
         for rank, f in enumerate(FLOORS):
             k = _refusals(clean, f, w)
             if (f, w) == lowest or (k + 1) / (len(clean) + 1) * max(gain, 0.0) <= CLEAN_BUDGET:
-                trials.append((_refusals(misplaced, f, w) / len(misplaced), k, rank + (0 if w is None else 1 + FLOORS.index(w)), (f, w)))
+                trials.append((_refusals(misplaced, f, w) / len(misplaced), k, rank + wrank, (f, w)))
     best = max(t[0] for t in trials)
     return min((t for t in trials if t[0] >= best - DETECTION_TOLERANCE), key=lambda t: (t[1], t[2]))[3]
 
@@ -298,7 +298,8 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
         min_agreement=floor(pooled) if pooled else -1.0,
         min_overlap=MIN_OVERLAP,
         model_agreement=model_floor,
-        model_witness={ref: round(float(chosen[ref][1]), 6) for ref in sorted(models) if ref in chosen and chosen[ref][1] is not None},
+        model_witness={ref: round(float(chosen[ref][1]), 6) for ref in sorted(models)
+                       if ref in chosen and chosen[ref][1] is not None},
         calibration={**calibration, "messages": len(messages), "agreements": len(pooled),
                      "gain": _quantiles(gains), "smoothness": _quantiles(smooths), "agreement": _quantiles(pooled),
                      "model_agreement": {ref: {"agreements": len(v), **_quantiles(v),

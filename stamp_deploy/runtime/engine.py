@@ -499,8 +499,9 @@ class Engine:
                 accepted.update(k for k, _, _ in entries)
                 continue
             mine = self._own_protocol(pack, own, own_protocol)  # the ego's own protocol feature in this group
-            views = [pack.guard.view(v.message.feature[0], None if mine is None else message_theta(v.message.pose, ego, pack.protocol_spec),
-                                     None if v.credential is None else v.credential.model)  # what the authority admitted it as
+            views = [pack.guard.view(v.message.feature[0],
+                                     None if mine is None else message_theta(v.message.pose, ego, pack.protocol_spec),
+                                     None if v.credential is None else v.credential.model)  # as the authority admitted it
                      for _, v, _ in entries]
             for (k, _, _), j in zip(entries, pack.guard.decide(views, mine)):
                 old = verdicts[k]
