@@ -52,11 +52,12 @@ ego can know, in three tests:
    alone, at that model's agreement floor). An ego that sees little itself (a
    camera beside LiDAR senders) cannot tell a misregistered LiDAR map from a
    good one on its own view's word, but two LiDAR maps of the same street
-   agree where both are right: on the embedded world's test scenes, at pose
-   noise 0.4, a clean LiDAR detector's message reached 0.08 or more with the
-   camera's view or a witness, a map shifted 8 cells at most 0.077 (40 scenes,
-   24 witnessed messages of each). Only messages that pass the plausibility
-   tests witness.
+   agree where both are right: in a probe on 40 of the embedded world's test
+   scenes at pose noise 0.4, the witness score of a clean LiDAR detector's
+   message beside the camera had median 0.33, that of the same map shifted
+   by 8 cells 0.07 (the tails overlap: what the camera's floors catch is
+   measured by ``stamp eval robust``). Only messages that pass the
+   plausibility tests witness.
 
 A message is judged with the others of its frame (:meth:`Guard.decide`):
 each is first made a :class:`View` (its plausibility scores and its pooled map
