@@ -33,8 +33,8 @@ what the reference shows, by margins:
   is measured alone, fusing all its messages, and fusing them all
   misregistered (:data:`MISREGISTRATIONS` headers per message, each
   :data:`MISREGISTRATION_CELLS` protocol cells off in a random direction), on
-  the first ``guard_scenes`` scenes (the trial's). The consensus scores of the clean and
-  of the misregistered messages, on every calibration scene (each message's
+  the first ``guard_scenes`` scenes (the trial's). The consensus scores of the
+  clean and of the misregistered messages, on every calibration scene (each message's
   agreement with the ego, and its witness score against the other CAVs'
   messages, each CAV running another member model in turn, as the evaluation's
   traffic does), give each pair of floors of :data:`FLOORS` its refusal rates
@@ -45,11 +45,11 @@ what the reference shows, by margins:
   below it, and must keep the cost within :data:`CLEAN_BUDGET`: an ego that
   gains 0.4 from a model can afford a refusal only on more than 130 of its
   messages, which is why the scores are gathered on :data:`SCORE_SCENES` times
-  as many scenes as the trial (:func:`calibration_scenes`). Of the floors that do, those that refuse the most misregistered
-  messages, the ones refusing fewest clean messages among them; none when
-  misregistered messages leave the ego at what it sees alone. The reason: one
-  quantile for every (ego, model) fits none
-  of them. On the embedded world's test scenes, with the 10 % quantile less
+  as many scenes as the trial (:func:`calibration_scenes`). Of the floors that
+  do, those that refuse the most misregistered messages, the ones refusing
+  fewest clean messages among them; none when misregistered messages leave the
+  ego at what it sees alone. The reason: one quantile for every (ego, model)
+  fits none of them. On the embedded world's test scenes, with the 10 % quantile less
   0.02 for every model, the camera ego lost 0.014 AP@0.5 on clean traffic (it
   sees little alone, and the LiDAR messages that agree least with its view are
   those it needs most), while the road-segmentation ego, which gains nothing
