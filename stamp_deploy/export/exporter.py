@@ -18,7 +18,7 @@ from ..pack.manifest import Manifest, PackError, load_manifest
 from ..runtime.guard import PROFILE_VERSION
 from ..world.dataset import first_scenes
 from .check import check_twin, record_golden_check
-from .guard_profile import GUARD_SCENES, calibrate_guard, calibration_scenes
+from .guard_profile import GUARD_SCENES, SCORE_SCENES, calibrate_guard, calibration_scenes
 from .make import load_fitted_pair, make_pack, make_twin
 from .quantize import calibration_features
 from .write import check_pack_name, check_sign_key, write_pack
@@ -107,7 +107,9 @@ def ensure_pack(fit_dir: str | Path, packs_root: str | Path, agent: str, group: 
     pack_dir = Path(packs_root) / name
     if not pack_current(pack_dir, fit_dir, precision):
         twins = "" if precision == "fp32" else f" with {precision} twins"
-        (say or (lambda msg: None))(f"exporting {fit_dir}{twins} -> {pack_dir}; its guard calibrated on {guard_scenes} validation scenes")
+        scores = f" (the consensus scores on {guard_scenes * SCORE_SCENES})" if members else ""
+        (say or (lambda msg: None))(f"exporting {fit_dir}{twins} -> {pack_dir}; its guard calibrated on {guard_scenes} "
+                                    f"validation scenes{scores}")
         export_pack(fit_dir, pack_dir, name=name, group=group, fp16=precision == "fp16", int8=precision == "int8",
                     guard_scenes=guard_scenes, guard_members=members, root=root, seed=seed)
     return pack_dir
