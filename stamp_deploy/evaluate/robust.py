@@ -166,9 +166,9 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
             local = reverter(msg.feature)
             tally.reverter_s += time.perf_counter() - t0
             tally.messages += 1
-            clean[k] = (msg, local, None)
+            clean[k] = (msg, local)
         t0 = time.perf_counter()  # the guard's time: every message of a frame viewed and judged from scratch
-        clean = {k: (m, loc, _view(judge, m, types[k], sc.now)) for k, (m, loc, _) in clean.items()}
+        clean = {k: (m, loc, _view(judge, m, types[k], sc.now)) for k, (m, loc) in clean.items()}
         decisions = dict(zip(clean, _decide(judge, [(m, v) for m, _, v in clean.values()], sc.now)))
         tally.guard_s += time.perf_counter() - t0
         tally.judged += len(clean)

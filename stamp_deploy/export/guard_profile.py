@@ -68,7 +68,8 @@ import numpy as np
 import torch
 
 from ..models.runner import fuse_predict, plain_metrics
-from ..runtime.guard import GuardProfile, agreement, best_witness, consensus_refusal, message_theta, plausibility, warp_pooled
+from ..runtime.guard import (GuardProfile, agreement, best_witness, consensus_refusal, message_theta, overlap_correlation,
+                             plausibility, pooled, warp_pooled)
 from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
 
@@ -138,8 +139,11 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
         else:  # no model floors: this reference is not a member model's traffic
             sent = [(None, protocol.encode(batch)), (None, adapted)]
         messages += [m[k].numpy() for _, m in sent for k in range(len(adapted))]
-        for ref, m in sent:
-            agreements.setdefault(ref, []).extend(_agreements(own, m, poses, poses[0], pair.protocol))
+        if not members:
+            for ref, m in sent:
+                agreements.setdefault(ref, []).extend(_agreements(own, m, poses, poses[0], pair.protocol))
+    if members:  # the members' clean agreements, as the trial scored them
+        agreements = {ref: [a for a, _ in scores if a is not None] for ref, scores in trial.clean.items()}
     reference = f"the messages of {len(members)} members' adapters" if members else "the protocol model's and the ego's own adapter's messages"
     chosen = trial.floors({ref: v for ref, v in agreements.items() if ref and len(v) >= MODEL_AGREEMENTS}) if trial else None
     calibration = {"split": split, "scenes": len(scenes), "reference": reference,
@@ -232,7 +236,7 @@ class _FloorTrial:
         """The consensus scores of every member model's messages on scene ``si`` (``sent``: model ref -> every CAV's
         messages): against the ego's ``own`` protocol feature, and against witnesses, CAV j running the
         ((j + si) mod M)-th of the M other member models."""
-        n, refs = len(poses), list(sent)
+        n, refs, mine = len(poses), list(sent), pooled(own)
         thetas = [message_theta(poses[k], poses[0], spec) for k in range(n)]
         views = {(ref, k): warp_pooled(sent[ref][k].numpy(), thetas[k]) for ref in refs for k in range(1, n)}
         for ref in refs:
@@ -240,10 +244,10 @@ class _FloorTrial:
             for k in range(1, n):
                 x = sent[ref][k].numpy()
                 witnesses = [views[(others[(j + si) % len(others)], j)] for j in range(1, n) if j != k] if others else []
-                self.clean.setdefault(ref, []).append(_scores(own, x, thetas[k], views[(ref, k)], witnesses))
+                self.clean.setdefault(ref, []).append(_scores(mine, views[(ref, k)], witnesses))
                 for header in wrong:
-                    theta = message_theta(header[k], poses[0], spec)
-                    self.misplaced.setdefault(ref, []).append(_scores(own, x, theta, warp_pooled(x, theta), witnesses))
+                    view = warp_pooled(x, message_theta(header[k], poses[0], spec))
+                    self.misplaced.setdefault(ref, []).append(_scores(mine, view, witnesses))
 
     def floors(self, agreements: Mapping) -> dict:
         """``{model ref: (floor, witness floor or None, what it measured)}`` for the models of ``agreements``."""
@@ -268,10 +272,10 @@ class _FloorTrial:
         return out
 
 
-def _scores(own: np.ndarray, x: np.ndarray, theta, view, witnesses) -> tuple[float | None, float | None]:
-    """(agreement of message ``x`` under header warp ``theta`` with the ego's ``own`` protocol feature, None below
-    :data:`MIN_OVERLAP`; its best witness among ``witnesses``, its pooled warp being ``view``)."""
-    a, overlap = agreement(own, x, theta)
+def _scores(mine: np.ndarray, view, witnesses) -> tuple[float | None, float | None]:
+    """(agreement of a message, its pooled warp into the ego's frame being ``view`` (warped, covered), with the ego's
+    pooled protocol feature ``mine``, None below :data:`MIN_OVERLAP`; its best witness among ``witnesses``)."""
+    a, overlap = overlap_correlation(mine, *view)
     return (a if a is not None and overlap >= MIN_OVERLAP else None), best_witness(*view, witnesses, MIN_OVERLAP)
 
 

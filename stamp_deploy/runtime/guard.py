@@ -85,7 +85,8 @@ import numpy as np
 from ..geometry.pose import bev_affine_theta, relative_transform
 
 __all__ = ["GuardProfile", "Judgement", "View", "Guard", "plausibility", "agreement", "detail", "warp_map",
-           "message_theta", "consensus_refusal", "best_witness", "warp_pooled", "DETAIL_CELLS", "PROFILE_VERSION"]
+           "message_theta", "consensus_refusal", "best_witness", "warp_pooled",
+           "pooled", "overlap_correlation", "DETAIL_CELLS", "PROFILE_VERSION"]
 
 _EPS = 1e-6
 PROFILE_VERSION = 4  # 4: witnesses (3: consensus in the protocol space; 2: reverted maps against the ego's view; 1: saliency)
@@ -166,7 +167,7 @@ def plausibility(protocol_bev: np.ndarray, spread: np.ndarray) -> tuple[float, f
     return gain, smooth
 
 
-def _pooled(x: np.ndarray) -> np.ndarray:
+def pooled(x: np.ndarray) -> np.ndarray:
     """(C, H // POOL, W // POOL): POOL x POOL means of a (C, H, W) map (a ragged last row or column left out);
     a map smaller than POOL cells as it is."""
     x = np.asarray(x, dtype=np.float32)
@@ -236,7 +237,7 @@ def _correlation(a: np.ndarray, b: np.ndarray, covered: np.ndarray) -> float | N
     return float(np.einsum("ck,ck->", da, db)) / den if den > _EPS else None
 
 
-def _overlap_correlation(a: np.ndarray, b: np.ndarray, covered: np.ndarray) -> tuple[float | None, float]:
+def overlap_correlation(a: np.ndarray, b: np.ndarray, covered: np.ndarray) -> tuple[float | None, float]:
     """(:func:`_correlation` over ``covered``, None with fewer than 4 cells; the covered fraction of the grid)."""
     return (None if covered.sum() < 4 else _correlation(a, b, covered)), float(covered.mean())
 
@@ -246,8 +247,8 @@ def agreement(own: np.ndarray, neighbour: np.ndarray, theta: np.ndarray) -> tupl
     (C, H, W) protocol features: ``own``, the ego's (its adapter's output), and ``neighbour``, a neighbour's as
     sent, warped into the ego's frame by ``theta`` (2x3, :func:`message_theta` of the pose its header claims). The
     overlap is where the warped map samples the neighbour's grid."""
-    b, covered = warp_map(_pooled(neighbour), theta)
-    return _overlap_correlation(_pooled(own), b, covered)
+    b, covered = warp_map(pooled(neighbour), theta)
+    return overlap_correlation(pooled(own), b, covered)
 
 
 def consensus_refusal(agree: float | None, overlap: float | None, witness: float | None, floor: float,
@@ -296,7 +297,7 @@ class Guard:
         """The judgements of one frame's messages (their :meth:`view`), with the ego's own protocol feature ``own``
         (C', H', W'; None: no consensus with the ego's view): each message's witnesses are the others that pass the
         plausibility tests and whose senders run another known model."""
-        mine = None if own is None else _pooled(own)
+        mine = None if own is None else pooled(own)
         for v in views:
             if mine is not None and v.warped is not None and mine.shape != v.warped.shape:
                 raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
@@ -323,7 +324,7 @@ class Guard:
 
     def _judge(self, i: int, views: list[View], plausible: list[bool], mine: np.ndarray | None) -> Judgement:
         p, v = self.profile, views[i]
-        agree, overlap = (None, None) if mine is None or v.warped is None else _overlap_correlation(mine, v.warped, v.covered)
+        agree, overlap = (None, None) if mine is None or v.warped is None else overlap_correlation(mine, v.warped, v.covered)
         floor = p.model_agreement.get(v.model, p.min_agreement) if v.model else p.min_agreement
         witness_floor = p.model_witness.get(v.model) if v.model else None
         witness = None
@@ -340,7 +341,7 @@ class Guard:
 def warp_pooled(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A (C, H, W) protocol feature pooled as the consensus tests pool it and warped by ``theta`` (2x3) into the
     ego's frame, with the cells it covers: what :func:`best_witness` compares."""
-    return warp_map(_pooled(x), theta)
+    return warp_map(pooled(x), theta)
 
 
 def best_witness(warped: np.ndarray, covered: np.ndarray, witnesses, min_overlap: float) -> float | None:
@@ -349,7 +350,7 @@ def best_witness(warped: np.ndarray, covered: np.ndarray, witnesses, min_overlap
     least ``min_overlap`` of the grid together; None without one."""
     best = None
     for other, theirs in witnesses:
-        r, frac = _overlap_correlation(warped, other, covered & theirs)
+        r, frac = overlap_correlation(warped, other, covered & theirs)
         if r is not None and frac >= min_overlap and (best is None or r > best):
             best = r
     return best
