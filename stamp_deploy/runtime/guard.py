@@ -52,12 +52,12 @@ ego can know, in three tests:
    alone, at that model's agreement floor). An ego that sees little itself (a
    camera beside LiDAR senders) cannot tell a misregistered LiDAR map from a
    good one on its own view's word, but two LiDAR maps of the same street
-   agree where both are right: in a probe on 40 of the embedded world's test
-   scenes at pose noise 0.4, the witness score of a clean LiDAR detector's
-   message beside the camera had median 0.33, that of the same map shifted
-   by 8 cells 0.07 (the tails overlap: what the camera's floors catch is
-   measured by ``stamp eval robust``). Only messages that pass the
-   plausibility tests witness.
+   agree where both are right: in ``stamp eval robust`` on 200 of the embedded
+   world's test scenes at pose noise 0.4 (docs/results.md, section robust),
+   the witness score of a LiDAR detector's messages beside the camera had
+   median 0.28 clean, 0.05 shifted by 8 cells and 0.015 wrongly posed (119
+   witnessed messages each; the clean ones reach down to -0.06, so the tails
+   overlap). Only messages that pass the plausibility tests witness.
 
 A message is judged with the others of its frame (:meth:`Guard.decide`):
 each is first made a :class:`View` (its plausibility scores and its pooled map
