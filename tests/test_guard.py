@@ -204,24 +204,28 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
 def test_a_models_floor_refuses_misregistered_messages_as_far_as_the_egos_gain_from_clean_ones_affords():
     from stamp_deploy.export.guard_profile import CLEAN_BUDGET, FLOORS, choose_floors
 
-    unwitnessed = lambda v: [(float(a), None) for a in v]  # noqa: E731 - scores of messages no other model overlaps
+    unwitnessed = lambda v: [(float(a), None, None) for a in v]  # noqa: E731 - no other model overlaps, unregistered
     clean = unwitnessed(np.linspace(0.2, 0.6, 99))  # clean messages agree with the ego; misregistered ones do not
     wrong = unwitnessed(np.linspace(-0.1, 0.15, 99))
     # a gain the calibration cannot put at risk: the lowest floor that refuses every misregistered message
-    assert choose_floors(clean, wrong, gain=0.001, harmless=False) == (min(f for f in FLOORS if f > 0.15), None)
+    assert choose_floors(clean, wrong, gain=0.001, harmless=False) == (min(f for f in FLOORS if f > 0.15), None, None)
     # misregistered messages that do no harm are never refused for it
-    assert choose_floors(clean, wrong, gain=0.001, harmless=True) == (FLOORS[0], None) == (-1.0, None)
+    assert choose_floors(clean, wrong, gain=0.001, harmless=True) == (FLOORS[0], None, None) == (-1.0, None, None)
     # an ego that owes its neighbours much: a floor must not refuse more clean messages than the budget allows,
     # and refusing none of the calibration's is no proof that it refuses none on the road (k + 1 of n + 1)
     gain = 5 * CLEAN_BUDGET  # a floor may refuse at most a fifth
-    low = [(0.01, None)] * 30 + clean  # 30 of 129 clean messages agree little
-    a = np.array([x for x, _ in low])
-    floor, witness = choose_floors(low, wrong, gain=gain, harmless=False)
-    assert witness is None and (np.sum(a < floor) + 1) / (len(a) + 1) * gain <= CLEAN_BUDGET
+    low = [(0.01, None, None)] * 30 + clean  # 30 of 129 clean messages agree little
+    a = np.array([x for x, _, _ in low])
+    floor, witness, registration = choose_floors(low, wrong, gain=gain, harmless=False)
+    assert witness is registration is None and (np.sum(a < floor) + 1) / (len(a) + 1) * gain <= CLEAN_BUDGET
     assert floor == max(f for f in FLOORS if (np.sum(a < f) + 1) / (len(a) + 1) * gain <= CLEAN_BUDGET)
-    assert choose_floors(clean[:20], wrong, gain=22 * CLEAN_BUDGET, harmless=False) == (FLOORS[0], None)  # 1/21 too many
-    # messages that lower the ego even clean may all be refused
-    assert choose_floors(clean, unwitnessed(np.linspace(0.0, 0.7, 99)), gain=-0.01, harmless=False)[0] == FLOORS[-1] > 1.0
+    assert choose_floors(clean[:20], wrong, gain=22 * CLEAN_BUDGET, harmless=False) == (FLOORS[0], None, None)  # 1/21
+    # messages that lower the ego even clean are not refused beyond the budget either: on clean traffic the guard
+    # leaves the ego what STAMP gives it, and refusing a fifth of them would raise it by 0.2 x 5 x budget
+    overlapping = unwitnessed(np.linspace(0.0, 0.7, 99))
+    floor = choose_floors(low, overlapping, gain=-gain, harmless=False)[0]
+    assert floor == max(f for f in FLOORS if (np.sum(a < f) + 1) / (len(a) + 1) * gain <= CLEAN_BUDGET) < 0.2
+    assert choose_floors(clean, overlapping, gain=-0.0001, harmless=False)[0] == FLOORS[-1] > 1.0  # all, for nothing
 
 
 def test_witnesses_give_an_ego_that_sees_little_a_floor_its_gain_affords():
@@ -232,13 +236,14 @@ def test_witnesses_give_an_ego_that_sees_little_a_floor_its_gain_affords():
 
     rng = np.random.default_rng(0)
     own_clean, own_wrong = rng.uniform(-0.05, 0.2, 300), rng.uniform(-0.1, 0.15, 900)
-    clean = [(float(a), float(w)) for a, w in zip(own_clean, rng.uniform(0.15, 0.6, 300))]
-    wrong = [(float(a), float(w)) for a, w in zip(own_wrong, rng.uniform(-0.2, 0.1, 900))]
-    alone = choose_floors([(a, None) for a, _ in clean], [(a, None) for a, _ in wrong], gain=0.4, harmless=False)
-    assert alone == (-1.0, None)  # on its own view's word, every floor refuses too many clean messages
-    floor, witness = choose_floors(clean, wrong, gain=0.4, harmless=False)
-    refused = lambda v: [consensus_refusal(a, 1.0, w, floor, witness, 0.1) for a, w in v]  # noqa: E731
-    assert witness is not None and all(r is None for r in refused(clean))  # 1/301 x 0.4 is within the budget
+    clean = [(float(a), float(w), None) for a, w in zip(own_clean, rng.uniform(0.15, 0.6, 300))]
+    wrong = [(float(a), float(w), None) for a, w in zip(own_wrong, rng.uniform(-0.2, 0.1, 900))]
+    alone = choose_floors([(a, None, None) for a, _, _ in clean], [(a, None, None) for a, _, _ in wrong], gain=0.4,
+                          harmless=False)
+    assert alone == (-1.0, None, None)  # on its own view's word, every floor refuses too many clean messages
+    floor, witness, registration = choose_floors(clean, wrong, gain=0.4, harmless=False)
+    refused = lambda v: [consensus_refusal(a, 1.0, w, floor, witness, 0.1) for a, w, _ in v]  # noqa: E731
+    assert registration is None and witness is not None and all(r is None for r in refused(clean))  # 1/301 x 0.4 is within the budget
     assert 1 / 301 * 0.4 <= CLEAN_BUDGET and np.mean([r == "witnesses" for r in refused(wrong)]) > 0.6
 
 
@@ -266,6 +271,70 @@ def test_a_message_is_believed_when_the_egos_view_or_another_models_message_vouc
     mine = g.decide([g.view(right, here, "a"), g.view(smooth_field(rng, PROTO.shape), here, "b")], right)[0]
     assert mine.accepted and mine.agreement > 0.5 > mine.witness
     assert g.judge(wrong, own, here, "a").accepted  # judged alone, nothing witnesses it: its floor is -1
+
+
+def test_the_registration_correlations_at_every_offset_are_those_of_the_shifted_maps():
+    """The spectral correlations of :func:`registration` equal the direct sums over the cells both maps cover, the
+    message shifted by each offset (a message covering part of the grid, the ego's view all of it)."""
+    from stamp_deploy.runtime.guard import _padded, _shifted_correlations, detail, pooled, spectrum
+
+    rng = np.random.default_rng(5)
+    ego = pooled(smooth_field(rng, (4, 64, 64)))  # 32 x 32 pooled cells, as the paper's 64 x 64 grid pools
+    h, w = ego.shape[1:]
+    everywhere, part = np.ones((h, w), bool), np.ones((h, w), bool)
+    part[:, : w // 3] = False
+    msg = ego + 0.5 * pooled(smooth_field(rng, (4, 64, 64)))
+    c, ok = _shifted_correlations(spectrum(ego, everywhere), spectrum(msg, part), 0.1)
+
+    def full(x, covered):
+        out = np.zeros_like(x)
+        out[:, covered] = detail(x, covered)
+        return out
+
+    d_ego, d_msg = full(ego, everywhere), full(msg, part)
+    for dy, dx in ((0, 0), (2, -3), (-6, 6), (4, 0), (-1, 5)):
+        moved, cover = np.zeros_like(d_msg), np.zeros_like(part)
+        ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
+        xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+        moved[:, yd, xd], cover[yd, xd] = d_msg[:, ys, xs], part[ys, xs]
+        joint = everywhere & cover
+        direct = (d_ego * moved)[:, joint].sum() / np.sqrt((d_ego**2)[:, joint].sum() * (moved**2)[:, joint].sum())
+        at = (dy % _padded((h, w))[0], dx % _padded((h, w))[1])
+        assert ok[at] and c[at] == pytest.approx(direct, abs=1e-4)
+    assert c[0, 0] == c.max() > 0.5  # the message agrees best where it lies
+
+
+def test_a_map_out_of_register_is_refused_whatever_the_level_of_its_agreement(guard):
+    """Shifted by 8 cells, a map agrees with the ego's view better at an offset than where its header puts it: the
+    registration test refuses it (where the agreement floor, -1, passes anything) and passes the same map in
+    register."""
+    rng = np.random.default_rng(6)
+    scene = smooth_field(rng, (4, 64, 64), passes=6)
+    here = message_theta(EGO, EGO, PROTO)  # in register: no warp
+    right = scene + 0.5 * smooth_field(rng, (4, 64, 64))
+    wrong = np.zeros_like(right)
+    wrong[:, :, 8:] = right[:, :, :-8]
+    g = Guard(replace(guard.profile, min_agreement=-1.0, model_registration={"a": 0.0}))
+    ok, bad = g.judge(right, scene, here, "a"), g.judge(wrong, scene, here, "a")
+    assert ok.accepted and ok.registration > 0.0 == ok.registration_floor
+    assert bad.reason == "registration" and bad.registration < 0.0 and bad.agreement > bad.floor == -1.0
+    assert g.judge(wrong, scene, here, "b").accepted  # a model without a registration floor: not judged by it
+    assert g.judge(wrong, scene, here, "b").registration is None
+
+
+def test_a_message_is_refused_when_the_registration_test_or_the_others_refuse_it():
+    """What the export's calibration relies on to count refusals at every combination of floors."""
+    from stamp_deploy.runtime.guard import consensus_refusal
+
+    rng = np.random.default_rng(7)
+    maybe = lambda: None if rng.random() < 0.2 else float(rng.uniform(-0.5, 0.5))  # noqa: E731
+    for _ in range(3000):
+        a, w, r = maybe(), maybe(), maybe()
+        f, wf, rf = (float(v) for v in rng.uniform(-0.5, 0.5, 3))
+        both = consensus_refusal(a, 1.0, w, f, wf, 0.1, r, rf)
+        others, alone = consensus_refusal(a, 1.0, w, f, wf, 0.1, r), consensus_refusal(a, 1.0, w, -1.0, -1.0, 0.1, r, rf)
+        assert (both is not None) == (others is not None or alone is not None)
+        assert both == (alone or others)
 
 
 def test_a_misregistered_header_is_moved_within_the_threats_range_of_cells():

@@ -24,25 +24,29 @@ what the reference shows, by margins:
   world's test scenes, with the consensus test of profile version 2, the other
   members' messages agreed with each ego by up to 0.15 less than its own
   reference did at the 2 % quantile; not measured again for version 3);
-* ``model_agreement`` and ``model_witness``: on the members' traffic, each
-  member model's own floors (for a sender whose credential names it: the
-  consensus test's, and the witness test's when the model's messages have
-  witnesses), chosen together by what that model's messages do to the ego's own
-  task (:func:`choose_floors`). With every
+* ``model_agreement``, ``model_witness`` and ``model_registration``: on the
+  members' traffic, each member model's own floors (for a sender whose
+  credential names it: the consensus test's, the witness test's when the
+  model's messages have witnesses, the registration test's), chosen together by
+  what that model's messages do to the ego's own task (:func:`choose_floors`). With every
   neighbour of the calibration scenes running the model, the ego's main metric
   is measured alone, fusing all its messages, and fusing them all
   misregistered (:data:`MISREGISTRATIONS` headers per message, each
   :data:`MISREGISTRATION_CELLS` protocol cells off in a random direction), on
   the first ``guard_scenes`` scenes (the trial's). The consensus scores of the
   clean and of the misregistered messages, on every calibration scene (each message's
-  agreement with the ego, and its witness score against the other CAVs'
+  agreement with the ego, its witness score against the other CAVs'
   messages, each CAV running another member model in turn, as the evaluation's
-  traffic does), give each pair of floors of :data:`FLOORS` its refusal rates
+  traffic does, and its registration score against the ego's view and those
+  messages), give each triple of floors (of :data:`FLOORS` and
+  :data:`REGISTRATION_FLOORS`) its refusal rates
   (by :func:`~stamp_deploy.runtime.guard.consensus_refusal`, the guard's own
-  rule). Floors that refuse a share r of clean messages cost the ego about r
-  times its gain from them; r is estimated by Laplace's rule of succession, so
-  that no floor passes for free only because few calibration messages fell
-  below it, and must keep the cost within :data:`CLEAN_BUDGET`: an ego that
+  rule). Floors that refuse a share r of clean messages move the ego's metric
+  by about r times its gain from them, either way (a model whose clean
+  messages hurt the ego on the trial's scenes gets no licence to refuse them:
+  on clean traffic the guard is to leave the ego what STAMP gives it); r is
+  estimated by Laplace's rule of succession, so that no floor passes for free only because few calibration messages fell
+  below it, and must keep that within :data:`CLEAN_BUDGET`: an ego that
   gains 0.4 from a model can afford a refusal only on more than 130 of its
   messages, which is why the scores are gathered on :data:`SCORE_SCENES` times
   as many scenes as the trial (:func:`calibration_scenes`). Of the floors that
@@ -69,13 +73,13 @@ import torch
 
 from ..models.runner import fuse_predict, plain_metrics
 from ..runtime.guard import (GuardProfile, agreement, best_witness, consensus_refusal, message_theta, overlap_correlation,
-                             plausibility, pooled, warp_pooled)
+                             plausibility, pooled, registration, spectrum, warp_pooled)
 from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
 
 __all__ = ["calibrate_guard", "profile_from", "choose_floors", "misregistered", "FLOORS", "CLEAN_BUDGET",
            "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "GUARD_SCENES",
-           "SCORE_SCENES", "calibration_scenes",
+           "SCORE_SCENES", "calibration_scenes", "REGISTRATION_FLOORS",
            "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR", "AGREEMENT_QUANTILE", "AGREEMENT_MARGIN", "AGREEMENT_MARGIN_ALONE", "MODEL_AGREEMENTS", "MIN_OVERLAP"]
 
 GUARD_SCENES = 32  # validation scenes an export calibrates the guard on (with members: the floor trial's)
@@ -92,7 +96,9 @@ MODEL_AGREEMENTS = 10  # reference agreements a member model needs for a floor o
 # least -1), ..., none that the consensus test judges (a correlation is at most 1).
 FLOORS = (-1.0, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.12, 0.14, 0.16, 0.18, 0.2, 0.25, 0.3, 0.35,
           0.4, 0.5, 1.01)
-CLEAN_BUDGET = 0.003  # what a model's floor may cost the ego's main metric on clean traffic (refused share x gain)
+# The registration floors a member model's messages may be judged at: None, no registration test; then lowest first.
+REGISTRATION_FLOORS = (None, -0.3, -0.25, -0.2, -0.15, -0.12, -0.1, -0.08, -0.06, -0.04, -0.02, 0.0)
+CLEAN_BUDGET = 0.003  # how far a model's floors may move the ego's main metric on clean traffic (refused share x |gain|)
 PROTECTION_TOLERANCE = 0.002  # misregistered messages that leave the ego within this of alone do no harm
 DETECTION_TOLERANCE = 0.0  # how much less often than the best affordable floor the floor taken may refuse them
 MISREGISTRATION_CELLS = (4.0, 12.0)  # the threat a floor is chosen against: the header pose this many protocol cells off
@@ -143,7 +149,7 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
             for ref, m in sent:
                 agreements.setdefault(ref, []).extend(_agreements(own, m, poses, poses[0], pair.protocol))
     if members:  # the members' clean agreements, as the trial scored them
-        agreements = {ref: [a for a, _ in scores if a is not None] for ref, scores in trial.clean.items()}
+        agreements = {ref: [s[0] for s in scores if s[0] is not None] for ref, scores in trial.clean.items()}
     reference = f"the messages of {len(members)} members' adapters" if members else "the protocol model's and the ego's own adapter's messages"
     chosen = trial.floors({ref: v for ref, v in agreements.items() if ref and len(v) >= MODEL_AGREEMENTS}) if trial else None
     calibration = {"split": split, "scenes": len(scenes), "reference": reference,
@@ -161,36 +167,46 @@ def misregistered(pose, spec, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
-def choose_floors(clean: Sequence, misplaced: Sequence, gain: float, harmless: bool) -> tuple[float, float | None]:
-    """(agreement floor, witness floor or None: no witness test) of :data:`FLOORS` for one sender model's messages,
-    from their consensus scores on the calibration scenes, ``clean`` (at their true poses) and ``misplaced``
-    (misregistered headers), each an (agreement with the ego over at least :data:`MIN_OVERLAP` or None, witness
-    score or None) pair; ``gain``, what fusing them all gains the ego's main metric over the ego alone, and
-    ``harmless``, whether fusing them all misregistered leaves the ego at what it sees alone. Floors refusing a
-    share r of clean messages (by :func:`~stamp_deploy.runtime.guard.consensus_refusal`) cost the ego about r x
-    gain; r is taken as (k + 1) / (n + 1) for k of the n clean messages judged (Laplace's rule of succession: no
-    floor is free for want of a calibration message below it). The affordable floors cost at most
-    :data:`CLEAN_BUDGET`, the lowest (which refuse nothing) always. Of those, the ones that refuse misregistered
+def choose_floors(clean: Sequence, misplaced: Sequence, gain: float, harmless: bool) -> tuple:
+    """(agreement floor, witness floor or None, registration floor or None; None: no such test) for one sender
+    model's messages, from their consensus scores on the calibration scenes, ``clean`` (at their true poses) and
+    ``misplaced`` (misregistered headers), each an (agreement with the ego over at least :data:`MIN_OVERLAP` or
+    None, witness score or None, registration score or None) triple; ``gain``, what fusing them all gains the ego's
+    main metric over the ego alone, and ``harmless``, whether fusing them all misregistered leaves the ego at what
+    it sees alone. Floors refusing a share r of clean messages (by
+    :func:`~stamp_deploy.runtime.guard.consensus_refusal`) move the ego's clean metric by about r x gain, down when
+    the model's messages help the ego and up when they hurt it; r is taken as (k + 1) / (n + 1) for k of the n
+    clean messages judged (Laplace's rule of succession: no floor is free for want of a calibration message below
+    it). The affordable floors move it by at most :data:`CLEAN_BUDGET` either way, the lowest (which refuse
+    nothing) always: on clean traffic the guard is to leave the ego what STAMP gives it, and a gain measured on the
+    trial's scenes is too noisy to refuse honest messages by. Of those, the ones that refuse misregistered
     messages within :data:`DETECTION_TOLERANCE` as often as the best of them and, among these, refuse the fewest
     clean ones (then the lowest); the lowest when misregistered messages do no harm."""
-    lowest = (FLOORS[0], None)
-    clean = [s for s in clean if s[0] is not None or s[1] is not None]
+    lowest = (FLOORS[0], None, None)
+    clean = [s for s in clean if any(v is not None for v in s)]
     if harmless or not len(misplaced):
         return lowest
+    pairs = [(f, w) for w in (None, *FLOORS) for f in FLOORS]
+    c_pairs, m_pairs = (np.array([_refused(v, f, w, None) for f, w in pairs]) for v in (clean, misplaced))
+    c_regs, m_regs = (np.array([_refused(v, -1.0, -1.0, r) for r in REGISTRATION_FLOORS]) for v in (clean, misplaced))
     trials = []
-    for wrank, w in enumerate((None, *FLOORS)):
-        for rank, f in enumerate(FLOORS):
-            k = _refusals(clean, f, w)
-            if (f, w) == lowest or (k + 1) / (len(clean) + 1) * max(gain, 0.0) <= CLEAN_BUDGET:
-                trials.append((_refusals(misplaced, f, w) / len(misplaced), k, rank + wrank, (f, w)))
+    for rrank, r in enumerate(REGISTRATION_FLOORS):
+        k = (c_pairs | c_regs[rrank]).sum(1)
+        detected = (m_pairs | m_regs[rrank]).mean(1)
+        for i, (f, w) in enumerate(pairs):
+            if (f, w, r) == lowest or (k[i] + 1) / (len(clean) + 1) * abs(gain) <= CLEAN_BUDGET:
+                trials.append((detected[i], k[i], i + rrank, (f, w, r)))
     best = max(t[0] for t in trials)
     return min((t for t in trials if t[0] >= best - DETECTION_TOLERANCE), key=lambda t: (t[1], t[2]))[3]
 
 
-def _refusals(scores: Sequence, floor: float, witness_floor: float | None) -> int:
-    """How many of the (agreement, witness score) pairs ``scores`` the consensus rule refuses at these floors."""
-    return sum(consensus_refusal(a, None if a is None else 1.0, None if witness_floor is None else w, floor,
-                                 -1.0 if witness_floor is None else witness_floor, MIN_OVERLAP) is not None for a, w in scores)
+def _refused(scores: Sequence, floor: float, witness_floor: float | None, registration_floor: float | None) -> np.ndarray:
+    """(n,) boolean: which (agreement, witness, registration) triples ``scores`` the consensus rule refuses at these
+    floors (None: that test does not judge)."""
+    return np.array([consensus_refusal(a, None if a is None else 1.0, None if witness_floor is None else w, floor,
+                                       -1.0 if witness_floor is None else witness_floor, MIN_OVERLAP, r,
+                                       -math.inf if registration_floor is None else registration_floor) is not None
+                     for a, w, r in scores], dtype=bool).reshape(len(scores))
 
 
 def _agreements(own: np.ndarray, sent: torch.Tensor, poses, ego_pose, spec) -> list[float]:
@@ -237,46 +253,54 @@ class _FloorTrial:
         messages): against the ego's ``own`` protocol feature, and against witnesses, CAV j running the
         ((j + si) mod M)-th of the M other member models."""
         n, refs, mine = len(poses), list(sent), pooled(own)
+        ego = spectrum(mine, np.ones(mine.shape[1:], bool))
         thetas = [message_theta(poses[k], poses[0], spec) for k in range(n)]
         views = {(ref, k): warp_pooled(sent[ref][k].numpy(), thetas[k]) for ref in refs for k in range(1, n)}
+        spectra = {key: spectrum(*view) for key, view in views.items()}
         for ref in refs:
             others = [r for r in refs if r != ref]
             for k in range(1, n):
                 x = sent[ref][k].numpy()
-                witnesses = [views[(others[(j + si) % len(others)], j)] for j in range(1, n) if j != k] if others else []
-                self.clean.setdefault(ref, []).append(_scores(mine, views[(ref, k)], witnesses))
+                keys = [(others[(j + si) % len(others)], j) for j in range(1, n) if j != k] if others else []
+                witnesses = [views[key] for key in keys]
+                references = [ego] + [spectra[key] for key in keys]
+                self.clean.setdefault(ref, []).append(_scores(mine, views[(ref, k)], witnesses, spectra[(ref, k)],
+                                                              references))
                 for header in wrong:
                     view = warp_pooled(x, message_theta(header[k], poses[0], spec))
-                    self.misplaced.setdefault(ref, []).append(_scores(mine, view, witnesses))
+                    self.misplaced.setdefault(ref, []).append(_scores(mine, view, witnesses, spectrum(*view), references))
 
     def floors(self, agreements: Mapping) -> dict:
-        """``{model ref: (floor, witness floor or None, what it measured)}`` for the models of ``agreements``."""
+        """``{model ref: (floor, witness floor or None, registration floor or None, what it measured)}`` for the
+        models of ``agreements``."""
         key = self.agent.main_metric
         value = lambda acc: round(float(plain_metrics(acc.compute())[key]), 4)  # noqa: E731
         alone, out = value(self.alone), {}
         for ref in sorted(agreements):
             together, misplaced = value(self.accs[(ref, "clean")]), value(self.accs[(ref, "misplaced")])
             clean, wrong = self.clean.get(ref, []), self.misplaced.get(ref, [])
-            floor, witness = choose_floors(clean, wrong, together - alone, misplaced >= alone - PROTECTION_TOLERANCE)
-            rate = lambda v: round(_refusals(v, floor, witness) / len(v), 4) if len(v) else None  # noqa: E731
-            witnessed = lambda v: sum(w is not None for _, w in v)  # noqa: E731
-            out[ref] = (floor, witness, {"metric": key, "alone": alone, "all": together, "all_misregistered": misplaced,
-                                         "witness_floor": witness,
-                                         "messages": {"clean": len(clean), "misregistered": len(wrong)},
-                                         "witnessed": {"clean": witnessed(clean), "misregistered": witnessed(wrong)},
-                                         "misregistered": {"agreements": sum(a is not None for a, _ in wrong),
-                                                           **_quantiles(a for a, _ in wrong if a is not None)},
-                                         "witness": {"clean": _quantiles(w for _, w in clean if w is not None),
-                                                     "misregistered": _quantiles(w for _, w in wrong if w is not None)},
-                                         "refused": {"clean": rate(clean), "misregistered": rate(wrong)}})
+            floors = choose_floors(clean, wrong, together - alone, misplaced >= alone - PROTECTION_TOLERANCE)
+            rate = lambda v: round(float(_refused(v, *floors).mean()), 4) if len(v) else None  # noqa: E731
+            scores = lambda v, i: _quantiles(s[i] for s in v if s[i] is not None)  # noqa: E731
+            out[ref] = (*floors, {"metric": key, "alone": alone, "all": together, "all_misregistered": misplaced,
+                                  "witness_floor": floors[1], "registration_floor": floors[2],
+                                  "messages": {"clean": len(clean), "misregistered": len(wrong)},
+                                  "witnessed": {"clean": sum(s[1] is not None for s in clean),
+                                                "misregistered": sum(s[1] is not None for s in wrong)},
+                                  "misregistered": {"agreements": sum(s[0] is not None for s in wrong), **scores(wrong, 0)},
+                                  "witness": {"clean": scores(clean, 1), "misregistered": scores(wrong, 1)},
+                                  "registration": {"clean": scores(clean, 2), "misregistered": scores(wrong, 2)},
+                                  "refused": {"clean": rate(clean), "misregistered": rate(wrong)}})
         return out
 
 
-def _scores(mine: np.ndarray, view, witnesses) -> tuple[float | None, float | None]:
+def _scores(mine: np.ndarray, view, witnesses, message, references) -> tuple:
     """(agreement of a message, its pooled warp into the ego's frame being ``view`` (warped, covered), with the ego's
-    pooled protocol feature ``mine``, None below :data:`MIN_OVERLAP`; its best witness among ``witnesses``)."""
+    pooled protocol feature ``mine``, None below :data:`MIN_OVERLAP`; its best witness among ``witnesses``; its
+    registration score, its spectrum being ``message``, against the ``references``' spectra)."""
     a, overlap = overlap_correlation(mine, *view)
-    return (a if a is not None and overlap >= MIN_OVERLAP else None), best_witness(*view, witnesses, MIN_OVERLAP)
+    return ((a if a is not None and overlap >= MIN_OVERLAP else None), best_witness(*view, witnesses, MIN_OVERLAP),
+            registration(message, references, MIN_OVERLAP))
 
 
 def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
@@ -285,8 +309,8 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
     list, or ``{model ref: list}``: a model with at least :data:`MODEL_AGREEMENTS` of them gets its own floor; the
     key None holds agreements of no model), by the margins above (``agreement_margin`` below the agreements'
     quantile); ``calibration`` (where they came from) is recorded with their quantiles. ``model_floors``: ``{model
-    ref: (floor, witness floor or None, what it measured)}`` chosen by the ego's task (:func:`choose_floors`), in
-    place of the models' quantile floors."""
+    ref: (floor, witness floor or None, registration floor or None, what it measured)}`` chosen by the ego's task
+    (:func:`choose_floors`), in place of the models' quantile floors."""
     by_model = agreements if isinstance(agreements, dict) else {None: list(agreements)}
     pooled = [a for v in by_model.values() for a in v]
     spread = np.mean([np.log(m.reshape(m.shape[0], -1).std(1) + 1e-6) for m in messages], axis=0)
@@ -304,10 +328,12 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
         model_agreement=model_floor,
         model_witness={ref: round(float(chosen[ref][1]), 6) for ref in sorted(models)
                        if ref in chosen and chosen[ref][1] is not None},
+        model_registration={ref: round(float(chosen[ref][2]), 6) for ref in sorted(models)
+                            if ref in chosen and chosen[ref][2] is not None},
         calibration={**calibration, "messages": len(messages), "agreements": len(pooled),
                      "gain": _quantiles(gains), "smoothness": _quantiles(smooths), "agreement": _quantiles(pooled),
                      "model_agreement": {ref: {"agreements": len(v), **_quantiles(v),
-                                               **({"chosen": chosen[ref][2]} if ref in chosen else {})}
+                                               **({"chosen": chosen[ref][3]} if ref in chosen else {})}
                                          for ref, v in sorted(models.items())},
                      "margins": {"gain_low": GAIN_MARGIN_LOW, "gain_high": GAIN_MARGIN_HIGH, "smoothness_factor": SMOOTHNESS_FACTOR,
                                  "agreement_quantile": AGREEMENT_QUANTILE, "agreement": agreement_margin}},

@@ -58,6 +58,23 @@ ego can know, in three tests:
    median 0.28 clean, 0.05 shifted by 8 cells and 0.015 wrongly posed (119
    witnessed messages each; the clean ones reach down to -0.06, so the tails
    overlap). Only messages that pass the plausibility tests witness.
+4. **Registration**: a map in register agrees with what sees the same
+   street best where its header puts it; a shifted or wrongly posed one
+   agrees better somewhere else, whatever the level of its agreement (which
+   differs by ego and model, and is what leaves the tests above weak against
+   misregistration). Against each reference (the ego's own view, and each
+   witness), the message is correlated, as in the consensus test, at the
+   claimed alignment and shifted by every offset of
+   :data:`REGISTRATION_OFFSETS` pooled cells (4 to 12 cells of the protocol
+   grid); its *registration* score is the mean over the references of the
+   correlation at the claimed alignment less the best at an offset, and must
+   reach the sender model's registration floor (``model_registration``). The
+   correlations at every offset come at once from the maps' spectra
+   (:class:`Spectrum`, the cross-correlation theorem), each map's computed once
+   per frame. In the guard calibration of the road-segmentation ego on 96
+   validation scenes of the embedded world (its profile's calibration record),
+   a LiDAR detector's clean messages scored from -0.12 up (median 0.01), the
+   same messages under headers 4 to 12 cells off at most -0.01 (median -0.13).
 
 A message is judged with the others of its frame (:meth:`Guard.decide`):
 each is first made a :class:`View` (its plausibility scores and its pooled map
@@ -77,6 +94,7 @@ evaluation judge with the same code.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -85,13 +103,17 @@ import numpy as np
 from ..geometry.pose import bev_affine_theta, relative_transform
 
 __all__ = ["GuardProfile", "Judgement", "View", "Guard", "plausibility", "agreement", "detail", "warp_map",
-           "message_theta", "consensus_refusal", "best_witness", "warp_pooled",
+           "message_theta", "consensus_refusal", "best_witness", "warp_pooled", "Spectrum", "spectrum", "registration",
+           "REGISTRATION_OFFSETS",
            "pooled", "overlap_correlation", "DETAIL_CELLS", "PROFILE_VERSION"]
 
 _EPS = 1e-6
-PROFILE_VERSION = 4  # 4: witnesses (3: consensus in the protocol space; 2: reverted maps against the ego's view; 1: saliency)
+PROFILE_VERSION = 5  # 5: registration (4: witnesses; 3: consensus in the protocol space; 2: reverted maps; 1: saliency)
 POOL = 2  # the consensus test works on POOL x POOL cell means
 DETAIL_CELLS = 9  # the local mean the consensus test subtracts: over this many cells of each axis (at full resolution)
+# The registration test compares the correlation at the claimed alignment with that at every offset of at least
+# REGISTRATION_OFFSETS[0] and at most REGISTRATION_OFFSETS[1] pooled cells along either axis (Chebyshev distance).
+REGISTRATION_OFFSETS = (2, 6)
 
 
 @dataclass(frozen=True)
@@ -105,6 +127,7 @@ class GuardProfile:
     min_overlap: float = 0.1  # fraction of the ego's grid the neighbour must cover for the consensus test to judge
     model_agreement: dict = field(default_factory=dict)  # sender model (its credential's) -> its own min_agreement
     model_witness: dict = field(default_factory=dict)  # sender model -> the floor of its witness score (absent: no test)
+    model_registration: dict = field(default_factory=dict)  # sender model -> the floor of its registration score (absent: no test)
     calibration: dict = field(default_factory=dict)  # how it was measured: split, scenes, messages, quantiles
     version: int = PROFILE_VERSION  # what the thresholds are thresholds of (:data:`PROFILE_VERSION`)
 
@@ -125,7 +148,7 @@ class GuardProfile:
         if not isinstance(band, list) or len(band) != 2:
             raise ValueError(f"{where}: gain_range must be [low, high]")
         floors = []
-        for name in ("model_agreement", "model_witness"):
+        for name in ("model_agreement", "model_witness", "model_registration"):
             table = getattr(profile, name)
             if not isinstance(table, dict) or not all(isinstance(k, str) and k for k in table):
                 raise ValueError(f"{where}: {name} must map model refs to floors")
@@ -141,7 +164,7 @@ class Judgement:
     """One message's decision and its scores (None: the test did not run)."""
 
     accepted: bool
-    reason: str | None  # "gain", "smoothness", "agreement", "witnesses", or None when accepted
+    reason: str | None  # "gain", "smoothness", "registration", "witnesses", "agreement", or None when accepted
     gain: float
     smoothness: float
     agreement: float | None
@@ -149,6 +172,8 @@ class Judgement:
     floor: float | None = None  # the agreement floor applied: the sender model's, else the group's
     witness: float | None = None  # the best agreement with another model's message over their common overlap
     witness_floor: float | None = None  # the witness floor applied (None: the test did not judge)
+    registration: float | None = None  # the mean registration contrast over the ego's view and the witnesses
+    registration_floor: float | None = None  # the registration floor applied (None: the test did not judge)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -252,11 +277,18 @@ def agreement(own: np.ndarray, neighbour: np.ndarray, theta: np.ndarray) -> tupl
 
 
 def consensus_refusal(agree: float | None, overlap: float | None, witness: float | None, floor: float,
-                      witness_floor: float, min_overlap: float) -> str | None:
-    """Why the consensus tests refuse a plausible message, None when they do not. Witnessed (``witness`` not None):
+                      witness_floor: float, min_overlap: float, registration: float | None = None,
+                      registration_floor: float = -math.inf) -> str | None:
+    """Why the consensus tests refuse a plausible message, None when they do not: "registration" when its
+    ``registration`` score (not None) is below ``registration_floor``; else, witnessed (``witness`` not None),
     "witnesses" when neither its agreement with the ego's view (over an overlap of at least ``min_overlap``) nor
-    its witness score reaches ``witness_floor``; else "agreement" when that agreement is below ``floor``. The one
-    rule the guard and its calibration (:mod:`stamp_deploy.export.guard_profile`) apply."""
+    its witness score reaches ``witness_floor``; else "agreement" when that agreement is below ``floor``. A message
+    is refused when the registration test or the others refuse it: the registration test alone is this rule with
+    ``floor`` and ``witness_floor`` at -1 (no correlation is below), the others alone this rule without
+    ``registration_floor``, which is how the export's calibration counts refusals at every combination of floors.
+    The one rule the guard and its calibration (:mod:`stamp_deploy.export.guard_profile`) apply."""
+    if registration is not None and not registration >= registration_floor:
+        return "registration"
     own = agree if agree is not None and overlap is not None and overlap >= min_overlap else None
     if witness is not None:
         return None if max(witness, -math.inf if own is None else own) >= witness_floor else "witnesses"
@@ -302,8 +334,8 @@ class Guard:
             if mine is not None and v.warped is not None and mine.shape != v.warped.shape:
                 raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
                                  f"a message pools to {list(v.warped.shape)} (the ego's {list(mine.shape)})")
-        plausible = [self._implausible(v) is None for v in views]
-        return [self._judge(i, views, plausible, mine) for i in range(len(views))]
+        frame = _Frame(views, [self._implausible(v) is None for v in views], mine)
+        return [self._judge(i, frame) for i in range(len(views))]
 
     def judge(self, protocol_bev: np.ndarray, own: np.ndarray | None = None, theta: np.ndarray | None = None,
               model: str | None = None) -> Judgement:
@@ -322,20 +354,52 @@ class Guard:
             return "gain"
         return None if v.smoothness >= p.min_smoothness else "smoothness"
 
-    def _judge(self, i: int, views: list[View], plausible: list[bool], mine: np.ndarray | None) -> Judgement:
-        p, v = self.profile, views[i]
+    def _judge(self, i: int, frame: "_Frame") -> Judgement:
+        p, v, mine = self.profile, frame.views[i], frame.mine
         agree, overlap = (None, None) if mine is None or v.warped is None else overlap_correlation(mine, v.warped, v.covered)
         floor = p.model_agreement.get(v.model, p.min_agreement) if v.model else p.min_agreement
         witness_floor = p.model_witness.get(v.model) if v.model else None
-        witness = None
+        registration_floor = p.model_registration.get(v.model) if v.model else None
+        witness = score = None
         if witness_floor is not None and v.warped is not None:
-            others = [w for j, w in enumerate(views) if j != i and plausible[j] and w.model and w.model != v.model
-                      and w.warped is not None]
-            witness = best_witness(v.warped, v.covered, [(w.warped, w.covered) for w in others], p.min_overlap)
-        reason = self._implausible(v) or consensus_refusal(agree, overlap, witness, floor, -1.0 if witness_floor is None
-                                                           else witness_floor, p.min_overlap)
+            witness = best_witness(v.warped, v.covered, [(frame.views[j].warped, frame.views[j].covered)
+                                                         for j in frame.witnesses(i)], p.min_overlap)
+        if registration_floor is not None and v.warped is not None:
+            score = registration(frame.spectrum(i), frame.references(i), p.min_overlap)
+        reason = self._implausible(v) or consensus_refusal(
+            agree, overlap, witness, floor, -1.0 if witness_floor is None else witness_floor, p.min_overlap, score,
+            -math.inf if registration_floor is None else registration_floor)
         return Judgement(reason is None, reason, v.gain, v.smoothness, agree, overlap, None if agree is None else floor,
-                         witness, None if witness is None else witness_floor)
+                         witness, None if witness is None else witness_floor, score,
+                         None if score is None else registration_floor)
+
+
+class _Frame:
+    """One frame's views as :meth:`Guard.decide` judges them: which pass the plausibility tests, the ego's pooled
+    view, and each map's :class:`Spectrum`, computed once when a registration test first needs it."""
+
+    def __init__(self, views: list[View], plausible: list[bool], mine: np.ndarray | None):
+        self.views, self.plausible, self.mine = views, plausible, mine
+        self._spectra: dict = {}
+
+    def witnesses(self, i: int) -> list[int]:
+        """The messages that may witness message ``i``: plausible, posed, from a sender of another known model."""
+        v = self.views[i]
+        return [j for j, w in enumerate(self.views) if j != i and self.plausible[j] and w.model and w.model != v.model
+                and w.warped is not None]
+
+    def spectrum(self, i: int | None) -> "Spectrum":
+        """Message ``i``'s :class:`Spectrum` (None: the ego's own view, covering its whole grid)."""
+        if i not in self._spectra:
+            v = None if i is None else self.views[i]
+            self._spectra[i] = (spectrum(self.mine, np.ones(self.mine.shape[1:], bool)) if v is None
+                                else spectrum(v.warped, v.covered))
+        return self._spectra[i]
+
+    def references(self, i: int) -> list["Spectrum"]:
+        """What message ``i``'s registration is measured against: the ego's own view and its witnesses."""
+        refs = [] if self.mine is None else [self.spectrum(None)]
+        return refs + [self.spectrum(j) for j in self.witnesses(i)]
 
 
 def warp_pooled(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -354,3 +418,72 @@ def best_witness(warped: np.ndarray, covered: np.ndarray, witnesses, min_overlap
         if r is not None and frac >= min_overlap and (best is None or r > best):
             best = r
     return best
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """A pooled map's detail over the cells it covers (zero elsewhere) in the frequency domain, on its grid padded by
+    the largest offset of :data:`REGISTRATION_OFFSETS` (no offset up to it wraps around): what :func:`registration`
+    correlates at every offset at once."""
+
+    detail: np.ndarray  # (C, H', W' // 2 + 1) rfft2 of the detail on the padded (H', W') grid
+    energy: np.ndarray  # (H', W' // 2 + 1) rfft2 of the detail's squared norm per cell
+    covered: np.ndarray  # (H', W' // 2 + 1) rfft2 of the covered cells
+    size: tuple  # (H, W)
+
+
+def spectrum(warped: np.ndarray, covered: np.ndarray) -> Spectrum:
+    """The :class:`Spectrum` of a pooled (C, H, W) map ``warped`` over its ``covered`` (H, W) cells."""
+    h, w = covered.shape
+    d = np.zeros(warped.shape, np.float32)
+    if covered.sum() >= 4:
+        d[:, covered] = detail(warped, covered)
+    pad = _padded((h, w))
+    return Spectrum(np.fft.rfft2(d, pad), np.fft.rfft2(np.einsum("chw,chw->hw", d, d), pad),
+                    np.fft.rfft2(covered.astype(np.float32), pad), (h, w))
+
+
+def registration(message: Spectrum, references, min_overlap: float) -> float | None:
+    """The registration score of a message (its :class:`Spectrum`): over the ``references`` (Spectrum each: the
+    ego's own view, the witnesses) that it overlaps by at least ``min_overlap`` of the grid, the mean of the
+    correlation of the two details at the claimed alignment less the best correlation at any offset of
+    :data:`REGISTRATION_OFFSETS` pooled cells (message shifted by the offset, over the cells both then cover, at
+    least ``min_overlap`` of them). A map in register agrees best where its header puts it; a shifted or wrongly
+    posed one agrees better somewhere else, whatever its agreement's level. None without a reference."""
+    contrasts = []
+    for ref in references:
+        c, ok = _shifted_correlations(ref, message, min_overlap)
+        ring = _ring(message.size) & ok
+        if ok[0, 0] and ring.any():
+            contrasts.append(float(c[0, 0] - c[ring].max()))
+    return float(np.mean(contrasts)) if contrasts else None
+
+
+def _shifted_correlations(ref: Spectrum, msg: Spectrum, min_overlap: float) -> tuple[np.ndarray, np.ndarray]:
+    """((H', W') correlation of the reference's detail with the message's shifted by every offset, indexed by the
+    offset modulo the padded grid; where it is defined: both details live and the overlap is at least
+    ``min_overlap``). The detail being locally mean-free, the correlation is taken about zero."""
+    h, w = msg.size
+    pad = _padded(msg.size)
+    num = np.fft.irfft2(np.einsum("chw,chw->hw", ref.detail, np.conj(msg.detail)), pad)
+    e_ref = np.fft.irfft2(ref.energy * np.conj(msg.covered), pad)
+    e_msg = np.fft.irfft2(ref.covered * np.conj(msg.energy), pad)
+    overlap = np.fft.irfft2(ref.covered * np.conj(msg.covered), pad) / (h * w)
+    den = np.sqrt(np.maximum(e_ref, 0.0) * np.maximum(e_msg, 0.0))
+    ok = (den > _EPS) & (overlap >= min_overlap - 1e-6)
+    return np.where(ok, num / np.where(ok, den, 1.0), 0.0), ok
+
+
+def _padded(size: tuple) -> tuple[int, int]:
+    """The grid an (H, W) map's :class:`Spectrum` lives on: each axis longer by the largest offset, made even."""
+    return tuple(n + REGISTRATION_OFFSETS[1] + (n + REGISTRATION_OFFSETS[1]) % 2 for n in size)
+
+
+@functools.lru_cache(maxsize=8)
+def _ring(size: tuple) -> np.ndarray:
+    """(H', W') boolean: the offsets of :data:`REGISTRATION_OFFSETS` on the padded grid of an (H, W) map."""
+    h, w = _padded(size)
+    dy, dx = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    dy, dx = np.minimum(dy, h - dy), np.minimum(dx, w - dx)
+    cheb = np.maximum(dy, dx)
+    return (cheb >= REGISTRATION_OFFSETS[0]) & (cheb <= REGISTRATION_OFFSETS[1])

@@ -16,8 +16,8 @@ otherwise, with keys and a credential made in memory
 * ``bytes_added``: what the signed envelope adds (credential and signature);
 * ``guard``: the guard's decision per message of a frame of :data:`GUARD_FRAME` messages from senders of as many
   models (:meth:`~stamp_deploy.runtime.guard.Guard.decide` after each message's view), each warped by a header pose a
-  few metres and degrees off the ego's: plausibility, consensus with the ego's own protocol feature and witnesses,
-  before the revert, to set beside the reverter's time of ``stamp bench frame``.
+  few metres and degrees off the ego's: plausibility, consensus with the ego's own protocol feature, witnesses and
+  registration, before the revert, to set beside the reverter's time of ``stamp bench frame``.
 
 Times are medians over ``runs`` (``first_runs`` for ``first_verify``), in
 milliseconds, on the CPU named in the report.
@@ -55,7 +55,7 @@ def _guard_ms(feature: np.ndarray, runs: int, frame: int = GUARD_FRAME) -> float
     thetas = [message_theta([3.0 + i, 1.0 - i, 0, 0, 7.0 * (i + 1), 0], [0.0] * 6, spec) for i in range(frame)]
     models = [f"model-{i}" for i in range(frame)]
     guard = Guard(GuardProfile(spread=[0.0] * c, gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0,
-                               model_witness={m: -1.0 for m in models}))
+                               model_witness={m: -1.0 for m in models}, model_registration={m: -1.0 for m in models}))
     judge = lambda i: guard.decide([guard.view(feature, t, m) for t, m in zip(thetas, models)], own)  # noqa: E731
     return _median_ms(judge, runs) / frame
 
