@@ -424,9 +424,10 @@ class Engine:
         (the ego's local map, (1, C, H, W), adapted by each message's pack once per frame), the agreement of the
         message, warped by the pose its header claims, with it, against the floor of the model its credential
         names (the group's floor for an unsigned message), and its witnesses: the frame's other messages of the
-        group, from senders of other models, that pass the plausibility tests; a message it refuses is never
-        reverted (reason ``guard:gain``, ``guard:smoothness``, ``guard:agreement`` or ``guard:witnesses``) and
-        every verdict carries its scores."""
+        group, from senders of other models, that pass the plausibility tests, which with the ego's own view are
+        the references of its registration; a message it refuses is never reverted (reason ``guard:gain``,
+        ``guard:smoothness``, ``guard:registration``, ``guard:witnesses`` or ``guard:agreement``) and every
+        verdict carries its scores."""
         ego, now = self._ego(ego_pose), self._now(now)
         verdicts: list[Verdict | None] = [None] * len(messages)
         kept: list[tuple[int, Verified, LoadedPack]] = []

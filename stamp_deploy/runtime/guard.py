@@ -2,7 +2,7 @@
 
 A correctly signed, well-formed message can still carry garbage: a failed
 sensor, a corrupted pack, a compromised member. The guard decides from what the
-ego can know, in three tests:
+ego can know, in four tests:
 
 1. **Plausibility** of the protocol feature (the payload) against the group's
    protocol statistics, measured at export time on real scenes and recorded in
