@@ -347,3 +347,34 @@ def test_a_misregistered_header_is_moved_within_the_threats_range_of_cells():
     assert MISREGISTRATION_CELLS[0] <= d.min() and d.max() <= MISREGISTRATION_CELLS[1]
     assert np.array_equal(moved[:, 2:], np.tile(pose[2:], (200, 1)))  # height and angles as sent
     assert len({np.sign(v).tobytes() for v in moved[:, :2] - pose[:2]}) == 4  # every direction drawn
+
+
+def test_the_engine_refuses_a_map_out_of_register_with_its_reason(tmp_path, guard):
+    """Through the engine, with signed credentials: a member whose map is the ego's own view is in register; one
+    whose map of another street puts nothing where the ego sees it is refused, ``guard:registration``."""
+    import torch
+
+    from stamp_deploy.pack.signing import generate_keys
+    from stamp_deploy.runtime.trust import issue_credential
+
+    pair = AdapterReverterPair(LOCAL, PROTO, hidden=8, blocks=1).eval()
+    rng = np.random.default_rng(8)
+    with torch.no_grad():
+        refs = [pair.adapter(torch.from_numpy(smooth_field(rng, LOCAL.shape)[None]))[0].numpy() for _ in range(8)]
+    profile = replace(profile_of(refs, min_agreement=-1.0), model_registration={"random": 0.0})
+    ego = Engine(threads=1, freshness_s=None)
+    ego.load(random_pack(tmp_path / "g", pair, "g--random", "g", guard=profile))
+    authority, authority_pub = generate_keys(tmp_path / "keys", "authority")
+    ego.trust_group("g", authority_pub)
+    key, pub = generate_keys(tmp_path / "keys", "cav-1")
+    (tmp_path / "cav-1.cred").write_bytes(issue_credential(authority, pub, "cav-1", "g", "random", "0", 0, 4e9,
+                                                            model="random"))
+    sender = Engine(threads=1)
+    sender.load(random_pack(tmp_path / "g", pair, "g--random", "g", guard=profile))
+    sender.identify("g", key, tmp_path / "cav-1.cred")
+    local = smooth_field(rng, LOCAL.shape)[None]
+    send = lambda x, t: sender.broadcast("g", x, sender="cav-1", pose=EGO, timestamp=t, codec="fp32").wire  # noqa: E731
+    same = ego.receive_frame([send(local, 1.0)], EGO, now=1.0, own=local).verdicts[0]
+    assert same.accepted and same.guard.registration > 0.0 == same.guard.registration_floor
+    apart = ego.receive_frame([send(smooth_field(rng, LOCAL.shape)[None], 2.0)], EGO, now=2.0, own=local).verdicts[0]
+    assert not apart.accepted and apart.reason == "guard:registration" and apart.guard.registration < 0.0
