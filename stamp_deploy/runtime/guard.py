@@ -364,7 +364,7 @@ class Guard:
         if witness_floor is not None and v.warped is not None:
             witness = best_witness(v.warped, v.covered, [(frame.views[j].warped, frame.views[j].covered)
                                                          for j in frame.witnesses(i)], p.min_overlap)
-        if registration_floor is not None and v.warped is not None:
+        if registration_floor is not None and v.warped is not None and frame.plausible[i]:
             score = registration(frame.spectrum(i), frame.references(i), p.min_overlap)
         reason = self._implausible(v) or consensus_refusal(
             agree, overlap, witness, floor, -1.0 if witness_floor is None else witness_floor, p.min_overlap, score,
@@ -475,8 +475,9 @@ def _shifted_correlations(ref: Spectrum, msg: Spectrum, min_overlap: float) -> t
 
 
 def _padded(size: tuple) -> tuple[int, int]:
-    """The grid an (H, W) map's :class:`Spectrum` lives on: each axis longer by the largest offset, made even."""
-    return tuple(n + REGISTRATION_OFFSETS[1] + (n + REGISTRATION_OFFSETS[1]) % 2 for n in size)
+    """The grid an (H, W) map's :class:`Spectrum` lives on: each axis longer by the largest offset, rounded up to a
+    multiple of 8 (an FFT of 38 points, 2 x 19, takes twice as long as one of 40)."""
+    return tuple(-(-(n + REGISTRATION_OFFSETS[1]) // 8) * 8 for n in size)
 
 
 @functools.lru_cache(maxsize=8)
