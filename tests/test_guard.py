@@ -347,6 +347,12 @@ def test_a_misregistered_header_is_moved_within_the_threats_range_of_cells():
     assert MISREGISTRATION_CELLS[0] <= d.min() and d.max() <= MISREGISTRATION_CELLS[1]
     assert np.array_equal(moved[:, 2:], np.tile(pose[2:], (200, 1)))  # height and angles as sent
     assert len({np.sign(v).tobytes() for v in moved[:, :2] - pose[:2]}) == 4  # every direction drawn
+    from stamp_deploy.export.guard_profile import MISREGISTRATION_YAW
+
+    turned = np.array([misregistered(pose, PROTO, rng, turn=True) for _ in range(200)])
+    yaw = turned[:, 4] - pose[4]
+    assert MISREGISTRATION_YAW[0] <= np.abs(yaw).min() and np.abs(yaw).max() <= MISREGISTRATION_YAW[1]
+    assert (yaw > 0).any() and (yaw < 0).any() and np.array_equal(turned[:, [2, 3, 5]], np.tile(pose[[2, 3, 5]], (200, 1)))
 
 
 def test_the_engine_refuses_a_map_out_of_register_with_its_reason(tmp_path, guard):

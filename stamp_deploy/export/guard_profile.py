@@ -32,7 +32,8 @@ what the reference shows, by margins:
   neighbour of the calibration scenes running the model, the ego's main metric
   is measured alone, fusing all its messages, and fusing them all
   misregistered (:data:`MISREGISTRATIONS` headers per message, each
-  :data:`MISREGISTRATION_CELLS` protocol cells off in a random direction), on
+  :data:`MISREGISTRATION_CELLS` protocol cells off in a random direction, the
+  last also turned by :data:`MISREGISTRATION_YAW` degrees), on
   the first ``guard_scenes`` scenes (the trial's). The consensus scores of the
   clean and of the misregistered messages, on every calibration scene (each message's
   agreement with the ego, its witness score against the other CAVs'
@@ -78,7 +79,7 @@ from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
 
 __all__ = ["calibrate_guard", "profile_from", "choose_floors", "misregistered", "FLOORS", "CLEAN_BUDGET",
-           "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "GUARD_SCENES",
+           "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "MISREGISTRATION_YAW", "GUARD_SCENES",
            "SCORE_SCENES", "calibration_scenes", "REGISTRATION_FLOORS",
            "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR", "AGREEMENT_QUANTILE", "AGREEMENT_MARGIN", "AGREEMENT_MARGIN_ALONE", "MODEL_AGREEMENTS", "MIN_OVERLAP"]
 
@@ -102,7 +103,10 @@ CLEAN_BUDGET = 0.003  # how far a model's floors may move the ego's main metric 
 PROTECTION_TOLERANCE = 0.002  # misregistered messages that leave the ego within this of alone do no harm
 DETECTION_TOLERANCE = 0.0  # how much less often than the best affordable floor the floor taken may refuse them
 MISREGISTRATION_CELLS = (4.0, 12.0)  # the threat a floor is chosen against: the header pose this many protocol cells off
-MISREGISTRATIONS = 3  # misregistered headers drawn per calibration message
+MISREGISTRATIONS = 3  # misregistered headers drawn per calibration message (the last also turned)
+# The last misregistered header of a message is also turned by this many degrees: a wrong heading rotates the map, which
+# the registration test's offsets (translations) catch less surely than a shift.
+MISREGISTRATION_YAW = (5.0, 15.0)
 
 
 def calibration_scenes(guard_scenes: int, members: bool, root=None, seed: int = 0) -> list:
@@ -136,7 +140,8 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
         own = adapted[0].numpy()
         if members:
             sent = [(ref, p.adapter(a.encode(batch))) for ref, (a, p) in members.items()]
-            wrong = [[misregistered(p, pair.protocol, rng) for p in poses] for _ in range(MISREGISTRATIONS)]
+            wrong = [[misregistered(p, pair.protocol, rng, turn=i == MISREGISTRATIONS - 1) for p in poses]
+                     for i in range(MISREGISTRATIONS)]
             trial.scores(dict(sent), own, poses, wrong, si, pair.protocol)
             if trial_scenes is None or si < trial_scenes:
                 trial.begin(batch, local[0:1], poses, wrong)
@@ -157,13 +162,16 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
     return profile_from(messages, agreements, calibration, AGREEMENT_MARGIN if members else AGREEMENT_MARGIN_ALONE, chosen)
 
 
-def misregistered(pose, spec, rng: np.random.Generator) -> np.ndarray:
+def misregistered(pose, spec, rng: np.random.Generator, turn: bool = False) -> np.ndarray:
     """``pose`` (6 numbers) moved by :data:`MISREGISTRATION_CELLS` cells of grid ``spec`` (a length drawn in that
-    range, a direction drawn at random): the misregistered header a floor is chosen against."""
+    range, a direction drawn at random) and, with ``turn``, its heading by :data:`MISREGISTRATION_YAW` degrees (an
+    angle drawn in that range, either way): the misregistered header a floor is chosen against."""
     cell = (spec.x_max - spec.x_min) / spec.height
     d, phi = rng.uniform(*MISREGISTRATION_CELLS) * cell, rng.uniform(0.0, 2 * math.pi)
     out = np.asarray(pose, dtype=np.float64).copy()
     out[:2] += (d * math.cos(phi), d * math.sin(phi))
+    if turn:
+        out[4] += rng.choice((-1.0, 1.0)) * rng.uniform(*MISREGISTRATION_YAW)
     return out
 
 
