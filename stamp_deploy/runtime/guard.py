@@ -52,9 +52,9 @@ ego can know, in four tests:
    alone, at that model's agreement floor). An ego that sees little itself (a
    camera beside LiDAR senders) cannot tell a misregistered LiDAR map from a
    good one on its own view's word, but two LiDAR maps of the same street
-   agree where both are right: in ``stamp eval robust`` on 200 of the embedded
-   world's test scenes at pose noise 0.4 (docs/results.md, section robust),
-   the witness score of a LiDAR detector's messages beside the camera had
+   agree where both are right: in ``stamp eval robust`` on 200 of the
+   embedded world's test scenes at pose noise 0.4, with the guard of profile
+   version 4 (before the registration test), the witness score of a LiDAR detector's messages beside the camera had
    median 0.28 clean, 0.05 shifted by 8 cells and 0.015 wrongly posed (119
    witnessed messages each; the clean ones reach down to -0.06, so the tails
    overlap). Only messages that pass the plausibility tests witness.
