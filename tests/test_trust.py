@@ -23,6 +23,7 @@ from stamp_deploy.runtime.trust import (
     REASONS,
     GroupTrust,
     Identity,
+    Opened,
     Refusal,
     TrustError,
     credential_id,
@@ -34,6 +35,7 @@ from stamp_deploy.runtime.trust import (
     revoke,
     sign_revocations,
 )
+from stamp_deploy.runtime.trust.keys import _sign
 from stamp_deploy.spec import FeatureSpec
 
 NOW = 1_800_000_000.0  # the receivers' clock in these tests
@@ -341,6 +343,138 @@ def test_the_replay_cache_is_bounded_and_never_forgets_into_acceptance():
     with pytest.raises(Refusal) as info:
         trust.accept(msgs[2], NOW + 0.04)  # and does not come back when the clock does
     assert info.value.reason == "stale"
+
+
+# --------------------------------------------------------------------------- the verifier's steps
+
+
+def _member_world(accept_unsigned=False):
+    """A group ``g`` with one member ``cav-1``, and a receiver that trusts the group's authority."""
+    authority, member = _key(), _key()
+    identity = Identity(member, issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", NOW - DAY,
+                                                 NOW + DAY, model="random"))
+    trust = GroupTrust(accept_unsigned=accept_unsigned)
+    trust.trust("g", authority.public_key())
+    return authority, identity, trust
+
+
+def _v1(group="g", sender="cav-1", timestamp=NOW, protocol=("p", "1")) -> bytes:
+    return encode(Message(*protocol, group, sender, timestamp, (0.0,) * 6, np.ones((1, 2, 4, 4), np.float16)))
+
+
+def test_open_checks_the_credential_and_leaves_the_message_and_its_signature_to_later_steps():
+    _, identity, trust = _member_world()
+    wire = _v1()
+    signed = identity.sign(wire)
+    opened = trust.open(signed, NOW)
+    assert isinstance(opened, Opened) and opened.signed and opened.credential.member == "cav-1"
+    assert bytes(opened.message) == wire
+    trust.check_signature(opened)
+    assert opened.decode().sender == "cav-1"
+    prefix = signed[: identity.overhead - 64]
+    forged = prefix + wire + _sign(_key(), prefix, wire)  # signed with a key that is not the credential's
+    changed = prefix + wire[:-1] + bytes([wire[-1] ^ 1]) + signed[-64:]  # a payload byte changed in transit
+    garbage = prefix + b"\xff" * len(wire) + bytes(64)  # no message at all, and no signature
+    for data in (forged, changed, garbage):
+        opened = trust.open(data, NOW)  # the credential is good: open lets it through
+        assert opened.credential.member == "cav-1"
+        with pytest.raises(Refusal) as info:
+            trust.check_signature(opened)
+        assert info.value.reason == "bad-signature" and info.value.sender == "cav-1"
+        with pytest.raises(Refusal) as info:
+            trust.verify(data, NOW)
+        assert info.value.reason == "bad-signature"
+    with pytest.raises(Refusal) as info:
+        trust.open(garbage, NOW).decode()
+    assert info.value.reason == "malformed" and info.value.sender == "cav-1"
+
+
+def test_open_refuses_a_non_member_or_an_expired_credential_whatever_the_message_bytes():
+    _, _, trust = _member_world()
+    rogue, member = _key(), _key()
+    for group in ("g", "h"):  # g: issued by another authority than g's; h: no authority trusted for h
+        outsider = Identity(member, issue_credential(rogue, member.public_key(), "cav-9", group, "p", "1",
+                                                     NOW - DAY, NOW + DAY, model="random"))
+        prefix = outsider.sign(_v1())[: outsider.overhead - 64]
+        for data in (prefix + _v1(group), prefix + b"\xff" * 4096 + bytes(64)):
+            with pytest.raises(Refusal) as info:
+                trust.open(data, NOW)
+            assert info.value.reason == "non-member" and info.value.sender == "cav-9"
+    _, identity, trust = _member_world()
+    with pytest.raises(Refusal) as info:
+        trust.open(identity.sign(_v1()), NOW + 2 * DAY)
+    assert info.value.reason == "expired"
+    with pytest.raises(Refusal) as info:
+        trust.open("not bytes", NOW)
+    assert info.value.reason == "malformed"
+    with pytest.raises(TrustError, match="now must be a finite number"):
+        trust.open(identity.sign(_v1()), float("nan"))
+
+
+def test_open_of_an_unsigned_message_needs_accept_unsigned_and_the_later_steps_pass_it():
+    _, _, strict = _member_world()
+    with pytest.raises(Refusal) as info:
+        strict.open(_v1(), NOW)
+    assert info.value.reason == "unsigned"
+    _, _, lax = _member_world(accept_unsigned=True)
+    opened = lax.open(_v1(sender="anyone"), NOW)
+    assert opened.credential is None and not opened.signed and bytes(opened.message) == _v1(sender="anyone")
+    lax.check_signature(opened)  # nothing to check
+    msg = opened.decode()
+    lax.check_claims(msg, None)  # nothing to compare with
+    v = lax.fresh(msg, None, NOW)
+    assert not v.signed and v.message.sender == "anyone"
+    with pytest.raises(Refusal) as info:
+        lax.open(b"\x00" * 20, NOW).decode()
+    assert info.value.reason == "malformed" and info.value.sender is None
+
+
+def test_check_claims_compares_the_message_with_its_credential():
+    _, identity, trust = _member_world()
+    cred = identity.credential
+    trust.check_claims(decode(_v1()), cred)
+    for wire, reason in ((_v1(group="h"), "wrong-group"), (_v1(protocol=("p", "2")), "wrong-protocol"),
+                         (_v1(protocol=("q", "1")), "wrong-protocol"), (_v1(sender="cav-2"), "sender-mismatch")):
+        with pytest.raises(Refusal) as info:
+            trust.check_claims(decode(wire), cred)
+        assert info.value.reason == reason
+        opened = trust.open(identity.sign(wire), NOW)  # a member's signature of a message that is not its own
+        trust.check_signature(opened)
+        with pytest.raises(Refusal) as info:
+            trust.verify(identity.sign(wire), NOW)
+        assert info.value.reason == reason
+
+
+def test_fresh_refuses_stale_future_and_replayed_messages():
+    _, identity, trust = _member_world()
+    cred, msg = identity.credential, decode(_v1())
+    v = trust.fresh(msg, cred, NOW)
+    assert v.credential is cred and v.message is msg and v.key == ("g", "cav-1", NOW)
+    for now, pending, reason in ((NOW + 1, (), "stale"), (NOW - 1, (), "future"), (NOW, {v.key}, "replayed")):
+        with pytest.raises(Refusal) as info:
+            trust.fresh(msg, cred, now, pending)
+        assert info.value.reason == reason
+    trust.admit([v], NOW)
+    with pytest.raises(Refusal) as info:
+        trust.fresh(msg, cred, NOW)
+    assert info.value.reason == "replayed"
+    lab = GroupTrust(window_s=None)
+    assert lab.fresh(msg, cred, NOW + DAY).message is msg  # no freshness checks
+
+
+def test_verify_is_the_composition_of_the_steps():
+    _, identity, trust = _member_world()
+    signed = identity.sign(_v1())
+    opened = trust.open(signed, NOW)
+    trust.check_signature(opened)
+    msg = opened.decode()
+    trust.check_claims(msg, opened.credential)
+    by_steps, whole = trust.fresh(msg, opened.credential, NOW), trust.verify(signed, NOW)
+    assert by_steps.key == whole.key and by_steps.credential == whole.credential
+    assert by_steps.message.sender == whole.message.sender
+    np.testing.assert_array_equal(by_steps.message.feature, whole.message.feature)
+    cred, message = trust.authenticate(signed, NOW)
+    assert cred == opened.credential and bytes(message) == bytes(opened.message)
 
 
 def _property_world():

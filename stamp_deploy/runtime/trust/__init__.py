@@ -52,6 +52,7 @@ from .verifier import (
     CLOCK_SKEW_S,
     FRESHNESS_WINDOW_S,
     GroupTrust,
+    Opened,
     Verified,
     is_fresh,
 )
@@ -76,6 +77,7 @@ __all__ = [
     "Credential",
     "Identity",
     "RevocationList",
+    "Opened",
     "Verified",
     "GroupTrust",
     "authority_key_id",

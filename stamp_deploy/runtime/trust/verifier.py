@@ -30,6 +30,14 @@ with the first reason that applies (:data:`REASONS`):
     timestamp <= now + skew`` (``stale``, ``future``);
 11. not seen before (``replayed``): the same group, sender and timestamp.
 
+The steps are public, so that a receiver can run cheap checks before
+expensive ones: :meth:`GroupTrust.open` (steps 1-6; it neither hashes nor
+decodes the message), :meth:`GroupTrust.check_signature` (7),
+:meth:`Opened.decode` (8), :meth:`GroupTrust.check_claims` (9) and
+:meth:`GroupTrust.fresh` (10-11). :meth:`GroupTrust.verify` is exactly their
+composition in that order; a receiver that orders them otherwise must still
+run every one before it uses a message.
+
 Credentials that passed steps 2 to 4 are cached (by their bytes), so a steady
 sender costs one ECDSA verification per message; steps 5 and 6 run every time.
 The replay cache holds the (group, sender, timestamp) of accepted messages
@@ -45,7 +53,7 @@ import heapq
 import math
 import numbers
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Container, Sequence
 
 from cryptography.hazmat.primitives.asymmetric import ec
@@ -73,6 +81,35 @@ class Verified:
     @property
     def signed(self) -> bool:
         return self.credential is not None
+
+
+@dataclass(frozen=True, eq=False)
+class Opened:
+    """A message :meth:`GroupTrust.open` let through: its sender's credential (None: unsigned, with
+    ``accept_unsigned``) and the version-1 message bytes, not decoded, its signature not yet verified.
+
+    ``public_key``, ``signature`` and ``signed_bytes`` are what :meth:`GroupTrust.check_signature` verifies: the
+    credential's key, the envelope's signature and the bytes it signs (None for an unsigned message)."""
+
+    credential: Credential | None
+    message: bytes | memoryview
+    public_key: ec.EllipticCurvePublicKey | None = field(default=None, repr=False)
+    signature: bytes | None = field(default=None, repr=False)
+    signed_bytes: memoryview | None = field(default=None, repr=False)
+
+    @property
+    def signed(self) -> bool:
+        return self.credential is not None
+
+    def decode(self) -> Message:
+        """Step 8: the version-1 message decoded; raises :class:`Refusal` ``malformed``."""
+        try:
+            return decode(self.message)
+        except MessageError as exc:
+            cred = self.credential
+            if cred is None:
+                raise Refusal("malformed", f"malformed message: {exc}") from None
+            raise Refusal("malformed", f"malformed message from {cred.member!r}: {exc}", cred.member, cred.group) from None
 
 
 @dataclass(frozen=True)
@@ -159,22 +196,45 @@ class GroupTrust:
     def verify(self, data: Any, now: float, pending: Container[tuple] = ()) -> Verified:
         """Check one received message at time ``now`` (seconds since the epoch, the receiver's clock) in the
         order of the module docstring; ``pending``: replay keys accepted earlier in the same frame. Raises
-        :class:`Refusal`; remembers nothing (:meth:`admit` does)."""
+        :class:`Refusal`; remembers nothing (:meth:`admit` does).
+
+        Exactly :meth:`open`, :meth:`check_signature`, :meth:`Opened.decode`, :meth:`check_claims` and
+        :meth:`fresh`, in that order; a receiver may call them itself to run cheap checks first."""
+        opened = self.open(data, now)
+        self.check_signature(opened)
+        msg = opened.decode()
+        self.check_claims(msg, opened.credential)
+        return self.fresh(msg, opened.credential, now, pending)
+
+    def open(self, data: Any, now: float) -> Opened:
+        """Steps 1-6: the envelope parsed, its credential from a trusted authority, valid at ``now`` and not
+        revoked (an unsigned message: let through with ``accept_unsigned``, else refused). The message's signature is not verified (:meth:`check_signature`)
+        and its bytes are neither hashed nor decoded. Raises :class:`Refusal`."""
         data = _input(data, now)
         if not is_signed(data):
             if not self.accept_unsigned:
                 raise Refusal("unsigned", "message is not signed (no signed envelope: a version-1 message, or not a "
                                           "stamp message); only signed messages are accepted (accept_unsigned=False)")
-            try:
-                msg = decode(data)
-            except MessageError as exc:
-                raise Refusal("malformed", f"malformed message: {exc}") from None
-            return self._fresh(msg, None, now, pending)
-        cred, message = self._authenticate(data, now)
-        try:
-            msg = decode(message)
-        except MessageError as exc:
-            raise Refusal("malformed", f"malformed message from {cred.member!r}: {exc}", cred.member, cred.group) from None
+            return Opened(None, data)
+        return self._open_signed(data, now)
+
+    def check_signature(self, opened: Opened) -> None:
+        """Step 7: the message's signature by its credential's key (a no-op for an unsigned message). Raises
+        :class:`Refusal` ``bad-signature``."""
+        cred = opened.credential
+        if cred is None:
+            return
+        if not _verifies(opened.public_key, opened.signature, opened.signed_bytes):
+            raise Refusal("bad-signature", f"the signature of the message from {cred.member!r} does not verify against "
+                                           f"its credential {cred.id[:16]} (the message was changed in transit, or "
+                                           "signed with another key)", cred.member, cred.group)
+
+    def check_claims(self, msg: Message, credential: Credential | None) -> None:
+        """Step 9: the message's group, protocol and sender are its credential's (a no-op for an unsigned
+        message). Raises :class:`Refusal` ``wrong-group``, ``wrong-protocol`` or ``sender-mismatch``."""
+        cred = credential
+        if cred is None:
+            return
         for reason, what, got, want in (
             ("wrong-group", "group", msg.group, cred.group),
             ("wrong-protocol", "protocol", (msg.protocol_id, msg.protocol_version), (cred.protocol_id, cred.protocol_version)),
@@ -183,16 +243,18 @@ class GroupTrust:
             if got != want:
                 raise Refusal(reason, f"message from {msg.sender!r} claims {what} {_show(got)}, its credential "
                                       f"{cred.id[:16]} is for {_show(want)}", msg.sender, msg.group)
-        return self._fresh(msg, cred, now, pending)
 
     def authenticate(self, data: Any, now: float) -> tuple[Credential, memoryview]:
         """Steps 1-7 for a signed message: its sender's credential and the version-1 message bytes it signed
         (not decoded yet). Raises :class:`Refusal`."""
-        return self._authenticate(_input(data, now), now)
-
-    def _authenticate(self, data: bytes, now: float) -> tuple[Credential, memoryview]:
+        data = _input(data, now)
         if not is_signed(data):
             raise Refusal("unsigned", "message is not signed (no signed envelope)")
+        opened = self._open_signed(data, now)
+        self.check_signature(opened)
+        return opened.credential, opened.message
+
+    def _open_signed(self, data: bytes, now: float) -> Opened:
         env = _open_envelope(data)
         checked = self._credential(env.credential)
         cred = checked.credential
@@ -204,11 +266,7 @@ class GroupTrust:
         if rl is not None and cred.id in rl.revoked:
             raise Refusal("revoked", f"credential {cred.id[:16]} of {cred.member!r} is revoked by revocation list "
                                      f"#{rl.sequence} of group {cred.group!r}", cred.member, cred.group)
-        if not _verifies(checked.public_key, env.signature, env.signed):
-            raise Refusal("bad-signature", f"the signature of the message from {cred.member!r} does not verify against "
-                                           f"its credential {cred.id[:16]} (the message was changed in transit, or "
-                                           "signed with another key)", cred.member, cred.group)
-        return cred, env.message
+        return Opened(cred, env.message, checked.public_key, env.signature, env.signed)
 
     def _credential(self, raw: bytes) -> _Checked:
         """Steps 2-4: the credential parsed, from a trusted authority, its signature verified (cached)."""
@@ -243,8 +301,10 @@ class GroupTrust:
                 self._checked[raw] = checked
         return checked
 
-    def _fresh(self, msg: Message, cred: Credential | None, now: float, pending: Container[tuple]) -> Verified:
-        """Steps 10-11: freshness and replay."""
+    def fresh(self, msg: Message, credential: Credential | None, now: float, pending: Container[tuple] = ()) -> Verified:
+        """Steps 10-11: ``msg`` is fresh at ``now`` and neither remembered (:meth:`admit`) nor in ``pending``;
+        returns it as :class:`Verified` with ``credential``. Raises :class:`Refusal` ``stale``, ``future`` or
+        ``replayed``; a no-op check without freshness (``window_s=None``)."""
         key = (msg.group, msg.sender, msg.timestamp)
         if self.window_s is not None:
             ts, lo = msg.timestamp, now - self.window_s - self.skew_s
@@ -262,7 +322,7 @@ class GroupTrust:
             if seen or key in pending:
                 raise Refusal("replayed", f"message from {msg.sender!r} in group {msg.group!r} at {ts!r} was "
                                           "received before", msg.sender, msg.group)
-        return Verified(msg, cred, key)
+        return Verified(msg, credential, key)
 
     def admit(self, verified: Sequence[Verified], now: float) -> None:
         """Remember accepted messages in the replay cache, all or none: raises :class:`Refusal` ``replayed`` for
