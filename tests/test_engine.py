@@ -36,7 +36,7 @@ def test_runtime_path_does_not_import_torch():
 
 
 def test_adapt_and_receive_equal_torch(packs):
-    engine = Engine(accept_unsigned=True, freshness_s=None)  # unsigned messages with fixed timestamps, some sent twice
+    engine = Engine(accept_unsigned=True, freshness_s=None, guard=False)  # a lab: random maps, fixed timestamps
     pack = engine.load(packs["main"])
     assert engine.groups == {"protocol"}
     pair, _ = load_pair(packs["fit"])
@@ -53,18 +53,20 @@ def test_adapt_and_receive_equal_torch(packs):
         spec = pair.local
         theta = bev_affine_theta(relative_transform(np.array(sender_pose), np.array(ego_pose)), spec, spec)
         ref = warp_features(reverted, theta, (spec.height, spec.width)).numpy()
-    got = engine.receive(wire, ego_pose)
+    frame = engine.receive([wire], ego_pose)
+    got = frame.features
+    assert frame.accepted == [0], frame.verdicts
     assert got.shape == (1, 96, 32, 32) and np.abs(got - ref).max() < 1e-4
     # batched receive equals one by one; fp16 on the wire stays close
     wire16 = engine.adapt("protocol", local, sender="cav-8", pose=ego_pose, timestamp=1.0)
-    both = engine.receive_many([wire, wire16], ego_pose)
+    both = engine.receive([wire, wire16], ego_pose).features
     assert np.abs(both[0] - got[0]).max() < 1e-5
-    assert np.abs(both[1] - engine.receive(wire16, ego_pose)[0]).max() < 1e-5
+    assert np.abs(both[1] - engine.receive([wire16], ego_pose).features[0]).max() < 1e-5
     assert pack.name == "protocol--" + A4
 
 
 def test_messages_that_do_not_fit_are_refused(packs):
-    engine = Engine(accept_unsigned=True, freshness_s=None)  # unsigned messages with fixed timestamps, some sent twice
+    engine = Engine(accept_unsigned=True, freshness_s=None, guard=False)  # a lab: random maps, fixed timestamps
     engine.load(packs["main"])
     good = decode(engine.adapt("protocol", np.zeros((1, 96, 32, 32), np.float32), sender="a", pose=[0] * 6, timestamp=0.0))
     f = good.feature
@@ -76,15 +78,15 @@ def test_messages_that_do_not_fit_are_refused(packs):
         return encode(Message(**fields))
 
     cases = {
-        "protocol stamp-sim-c16 v1.0, group 'protocol' speaks stamp-sim v1.0": wire(protocol_id="stamp-sim-c16"),
+        "protocol 'stamp-sim-c16' v'1.0', group 'protocol' speaks 'stamp-sim' v'1.0'": wire(protocol_id="stamp-sim-c16"),
         "holds no pack for group 'nobody'": wire(group="nobody"),
         "feature shape [1, 64, 32, 32], group 'protocol' expects [1, 64, 64, 64]": wire(feature=np.zeros((1, 64, 32, 32), np.float16)),
     }
-    for message, data in cases.items():
-        with pytest.raises(EngineError, match=message.replace("[", r"\[").replace("]", r"\]")):
-            engine.receive(data, [0] * 6)
-    with pytest.raises(EngineError, match="malformed message"):
-        engine.receive(b"\x00" * 40, [0] * 6)
+    frame = engine.receive([*cases.values(), b"\x00" * 40], [0] * 6)  # each refused with its reason; none raises
+    assert [v.reason for v in frame.verdicts] == ["wrong-protocol", "no-pack", "wrong-shape", "malformed"]
+    for message, verdict in zip(cases, frame.verdicts):
+        assert message in verdict.text
+    assert frame.features.shape == (0, 96, 32, 32) and frame.accepted == []
     with pytest.raises(EngineError, match="must be float32"):
         engine.run(engine.for_group("protocol").name, "adapter", np.zeros((1, 96, 32, 32), np.float64))
     with pytest.raises(EngineError, match=r"must have shape \[-1, 96, 32, 32\]"):
@@ -151,26 +153,26 @@ def test_a_tampered_pack_is_not_loaded(packs, tmp_path):
 
 
 def test_broadcast_codecs_and_byte_budgets(packs):
-    engine = Engine(accept_unsigned=True, freshness_s=None)  # unsigned messages with fixed timestamps, some sent twice
+    engine = Engine(accept_unsigned=True, freshness_s=None, guard=False)  # a lab: random maps, fixed timestamps
     engine.load(packs["main"])
     local = np.random.default_rng(3).standard_normal((1, 96, 32, 32), dtype=np.float32)
     ego = [1.0, 0.0, 0.0, 0.0, 5.0, 0.0]
     kw = dict(sender="cav-1", pose=[0.0] * 6, timestamp=1.0)
-    ref = engine.receive(engine.adapt("protocol", local, dtype="float32", **kw), ego)
+    ref = engine.receive([engine.adapt("protocol", local, dtype="float32", **kw)], ego).features
     assert engine.adapt("protocol", local, dtype="float16", **kw) == engine.adapt("protocol", local, codec="fp16", **kw)
     assert engine.adapt("protocol", local, **kw) == engine.adapt("protocol", local, codec="fp16", **kw)  # the default
     sizes = {}
     for codec, tol in (("fp32", 0.0), ("fp16", 1e-2), ("int8", 5e-2)):
         b = engine.broadcast("protocol", local, codec=codec, **kw)
         assert (b.encoding.codec, b.encoding.cells, b.encoding.bytes) == (codec, 64 * 64, len(b.wire))
-        got = engine.receive(b.wire, ego)
+        got = engine.receive([b.wire], ego).features
         assert np.abs(got - ref).max() <= tol * max(1.0, np.abs(ref).max())
         sizes[codec] = len(b.wire)
     assert sizes["fp32"] > 1.9 * sizes["fp16"] > 3.6 * sizes["int8"]
     cells = []
     for budget in (sizes["int8"], 60_000, 20_000):
         b = engine.broadcast("protocol", local, codec="sparse-int8", budget_bytes=budget, **kw)
-        assert len(b.wire) <= budget and engine.receive(b.wire, ego).shape == ref.shape
+        assert len(b.wire) <= budget and engine.receive([b.wire], ego).features.shape == ref.shape
         cells.append(b.encoding.cells)
     assert cells[0] == 4096 and 4096 > cells[1] > cells[2] > 0  # raising the threshold until it fits
     b = engine.broadcast("protocol", local, codec="auto", budget_bytes=60_000, **kw)
@@ -215,10 +217,10 @@ def test_the_pack_warps_in_its_graph_as_the_reference_warp_does(packs):
         engine.run(name, "reverter_warp", x, np.full_like(theta, np.nan))
 
 
-def test_receive_many_takes_the_messages_of_every_group_of_the_frame(packs):
+def test_receive_takes_the_messages_of_every_group_of_the_frame(packs):
     """Messages of two groups, interleaved: each group reverted in one batch, the results in the order given,
     each equal to receiving that message alone."""
-    engine = Engine(accept_unsigned=True, freshness_s=None)  # unsigned messages with fixed timestamps, some sent twice
+    engine = Engine(accept_unsigned=True, freshness_s=None, guard=False)  # a lab: random maps, fixed timestamps
     engine.load(packs["main"])
     engine.load(packs["other"])
     rng = np.random.default_rng(5)
@@ -228,11 +230,13 @@ def test_receive_many_takes_the_messages_of_every_group_of_the_frame(packs):
         local = rng.standard_normal((1, 96, 32, 32), dtype=np.float32)
         pose = [4.0 * i, -3.0, 0.0, 0.0, 30.0 * i, 0.0]
         wires.append(engine.adapt(group, local, sender=f"cav-{i}", pose=pose, timestamp=float(i)))
-    both = engine.receive_many(wires, ego)
+    both = engine.receive(wires, ego).features
     assert both.shape == (5, 96, 32, 32)
     for k, w in enumerate(wires):
-        assert np.abs(both[k] - engine.receive(w, ego)[0]).max() < 1e-5
+        assert np.abs(both[k] - engine.receive([w], ego).features[0]).max() < 1e-5
     with pytest.raises(EngineError, match="ego_pose must be 6 finite numbers"):
-        engine.receive_many(wires, [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0])
-    with pytest.raises(EngineError, match="no messages"):
-        engine.receive_many([], ego)
+        engine.receive(wires, [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0])
+    with pytest.raises(EngineError, match="messages must be a list"):
+        engine.receive(wires[0], ego)
+    none = engine.receive([], ego)
+    assert none.features.shape == (0, 96, 32, 32) and none.verdicts == []

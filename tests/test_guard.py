@@ -118,32 +118,32 @@ def test_the_engine_runs_the_packs_guard_and_says_why_it_refused(tmp_path):
     assert loaded.guard is not None and loaded.guard.profile == guard.profile
     local = smooth_field(rng, LOCAL.shape)[None]
     good = sender.broadcast("g", local, sender="cav-1", pose=EGO, timestamp=1.0, codec="fp32")
-    plain = ego.receive_frame([good.wire], EGO)
+    plain = ego.receive([good.wire], EGO)
     protocol = sender.run("g--random", "adapter", local)
     assert plain.accepted == [0] and plain.verdicts[0].guard is not None and plain.verdicts[0].guard.accepted
     from stamp_deploy.runtime.compress import compress
     from stamp_deploy.runtime.message import Message
 
     loud = compress(Message("random", "0", "g", "cav-2", 1.0, tuple(EGO), 5 * protocol), "fp32", None, None, None)[0]
-    frame = ego.receive_frame([good.wire, loud], EGO)
+    frame = ego.receive([good.wire, loud], EGO)
     assert frame.accepted == [0] and frame.features.shape == (1, *LOCAL.shape)
     v = frame.verdicts[1]
     assert not v.accepted and v.reason == "guard:gain" and v.guard.gain > guard.profile.gain_range[1]
     with pytest.raises(Exception, match="own must be"):
-        ego.receive_frame([good.wire], EGO, own=np.zeros((1, 3, 16, 16), np.float32))
+        ego.receive([good.wire], EGO, own=np.zeros((1, 3, 16, 16), np.float32))
     # the consensus test, before any reverter: the message warped by its header's pose against the ego's own
     # protocol feature (its map through the pack's adapter); a neighbour sending the ego's own map from where the
     # ego stands agrees with it, one that sends another map does not
-    same = ego.receive_frame([good.wire], EGO, own=local).verdicts[0].guard
+    same = ego.receive([good.wire], EGO, own=local).verdicts[0].guard
     assert same.agreement > 0.99 and same.overlap == 1.0
     assert same.agreement == pytest.approx(agreement(protocol[0], protocol[0], message_theta(EGO, EGO, PROTO))[0], abs=1e-6)
     # the ego's broadcast already ran its adapter: given that protocol feature, the same score
-    broadcast = ego.receive_frame([good.wire], EGO, own_protocol=protocol).verdicts[0].guard
+    broadcast = ego.receive([good.wire], EGO, own_protocol=protocol).verdicts[0].guard
     assert broadcast.agreement == pytest.approx(same.agreement, abs=1e-6)
     with pytest.raises(Exception, match="own_protocol must be the ego's finite protocol feature"):
-        ego.receive_frame([good.wire], EGO, own_protocol=np.full((1, *PROTO.shape), np.nan, np.float32))
+        ego.receive([good.wire], EGO, own_protocol=np.full((1, *PROTO.shape), np.nan, np.float32))
     other = sender.broadcast("g", smooth_field(rng, LOCAL.shape)[None], sender="cav-3", pose=EGO, timestamp=2.0, codec="fp32")
-    assert ego.receive_frame([other.wire], EGO, own=local).verdicts[0].guard.agreement < 0.5
+    assert ego.receive([other.wire], EGO, own=local).verdicts[0].guard.agreement < 0.5
 
 
 def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(tmp_path):
@@ -177,7 +177,7 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
         senders[-1].identify("g", key, cred)
     send = lambda i, x, t=1.0: senders[i].broadcast("g", x, sender=f"cav-{i + 1}", pose=EGO, timestamp=t, codec="fp32").wire  # noqa: E731
     wires = [send(0, other), send(1, other)]
-    frame = ego.receive_frame(wires, EGO, now=1.0, own=local)
+    frame = ego.receive(wires, EGO, now=1.0, own=local)
     lenient, strict = frame.verdicts
     assert lenient.accepted and lenient.guard.floor == -1.0 and frame.accepted == [0]
     assert not strict.accepted and strict.reason == "guard:agreement" and strict.guard.floor == 0.9
@@ -192,12 +192,12 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
     ego = Engine(threads=1, freshness_s=None)
     ego.load(random_pack(tmp_path / "w", pair, "g--random", "g", guard=witnessed))
     ego.trust_group("g", authority_pub)
-    both = ego.receive_frame([send(0, other, 2.0), send(1, other, 2.0)], EGO, now=2.0, own=local)
+    both = ego.receive([send(0, other, 2.0), send(1, other, 2.0)], EGO, now=2.0, own=local)
     assert both.accepted == [0, 1] and all(v.guard.witness > 0.99 > v.guard.agreement for v in both.verdicts)
-    apart = ego.receive_frame([send(0, other, 3.0), send(1, smooth_field(rng, LOCAL.shape)[None], 3.0)], EGO, now=3.0, own=local)
+    apart = ego.receive([send(0, other, 3.0), send(1, smooth_field(rng, LOCAL.shape)[None], 3.0)], EGO, now=3.0, own=local)
     assert apart.accepted == [] and [v.reason for v in apart.verdicts] == ["guard:witnesses"] * 2
     assert apart.verdicts[0].guard.witness_floor == 0.9 and "refused by the guard (witnesses)" in apart.verdicts[0].text
-    alone = ego.receive_frame([send(0, other, 4.0)], EGO, now=4.0, own=local).verdicts[0]
+    alone = ego.receive([send(0, other, 4.0)], EGO, now=4.0, own=local).verdicts[0]
     assert alone.accepted and alone.guard.witness is None  # no witness: judged by the group's floor (-1)
 
 
@@ -380,7 +380,7 @@ def test_the_engine_refuses_a_map_out_of_register_with_its_reason(tmp_path, guar
     sender.identify("g", key, tmp_path / "cav-1.cred")
     local = smooth_field(rng, LOCAL.shape)[None]
     send = lambda x, t: sender.broadcast("g", x, sender="cav-1", pose=EGO, timestamp=t, codec="fp32").wire  # noqa: E731
-    same = ego.receive_frame([send(local, 1.0)], EGO, now=1.0, own=local).verdicts[0]
+    same = ego.receive([send(local, 1.0)], EGO, now=1.0, own=local).verdicts[0]
     assert same.accepted and same.guard.registration > 0.0 == same.guard.registration_floor
-    apart = ego.receive_frame([send(smooth_field(rng, LOCAL.shape)[None], 2.0)], EGO, now=2.0, own=local).verdicts[0]
+    apart = ego.receive([send(smooth_field(rng, LOCAL.shape)[None], 2.0)], EGO, now=2.0, own=local).verdicts[0]
     assert not apart.accepted and apart.reason == "guard:registration" and apart.guard.registration < 0.0

@@ -47,7 +47,7 @@ def test_engine_runs_the_int8_twins(pack8, tmp_path):
 
     from safetensors.numpy import load_file
 
-    e8, e32 = Engine(precision="int8", accept_unsigned=True, freshness_s=None), Engine()  # e8 receives an unsigned message stamped 0.0
+    e8, e32 = Engine(precision="int8", accept_unsigned=True, freshness_s=None, guard=False), Engine()  # a lab: an unsigned random map stamped 0.0
     e8.load(pack8), e32.load(pack8)
     name = e8.for_group("protocol").name
     golden = load_file(str(pack8 / "golden.safetensors"))
@@ -55,7 +55,7 @@ def test_engine_runs_the_int8_twins(pack8, tmp_path):
     ref, got = e32.run(name, "adapter", x), e8.run(name, "adapter", x)
     assert got.shape == ref.shape and np.abs(got - ref).max() <= 0.1 * np.abs(ref).max()
     wire = e8.adapt("protocol", x, sender="a", pose=[0] * 6, timestamp=0.0, codec="int8")
-    assert e8.receive(wire, [0] * 6).shape == (1, 96, 32, 32)
+    assert e8.receive([wire], [0] * 6).features.shape == (1, 96, 32, 32)
     plain = tmp_path / "plain"  # the same pack without its int8 twins
     shutil.copytree(pack8, plain)
     m = json.loads((plain / "manifest.json").read_text())

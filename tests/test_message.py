@@ -176,6 +176,8 @@ def test_module_imports_no_torch_safetensors_or_onnxruntime():
         (dict(feature=np.full(SHAPE, np.inf, np.float32)), "inf"),
         (dict(sender=""), "sender must not be empty"),
         (dict(group="g" * 257), "group is 257 characters"),
+        (dict(sender="cav-7\x1b[2J"), "sender has a character that is not printable"),
+        (dict(sender="cav\u202e7"), "sender has a character that is not printable"),
         (dict(protocol_id=7), "protocol_id must be a string"),
         (dict(sender="\ud800"), "lone surrogate"),
         (dict(timestamp=math.nan), "timestamp is not finite"),
@@ -521,7 +523,7 @@ def test_random_header_fields_only_raise_message_error(base, path, value, delete
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
-name = st.text(min_size=1, max_size=40).filter(lambda s: len(s) <= 256)
+name = st.text(min_size=1, max_size=40).filter(str.isprintable)  # ids are printable: they are shown in texts and logs
 
 
 @st.composite

@@ -17,7 +17,8 @@ from stamp_cli.main import app
 from stamp_deploy.cfa.translator import AdapterReverterPair
 from stamp_deploy.export.frame import random_pack
 from stamp_deploy.pack.signing import generate_keys
-from stamp_deploy.runtime.engine import Engine, EngineError, MessageRefused
+from stamp_deploy.runtime.engine import Engine, EngineError, Verdict
+from stamp_deploy.runtime.reception import REASONS as RECEPTION_REASONS
 from stamp_deploy.runtime.message import Message, decode, encode
 from stamp_deploy.runtime.trust import (
     REASONS,
@@ -92,12 +93,19 @@ def _identity(world, member="cav-1", group="g1", authority=None, protocol=PROTOC
     return Identity(key[0], cred)
 
 
-def _refusal(engine: Engine, data: bytes, now: float = NOW) -> MessageRefused:
-    with pytest.raises(MessageRefused) as info:
-        engine.receive(data, EGO, now=now)
-    assert info.value.reason in REASONS or info.value.reason in ("no-pack", "wrong-shape")
-    assert isinstance(info.value, EngineError) and isinstance(info.value, Refusal)
-    return info.value
+def _refusal(engine: Engine, data: bytes, now: float | None = NOW) -> Verdict:
+    """The engine's verdict on a frame of the one message ``data``, which it must refuse (never raise)."""
+    frame = engine.receive([data], EGO, now=now)
+    (v,) = frame.verdicts
+    assert not v.accepted and frame.accepted == [] and v.reason in RECEPTION_REASONS
+    return v
+
+
+def _accepted(engine: Engine, data: bytes, ego=EGO, now: float | None = None) -> np.ndarray:
+    """The local feature of the one message ``data``, which the engine must accept."""
+    frame = engine.receive([data], ego, now=now)
+    assert frame.accepted == [0], frame.verdicts
+    return frame.features
 
 
 # --------------------------------------------------------------------------- formats
@@ -172,10 +180,10 @@ def test_a_signed_message_is_accepted_and_equals_the_unsigned_path(world):
     assert sent.encoding.bytes == len(sent.wire)
     inner = sent.wire[7 + len(world["creds"]["cav-1"].read_bytes()) : -64]
     assert decode(inner).timestamp == NOW  # stamped by the engine's clock
-    got = _receiver(world).receive(sent.wire, ego)
+    got = _accepted(_receiver(world), sent.wire, ego)
     lab = Engine(threads=1, accept_unsigned=True, freshness_s=None)
     lab.load(world["packs"]["g1"])
-    assert np.array_equal(got, lab.receive(inner, ego))
+    assert np.array_equal(got, _accepted(lab, inner, ego))
     budget = sender.broadcast("g1", local, sender="cav-1", pose=pose, codec="sparse-int8", budget_bytes=1200)
     assert len(budget.wire) <= 1200 and budget.encoding.budget == 1200 and budget.encoding.cells < 16 * 16
     with pytest.raises(EngineError, match="credential for group 'g1' is 'cav-1'"):
@@ -211,15 +219,15 @@ def test_every_refusal_through_the_engine_names_its_reason(world, tmp_path):
             "unsigned": "not signed", "wrong-protocol": "claims protocol 'random'"}
     for reason, data in cases.items():
         r = _refusal(engine, data)
-        assert r.reason == reason, (reason, str(r))
-        assert f"refused ({reason})" in str(r) and text.get(reason, "") in str(r)
+        assert r.reason == reason, (reason, r.text)
+        assert text.get(reason, "") in r.text
     assert _refusal(engine, other.sign(_wire(group="g9"))).reason == "non-member"
     # tolerated: within the window and the skew
     for ts in (NOW - 0.2, NOW - 0.249, NOW + 0.049):
-        assert engine.receive(good.sign(_wire(timestamp=ts)), EGO).shape == (1, *LOCAL.shape)
+        assert _accepted(engine, good.sign(_wire(timestamp=ts))).shape == (1, *LOCAL.shape)
     # replayed: the same message, or another one of the same group, sender and timestamp
     first = good.sign(_wire(timestamp=NOW - 0.1))
-    engine.receive(first, EGO)
+    _accepted(engine, first)
     assert _refusal(engine, first).reason == "replayed"
     assert _refusal(engine, good.sign(_wire(timestamp=NOW - 0.1, seed=5))).reason == "replayed"
     # revoked through a loaded revocation list: the credential the engine has cached too
@@ -233,43 +241,40 @@ def test_every_refusal_through_the_engine_names_its_reason(world, tmp_path):
     pub.write_bytes(g3.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
     engine.trust_group("g3", pub)
     r = _refusal(engine, _identity(world, group="g3", authority=g3).sign(_wire(group="g3")))
-    assert r.reason == "no-pack" and "holds no pack for group 'g3'" in str(r)
+    assert r.reason == "no-pack" and "holds no pack for group 'g3'" in r.text
 
 
 def test_unsigned_messages_are_read_only_when_the_engine_is_told_to(world):
     wire = _wire()
     assert _refusal(_receiver(world), wire).reason == "unsigned"
     lab = _receiver(world, accept_unsigned=True)
-    assert lab.receive(wire, EGO).shape == (1, *LOCAL.shape)
+    assert _accepted(lab, wire).shape == (1, *LOCAL.shape)
     assert _refusal(lab, wire).reason == "replayed"  # still fresh and new, unless freshness_s=None
     replay = _receiver(world, accept_unsigned=True, freshness_s=None)
     for _ in range(2):
-        assert replay.receive(wire, EGO, now=NOW + 1e6).shape == (1, *LOCAL.shape)
+        assert _accepted(replay, wire, now=NOW + 1e6).shape == (1, *LOCAL.shape)
 
 
-def test_receive_frame_keeps_the_good_messages_and_reports_the_bad(world):
+def test_receive_keeps_the_good_messages_and_reports_the_bad(world):
     good1, good2 = _identity(world), _identity(world, "cav-2", "g2")
     m0, m2 = good1.sign(_wire(timestamp=NOW - 0.02)), good2.sign(_wire("g2", "cav-2", NOW - 0.03, seed=2))
     bad = bytearray(good1.sign(_wire(timestamp=NOW - 0.04)))
     bad[-70] ^= 0xFF
     frame = [m0, bytes(bad), m2, good1.sign(_wire(timestamp=NOW - 1.0)), m0, b"junk"]
     engine = _receiver(world)
-    with pytest.raises(MessageRefused) as info:
-        engine.receive_many(frame, EGO)
-    assert (info.value.reason, info.value.index) == ("bad-signature", 1) and "message 1: " in str(info.value)
-    ref = engine.receive_many([m0, m2], EGO)  # the refused frame counted none of its messages as received
-    r = _receiver(world).receive_frame(frame, EGO)
+    ref = engine.receive([m0, m2], EGO).features
+    r = _receiver(world).receive(frame, EGO)
     assert r.accepted == [0, 2] and r.features.shape == (2, *LOCAL.shape)
     assert np.array_equal(r.features, ref)
     assert [(v.index, v.accepted, v.reason) for v in r.verdicts] == [
-        (0, True, "accepted"), (1, False, "bad-signature"), (2, True, "accepted"), (3, False, "stale"),
-        (4, False, "replayed"), (5, False, "unsigned")]
+        (0, True, "accepted"), (1, False, "superseded"), (2, True, "accepted"), (3, False, "stale"),
+        (4, False, "replayed"), (5, False, "unsigned")]  # of cav-1's messages the newest is kept, unless it is bad
     assert (r.verdicts[1].sender, r.verdicts[1].group, r.verdicts[5].sender) == ("cav-1", "g1", None)
     assert [v.index for v in r.refused] == [1, 3, 4, 5]
-    none = _receiver(world).receive_frame([b"junk"], EGO)
+    none = _receiver(world).receive([b"junk"], EGO)
     assert none.accepted == [] and none.features.shape == (0, *LOCAL.shape)
     with pytest.raises(EngineError, match="ego_pose"):
-        engine.receive_frame([m0], [0.0] * 5)
+        engine.receive([m0], [0.0] * 5)
 
 
 # --------------------------------------------------------------------------- the verifier alone
@@ -553,7 +558,7 @@ def test_group_authority_credential_and_revoke_commands(world, tmp_path):
     sender.load(world["packs"]["g1"])
     sender.identify("g1", tmp_path / "keys" / "cav-5.pem", cred)
     local = np.zeros((1, *LOCAL.shape), np.float32)
-    engine.receive(sender.adapt("g1", local, sender="cav-5", pose=EGO), EGO)
+    _accepted(engine, sender.adapt("g1", local, sender="cav-5", pose=EGO), now=None)
     crl = tmp_path / "g1.crl"
     for seq in (1, 1):
         out = runner.invoke(app, ["group", "revoke", "--authority", str(authority), "--credential", str(cred),
@@ -561,9 +566,7 @@ def test_group_authority_credential_and_revoke_commands(world, tmp_path):
         assert out.exit_code == 0 and f"#{seq}" in out.output, out.output
     assert "already revoked" in out.output
     assert engine.load_revocations(crl).revoked == {c.id}
-    with pytest.raises(MessageRefused) as info:
-        engine.receive(sender.adapt("g1", local, sender="cav-5", pose=EGO), EGO)
-    assert info.value.reason == "revoked"
+    assert _refusal(engine, sender.adapt("g1", local, sender="cav-5", pose=EGO), now=None).reason == "revoked"
     for extra, words in (
         (["--pack", str(world["packs"]["g2"])], "a pack of group 'g2', not 'g1'"),
         (["--protocol-id", "random", "--protocol-version", "1"], "--protocol-version and --model"),

@@ -135,7 +135,7 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
     """
     memo = {} if memo is None else memo
     codec = setting.codec or DTYPE_CODECS[setting.wire_dtype]
-    rows, keep = [feats[ego][0:1]], [0]
+    wires, keep = [], [0]
     for k in range(1, len(types)):
         g = setting.shared_group(ego, types[k])
         if g is None:
@@ -147,9 +147,14 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
             if setting.wire_log is not None:
                 setting.wire_log.append(sent.encoding)
             memo[key] = sent.wire
-        wire = memo[key]
-        rows.append(torch.from_numpy(setting.engines[ego].receive(wire, poses[0])))
+        wires.append(memo[key])
         keep.append(k)
+    rows = [feats[ego][0:1]]
+    if wires:  # the ego's one receive call for the frame, as a vehicle makes it
+        frame = setting.engines[ego].receive(wires, poses[0])
+        if frame.refused:
+            raise RuntimeError(f"the engine of {ego} refused a message of the evaluation: {frame.refused[0].text}")
+        rows.append(torch.from_numpy(frame.features))
     p = poses[keep].copy()
     p[1:] = poses[0]
     return torch.cat(rows), keep, p

@@ -34,8 +34,10 @@ def engines_for(fit_dirs: dict[str, dict[str, Path]], packs_root: str | Path, ro
             others = [d for a, d in members.items() if a != agent]  # the group's traffic calibrates the pack's guard
             pack_dir = ensure_pack(fit_dir, packs_root, agent, group, precision, root=root, seed=seed, say=say, members=others,
                                    guard_scenes=guard_scenes)
-            # an evaluation replays the same synthetic scenes: unsigned messages stamped 0.0, each sent to several egos
-            engines.setdefault(agent, Engine(precision=precision, accept_unsigned=True, freshness_s=None)).load(pack_dir)
+            # an evaluation replays the same synthetic scenes: unsigned messages stamped 0.0, each sent to several egos;
+            # its STAMP rows measure collaboration itself (stamp eval robust measures the guard)
+            engines.setdefault(agent, Engine(precision=precision, accept_unsigned=True, freshness_s=None,
+                                             guard=False)).load(pack_dir)
     for agent, model in (agents or {}).items():
         if agent not in engines or not hasattr(model, "to_ego"):
             continue  # a user's own model: its fusion and decoder stay in its own hands

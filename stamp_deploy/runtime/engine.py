@@ -5,7 +5,7 @@ group. For each group the engine turns the vehicle's local BEV feature into a
 broadcast message (adapter) and received messages back into local features in
 the ego's frame: the pack's ``reverter_warp``, the reverter and the warp by the
 relative pose over the FeatureSpec's metric extent in one onnxruntime call per
-group and frame (:meth:`Engine.receive_many`, messages of several groups at once).
+group and frame (:meth:`Engine.receive`, messages of several groups at once).
 
 Messages are encoded by the codec the sender asks for, under an optional byte
 budget per message (:mod:`stamp_deploy.runtime.compress` picks the densest
@@ -22,21 +22,14 @@ Messages are authenticated (:mod:`stamp_deploy.runtime.trust`): the engine
 trusts each group's authority key (:meth:`Engine.trust_group`) and loads its
 revocation lists (:meth:`Engine.load_revocations`); with an identity for a
 group (:meth:`Engine.identify`: the member's private key and credential) it
-signs what it broadcasts there. A received message is accepted only when its
-signature, its sender's credential (issued by the group's authority, valid
-now, not revoked, for the message's group, protocol and sender), its freshness
-(at most ``freshness_s`` old, ``skew_s`` of clock skew allowed both ways) and
-its novelty (never seen before: same group, sender and timestamp) all hold, and
-the engine holds a pack of the message's group, protocol and shape.
-Unsigned (version-1) messages are read only by an ``Engine(accept_unsigned=True)``;
-``freshness_s=None`` turns the freshness and replay checks off (a lab replaying
-recorded or synthetic traffic). :meth:`Engine.receive` and
-:meth:`Engine.receive_many` raise :class:`MessageRefused` (its ``reason`` a
-code of :data:`~stamp_deploy.runtime.trust.REASONS`, or ``no-pack``,
-``wrong-protocol``, ``wrong-shape``) at the first refused message of a frame
-and remember none of it; :meth:`Engine.receive_frame` keeps the accepted
-messages of a frame and reports a :class:`Verdict` for each. A refused message
-is never reverted, warped nor fused.
+signs what it broadcasts there. :meth:`Engine.receive` is the one call a
+vehicle makes per frame: every message is accepted or refused on its own, with
+a :class:`Verdict` saying why (signature and credential, freshness and replay,
+pack, bounds, one message per sender, the pack's guard, the reverted feature;
+:mod:`stamp_deploy.runtime.reception`), and only the accepted ones are
+reverted, warped and returned. Unsigned (version-1) messages are read only by
+an ``Engine(accept_unsigned=True)``; ``freshness_s=None`` turns the freshness
+and replay checks off (a lab replaying recorded or synthetic traffic).
 """
 
 from __future__ import annotations
@@ -45,7 +38,7 @@ import math
 import numbers
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -60,14 +53,16 @@ from ..results import machine_summary
 from ..spec import FeatureSpec
 from .codecs import DTYPE_CODECS
 from .compress import Encoding, compress
-from .message import Message, MessageError
 from .fusion import FusionDecoderSession
 from .golden import golden_error
-from .guard import Guard, GuardProfile, Judgement, message_theta
-from .sessions import new_session, use_global_pool
-from .trust import Credential, GroupTrust, Identity, Refusal, RevocationList, TrustError, Verified
+from .guard import Guard, GuardProfile, message_theta
+from .message import Message, MessageError
+from .reception import Limits, Reception, Verdict, receive_frame
+from .sessions import ORT_ERRORS, new_session, use_global_pool
+from .trust import Credential, GroupTrust, Identity, RevocationList, TrustError
+from .wire import show as _show
 
-__all__ = ["Engine", "LoadedPack", "EngineError", "MessageRefused", "Broadcast", "Reception", "Verdict", "PRECISIONS"]
+__all__ = ["Engine", "LoadedPack", "EngineError", "Broadcast", "Reception", "Verdict", "Limits", "PRECISIONS"]
 
 PRECISIONS = {"fp32": "", **{t.key: f".{t.key}" for t in PAIR.twins}}  # which models of a pack an engine runs: model key suffix
 
@@ -83,52 +78,6 @@ class Broadcast:
 
 class EngineError(ValueError):
     """A request the engine refuses: unknown pack or group, or a message that does not fit."""
-
-
-class MessageRefused(EngineError, Refusal):
-    """A received message the engine refuses: ``reason`` says why (a code of
-    :data:`~stamp_deploy.runtime.trust.REASONS`, or ``no-pack``, ``wrong-protocol``, ``wrong-shape``: no pack of the
-    message's group, protocol or shape), ``index`` which message of the frame it was."""
-
-    def __init__(self, reason: str, text: str, sender: str | None = None, group: str | None = None,
-                 index: int | None = None):
-        Refusal.__init__(self, reason, text, sender, group)
-        self.index = index
-        self.args = ((f"message {index}: " if index is not None else "") + f"refused ({reason}): {text}",)
-
-    def __str__(self) -> str:
-        return self.args[0]
-
-
-@dataclass(frozen=True)
-class Verdict:
-    """What the engine decided about one message of a frame (:meth:`Engine.receive_frame`).
-
-    ``sender`` and ``group``: what the message claims, when that much could be
-    read; ``reason``: ``"accepted"`` or the refusal's code; ``text``: the
-    details; ``guard``: the guard's judgement with its scores."""
-
-    index: int
-    sender: str | None
-    group: str | None
-    accepted: bool
-    reason: str
-    text: str
-    guard: Judgement | None = None  # the guard's decision and scores, when it judged the message
-
-
-@dataclass(frozen=True, eq=False)
-class Reception:
-    """One frame received: the accepted messages as local features in the ego's frame, (A, C, H, W) in the order
-    given (``accepted``: their indices among the messages), and one :class:`Verdict` per message."""
-
-    features: np.ndarray
-    accepted: list[int]
-    verdicts: list[Verdict] = field(default_factory=list)
-
-    @property
-    def refused(self) -> list[Verdict]:
-        return [v for v in self.verdicts if not v.accepted]
 
 
 @dataclass
@@ -170,13 +119,17 @@ class Engine:
     version-1 messages without a signature; ``freshness_s`` is how old a message
     may be (None: no freshness nor replay checks), ``skew_s`` the clock skew
     allowed; ``clock`` the time now in seconds since the epoch (what a ``now``
-    left out of :meth:`receive` means, and a broadcast's default timestamp).
+    left out of :meth:`receive` means, and a broadcast's default timestamp);
+    ``limits`` the bounds of a frame (:class:`Limits`). ``guard=False`` leaves the
+    packs' guards out, for a lab measuring collaboration without them (every
+    verdict says so); a vehicle keeps the default.
     """
 
     def __init__(self, threads: int = 2, trust: str | Path | None = None, fp16: bool = False,
                  optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
                  precision: str | None = None, int8_fallback: str | None = None, accept_unsigned: bool = False,
-                 freshness_s: float | None = 0.2, skew_s: float = 0.05, clock: Callable[[], float] = time.time):
+                 freshness_s: float | None = 0.2, skew_s: float = 0.05, clock: Callable[[], float] = time.time,
+                 limits: Limits | None = None, guard: bool = True):
         if precision is not None and precision not in PRECISIONS:
             raise EngineError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
         if int8_fallback not in (None, "fp32"):
@@ -199,6 +152,10 @@ class Engine:
         if not callable(clock):
             raise EngineError(f"clock must be a callable returning seconds since the epoch, got {type(clock).__name__}")
         self.clock = clock
+        if limits is not None and not isinstance(limits, Limits):
+            raise EngineError(f"limits must be a Limits, got {type(limits).__name__}")
+        self.limits = limits or Limits()
+        self.guard = bool(guard)
         self._identities: dict[str, Identity] = {}  # group -> what this vehicle signs its messages there with
 
     # -- loading ---------------------------------------------------------------------------
@@ -312,7 +269,11 @@ class Engine:
                               f"({', '.join(t.name for t in entry.inputs)}), got {len(arrays)}")
         for a, want in zip(arrays, entry.inputs):
             _check_input(f"{name}.{role}", a, want, x.shape[0] if isinstance(x, np.ndarray) and x.ndim else None)
-        return pack.sessions[role].run(None, {t.name: a for t, a in zip(entry.inputs, arrays)})[0]
+        try:
+            return pack.sessions[role].run(None, {t.name: a for t, a in zip(entry.inputs, arrays)})[0]
+        except ORT_ERRORS as exc:
+            raise EngineError(f"{name}.{role}: onnxruntime failed on inputs of shape "
+                              f"{', '.join(str(list(a.shape)) for a in arrays)}: {_first_line(exc)}") from None
 
     def broadcast(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
                   codec: str = "fp16", budget_bytes: int | None = None, threshold: float | None = None,
@@ -341,8 +302,8 @@ class Engine:
         protocol_bev = self.run(pack.name, "adapter", np.asarray(local_bev, dtype=np.float32))
         if protocol_bev.shape[0] != 1:
             raise EngineError(f"adapt sends one feature map per message, got a batch of {protocol_bev.shape[0]}")
-        msg = Message(p.id, p.version, group, str(sender), float(self.clock() if timestamp is None else timestamp),
-                      tuple(float(v) for v in pose), protocol_bev)
+        msg = Message(p.id, p.version, group, str(sender), self._now(timestamp, "timestamp"), tuple(self._ego(pose, "pose")),
+                      protocol_bev)
         try:
             wire, encoding = compress(msg, codec, inner_budget, threshold, confidence)
         except MessageError as exc:
@@ -365,154 +326,63 @@ class Engine:
             codec = DTYPE_CODECS[dtype]
         return self.broadcast(group, local_bev, sender, pose, timestamp, codec or "fp16", budget_bytes).wire
 
-    def check_message(self, msg: Message) -> LoadedPack:
-        """The pack that receives ``msg``; raises :class:`MessageRefused` (``no-pack``, ``wrong-protocol``,
-        ``wrong-shape``) when this vehicle holds none of its group, protocol and shape."""
-        with self._lock:
-            pack = next((p for p in self._packs.values() if p.group == msg.group), None)
-        if pack is None:
-            raise MessageRefused("no-pack", f"this vehicle holds no pack for group {msg.group!r} "
-                                            f"(groups: {', '.join(sorted(self.groups)) or 'none'})", msg.sender, msg.group)
-        p = pack.manifest.protocol
-        if (msg.protocol_id, msg.protocol_version) != (p.id, p.version):
-            raise MessageRefused("wrong-protocol", f"message from {msg.sender}: protocol {msg.protocol_id} "
-                                                   f"v{msg.protocol_version}, group {msg.group!r} speaks {p.id} v{p.version}",
-                                 msg.sender, msg.group)
-        want = pack.entries["reverter"].input.shape[1:]
-        if list(msg.feature.shape[1:]) != want:
-            raise MessageRefused("wrong-shape", f"message from {msg.sender}: feature shape {list(msg.feature.shape)}, group "
-                                                f"{msg.group!r} expects [1, {', '.join(map(str, want))}]", msg.sender, msg.group)
-        return pack
+    def receive(self, messages: Sequence[bytes], ego_pose: Sequence[float], now: float | None = None,
+                own: np.ndarray | None = None, own_protocol: np.ndarray | None = None) -> Reception:
+        """One frame's received messages, of any of this vehicle's groups, each accepted or refused on its own: the
+        accepted ones as local features in the ego's frame (``features``, (A, C, H, W) in the order given;
+        (0, C, H, W) when none is) and a :class:`Verdict` for every message. ``now``: the receiver's time (default
+        ``clock()``). The steps and bounds: :mod:`stamp_deploy.runtime.reception`.
 
-    def receive(self, message: bytes, ego_pose: Sequence[float], now: float | None = None) -> np.ndarray:
-        """A received message as a local feature (1, C, H, W) in the ego's frame; ``now``: the receiver's time
-        (default ``clock()``). Raises :class:`MessageRefused` if the message is refused."""
-        return self.receive_many([message], ego_pose, now)
-
-    def receive_many(self, messages: Sequence[bytes], ego_pose: Sequence[float], now: float | None = None) -> np.ndarray:
-        """Messages of one frame, of any of this vehicle's groups, as local features in the ego's frame:
-        (N, C, H, W) in the order given. Each group's messages are reverted and warped in one batched call
-        of its pack's ``reverter_warp``. The first refused message raises :class:`MessageRefused`, and then no
-        message of the frame counts as received (a retry is not a replay)."""
-        if not messages:
-            raise EngineError("no messages to receive")
+        The guard of each message's pack judges the authenticated messages before any reverter runs: the
+        plausibility of the protocol feature and, with ``own_protocol`` (the ego's own protocol feature,
+        (1, C', H', W'), as its broadcast computed it) or ``own`` (the ego's local map, (1, C, H, W), adapted by
+        each message's pack once per frame), its agreement with the ego's view, its witnesses and its registration
+        (:mod:`.guard`). A bad message never raises; a bad ``ego_pose``, ``now``, ``own`` or ``own_protocol`` does."""
+        if isinstance(messages, (bytes, bytearray, memoryview, str)) or not isinstance(messages, Sequence):
+            raise EngineError(f"messages must be a list of the frame's messages (bytes), got {type(messages).__name__}: "
+                              "receive([wire], ego_pose) for one")
         ego, now = self._ego(ego_pose), self._now(now)
-        verified, packs, pending = [], [], set()
-        for k, m in enumerate(messages):
-            try:
-                v = self.group_trust.verify(m, now, pending)
-                packs.append(self.check_message(v.message))
-            except Refusal as r:
-                raise _refused(r, k if len(messages) > 1 else None) from None
-            verified.append(v)
-            pending.add(v.key)
+        return receive_frame(self, messages, ego, now, own, own_protocol)
+
+    @property
+    def max_senders(self) -> int:
+        """The most messages a frame keeps: :attr:`Limits.max_senders`, and no more than the agent pack's fusion
+        layer takes besides the ego."""
+        agent = self._agent
+        fusable = agent.manifest.model.max_agents - 1 if agent is not None else self.limits.max_senders
+        return max(1, min(self.limits.max_senders, fusable))
+
+    @staticmethod
+    def error(text: str) -> EngineError:
+        return EngineError(text)
+
+    def _ego(self, ego_pose: Sequence[float], what: str = "ego_pose") -> np.ndarray:
+        """``ego_pose`` as 6 float64 numbers, finite and within the engine's :class:`Limits`, else EngineError."""
         try:
-            self.group_trust.admit(verified, now)
-        except Refusal as r:
-            raise _refused(r, None) from None
-        return self._revert_all([v.message for v in verified], packs, ego)
-
-    def receive_frame(self, messages: Sequence[bytes], ego_pose: Sequence[float], now: float | None = None,
-                      own: np.ndarray | None = None, own_protocol: np.ndarray | None = None) -> Reception:
-        """Messages of one frame, each accepted or refused on its own: the accepted ones reverted and warped as
-        :meth:`receive_many` does (``features``, in the order given; (0, C, H, W) when none is), and a
-        :class:`Verdict` for every message. A bad message never raises; a bad ``ego_pose``, ``now`` or ``own`` does.
-
-        Then, before any reverter runs, the guard of each message's pack (:mod:`.guard`, its profile in the
-        manifest) judges every authenticated message: the plausibility of its protocol feature and, with
-        ``own_protocol`` (the ego's own protocol feature, (1, C', H', W'), as its broadcast computed it) or ``own``
-        (the ego's local map, (1, C, H, W), adapted by each message's pack once per frame), the agreement of the
-        message, warped by the pose its header claims, with it, against the floor of the model its credential
-        names (the group's floor for an unsigned message), and its witnesses: the frame's other messages of the
-        group, from senders of other models, that pass the plausibility tests, which with the ego's own view are
-        the references of its registration; a message it refuses is never reverted (reason ``guard:gain``,
-        ``guard:smoothness``, ``guard:registration``, ``guard:witnesses`` or ``guard:agreement``) and every
-        verdict carries its scores."""
-        ego, now = self._ego(ego_pose), self._now(now)
-        verdicts: list[Verdict | None] = [None] * len(messages)
-        kept: list[tuple[int, Verified, LoadedPack]] = []
-        for k, m in enumerate(messages):
-            try:
-                v = self.group_trust.verify(m, now)
-                pack = self.check_message(v.message)
-                self.group_trust.admit([v], now)  # at once: a copy later in the frame is a replay
-            except Refusal as r:
-                verdicts[k] = Verdict(k, r.sender, r.group, False, r.reason, r.text)
-                continue
-            kept.append((k, v, pack))
-            how = f"signed, credential {v.credential.id[:16]}" if v.credential is not None else "unsigned"
-            verdicts[k] = Verdict(k, v.message.sender, v.message.group, True, "accepted", how)
-        kept = self._guarded(kept, verdicts, ego, own, own_protocol)
-        if kept:
-            features = self._revert_all([v.message for _, v, _ in kept], [p for _, _, p in kept], ego)
-        else:
-            shapes = {p.local_spec.shape for p in self.packs.values()}
-            features = np.zeros((0, *shapes.pop()) if len(shapes) == 1 else (0,), np.float32)
-        return Reception(features, [k for k, _, _ in kept], verdicts)
-
-    def _ego(self, ego_pose: Sequence[float]) -> np.ndarray:
-        ego = np.asarray(ego_pose, dtype=np.float64)
+            ego = np.asarray(ego_pose, dtype=np.float64)
+        except (TypeError, ValueError):
+            ego = np.full(1, np.nan)
         if ego.shape != (6,) or not np.isfinite(ego).all():
-            raise EngineError(f"ego_pose must be 6 finite numbers (x, y, z, roll, yaw, pitch), got {list(np.ravel(ego))}")
+            raise EngineError(f"{what} must be 6 finite numbers (x, y, z, roll, yaw, pitch), got {_show(ego_pose)}")
+        problem = self.limits.pose_problem(ego)
+        if problem is not None:
+            raise EngineError(f"{what} {list(ego)} has {problem} (Engine limits)")
         return ego
 
-    def _now(self, now: float | None) -> float:
+    def _now(self, now: float | None, what: str = "now") -> float:
         t = self.clock() if now is None else now
         if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(t):
-            raise EngineError(f"now must be a finite number of seconds since the epoch, got {t!r}")
+            raise EngineError(f"{what} must be a finite number of seconds since the epoch, got {_show(t)}")
         return float(t)
 
-    def _revert_all(self, msgs: list[Message], packs: list[LoadedPack], ego: np.ndarray) -> np.ndarray:
-        """Checked messages (with the pack of each) as local features in the ego's frame, in order: one batched
-        ``reverter_warp`` call per group."""
-        by_pack: dict[str, tuple[LoadedPack, list[int]]] = {}
-        for k, pack in enumerate(packs):
-            by_pack.setdefault(pack.name, (pack, []))[1].append(k)
-        out: np.ndarray | None = None
-        for pack, idx in by_pack.values():
-            local = self._revert_warp(pack, [msgs[k] for k in idx], ego)
-            if out is None:
-                out = np.empty((len(msgs), *local.shape[1:]), np.float32)
-            elif local.shape[1:] != out.shape[1:]:
-                raise EngineError(f"group {pack.group!r} reverts to local shape {list(local.shape[1:])}, another "
-                                  f"group of this frame to {list(out.shape[1:])}: one receive_many call per local feature")
-            out[idx] = local
-        return out
-
-    def _revert_warp(self, pack: LoadedPack, msgs: list[Message], ego: np.ndarray) -> np.ndarray:
+    def revert_warp(self, pack: LoadedPack, msgs: list[Message], ego: np.ndarray) -> np.ndarray:
         """One group's messages through its ``reverter_warp``: one batched onnxruntime call."""
         spec = pack.local_spec
         x = np.concatenate([m.feature for m in msgs], dtype=np.float32)  # one pass: cast while stacking
         theta = np.stack([message_theta(m.pose, ego, spec) for m in msgs])
         return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
-    def _guarded(self, kept: list, verdicts: list, ego: np.ndarray, own: np.ndarray | None,
-                 own_protocol: np.ndarray | None) -> list:
-        """The authenticated messages' entries the guards of their packs accept; verdicts updated. A group's messages
-        are judged together: each is the others' witness (:meth:`Guard.decide`)."""
-        by_pack: dict[str, list] = {}
-        for entry in kept:
-            by_pack.setdefault(entry[2].name, []).append(entry)
-        accepted = set()
-        for entries in by_pack.values():
-            pack = entries[0][2]
-            if pack.guard is None:
-                accepted.update(k for k, _, _ in entries)
-                continue
-            mine = self._own_protocol(pack, own, own_protocol)  # the ego's own protocol feature in this group
-            views = [pack.guard.view(v.message.feature[0],
-                                     None if mine is None else message_theta(v.message.pose, ego, pack.protocol_spec),
-                                     None if v.credential is None else v.credential.model)  # as the authority admitted it
-                     for _, v, _ in entries]
-            for (k, _, _), j in zip(entries, pack.guard.decide(views, mine)):
-                old = verdicts[k]
-                verdicts[k] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
-                                      text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})", guard=j)
-                if j.accepted:
-                    accepted.add(k)
-        return [entry for entry in kept if entry[0] in accepted]
-
-    def _own_protocol(self, pack: LoadedPack, own: np.ndarray | None, own_protocol: np.ndarray | None) -> np.ndarray | None:
+    def own_protocol(self, pack: LoadedPack, own: np.ndarray | None, own_protocol: np.ndarray | None) -> np.ndarray | None:
         """(C', H', W'): the ego's own protocol feature in ``pack``'s group (given, or its local map ``own`` through
         the pack's adapter); None without either."""
         if own_protocol is not None:
@@ -553,15 +423,20 @@ def _guard(pack_dir: Path, manifest: Manifest) -> Guard | None:
     """The pack's guard, from its manifest's profile (a malformed profile refuses the pack)."""
     if manifest.guard is None:
         return None
+    where = f"{pack_dir}: manifest guard"
     try:
-        return Guard(GuardProfile.from_dict(manifest.guard, f"{pack_dir}: manifest guard"))
+        profile = GuardProfile.from_dict(manifest.guard, where)
     except ValueError as exc:
         raise PackError(str(exc)) from None
+    channels = manifest.protocol.feature_spec.shape[0]
+    if len(profile.spread) != channels:
+        raise PackError(f"{where}: spread has {len(profile.spread)} channels, the pack's protocol feature {channels}")
+    return Guard(profile)
 
 
-def _refused(r: Refusal, index: int | None) -> MessageRefused:
-    """A refusal of the trust layer (or the engine's own) as the engine's error, ``index`` naming the message."""
-    return MessageRefused(r.reason, r.text, r.sender, r.group, index)
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0][:300] if text else type(exc).__name__
 
 
 def _existing(path: str | Path, what: str) -> Path:

@@ -18,7 +18,7 @@ from ..pack.agent_manifest import AgentManifest
 from ..pack.integrity import require_intact
 from ..pack.manifest import PackError
 from ..spec import FeatureSpec
-from .sessions import new_session
+from .sessions import ORT_ERRORS, new_session
 
 __all__ = ["FusionDecoderSession"]
 
@@ -59,4 +59,9 @@ class FusionDecoderSession:
             raise ValueError(f"{where}: {features.shape[0]} agents; the graph takes 1 to {self.manifest.model.max_agents}")
         if not np.isfinite(features).all():
             raise ValueError(f"{where}: {want.name} has NaN or infinite values")
-        return dict(zip(self.output_names, self.session.run(None, {want.name: features})))
+        try:
+            outputs = self.session.run(None, {want.name: features})
+        except ORT_ERRORS as exc:
+            raise ValueError(f"{where}: onnxruntime failed on {want.name} of shape {list(features.shape)}: "
+                             f"{str(exc).strip()[:300]}") from None
+        return dict(zip(self.output_names, outputs))

@@ -110,7 +110,7 @@ from typing import Any
 
 import numpy as np
 
-from .codecs import DTYPE_CODECS, TAGS, TENSOR_KEY, Codec, build_feature, encode_payload, get_codec, read_layout, tag_codec
+from .codecs import DTYPE_CODECS, TAGS, TENSOR_KEY, Codec, Layout, build_feature, encode_payload, get_codec, read_layout, tag_codec
 from .wire import MAX_DIM, MessageError, check_finite, check_shape, exact_keys, json_type, show, strict_json
 
 __all__ = [
@@ -127,6 +127,8 @@ __all__ = [
     "encode",
     "Encoder",
     "decode",
+    "Header",
+    "read_header",
     "header_of",
 ]
 
@@ -275,7 +277,7 @@ def decode(
     expect_dtype: str | None = None,
     max_payload: int = MAX_PAYLOAD_BYTES,
 ) -> Message:
-    """The message in ``data``, checked strictly against the format (see the module docstring).
+    """The message in ``data``, checked strictly against the format (docs/formats/wire-message.md).
 
     ``expect_shape`` (e.g. ``(1, 64, 100, 352)``) and ``expect_dtype``
     (``"float16"`` or ``"float32"``, of the decoded feature) refuse a
@@ -295,31 +297,56 @@ def decode(
     decode into a new array.
     """
     want_shape, want_dtype = _check_expectations(expect_shape, expect_dtype, max_payload)
+    head = read_header(data, max_payload)
+    if want_shape is not None and head.shape != want_shape:
+        raise MessageError(f"feature shape {head.shape} does not match the expected {want_shape}")
+    if want_dtype is not None and head.layout.codec.out_dtype.name != want_dtype:
+        raise MessageError(f"feature dtype {head.layout.codec.out_dtype.name} does not match the expected {want_dtype}")
+    return head.message(data)
+
+
+@dataclass(frozen=True)
+class Header:
+    """A message's checked header: who sent what, when and from where, and the payload's layout, read without
+    decoding the payload (what a receiver checks before it spends memory or time on a message)."""
+
+    protocol_id: str
+    protocol_version: str
+    group: str
+    sender: str
+    timestamp: float
+    pose: tuple[float, float, float, float, float, float]
+    layout: Layout
+    header_bytes: int  # the length prefix and the header: where the payload starts
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return self.layout.shape
+
+    def message(self, data: bytes | bytearray | memoryview) -> Message:
+        """The message of ``data`` (the bytes this header was read from): its payload decoded and checked."""
+        view = _byte_view(data)
+        layout = self.layout
+        available = len(view) - self.header_bytes
+        if available < layout.nbytes:
+            raise MessageError(f"payload is short: {available} bytes after the header, the tensor needs {layout.nbytes}")
+        if available > layout.nbytes:
+            raise MessageError(f"{available - layout.nbytes} trailing bytes after the {layout.nbytes}-byte tensor")
+        feature = build_feature(view, self.header_bytes, layout)
+        check_finite("feature", feature)
+        return Message(self.protocol_id, self.protocol_version, self.group, self.sender, self.timestamp, self.pose,
+                       feature)
+
+
+def read_header(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAYLOAD_BYTES) -> Header:
+    """The checked :class:`Header` of the message in ``data``; its payload is neither read nor allocated.
+    Raises :class:`MessageError`."""
     view = _byte_view(data)
     n, meta, layout = _read_header(view, max_payload)
-    if want_shape is not None and layout.shape != want_shape:
-        raise MessageError(f"feature shape {layout.shape} does not match the expected {want_shape}")
-    if want_dtype is not None and layout.codec.out_dtype.name != want_dtype:
-        raise MessageError(f"feature dtype {layout.codec.out_dtype.name} does not match the expected {want_dtype}")
-    available = len(view) - _PREFIX - n
-    if available < layout.nbytes:
-        raise MessageError(f"payload is short: {available} bytes after the header, the tensor needs {layout.nbytes}")
-    if available > layout.nbytes:
-        raise MessageError(f"{available - layout.nbytes} trailing bytes after the {layout.nbytes}-byte tensor")
-    feature = build_feature(view, _PREFIX + n, layout)
-    check_finite("feature", feature)
-
     for name in _STRING_FIELDS:
         _check_text(f"metadata {name!r}", meta[name])
-    return Message(
-        protocol_id=meta["protocol_id"],
-        protocol_version=meta["protocol_version"],
-        group=meta["group"],
-        sender=meta["sender"],
-        timestamp=_parse_timestamp(meta["timestamp"]),
-        pose=_parse_pose(meta["pose"]),
-        feature=feature,
-    )
+    return Header(meta["protocol_id"], meta["protocol_version"], meta["group"], meta["sender"],
+                  _parse_timestamp(meta["timestamp"]), _parse_pose(meta["pose"]), layout, _PREFIX + n)
 
 
 def header_of(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAYLOAD_BYTES) -> dict:
@@ -467,6 +494,8 @@ def _check_text(where: str, value: Any) -> None:
         value.encode("utf-8")
     except UnicodeEncodeError:
         raise MessageError(f"{where} is not valid Unicode (lone surrogate): {show(value)}") from None
+    if not value.isprintable():  # control, format and separator characters: an id is shown in texts and logs
+        raise MessageError(f"{where} has a character that is not printable: {show(value)}")
 
 
 def _real(where: str, value: Any) -> float:

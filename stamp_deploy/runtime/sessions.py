@@ -15,7 +15,12 @@ from pathlib import Path
 
 import onnxruntime as ort
 
-__all__ = ["use_global_pool", "global_pool_threads", "new_session"]
+__all__ = ["use_global_pool", "global_pool_threads", "new_session", "ORT_ERRORS"]
+
+# What a session's run may raise: onnxruntime's own exception classes (none of them a RuntimeError), and the
+# RuntimeError and MemoryError of its Python binding.
+ORT_ERRORS = tuple(c for c in vars(ort.capi.onnxruntime_pybind11_state).values()
+                   if isinstance(c, type) and issubclass(c, Exception)) + (RuntimeError, MemoryError)
 
 _LOCK = threading.Lock()
 _POOL_THREADS: int | None = None
