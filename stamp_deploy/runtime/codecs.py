@@ -1,36 +1,13 @@
 """Message codecs: how one protocol feature map is carried in a wire message (numpy only, no torch).
 
-A codec has a name a sender asks for and a *wire tag* written in the message's
-``codec`` metadata (a reader refuses tags it does not know):
-
-=============  ========  =============================================================
-name           wire tag  what goes on the wire
-=============  ========  =============================================================
-``fp32``       ``raw``   the feature map, float32 (``F32``): ``C*H*W*4`` bytes
-``fp16``       ``raw``   the feature map, float16 (``F16``): ``C*H*W*2`` bytes
-``int8``       ``int8``  per-channel affine int8 (``I8``): ``C*H*W`` bytes; ``scale`` and
-                         ``zero_point`` per channel in the header
-``sparse-fp32`` ``sparse`` only N chosen cells (all C channels each): values ``[1, C, N]``
-``sparse-fp16``          F32/F16, their flat indices ``h*W + w`` as ``cell_index`` ``[N]``
-                         (``U16`` when ``H*W <= 65536``, else ``U32``), strictly increasing;
-                         every other cell decodes to ``fill`` (one number per channel)
-``sparse-int8`` ``sparse-int8`` the sparse layout with int8 values, ``scale`` and
-                         ``zero_point`` per channel computed over the sent cells
-=============  ========  =============================================================
-
-int8 decodes as ``(q - zero_point[c]) * scale[c]`` in float32 (``scale[c] > 0``,
-``255 * scale[c]`` finite as float32, ``zero_point[c]`` an integer in -128..127);
-``scale`` and ``fill`` are JSON arrays of C numbers written as shortest float32
-decimals, each finite as a float32. Sparse messages carry ``grid`` (the dense
-shape ``[1, C, H, W]``) and ``cells`` (N, a decimal integer, ``0 <= N <= H*W``),
-and every count must agree: the values are ``[1, C, N]``, the indices ``[N]``.
-The values tensor comes first in the payload, the indices right after it.
-
-A decoded message is always the dense ``(1, C, H, W)`` feature: float16 for
-``fp16``/``sparse-fp16``, float32 otherwise. The reader's payload limit bounds
-the decoded feature's bytes as well as the bytes on the wire, checked from the
-header before anything is allocated (a small sparse message cannot make the
-receiver allocate a huge grid).
+A codec has a name a sender asks for (:data:`NAMES`: dense fp32, fp16 and
+per-channel int8, and sparse forms of each that send only chosen cells) and a
+*wire tag* written in the message's ``codec`` metadata (:data:`TAGS`). Each
+codec's tensors, metadata keys and decoding rule are specified in
+docs/formats/wire-message.md (section Codecs), the normative text. A decoded
+message is always the dense ``(1, C, H, W)`` feature, and the reader's payload
+limit bounds it as well as the bytes on the wire, checked from the header
+before anything is allocated.
 """
 
 from __future__ import annotations

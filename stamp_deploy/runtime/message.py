@@ -7,96 +7,13 @@ debugging, or to replay recorded traffic), while this module reads and writes
 it with the standard library and numpy only: it sits on the vehicle runtime
 path, where neither torch nor the safetensors package is installed.
 
-Byte layout (format version 1)
-==============================
-
-All multi-byte integers and all tensor elements are little-endian::
-
-    offset    size  content
-    0         8     N, the header length: unsigned 64-bit integer
-    8         N     the header: a UTF-8 JSON object, optionally right-padded
-                    with ASCII spaces (0x20)
-    8 + N     B     the tensor bytes, B = C * H * W * itemsize, C order
-                    (row-major: W varies fastest), for the ``raw`` codec;
-                    the other codecs' tensors are laid out in
-                    :mod:`stamp_deploy.runtime.codecs`
-
-The message is exactly ``8 + N + B`` bytes long: nothing may follow the tensor.
-
-Header
-------
-* ``0 < N <= MAX_HEADER_BYTES`` (64 KiB) and ``N <= (message length - 8)``.
-* The header bytes, less trailing spaces, start with ``{`` and end with ``}``
-  and are valid UTF-8 forming strict JSON (RFC 8259): no ``NaN``/``Infinity``
-  literals, no duplicate keys in any object.
-* The top-level object has exactly the keys ``"__metadata__"`` and the
-  codec's tensors (``"protocol_bev"``, and ``"cell_index"`` for sparse codecs),
-  in any order:
-
-  ``"protocol_bev"``: an object with exactly the keys (this is the ``raw``
-  codec; the others are specified in :mod:`stamp_deploy.runtime.codecs`)
-
-  - ``"dtype"``: ``"F16"`` (IEEE 754 binary16) or ``"F32"`` (binary32);
-  - ``"shape"``: ``[1, C, H, W]``, four JSON integers, each
-    ``1 <= d <= MAX_DIM`` (4096), the first (the batch) exactly 1;
-  - ``"data_offsets"``: ``[0, B]`` with B as above (safetensors' offsets
-    relative to the end of the header).
-
-  ``"__metadata__"``: an object whose values are all JSON strings (as
-  safetensors requires), with exactly these keys (plus the codec's own):
-
-  ====================  =========================================================
-  ``format``            ``"stamp-message"``
-  ``version``           ``"1"``: the format version (:data:`MESSAGE_VERSION`);
-                        a reader refuses versions it does not know
-  ``codec``             ``"raw"``: the tensor bytes are the feature map itself;
-                        ``"int8"``, ``"sparse"``, ``"sparse-int8"``: see
-                        :mod:`stamp_deploy.runtime.codecs`, which also lists
-                        the metadata keys each codec adds. A reader refuses
-                        codecs it does not know
-  ``protocol_id``       the protocol the feature map is expressed in
-  ``protocol_version``  that protocol's version
-  ``group``             the collaboration group
-  ``sender``            the sending vehicle's id
-  ``timestamp``         capture time in seconds (the sender's clock), a decimal
-                        number with the JSON number grammar
-                        ``-?(0|[1-9][0-9]*)(\\.[0-9]+)?([eE][+-]?[0-9]+)?``,
-                        finite when read as an IEEE 754 double
-  ``pose``              the sender's pose as a JSON array of exactly 6 numbers
-                        ``[x, y, z, roll, yaw, pitch]`` in metres and degrees
-                        (OPV2V ``lidar_pose`` order), each finite as a double
-  ====================  =========================================================
-
-  The four identifying strings (``protocol_id``, ``protocol_version``,
-  ``group``, ``sender``) are non-empty and at most :data:`MAX_STRING_CHARS`
-  (256) Unicode code points.
-
-Tensor
-------
-Every element of the decoded tensor is finite (no NaN, no infinity); its byte
-count B, and that of the decoded feature, must not exceed the reader's payload
-limit (:data:`MAX_PAYLOAD_BYTES`, 64 MiB, unless the caller sets another),
-checked from the header *before* anything is allocated.
-
-Writer conventions
-------------------
-:func:`encode` writes compact JSON, ``__metadata__`` first, metadata keys in the
-order of the table above, non-ASCII characters as UTF-8 (not escaped), the
-timestamp and pose numbers as shortest round-trip decimals (so they decode to
-the identical doubles), and pads the header with spaces so that ``8 + N`` is a
-multiple of 8 (the tensor is then aligned, as safetensors itself does). Readers
-must not rely on any of these conventions: key order, insignificant JSON
-whitespace, string escapes and padding are all free.
-
-Reading
--------
-:func:`decode` checks everything above, in roughly this order: length prefix,
-header length, UTF-8 and JSON, metadata (format, then version, then codec,
-then the exact key set, so that a future version or codec is reported as such),
-top-level keys, dtype and shape, payload limit, data offsets, the codec's
-metadata (counts, scales, zero points, fill), expected shape/dtype, payload
-length, cell indices, finiteness, and the metadata values. Any failure, whatever
-the input bytes, raises :class:`MessageError` naming the problem.
+The format (byte layout, header, metadata, limits, writer conventions, the
+order of the reader's checks) is specified in docs/formats/wire-message.md, its
+normative text; the codecs' tensors are read and written by
+:mod:`stamp_deploy.runtime.codecs`. :func:`encode` writes the format and
+:func:`decode` checks all of it: any problem, whatever the input bytes, raises
+:class:`MessageError` naming it, and nothing is allocated before the header's
+sizes are checked against the reader's limits.
 """
 
 from __future__ import annotations

@@ -7,7 +7,9 @@ group has an *authority* key pair; the authority issues every admitted member a
 every message it broadcasts, in a *signed envelope* around the version-1
 message of :mod:`stamp_deploy.runtime.message`; a receiver
 (:class:`GroupTrust`) checks it and refuses anything else with a
-:class:`Refusal` whose ``reason`` says why.
+:class:`Refusal` whose ``reason`` says why. The formats and the receiver's
+checks are specified in docs/formats/wire-message.md (section Authenticated
+messages), their normative text.
 
 One module per noun: :mod:`.keys` (keys, key ids, signatures),
 :mod:`.credentials`, :mod:`.envelope` (and the signing :class:`Identity`),

@@ -1,37 +1,13 @@
 """Group credentials (no torch): what a group's authority issues each admitted member, and how they are read.
 
 A *credential* is the member's public key, group, protocol id and version, the
-model it runs and a validity period, signed by the group's authority
-(:mod:`~stamp_deploy.runtime.trust.keys` for the signatures).
-
-Credential (format version 2)
-=============================
-
-::
-
-    offset  size     content
-    0       4        magic: the ASCII bytes "STCR"
-    4       1        version: 2 (:data:`CREDENTIAL_VERSION`); a reader refuses others
-    5       1 + n1   member: n1 (unsigned 8-bit, 1..255), then n1 bytes of UTF-8: the member's id,
-                     which is its messages' ``sender``
-    .       1 + n2   group, the same way
-    .       1 + n3   protocol_id, the same way
-    .       1 + n4   protocol_version, the same way
-    .       1 + n5   model, the same way: the model the member runs (its pack's agent ref, the
-                     manifest's ``agent.ref``), as the authority admitted it; the receiving guard
-                     judges its messages by that model's calibration
-    .       33       the member's public key: a SEC1 compressed P-256 point (0x02 or 0x03, then x)
-    .       8        not_before: signed 64-bit integer, milliseconds since the Unix epoch (UTC)
-    .       8        not_after: the same; not_before <= not_after
-    .       8        the authority key id
-    .       64       the authority's signature (r || s, low S) over every preceding byte
-
-A credential is ``131 + n1 + n2 + n3 + n4 + n5`` bytes long, nothing may follow its
-signature, and its strings are valid UTF-8 (no lone surrogates). It is valid
-at time ``t`` when ``not_before <= t <= not_after`` (``t`` in milliseconds).
-Its *id* (:func:`credential_id`, what a revocation list names) is the SHA-256
-(hex) of the credential without its signature: the content the authority
-signed, so that revoking a credential revokes every signature of it.
+model it runs and a validity period, signed by the group's authority; its id
+(:func:`credential_id`) is what a revocation list names. The byte format
+(version 2) is specified in docs/formats/wire-message.md (section Credential);
+:func:`issue_credential` writes it and :func:`read_credential` reads it
+strictly, refusing anything else with :class:`~stamp_deploy.runtime.trust.errors.Refusal`
+``bad-credential``. The authority's signature is checked by the receiver
+(:mod:`~stamp_deploy.runtime.trust.verifier`), against the key it trusts.
 """
 
 from __future__ import annotations
@@ -98,7 +74,7 @@ class Credential:
 
 def issue_credential(authority_private_key: Any, member_public_key: Any, member: str, group: str, protocol_id: str,
                      protocol_version: str, not_before: float, not_after: float, *, model: str) -> bytes:
-    """A credential (bytes, in the format of the module docstring) for ``member``'s key, signed by the group's authority.
+    """A credential (bytes, in the format of docs/formats/wire-message.md) for ``member``'s key, signed by the group's authority.
 
     The keys are key objects, PEM bytes or PEM file paths; ``not_before`` and
     ``not_after`` are seconds since the Unix epoch (stored as milliseconds); ``model`` is the model the member

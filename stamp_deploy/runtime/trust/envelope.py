@@ -2,27 +2,10 @@
 
 A member (:class:`Identity`) signs every message it broadcasts; the signature
 and its credential travel with the message in a *signed envelope* around the
-version-1 message of :mod:`stamp_deploy.runtime.message`.
-
-Signed message envelope (format version 1)
-==========================================
-
-::
-
-    offset      size  content
-    0           4     magic: the ASCII bytes "STSG"
-    4           1     version: 1 (:data:`ENVELOPE_VERSION`); a reader refuses others
-    5           2     L, the credential's length: unsigned 16-bit integer
-    7           L     the sender's credential
-    7 + L       M     a version-1 wire message, exactly as :mod:`stamp_deploy.runtime.message` specifies
-    7 + L + M   64    the sender's signature (r || s, low S) by its credential's key over every preceding byte
-
-A version-1 message starts with its header length, an unsigned 64-bit integer
-of at most 64 KiB, so its bytes 3 to 7 are zero; the envelope's byte 3 (``G``)
-is not, so the first 4 bytes tell the two apart (:func:`is_signed`). The
-envelope adds ``71 + L`` bytes to the message (254 for a credential with
-52 bytes of strings, a zoo agent's ref among them). M is what remains after the credential and before the
-signature, and must be a whole valid message.
+version-1 message of :mod:`stamp_deploy.runtime.message`. The byte format
+(version 1) is specified in docs/formats/wire-message.md (section Signed
+envelope); its first 4 bytes tell it from an unsigned message
+(:func:`is_signed`), and opening one checks its sizes before anything is hashed.
 """
 
 from __future__ import annotations

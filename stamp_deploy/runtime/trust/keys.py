@@ -1,13 +1,9 @@
-"""P-256 keys, authority key ids and ECDSA signatures with low S (no torch; every primitive from ``cryptography``).
+"""P-256 keys, authority key ids and ECDSA signatures (no torch; every primitive from ``cryptography``).
 
-Signatures are ECDSA P-256 with SHA-256 in the fixed-width form ``r || s``
-(two 32-byte big-endian integers, 64 bytes), with ``s <= n/2`` (*low S*, ``n``
-the order of the curve): writers normalise ``s`` and readers refuse a high
-``s``, so a signed byte string has exactly one valid signature and no third
-party can derive a second valid encoding of it. An *authority key id* is the
-first 8 bytes of SHA-256 of the authority's public key as DER
-SubjectPublicKeyInfo (uncompressed point, what ``openssl ec -pubout -outform
-DER`` writes): the HashedId8 of IEEE 1609.2.
+A signature is 64 bytes ``r || s`` with low S, so a signed byte string has
+exactly one valid signature; an authority key id is IEEE 1609.2's HashedId8 of
+the key. Both are specified in docs/formats/wire-message.md (section
+Authenticated messages).
 """
 
 from __future__ import annotations

@@ -1,31 +1,12 @@
 """Revocation lists (no torch): a group's authority's signed list of the credentials it revoked.
 
-Revocation list (format version 1)
-==================================
-
-A JSON file (UTF-8, strict: no duplicate keys, no NaN) holding exactly
-``{"body": BODY, "signature": SIG}``. BODY is an object with exactly these keys:
-
-====================  ===========================================================
-``format``            ``"stamp-revocations"``
-``version``           ``1``
-``group``             the group, a string of 1..255 UTF-8 bytes
-``authority``         the authority key id, 16 lowercase hex digits
-``sequence``          an integer, 1 .. 2**53 - 1: each list the authority issues
-                      for a group has a higher one
-``issued_ms``         when it was issued: an integer, milliseconds since the Unix
-                      epoch, 0 .. 2**53 - 1
-``revoked``           an array of distinct credential ids (64 lowercase hex digits)
-====================  ===========================================================
-
-SIG is the authority's signature (r || s, low S) as 128 lowercase hex digits
-over the *canonical* bytes of BODY: the RFC 8785 (JCS) form, which for this
-body is ``json.dumps(body, sort_keys=True, separators=(",", ":"),
-ensure_ascii=False)`` in UTF-8 (keys sorted, no whitespace). A receiver
-verifies it against the authority key it trusts for the group; a list with a
-higher sequence number than the one held replaces it, the same list again
-changes nothing, and a lower sequence number (or the same number with other
-content) is refused.
+A revocation list is a JSON file (version 1), signed by the authority over the
+canonical bytes of its body and sequenced, so that a receiver replaces the list
+it holds only by a newer one. The format is specified in
+docs/formats/wire-message.md (section Revocation list). :func:`revoke` adds a
+credential to a list and writes it atomically; :func:`read_revocations` reads
+one strictly and verifies its signature, refusing anything else with
+:class:`~stamp_deploy.runtime.trust.errors.TrustError`.
 """
 
 from __future__ import annotations
@@ -79,7 +60,7 @@ def _canonical(body: dict) -> bytes:
 
 def sign_revocations(authority_private_key: Any, group: str, sequence: int, revoked: Iterable[str],
                      issued: float) -> str:
-    """A revocation list's file text (in the format of the module docstring), signed by the authority."""
+    """A revocation list's file text (in the format of docs/formats/wire-message.md), signed by the authority."""
     key = load_private_key(authority_private_key)
     rl = RevocationList(group, authority_key_id(key.public_key()).hex(), sequence, _ms("issued", issued), frozenset(revoked))
     body = _check_body(rl.body(), "revocation list")

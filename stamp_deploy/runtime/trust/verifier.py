@@ -5,30 +5,8 @@ authority key, the signature against the credential, the message's group,
 protocol and sender against the credential, its freshness and that it was not
 seen before, and refuses anything else with a
 :class:`~stamp_deploy.runtime.trust.errors.Refusal` whose ``reason`` says why.
-
-Verifying a message
-===================
-
-:meth:`GroupTrust.verify` checks, in this order, and raises :class:`Refusal`
-with the first reason that applies (:data:`REASONS`):
-
-1. envelope parse (``malformed``); bytes without the envelope's magic are an
-   unsigned version-1 message: refused (``unsigned``) unless the verifier was
-   told to accept them, then decoded (``malformed``) and checked from step 10;
-2. credential parse (``bad-credential``);
-3. an authority trusted for the credential's group, with its key id
-   (``non-member``: no authority trusted for that group, or the credential was
-   issued by another authority);
-4. the credential's signature by that authority (``bad-credential``);
-5. its validity at the receiver's ``now`` (``expired``, ``not-yet-valid``);
-6. not revoked by the group's revocation list (``revoked``);
-7. the message's signature by the credential's key (``bad-signature``);
-8. the version-1 message decodes (``malformed``);
-9. its header's group, protocol id and version and sender equal the
-   credential's (``wrong-group``, ``wrong-protocol``, ``sender-mismatch``);
-10. freshness, unless disabled: accepted iff ``now - window - skew <=
-    timestamp <= now + skew`` (``stale``, ``future``);
-11. not seen before (``replayed``): the same group, sender and timestamp.
+The checks, their order (steps 1 to 11), the caches and their bounds are
+specified in docs/formats/wire-message.md (section Verifying).
 
 The steps are public, so that a receiver can run cheap checks before
 expensive ones: :meth:`GroupTrust.open` (steps 1-6; it neither hashes nor
@@ -37,14 +15,6 @@ decodes the message), :meth:`GroupTrust.check_signature` (7),
 :meth:`GroupTrust.fresh` (10-11). :meth:`GroupTrust.verify` is exactly their
 composition in that order; a receiver that orders them otherwise must still
 run every one before it uses a message.
-
-Credentials that passed steps 2 to 4 are cached (by their bytes), so a steady
-sender costs one ECDSA verification per message; steps 5 and 6 run every time.
-The replay cache holds the (group, sender, timestamp) of accepted messages
-until they fall out of the freshness window, and at most ``replay_capacity``
-of them: when full, the oldest is dropped and the window's lower edge moves
-past it, so a dropped message is refused as stale, never accepted twice. The
-lower edge never moves back, even if ``now`` does.
 """
 
 from __future__ import annotations
@@ -195,8 +165,8 @@ class GroupTrust:
     # -- verification --------------------------------------------------------------------
     def verify(self, data: Any, now: float, pending: Container[tuple] = ()) -> Verified:
         """Check one received message at time ``now`` (seconds since the epoch, the receiver's clock) in the
-        order of the module docstring; ``pending``: replay keys accepted earlier in the same frame. Raises
-        :class:`Refusal`; remembers nothing (:meth:`admit` does).
+        order of docs/formats/wire-message.md (section Verifying); ``pending``: replay keys accepted earlier in
+        the same frame. Raises :class:`Refusal`; remembers nothing (:meth:`admit` does).
 
         Exactly :meth:`open`, :meth:`check_signature`, :meth:`Opened.decode`, :meth:`check_claims` and
         :meth:`fresh`, in that order; a receiver may call them itself to run cheap checks first."""
