@@ -18,8 +18,11 @@ with a temporary working folder and data root)::
     >>> engine = sd.open_engine("packs/agent4", accept_unsigned=True)  # no group credential here: unsigned messages
     >>> import numpy as np
     >>> sent = engine.broadcast("protocol", np.zeros((1, 96, 32, 32), np.float32), sender="cav-7", pose=[0, 0, 0, 0, 0, 0])
-    >>> engine.receive(sent.wire, ego_pose=[0, 0, 0, 0, 0, 0]).shape
-    (1, 96, 32, 32)
+    >>> frame = engine.receive([sent.wire], ego_pose=[0, 0, 0, 0, 0, 0])  # one call per frame, every message judged
+    >>> frame.verdicts[0].reason  # a map of zeros is no protocol feature: the pack's guard refuses it
+    'guard:gain'
+    >>> frame.features.shape  # the accepted messages, reverted and warped into the ego's frame
+    (0, 96, 32, 32)
     >>> fit3 = sd.fit_pair("agent3-lidar-pillars-pyramid-static", "protocol", "fits/agent3-lidar-pillars-pyramid-static",
     ...                    epochs=1, train_samples=2, val_samples=2, hidden=16, blocks=1)
     >>> result = sd.evaluate_hetero(fits="fits", agents=["agent3-lidar-pillars-pyramid-static",

@@ -154,3 +154,27 @@ def test_triton_pbtxt_and_served_json_are_one_config(tmp_path, batch):
     assert list(pb.input[0].dims) == ([96, 32, 32] if batch == -1 else [1, 96, 32, 32])
     assert pb.output[0].name == "protocol_bev" and pb.input[0].data_type == model_config_pb2.TYPE_FP32
     assert text == to_pbtxt(model_config("p.adapter", entry.input, entry.output))
+
+
+@pytest.mark.parametrize("name, message", [
+    ("a" * 300 + ".onnx", "each part at most 255 bytes"),
+    ("sub/" + "é" * 200 + ".onnx", "each part at most 255 bytes"),  # 400 bytes of UTF-8 in 205 characters
+    ("adapter\x00.onnx", "must be printable"),
+    ("adapter\n.onnx", "must be printable"),
+])
+def test_a_file_name_no_file_system_takes_is_refused_before_anything_is_opened(tmp_path, name, message):
+    data = _manifest()
+    data["files"][name] = "0" * 64
+    with pytest.raises(PackError, match="manifest.json: ") as e:
+        _load(tmp_path, data)
+    assert message in str(e.value) and "a file name" in str(e.value)
+
+
+def test_a_manifest_with_a_duplicate_key_or_a_nan_is_refused(tmp_path):
+    text = json.dumps(_manifest())
+    (tmp_path / MANIFEST).write_text(text[:-1] + ', "group": "another"}')  # the last of two keys would win
+    with pytest.raises(PackError, match="duplicate key 'group'"):
+        load_manifest(tmp_path)
+    (tmp_path / MANIFEST).write_text(text.replace('"x_max": 32.0', '"x_max": NaN', 1))
+    with pytest.raises(PackError, match="NaN is not a JSON number"):
+        load_manifest(tmp_path)

@@ -15,6 +15,8 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric import ec
 
 from stamp_deploy.runtime import codecs, message
+from stamp_deploy.runtime.reception import REASONS as RECEPTION_REASONS
+from stamp_deploy.runtime.reception import Limits
 from stamp_deploy.runtime.trust import (
     CLOCK_SKEW_S,
     CREDENTIAL_MAGIC,
@@ -41,7 +43,6 @@ from stamp_deploy.runtime.trust.revocation import _BODY_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "formats" / "wire-message.md"
-ENGINE = ROOT / "stamp_deploy" / "runtime" / "engine.py"
 _HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*$", re.MULTILINE)
 
 
@@ -237,22 +238,27 @@ def check_revocations_and_reasons(text: str) -> None:
     assert json.loads(_ticked(value["version"])[0]) == REVOCATIONS_VERSION
     signed = json.loads(sign_revocations(_AUTHORITY, "g", 1, [], 0.0))
     assert sorted(signed) == ["body", "signature"] and list(signed["body"]) == keys
-    steps, engine_reasons = [], []
-    for number, _, reasons in _table(_section(text, "Verifying")):
-        if number == "engine":
-            engine_reasons += _ticked(reasons)
-        else:
-            steps.append((int(number), _ticked(reasons)))
+    steps = [(int(number), _ticked(reasons)) for number, _, reasons in _table(_section(text, "Verifying"))]
     assert [n for n, _ in steps] == list(range(1, len(steps) + 1)), f"{DOC.name}, Verifying: steps {steps}"
     in_order = list(dict.fromkeys(r for _, rs in steps for r in rs))
     assert in_order == list(REASONS), f"{DOC.name}, Verifying: reasons {in_order}, the code's {list(REASONS)}"
-    engine = ENGINE.read_text(encoding="utf-8")
-    unknown = [r for r in engine_reasons if r not in REASONS and f'MessageRefused("{r}"' not in engine]
-    assert engine_reasons and not unknown, f"{DOC.name}, Verifying: the engine raises no {unknown}"
+
+
+def check_receiving_a_frame(text: str) -> None:
+    """Every reason of the engine's receive path is in the table of its steps, and the table names no other."""
+    named = {r for row in _table(_section(text, "Receiving a frame")) for r in _ticked(row[-1]) if r != "guard:<test>"}
+    engine_own = set(RECEPTION_REASONS) - set(REASONS)
+    guard = {r for r in engine_own if r.startswith("guard:")}
+    assert named - set(RECEPTION_REASONS) == set(), f"{DOC.name}, Receiving a frame: unknown {named - set(RECEPTION_REASONS)}"
+    assert engine_own - guard <= named, f"{DOC.name}, Receiving a frame: lacks {sorted(engine_own - guard - named)}"
+    tested = {f"guard:{r[0].strip('`').lower()}" for r in _table(_section(text, "The guard"))}
+    assert guard <= tested, f"{DOC.name}, The guard: lacks the tests of {sorted(guard - tested)}"
+    for name, value in (("max_messages", Limits.max_messages), ("max_senders", Limits.max_senders)):
+        assert f"`Limits.{name}` ({value}" in text, f"{DOC.name}, Receiving a frame: Limits.{name} is {value}"
 
 
 CHECKS = [check_constants_table, check_versions_and_layouts, check_prose_numbers, check_metadata_and_codecs,
-          check_revocations_and_reasons]
+          check_revocations_and_reasons, check_receiving_a_frame]
 
 
 @pytest.mark.parametrize("check", CHECKS, ids=lambda c: c.__name__)

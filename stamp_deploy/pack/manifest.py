@@ -140,12 +140,22 @@ def _check_io(key: str, m: "ModelEntry", io) -> None:
             raise ValueError(f"models.{key}: {side} shape {t.shape}, expected [batch, {', '.join(map(str, d.dims))}]")
 
 
+MAX_NAME_BYTES = 255  # of one path component: what every common file system takes (NAME_MAX)
+MAX_PATH_BYTES = 1024
+
+
 def check_file_entries(v: dict[str, str]) -> dict[str, str]:
-    """``files`` of a manifest: relative paths inside the pack, each with a sha256."""
+    """``files`` of a manifest: relative paths inside the pack, each with a sha256; names any file system takes
+    (printable, each component at most :data:`MAX_NAME_BYTES` bytes of UTF-8), so that opening one cannot fail for
+    its name."""
     for path, digest in v.items():
         p = Path(path)
         if p.is_absolute() or ".." in p.parts or "\\" in path or path in (MANIFEST, SIGNATURE) or not path:
             raise ValueError(f"file entry {path!r}: must be a relative path inside the pack")
+        if not path.isprintable() or len(path.encode("utf-8", "surrogatepass")) > MAX_PATH_BYTES or any(
+                len(part.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES for part in p.parts):
+            raise ValueError(f"file entry {path[:60]!r}{'...' if len(path) > 60 else ''}: a file name must be "
+                             f"printable, each part at most {MAX_NAME_BYTES} bytes and the path {MAX_PATH_BYTES}")
         if not re.fullmatch(r"[0-9a-f]{64}", digest):
             raise ValueError(f"file entry {path!r}: sha256 {digest!r} is not 64 hex digits")
     return v
@@ -208,6 +218,24 @@ def manifest_json_schema() -> dict:
     return Manifest.model_json_schema()
 
 
+class _NotStrict(ValueError):
+    """JSON that parses but that a manifest may not be: a duplicate key (which of the two counts is a reader's
+    guess) or a NaN/Infinity literal (not JSON)."""
+
+
+def _unique_keys(pairs: list) -> dict:
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise _NotStrict(f"duplicate key {key[:60]!r} in a JSON object")
+        out[key] = value
+    return out
+
+
+def _no_constant(name: str):
+    raise _NotStrict(f"{name} is not a JSON number")
+
+
 def read_manifest_json(pack_dir: str | Path) -> dict:
     """``manifest.json`` as a dict, bounded and checked to be a JSON object of this schema version."""
     path = Path(pack_dir) / MANIFEST
@@ -216,9 +244,11 @@ def read_manifest_json(pack_dir: str | Path) -> dict:
     if path.stat().st_size > MAX_MANIFEST_BYTES:
         raise PackError(f"{path}: {path.stat().st_size} bytes, over the {MAX_MANIFEST_BYTES} byte limit")
     try:
-        data = json.loads(path.read_bytes())
+        data = json.loads(path.read_bytes(), object_pairs_hook=_unique_keys, parse_constant=_no_constant)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PackError(f"{path}: not JSON ({exc})") from None
+    except _NotStrict as exc:
+        raise PackError(f"{path}: {exc}") from None
     if isinstance(data, dict) and data.get("schema_version") != SCHEMA_VERSION and data.get("kind", "pair") == "pair":
         raise PackError(f"{path}: schema_version {data.get('schema_version')!r}, this stamp reads {SCHEMA_VERSION} "
                         f"(export the pack again with this stamp)")
