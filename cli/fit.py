@@ -70,6 +70,7 @@ def fit_adapter(
     recipe = FitRecipe(epochs=epochs, lr=lr, batch_size=batch_size, seed=seed, loss=loss, hidden=hidden, blocks=blocks,
                        kind=kind, revert_context=revert_context, weights=parse_weights(weight or []))
     ranks = init_from_env(backend)
+    finished = False
     try:
         say = console.print if ranks.is_main else (lambda *a, **k: None)
         stage = progress_bar if ranks.is_main else None
@@ -79,14 +80,15 @@ def fit_adapter(
         if plan is not None:
             _fit_plan(plan, recipe, protocol, train_samples, val_samples, opv2v, seed, root, cache, feature_cache, ranks,
                       stage, notice, say)
-            return
-        out = out or default_fit_dir(agent, protocol, recipe)
-        fit = run_fit(agent, protocol, out, recipe, train_samples, val_samples, root=root, seed=seed, cache_root=cache,
-                      stage=stage, opv2v=opv2v, feature_cache=feature_cache, ranks=ranks, notice=notice)
-        _summary(fit, say)
-        say(f"wrote {out / 'pair.safetensors'} and {out / 'fit.json'}", highlight=False)
+        else:
+            out = out or default_fit_dir(agent, protocol, recipe)
+            fit = run_fit(agent, protocol, out, recipe, train_samples, val_samples, root=root, seed=seed, cache_root=cache,
+                          stage=stage, opv2v=opv2v, feature_cache=feature_cache, ranks=ranks, notice=notice)
+            _summary(fit, say)
+            say(f"wrote {out / 'pair.safetensors'} and {out / 'fit.json'}", highlight=False)
+        finished = True
     finally:
-        shutdown(ranks)
+        shutdown(ranks, barrier=finished)  # a failed rank does not wait for ranks that may never come
 
 
 def _summary(fit: dict, say) -> None:

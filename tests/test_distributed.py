@@ -7,6 +7,10 @@ global batch; the task losses normalise per rank (the detection loss by its
 positives), so the two fits differ slightly. Validation feature MSEs must
 agree within 3 % (relative), the main metrics within 0.02 (absolute), the
 per-epoch feature terms within 3 %.
+
+Every rank must end with its process group freed and no gloo thread left:
+one still running when the interpreter finalizes can abort the process at
+exit (stamp_deploy.cfa.distributed's docstring).
 """
 
 from __future__ import annotations
@@ -21,11 +25,14 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.distributed as dist
 
 from stamp_deploy.cfa.distributed import (
     Ranks,
     check_batch_size,
     epoch_batches,
+    init_from_env,
+    shutdown,
     steps_per_epoch,
 )
 
@@ -52,6 +59,20 @@ def torchrun(nproc: int, *args: str, zoo: Path, timeout: int = 240) -> subproces
     return r
 
 
+GLOO_THREADS = ("pt_gloo_runloop", "gloo_tcp_loop")  # torch's names for gloo's worker and transport threads
+
+
+def gloo_threads() -> list[str]:
+    """The gloo threads running in this process (Linux: from /proc)."""
+    names = []
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            names.append((task / "comm").read_text().strip())
+        except OSError:  # the thread ended meanwhile
+            continue
+    return sorted(n for n in names if n in GLOO_THREADS)
+
+
 def _close(a: float, b: float, rel: float = REL) -> bool:
     return abs(a - b) <= rel * max(abs(a), abs(b), 1e-12)
 
@@ -71,6 +92,25 @@ def test_sampler_gives_every_rank_its_share_of_the_single_process_batches():
                 assert merged[2] == sorted(order[8:] + order[:1])
     with pytest.raises(ValueError, match="does not split over 4 processes"):
         check_batch_size(2, Ranks(world_size=4))
+
+
+def test_shutdown_frees_the_process_group_or_warns(monkeypatch):
+    for k, v in {"RANK": "0", "WORLD_SIZE": "1", "LOCAL_RANK": "0", "MASTER_ADDR": "127.0.0.1"}.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setenv("MASTER_PORT", str(_free_port()))
+    ranks = init_from_env("gloo")
+    held = dist.group.WORLD  # what a module binding the group into a default argument does
+    assert gloo_threads()
+    with pytest.warns(RuntimeWarning, match="still referenced after destroy_process_group"):
+        assert not shutdown(ranks, barrier=True)
+    del held
+    assert not dist.is_initialized() and gloo_threads() == []
+
+    monkeypatch.setenv("MASTER_PORT", str(_free_port()))
+    ranks = init_from_env("gloo")
+    torch.optim.Adam(torch.nn.Linear(1, 1).parameters())  # imports torch._dynamo, and with it torch.distributed.nn.functional
+    assert shutdown(ranks, barrier=True) and gloo_threads() == []
+    assert shutdown(ranks) and shutdown(Ranks())  # nothing left to destroy
 
 
 @contextmanager
@@ -127,8 +167,11 @@ def test_two_gloo_processes_fit_like_one_and_resume(tiny_zoo, single, tmp_path):
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps({"pairs": [{"agent": AGENT, "out": "fresh"}, {"agent": AGENT, "out": "resumed"}]}))
     # one torchrun job: a fresh fit (its feature caches built by the 2 ranks) and the resumption of a 1-process fit
-    r = torchrun(2, str(BIN / "stamp"), "fit-adapter", "--plan", str(plan), *TINY, "--root", str(tiny_zoo["root"]),
+    r = torchrun(2, __file__, "stamp", "fit-adapter", "--plan", str(plan), *TINY, "--root", str(tiny_zoo["root"]),
                  "--cache", str(tmp_path / "cache"), zoo=tiny_zoo["zoo"])
+    assert sorted(line for line in r.stdout.splitlines() if line.startswith("GLOO-THREADS")) == \
+        ["GLOO-THREADS 0 []", "GLOO-THREADS 1 []"]  # each rank's group freed, its threads joined before exit
+    assert "still referenced" not in r.stderr
     assert "data-parallel fit: 2 processes, gloo, global batch 2" in r.stdout
     assert "fitting (interrupted after epoch 1: resuming)" in r.stdout
     assert r.stdout.count("plan done") == 1  # rank 0 alone reports
@@ -229,5 +272,20 @@ def test_ranks_share_one_feature_cache_and_stale_ones_are_detected(tiny_zoo, tmp
     assert not cache_mod.FeatureCache(tmp_path / "cache", load_model(AGENT, tiny_zoo["zoo"]), AGENT, {"w": 1}, "train", 4).is_complete()
 
 
+def _stamp_worker(args: list[str]) -> None:
+    """torchrun target: the ``stamp`` command line in this process, then the gloo threads it left running."""
+    from stamp_cli.main import app
+
+    try:
+        app(args, prog_name="stamp")
+        code = 0
+    except SystemExit as exc:  # click ends a command with sys.exit
+        code = exc.code
+    os.write(1, f"GLOO-THREADS {os.environ['RANK']} {json.dumps(gloo_threads())}\n".encode())
+    sys.exit(code)
+
+
 if __name__ == "__main__" and sys.argv[1:2] == ["cache-worker"]:
     _cache_worker(*sys.argv[2:5])
+if __name__ == "__main__" and sys.argv[1:2] == ["stamp"]:
+    _stamp_worker(sys.argv[2:])

@@ -16,12 +16,29 @@ permutation seeded with ``seed * 1000 + epoch`` -- the very permutation of
 batch size, a multiple of the number of processes). The pair is wrapped in
 :class:`~torch.nn.parallel.DistributedDataParallel`, which averages the
 gradients; rank 0 alone writes checkpoints and results.
+
+A job ends with :func:`shutdown`, which must leave no process group and no
+gloo thread behind: a gloo worker thread that frees its last collective's
+tensors once the interpreter has begun to finalize asks for the GIL, and
+CPython ends the thread there, inside a C++ destructor (``terminate called
+without an active exception``, SIGABRT, after the fit has been written).
+``destroy_process_group`` frees the group, joining those threads, only when
+nothing else references it, and ``torch.distributed.nn.functional`` binds
+``group.WORLD`` into its functions' default arguments when it is imported;
+torch imports it lazily (through ``torch._dynamo``, e.g. when the first
+optimizer is built), so imported after ``init_process_group`` it would hold
+the group, and its threads, until exit. This module imports it before
+:func:`init_from_env` makes the group, and :func:`shutdown` checks that the
+group is gone.
 """
 
 from __future__ import annotations
 
+import gc
 import math
 import os
+import warnings
+import weakref
 from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
@@ -29,6 +46,7 @@ from typing import Callable
 
 import torch
 import torch.distributed as dist
+import torch.distributed.nn.functional  # before any process group exists (module docstring)
 from torch.utils.data import BatchSampler
 from torch.utils.data.distributed import DistributedSampler
 
@@ -130,9 +148,30 @@ def init_from_env(backend: str = "auto") -> Ranks:
     return Ranks(dist.get_rank(), dist.get_world_size(), local_rank, dist.get_backend(), device)
 
 
-def shutdown(ranks: Ranks) -> None:
-    if ranks.distributed and dist.is_initialized():
-        dist.destroy_process_group()
+def shutdown(ranks: Ranks, barrier: bool = False) -> bool:
+    """Destroy the process group of a torchrun job (nothing in a single process); True when it is freed.
+
+    ``barrier``: wait for every rank first (a job that ended well: no rank
+    tears its connections down while another still uses them; a failed job
+    skips it, as the other ranks may never arrive). The group is freed, and
+    its gloo threads joined, only if nothing else still holds it; if something
+    does, a RuntimeWarning says so, since those threads would then meet the
+    interpreter's finalization.
+    """
+    if not (ranks.distributed and dist.is_initialized()):
+        return True
+    if barrier:
+        dist.barrier()
+    group = weakref.ref(dist.group.WORLD)
+    dist.destroy_process_group()
+    if group() is not None:
+        gc.collect()  # a reference cycle (a module, a traceback) may be all that holds it
+    if group() is None:
+        return True
+    warnings.warn(f"rank {ranks.rank}: the process group is still referenced after destroy_process_group; its "
+                  f"{ranks.backend} threads run until the interpreter exits, which can abort the process at exit",
+                  RuntimeWarning, stacklevel=2)
+    return False
 
 
 def check_batch_size(batch_size: int, ranks: Ranks) -> int:
