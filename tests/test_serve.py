@@ -15,6 +15,7 @@ import threading
 import urllib.request
 from pathlib import Path
 
+import grpc
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -22,13 +23,16 @@ import tritonclient.grpc as grpcclient
 import tritonclient.http as httpclient
 import typer
 from prometheus_client.parser import text_string_to_metric_families
+from stamp_cli.serve import serve
+from tritonclient.grpc import service_pb2, service_pb2_grpc
 from tritonclient.utils import InferenceServerException
 from typer.testing import CliRunner
 
-from stamp_cli.serve import serve
 from stamp_deploy.export.exporter import export_pack
 from stamp_deploy.pack.io import SERVED_ROLES
+from stamp_deploy.pack.triton import MAX_BATCH
 from stamp_deploy.runtime.engine import Engine
+from stamp_deploy.runtime.oip import ProtocolError, split_body
 
 STAMP = str(Path(sys.executable).with_name("stamp"))
 HDR = "Inference-Header-Content-Length"
@@ -209,7 +213,7 @@ def _bad_requests(x, name):
     nan = x.copy()
     nan[0, 3, 4, 5] = np.nan
     good, good_h = _binary_request(x, "local_bev")
-    as_json = lambda **t: json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape), **t}]}).encode()  # noqa: E731
+    as_json = lambda **t: json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape), **t}]}).encode()
     return {
         "wrong shape": (path, *_binary_request(x[:, :, :16], "local_bev"), 400, "must have shape"),
         "wrong datatype": (path, *_binary_request(x.astype(np.float64), "local_bev", "FP64"), 400, "datatype FP32"),
@@ -259,6 +263,201 @@ def test_bad_requests_are_refused_while_other_clients_keep_being_served(server, 
         stop.set()
         good.join(120)
     assert len(seen) >= 2 and all(s is True for s in seen), seen
+
+
+def _expected_shape(engine, name, role) -> str:
+    """The shape an error names for the model's input: ``[1..MAX_BATCH, C, H, W]``."""
+    return f"[1..{MAX_BATCH}, {', '.join(map(str, engine.pack(name).entries[role].input.shape[1:]))}]"
+
+
+def test_a_scalar_input_is_refused_naming_the_input_over_both_protocols(server, engine, packs):
+    name = packs["main"][0]
+    model, want = f"{name}.adapter", f"input 'local_bev' must have shape {_expected_shape(engine, name, 'adapter')}"
+    scalar = np.array(1.5, np.float32)
+    as_json = json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": [], "data": [1.5]}]}).encode()
+    for body, headers in ((as_json, {"Content-Type": "application/json"}), _binary_request(scalar, "local_bev")):
+        status, _, data = _raw(server, "POST", f"/v2/models/{model}/infer", body, headers)
+        assert status == 400 and want in json.loads(data)["error"] and "scalar" in json.loads(data)["error"], data
+    h, g = httpclient.InferenceServerClient(server["rest"]), grpcclient.InferenceServerClient(server["grpc"])
+    for client, module, status in ((h, httpclient, "400"), (g, grpcclient, "StatusCode.INVALID_ARGUMENT")):
+        inp = module.InferInput("local_bev", [], "FP32")
+        inp.set_data_from_numpy(scalar)
+        with pytest.raises(InferenceServerException, match=re.escape(want)) as e:
+            client.infer(model, [inp])
+        assert e.value.status() == status
+    assert h.is_server_live() and g.is_server_live()
+
+
+def _grpc_request(model, shape, datatype="FP32", raw=None, contents=None, shared_memory=False):
+    """A ModelInferRequest of Triton's proto with one input 'local_bev', built field by field (stock clients check
+    shapes and datatypes before sending; a hostile client does not)."""
+    request = service_pb2.ModelInferRequest(model_name=model)
+    tensor = request.inputs.add(name="local_bev", datatype=datatype, shape=shape)
+    if contents is not None:
+        tensor.contents.fp32_contents.extend(contents)
+    if shared_memory:
+        tensor.parameters["shared_memory_region"].string_param = "region"
+    if raw is not None:
+        request.raw_input_contents.append(raw)
+    return request
+
+
+def test_malformed_grpc_inputs_are_invalid_argument_naming_the_input(server, engine, packs):
+    name = packs["main"][0]
+    model, n = f"{name}.adapter", int(np.prod(engine.pack(name).entries["adapter"].input.shape[1:]))
+    full = [1, *engine.pack(name).entries["adapter"].input.shape[1:]]
+    cases = {
+        "scalar, raw": (_grpc_request(model, [], raw=b"\0" * 4), "scalar"),
+        "scalar, typed contents": (_grpc_request(model, [], contents=[1.0]), "scalar"),
+        "negative dimension": (_grpc_request(model, [-1, *full[1:]], raw=b"\0" * 4 * n), "non-negative"),
+        "unknown datatype": (_grpc_request(model, full, "XYZ", raw=b"\0" * 4 * n), "'XYZ' is not served"),
+        "BYTES": (_grpc_request(model, [1], "BYTES", raw=b"\0\0\0\1a"), "'BYTES' is not served"),
+        "BF16": (_grpc_request(model, full, "BF16", raw=b"\0" * 2 * n), "'BF16' is not served"),
+        "FP16 where FP32 is declared": (_grpc_request(model, full, "FP16", raw=b"\0" * 2 * n), "datatype FP32"),
+        "raw bytes short of the shape": (_grpc_request(model, full, raw=b"\0" * 10), "does not match shape"),
+        "raw bytes over the shape": (_grpc_request(model, full, raw=b"\0" * (4 * n + 4)), "does not match shape"),
+        "too few typed values": (_grpc_request(model, full, contents=[1.0] * 3), "does not match shape"),
+        "shared memory": (_grpc_request(model, full, raw=b"\0" * 4 * n, shared_memory=True), "shared memory"),
+    }
+    stub = service_pb2_grpc.GRPCInferenceServiceStub(grpc.insecure_channel(server["grpc"]))
+    for what, (request, want) in cases.items():
+        with pytest.raises(grpc.RpcError) as e:
+            stub.ModelInfer(request, timeout=60)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (what, e.value.code(), e.value.details())
+        assert "local_bev" in e.value.details() and want in e.value.details(), (what, e.value.details())
+    good = stub.ModelInfer(_grpc_request(model, full, raw=np.zeros(full, np.float32).tobytes()), timeout=60)
+    assert list(good.outputs[0].shape) == [1, *engine.pack(name).entries["adapter"].output.shape[1:]]
+
+
+# superscripts, Arabic-Indic and full-width digits, a sign, spaces, an underscore (int() takes all of these) and a
+# length of more digits than int() converts
+@pytest.mark.parametrize("value", ["¹²", "1²³", "١٢", "１２", " 5", "5 ", "+5", "5_0", "9" * 5000,
+                                   "-1", "0x5", "5.0", ""])
+def test_split_body_takes_a_header_length_of_ascii_decimal_digits_only(value):
+    with pytest.raises(ProtocolError, match=f"{HDR}: .*ASCII decimal digits"):
+        split_body(b'{"inputs": []}' + b"\0" * 64, value)
+    assert split_body(b'{"inputs": []}\0\0', "014") == ({"inputs": []}, b"\0\0")  # leading zeros are decimal digits
+
+
+def test_a_header_length_that_is_not_ascii_digits_or_given_twice_is_a_400(server, engine, packs):
+    name = packs["main"][0]
+    x = _x(engine, name, "adapter", seed=5)
+    body, headers = _binary_request(x, "local_bev")
+    n = headers[HDR]
+    for value in ("¹²", n[:-1] + "³", "9" * 5000):  # latin-1 superscripts reach the server as such
+        status, _, data = _raw(server, "POST", f"/v2/models/{name}.adapter/infer", body, {**headers, HDR: value})
+        assert status == 400 and "ASCII decimal digits" in json.loads(data)["error"], (value[:8], status, data)
+    host, port = server["rest"].split(":")
+    conn = http.client.HTTPConnection(host, int(port), timeout=60)
+    try:
+        conn.putrequest("POST", f"/v2/models/{name}.adapter/infer")
+        for k, v in ((HDR, n), (HDR, "3"), ("Content-Length", str(len(body)))):
+            conn.putheader(k, v)
+        conn.endheaders(body)
+        r = conn.getresponse()
+        assert r.status == 400 and "given 2 times" in json.loads(r.read())["error"]
+    finally:
+        conn.close()
+    assert np.array_equal(_http_infer(server, f"{name}.adapter", "adapter", x), engine.run(name, "adapter", x))
+
+
+def test_every_rest_refusal_is_a_kserve_error_body(server, engine, packs):
+    """FastAPI's own answers (no route, a method not allowed, a body it cannot parse) and JSON fields of the wrong
+    type are 4xx with ``{"error": ...}`` (what Triton's clients decode), never a 500 or FastAPI's ``{"detail": ...}``."""
+    name = packs["main"][0]
+    infer, x = f"/v2/models/{name}.adapter/infer", _x(engine, name, "adapter")
+    tensor = {"name": "local_bev", "datatype": "FP32", "shape": list(x.shape), "data": x.ravel().tolist()}
+    head = lambda **kw: json.dumps({"inputs": [{**tensor, **kw}]}).encode()  # noqa: E731
+    as_json = {"Content-Type": "application/json"}
+    cases = {
+        "no such route": ("GET", "/v2/nope", b"", {}, 404, "Not Found"),
+        "method not allowed": ("DELETE", "/v2/health/live", b"", {}, 405, "Method Not Allowed"),
+        "JSON not UTF-8": ("POST", infer, b'{"inputs": [{"name": "\xff"}]}', as_json, 400, "parsing the body"),
+        "datatype a list": ("POST", infer, (h := head(datatype=["FP32"])), {HDR: str(len(h))}, 400, "not served"),
+        "datatype an object": ("POST", infer, (h := head(datatype={})), {HDR: str(len(h))}, 400, "not served"),
+        "binary_data not a boolean": ("POST", infer, json.dumps({"inputs": [tensor], "outputs": [
+            {"name": "protocol_bev", "parameters": {"binary_data": "yes"}}]}).encode(), as_json, 400, "true or false"),
+    }
+    for what, (method, path, body, headers, want_status, want_text) in cases.items():
+        status, h, data = _raw(server, method, path, body, headers)
+        assert status == want_status and h["content-type"] == "application/json", (what, status, data)
+        assert want_text in json.loads(data)["error"], (what, data)
+
+
+def test_triton_client_calls_answer_over_both_protocols(server, engine, packs):
+    """What a stock client calls besides inference: health, metadata, readiness, and the model configuration and
+    statistics a KServe server does not serve (answered with what to use instead, not a bare 404 or 'Method not
+    found')."""
+    name = packs["main"][0]
+    model = f"{name}.adapter"
+    h, g = httpclient.InferenceServerClient(server["rest"]), grpcclient.InferenceServerClient(server["grpc"])
+    assert h.is_server_live() and h.is_server_ready() and g.is_server_live() and g.is_server_ready()
+    assert h.is_model_ready(model) and g.is_model_ready(model)
+    assert not h.is_model_ready("nope.adapter")  # tritonclient.http reads any refusal as not ready
+    with pytest.raises(InferenceServerException, match="nope.adapter does not exist") as e:
+        g.is_model_ready("nope.adapter")
+    assert e.value.status() == "StatusCode.NOT_FOUND"
+    assert h.get_model_metadata(model)["inputs"][0]["name"] == g.get_model_metadata(model, as_json=True)["inputs"][0]["name"]
+    for call, want in (("get_model_config", "model metadata"), ("get_inference_statistics", "/metrics")):
+        with pytest.raises(InferenceServerException, match="not served") as e:
+            getattr(h, call)(model)
+        assert e.value.status() == "501" and want in e.value.message(), e.value.message()
+        with pytest.raises(InferenceServerException, match="not served") as e:
+            getattr(g, call)(model)
+        assert e.value.status() == "StatusCode.UNIMPLEMENTED", e.value.status()
+        assert want.replace("model metadata", "ModelMetadata") in e.value.message(), e.value.message()
+    with pytest.raises(InferenceServerException, match="Not Found: GET /v2/logging") as e:  # no such route: decoded
+        h.get_log_settings()
+    assert e.value.status() == "404"
+
+
+def _index_rows(rows) -> list[tuple[str, str, str]]:
+    return sorted((r["name"], r["state"], r["reason"]) if isinstance(r, dict) else (r.name, r.state, r.reason)
+                  for r in rows)
+
+
+def test_grpc_repository_index_answers_a_stock_client_as_rest_does(server, packs):
+    h, g = httpclient.InferenceServerClient(server["rest"]), grpcclient.InferenceServerClient(server["grpc"])
+    rows = _index_rows(h.get_model_repository_index())
+    assert rows == _index_rows(g.get_model_repository_index().models)
+    assert {r[0] for r in rows} == {f"{name}.{role}" for name, _ in packs.values() for role in SERVED_ROLES}
+    stub = service_pb2_grpc.GRPCInferenceServiceStub(grpc.insecure_channel(server["grpc"]))
+    ready = stub.RepositoryIndex(service_pb2.RepositoryIndexRequest(ready=True), timeout=60)
+    assert _index_rows(ready.models) == rows  # every model is ready here
+    with pytest.raises(grpc.RpcError) as e:
+        stub.RepositoryIndex(service_pb2.RepositoryIndexRequest(repository_name="elsewhere"), timeout=60)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "one unnamed repository" in e.value.details()
+
+
+def test_grpc_load_and_unload_take_a_stock_clients_model_name(packs, engine):
+    """tritonclient.grpc puts the model name in field 2 of the load and unload requests (KServe's proto: field 1)."""
+    name, path = packs["other"]
+    proc, rest, grpc_address = _start(str(packs["main"][1]), str(path))
+    server = {"rest": rest, "grpc": grpc_address}
+    try:
+        h, g = httpclient.InferenceServerClient(rest), grpcclient.InferenceServerClient(grpc_address)
+        g.unload_model(f"{name}.reverter")  # a model name unloads its whole pack
+        rows = _index_rows(g.get_model_repository_index().models)
+        assert rows == _index_rows(h.get_model_repository_index())
+        states = {r[0]: r[1] for r in rows}
+        assert states[f"{name}.adapter"] == states[f"{name}.reverter"] == "NotReady"
+        assert states[f"{packs['main'][0]}.adapter"] == "Ready"
+        stub = service_pb2_grpc.GRPCInferenceServiceStub(grpc.insecure_channel(grpc_address))
+        ready = stub.RepositoryIndex(service_pb2.RepositoryIndexRequest(ready=True), timeout=60)
+        assert {m.name for m in ready.models} == {f"{packs['main'][0]}.{role}" for role in SERVED_ROLES}
+        assert not g.is_model_ready(f"{name}.adapter")
+        with pytest.raises(InferenceServerException, match="never-seen does not exist") as e:
+            g.load_model("never-seen")
+        assert e.value.status() == "StatusCode.NOT_FOUND"
+        with pytest.raises(InferenceServerException, match="parameters config are not supported") as e:
+            g.load_model(name, config="{}")
+        assert e.value.status() == "StatusCode.INVALID_ARGUMENT"
+        g.load_model(name)
+        assert g.is_model_ready(f"{name}.adapter") and h.is_model_ready(f"{name}.reverter")
+        x = _x(engine, name, "adapter")
+        assert np.array_equal(_grpc_infer(server, f"{name}.adapter", "adapter", x), engine.run(name, "adapter", x))
+    finally:
+        _stop(proc)
 
 
 def test_16_concurrent_requests_get_their_own_results(server, engine, packs):

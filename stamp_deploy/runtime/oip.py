@@ -4,17 +4,20 @@ What ``stamp serve`` (the KServe ModelServer of :mod:`stamp_deploy.serve`) check
 before a model runs, kept free of any server library so the vehicle side never
 needs one: which models a pack is served as (:data:`ROLES`), their tensor
 metadata, a REST body split into its JSON and the bytes of the binary tensor
-data extension, each input tensor decoded from JSON or raw little-endian bytes,
-and an input's name, datatype and shape against the pack manifest. A refusal is
-a :class:`ProtocolError`, always the client's fault (400 over REST,
-``INVALID_ARGUMENT`` over gRPC). The rules are described in
-``docs/formats/serving.md``.
+data extension (its header length ASCII decimal digits only), each input
+tensor's datatype and shape checked whatever the transport and decoded from
+JSON or raw little-endian bytes, and an input's name, datatype and shape
+against the pack manifest. A refusal is a :class:`ProtocolError`, always the
+client's fault (400 over REST, ``INVALID_ARGUMENT`` over gRPC). The rules are
+described in ``docs/formats/serving.md``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,8 +28,9 @@ from ..pack.manifest import TensorInfo
 from ..pack.triton import MAX_BATCH
 
 __all__ = [
-    "ROLES", "HEADER_LENGTH", "DATATYPES", "ProtocolError", "Tensor",
-    "model_names", "tensor_metadata", "split_body", "request_tensors", "check_input", "check_outputs",
+    "ROLES", "HEADER_LENGTH", "DATATYPES", "ProtocolError", "Tensor", "model_names", "tensor_metadata",
+    "header_length", "split_body", "check_tensor", "request_tensors", "check_input", "check_outputs",
+    "check_binary_flag",
 ]
 
 ROLES = SERVED_ROLES  # each pack P is served as P.adapter and P.reverter
@@ -36,6 +40,9 @@ DATATYPES: dict[str, np.dtype] = {name: np.dtype(t) for name, t in (
     ("BOOL", np.bool_), ("UINT8", np.uint8), ("UINT16", np.uint16), ("UINT32", np.uint32), ("UINT64", np.uint64),
     ("INT8", np.int8), ("INT16", np.int16), ("INT32", np.int32), ("INT64", np.int64),
     ("FP16", np.float16), ("FP32", np.float32), ("FP64", np.float64))}
+# a header length is ASCII decimal digits only (int() would also take '+5', ' 5 ', '5_0', '¹²' or other Unicode digits);
+# 20 digits hold any size a body can have, and bound the work before the number is compared with the body
+_DECIMAL = re.compile(r"[0-9]{1,20}")
 
 
 class ProtocolError(ValueError):
@@ -77,18 +84,29 @@ def _parameters(obj: dict, where: str) -> dict:
     return params
 
 
-def split_body(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
-    """A REST inference body -> (its JSON object, the binary tail); ``header_length``: the
+def _quoted(text: str, limit: int = 40) -> str:
+    """``text`` for an error message: its repr, cut to ``limit`` characters (a header can be long)."""
+    return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+def header_length(value: str, body_bytes: int) -> int:
+    """The number an ``Inference-Header-Content-Length`` header gives: ASCII decimal digits, at most the body."""
+    if not _DECIMAL.fullmatch(value):
+        raise ProtocolError(f"{HEADER_LENGTH}: {_quoted(value)} is not a length: ASCII decimal digits 0-9 only, "
+                            f"no sign, space or other characters")
+    n = int(value)
+    if n > body_bytes:
+        raise ProtocolError(f"{HEADER_LENGTH}: {n} is more than the {body_bytes} byte request body")
+    return n
+
+
+def split_body(body: bytes, header_value: str | None) -> tuple[dict, bytes]:
+    """A REST inference body -> (its JSON object, the binary tail); ``header_value``: the
     Inference-Header-Content-Length header, None when the body is JSON only."""
-    if header_length is None:
+    if header_value is None:
         json_part, tail = body, b""
     else:
-        text = header_length.strip()
-        if not text.isdigit():
-            raise ProtocolError(f"{HEADER_LENGTH}: {header_length!r} is not a non-negative integer")
-        n = int(text)
-        if n > len(body):
-            raise ProtocolError(f"{HEADER_LENGTH}: {n} is more than the {len(body)} byte request body")
+        n = header_length(header_value, len(body))
         json_part, tail = body[:n], body[n:]
     try:
         request = json.loads(json_part)
@@ -101,6 +119,20 @@ def split_body(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
 
 # -- input tensors ---------------------------------------------------------------------------------
 
+def check_tensor(name: str, datatype: str, shape: list[int], parameters: Mapping) -> np.dtype:
+    """An input tensor's header by the protocol's rules, whatever the transport: a served datatype (its numpy dtype
+    is returned), a shape of non-negative dimensions, no shared memory. The model's own shape is checked later
+    (:func:`check_input`)."""
+    where = f"input {name!r}"
+    if not isinstance(datatype, str) or datatype not in DATATYPES:
+        raise ProtocolError(f"{where}: datatype {datatype!r} is not served (one of {', '.join(DATATYPES)})")
+    if not all(_is_int(d) and d >= 0 for d in shape):
+        raise ProtocolError(f"{where}: 'shape' must be a list of non-negative integers, got {list(shape)!r}")
+    if "shared_memory_region" in parameters:
+        raise ProtocolError(f"{where}: shared memory is not supported by this server")
+    return DATATYPES[datatype]
+
+
 def _header(tensor: Any, k: int) -> tuple[str, str, list[int], np.dtype]:
     """An input's name, datatype, shape and numpy dtype, each checked for its form."""
     if not isinstance(tensor, dict):
@@ -108,14 +140,9 @@ def _header(tensor: Any, k: int) -> tuple[str, str, list[int], np.dtype]:
     name, datatype, shape = tensor.get("name"), tensor.get("datatype"), tensor.get("shape")
     if not isinstance(name, str):
         raise ProtocolError(f"inputs[{k}]: 'name' must be a string, got {name!r}")
-    where = f"input {name!r}"
-    if datatype not in DATATYPES:
-        raise ProtocolError(f"{where}: datatype {datatype!r} is not served (one of {', '.join(DATATYPES)})")
-    if not isinstance(shape, list) or not all(_is_int(d) and d >= 0 for d in shape):
-        raise ProtocolError(f"{where}: 'shape' must be a list of non-negative integers, got {shape!r}")
-    if "shared_memory_region" in _parameters(tensor, where):
-        raise ProtocolError(f"{where}: shared memory is not supported by this server")
-    return name, datatype, shape, DATATYPES[datatype]
+    if not isinstance(shape, list):
+        raise ProtocolError(f"input {name!r}: 'shape' must be a list of non-negative integers, got {shape!r}")
+    return name, datatype, shape, check_tensor(name, datatype, shape, _parameters(tensor, f"input {name!r}"))
 
 
 def _json_array(tensor: dict, where: str, shape: list[int], dtype: np.dtype) -> np.ndarray:
@@ -179,6 +206,12 @@ def request_tensors(request: dict, tail: bytes, binary: bool) -> list[Tensor]:
 
 # -- against the manifest --------------------------------------------------------------------------
 
+def _expected_shape(want: TensorInfo) -> str:
+    """The shape a model's input must have, as an error names it: ``[1..MAX_BATCH, C, H, W]`` when dynamic."""
+    batch = f"1..{MAX_BATCH}" if want.shape[0] == -1 else str(want.shape[0])
+    return f"[{', '.join([batch, *map(str, want.shape[1:])])}]"
+
+
 def check_input(model: str, want: TensorInfo, names: list[str], datatype: str, shape: list[int]) -> None:
     """A request's inputs (``names``; the first one's ``datatype`` and ``shape``) against the model's one input:
     its name, the manifest's datatype (nothing is converted) and shape, batch 1..MAX_BATCH when dynamic."""
@@ -193,11 +226,14 @@ def check_input(model: str, want: TensorInfo, names: list[str], datatype: str, s
     kserve = DTYPES[want.dtype].kserve
     if datatype != kserve:
         raise ProtocolError(f"{model}: {where} must have datatype {kserve}, got {datatype!r}")
+    shape = list(shape)
+    if len(shape) != len(want.shape):  # a scalar (shape []) included: refused before any dimension is read
+        n = len(shape)
+        got = "[] (a scalar)" if not n else f"{shape} ({n} dimension{'s' * (n != 1)}, not {len(want.shape)})"
+        raise ProtocolError(f"{model}: {where} must have shape {_expected_shape(want)}, got {got}")
     batch_ok = 1 <= shape[0] <= MAX_BATCH if want.shape[0] == -1 else shape[0] == want.shape[0]
-    if len(shape) != len(want.shape) or list(shape[1:]) != list(want.shape[1:]) or not batch_ok:
-        batch = f"1..{MAX_BATCH}" if want.shape[0] == -1 else str(want.shape[0])
-        dims = ", ".join(map(str, want.shape[1:]))
-        raise ProtocolError(f"{model}: {where} must have shape [{batch}, {dims}], got {list(shape)}")
+    if shape[1:] != list(want.shape[1:]) or not batch_ok:
+        raise ProtocolError(f"{model}: {where} must have shape {_expected_shape(want)}, got {shape}")
 
 
 def check_outputs(model: str, want: TensorInfo, names: list[str]) -> None:
@@ -205,3 +241,9 @@ def check_outputs(model: str, want: TensorInfo, names: list[str]) -> None:
     for name in names:
         if name != want.name:
             raise ProtocolError(f"unknown output {name!r} for model {model!r} (its output: {want.name!r})")
+
+
+def check_binary_flag(where: str, parameters: dict, key: str) -> None:
+    """A binary-data switch (``binary_data`` of an output, ``binary_data_output`` of a request) is a boolean."""
+    if not isinstance(parameters.get(key, False), bool):
+        raise ProtocolError(f"{where}: parameters.{key} must be true or false, got {parameters[key]!r}")

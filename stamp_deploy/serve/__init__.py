@@ -12,7 +12,9 @@ Modules: :mod:`.models` (one pack role as a ``kserve.Model``), :mod:`.repository
 (packs in the model repository, loaded and unloaded whole), :mod:`.dataplane`
 (REST request decoding by the rules of :mod:`stamp_deploy.runtime.oip`),
 :mod:`.rest` and :mod:`.rpc` (KServe's REST endpoints and gRPC servicer on a
-chosen address), :mod:`.server` (:class:`StampServer`).
+chosen address, the gRPC servicer completed with Triton's repository methods),
+:mod:`.triton_messages` (Triton's messages that KServe's gRPC proto lacks or
+lays out otherwise), :mod:`.server` (:class:`StampServer`).
 """
 
 from __future__ import annotations

@@ -4,8 +4,9 @@ KServe's own decoding turns binary tensors into Python lists and answers some
 malformed bodies with a 500; here a REST body is split and every input decoded
 by :mod:`stamp_deploy.runtime.oip` (raw little-endian bytes stay numpy arrays,
 every size is checked), so a bad request is a 400 naming what is wrong. gRPC
-requests are decoded by KServe (``InferRequest.from_grpc``) and checked by the
-model (:mod:`stamp_deploy.serve.models`).
+inputs are checked by :class:`~stamp_deploy.serve.rpc.StampServicer` (datatype,
+shape) before KServe decodes them (``InferRequest.from_grpc``), then by the model
+(:mod:`stamp_deploy.serve.models`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from kserve.protocol.dataplane import DataPlane
 from kserve.protocol.infer_type import RequestedOutput
 from kserve.protocol.rest.v2_datamodels import InferenceRequest
 
-from ..runtime.oip import HEADER_LENGTH, ProtocolError, request_tensors, split_body
+from ..runtime.oip import HEADER_LENGTH, ProtocolError, check_binary_flag, request_tensors, split_body
 
 __all__ = ["StampDataPlane"]
 
@@ -30,6 +31,7 @@ def _requested_outputs(request: dict) -> list[RequestedOutput] | None:
     for o in outputs:
         if not isinstance(o.get("parameters") or {}, dict):
             raise ProtocolError(f"output {o['name']!r}: 'parameters' must be a JSON object")
+        check_binary_flag(f"output {o['name']!r}", o.get("parameters") or {}, "binary_data")
     return [RequestedOutput(o["name"], o.get("parameters") or {}) for o in outputs]
 
 
@@ -38,8 +40,7 @@ def _infer_request(request: dict, tail: bytes, binary: bool, model_name: str) ->
     params = request.get("parameters")
     if params is not None and not isinstance(params, dict):
         raise ProtocolError("request: 'parameters' must be a JSON object")
-    if not isinstance((params or {}).get("binary_data_output", False), bool):
-        raise ProtocolError("parameters.binary_data_output must be true or false")
+    check_binary_flag("request", params or {}, "binary_data_output")
     inputs = [InferInput(t.name, t.shape, t.datatype, data=t.array) for t in request_tensors(request, tail, binary)]
     request_id = request.get("id")
     return InferRequest(model_name, inputs, request_id=None if request_id is None else str(request_id),
