@@ -62,7 +62,7 @@ from .sessions import ORT_ERRORS, new_session, use_global_pool
 from .trust import Credential, GroupTrust, Identity, RevocationList, TrustError
 from .wire import show as _show
 
-__all__ = ["Engine", "LoadedPack", "EngineError", "Broadcast", "Reception", "Verdict", "Limits", "PRECISIONS"]
+__all__ = ["Engine", "LoadedPack", "EngineError", "ModelFailure", "Broadcast", "Reception", "Verdict", "Limits", "PRECISIONS"]
 
 PRECISIONS = {"fp32": "", **{t.key: f".{t.key}" for t in PAIR.twins}}  # which models of a pack an engine runs: model key suffix
 
@@ -77,7 +77,11 @@ class Broadcast:
 
 
 class EngineError(ValueError):
-    """A request the engine refuses: unknown pack or group, or a message that does not fit."""
+    """A request the engine refuses: unknown pack or group, or inputs that do not fit."""
+
+
+class ModelFailure(EngineError):
+    """onnxruntime failed on inputs that passed their checks: the pack's or the machine's fault, not the caller's."""
 
 
 @dataclass
@@ -272,7 +276,7 @@ class Engine:
         try:
             return pack.sessions[role].run(None, {t.name: a for t, a in zip(entry.inputs, arrays)})[0]
         except ORT_ERRORS as exc:
-            raise EngineError(f"{name}.{role}: onnxruntime failed on inputs of shape "
+            raise ModelFailure(f"{name}.{role}: onnxruntime failed on inputs of shape "
                               f"{', '.join(str(list(a.shape)) for a in arrays)}: {_first_line(exc)}") from None
 
     def broadcast(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,

@@ -163,7 +163,7 @@ def receive_frame(engine: "Engine", messages: Sequence[bytes], ego: np.ndarray, 
     verdicts: list[Verdict | None] = [None] * len(messages)
     limits = engine.limits
     packs = list(engine.packs.values())
-    max_bytes = max((_max_wire_bytes(p) for p in packs), default=0)
+    max_bytes = max((_max_wire_bytes(p) for p in packs), default=None)  # None: no pack, every message refused no-pack
     examined = []
     for k, data in enumerate(messages):
         if k >= limits.max_messages:
@@ -197,12 +197,12 @@ def _max_wire_bytes(pack: "LoadedPack") -> int:
     return _HEADER_ALLOWANCE + h * w * (4 * c + 4) + _ENVELOPE_ALLOWANCE
 
 
-def _read(engine: "Engine", k: int, data, ego: np.ndarray, now: float, max_bytes: int) -> _Candidate:
+def _read(engine: "Engine", k: int, data, ego: np.ndarray, now: float, max_bytes: int | None) -> _Candidate:
     """Steps 2 to 4 of the module docstring for message ``k``: what can be checked before its signature."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise _Refused("malformed", f"a message must be bytes, got {type(data).__name__}")
     size = memoryview(data).nbytes
-    if size > max_bytes:
+    if max_bytes is not None and size > max_bytes:
         raise _Refused("too-large", f"{size} bytes; the longest valid message of the packs held is {max_bytes} bytes")
     c = _Candidate(k, bytes(data))
     trust = engine.group_trust

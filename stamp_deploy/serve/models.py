@@ -18,7 +18,7 @@ from kserve.errors import InvalidInput, ModelNotReady
 from kserve.utils.utils import generate_uuid
 
 from ..pack.io import DTYPES
-from ..runtime.engine import Engine, EngineError
+from ..runtime.engine import Engine, EngineError, ModelFailure
 from ..runtime.oip import ProtocolError, check_input, check_outputs, tensor_metadata
 
 __all__ = ["PackModel", "not_ready"]
@@ -83,6 +83,8 @@ class PackModel(Model):
             raise not_ready(self.name, f"its pack is unloaded; load it with POST /v2/repository/models/{self.name}/load")
         try:
             y = await asyncio.get_running_loop().run_in_executor(None, self.engine.run, self.pack, self.role, x)
+        except ModelFailure:  # onnxruntime failed on checked inputs: the server's fault (500), never the client's
+            raise
         except EngineError as exc:  # NaN or infinite values, or the pack was unloaded meanwhile
             raise InvalidInput(str(exc)) from None
         out = InferOutput(self.output.name, list(y.shape), DTYPES[self.output.dtype].kserve)
