@@ -29,7 +29,7 @@ from stamp_deploy.runtime.engine import Engine, EngineError, Limits
 from stamp_deploy.runtime.guard import GuardProfile
 from stamp_deploy.runtime.message import MAX_PAYLOAD_BYTES, Message, encode
 from stamp_deploy.runtime.reception import REASONS
-from stamp_deploy.runtime.trust import Identity, issue_credential
+from stamp_deploy.runtime.trust import Identity, TrustError, issue_credential
 from stamp_deploy.spec import FeatureSpec
 
 NOW = 1_800_000_000.0  # the receivers' clock in these tests
@@ -185,17 +185,16 @@ def test_a_member_flooding_a_frame_gets_one_message_reverted(world):
     r = _receiver(world, Limits(max_messages=2 * n)).receive(forged, EGO)
     assert r.accepted == [n - 2] and r.verdicts[n - 1].reason == "bad-signature"
     assert {v.reason for v in r.verdicts[: n - 2]} == {"superseded"}
-    # the engine's default bound: the first max_messages looked at, the rest refused unread (junk included)
+    # the engine's default bound: max_messages looked at, in turn from each credential, the rest refused unread
     limits = Limits()
     newest_first = flood[::-1]
-    newest_first[limits.max_messages + 5] = b"junk"
     newest_first[-1] = _flipped(newest_first[-1])
-    r = _receiver(world, limits).receive([good, *newest_first], EGO)
+    r = _receiver(world, limits).receive([*newest_first, good], EGO)  # the flood first cannot crowd the good one out
     m = limits.max_messages
-    assert r.accepted == [0, 1] and r.features.shape[0] == 2
-    assert [v.reason for v in r.verdicts[2:m]] == ["superseded"] * (m - 2)
+    assert r.accepted == [0, n] and r.features.shape[0] == 2
+    assert [v.reason for v in r.verdicts[1 : m - 1]] == ["superseded"] * (m - 2)
     assert all(v.reason == "over-capacity" and "Limits.max_messages" in v.text and v.sender is None
-               for v in r.verdicts[m:])
+               for v in r.verdicts[m - 1 : n])
     assert len(r.verdicts) == n + 1
 
 
@@ -339,14 +338,18 @@ def test_a_sender_id_with_unprintable_characters_is_refused_and_never_printed_ra
 
     identity = world["identities"]["cav-1"]
     claimed = identity.sign(_rewritten(_wire("cav-1", NOW - 0.01), claim))  # a member claiming such an id
-    named = world["identity"]("cav-h1", name=sender)  # an authority that issued a credential with such a name
-    own = named.sign(_rewritten(_wire("cav-h1", NOW - 0.01), claim))
+    raw = sender.encode("utf-8")  # a credential naming such an id, as a hostile authority would write it:
+    placeholder = world["identity"]("cav-h1", name="#" * len(raw))  # its bytes where a printable id of that length was
+    own = placeholder.sign(_rewritten(_wire("cav-h1", NOW - 0.01), claim)).replace(b"#" * len(raw), raw, 1)
     good = _signed(world, "cav-3", NOW - 0.02, seed=3)
     r = _receiver(world).receive([claimed, good, own], EGO)
-    assert _verdicts(r) == [(0, False, "malformed"), (1, True, "accepted"), (2, False, "malformed")]
+    assert _verdicts(r) == [(0, False, "malformed"), (1, True, "accepted"), (2, False, "bad-credential")]
     assert "not printable" in r.verdicts[0].text and r.verdicts[0].sender == "cav-1"
+    assert "not printable" in r.verdicts[2].text and r.verdicts[2].sender is None  # no such id is ever reported
     for v in r.verdicts:
         assert v.text.isprintable(), v.text
+    with pytest.raises(TrustError, match="not printable"):  # and no authority of ours issues one
+        issue_credential(_key(), _key().public_key(), sender, "g1", *PROTOCOL, NOW - DAY, NOW + DAY, model="random")
 
 
 def _failing_adapter(manifest: dict) -> bytes:

@@ -4,8 +4,9 @@
 this module is its body. A message of the frame passes, in this order (a refused one goes no further, and its
 :class:`Verdict` says why with a code of :data:`REASONS`):
 
-1. **Count.** At most :attr:`Limits.max_messages` messages of a frame are looked at; the rest are refused
-   ``over-capacity`` unread, so what a frame costs does not grow with what arrives.
+1. **Count.** At most :attr:`Limits.max_messages` messages of a frame are looked at, taken in turn from each
+   credential they carry (so that one sender cannot crowd the others out); the rest are refused ``over-capacity``
+   unread, so what a frame costs does not grow with what arrives.
 2. **Size.** A message longer than any valid message of the packs held (their protocol shapes, the densest codec,
    the largest header and envelope) is refused ``too-large`` before a byte of it is hashed or parsed.
 3. **Credential** (:meth:`GroupTrust.open`): the envelope, its credential's authority, validity and revocation; the
@@ -35,6 +36,7 @@ is judged row by row).
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Sequence
@@ -45,6 +47,7 @@ from .guard import Judgement, message_theta
 from .message import Header, MessageError, read_header
 from .trust import REASONS as TRUST_REASONS
 from .trust import Refusal, Verified
+from .trust.envelope import credential_bytes
 
 if TYPE_CHECKING:
     from .engine import Engine, LoadedPack
@@ -164,11 +167,12 @@ def receive_frame(engine: "Engine", messages: Sequence[bytes], ego: np.ndarray, 
     limits = engine.limits
     packs = list(engine.packs.values())
     max_bytes = max((_max_wire_bytes(p) for p in packs), default=None)  # None: no pack, every message refused no-pack
-    examined = []
+    examined, looked = [], _fair_share(messages, limits.max_messages)
     for k, data in enumerate(messages):
-        if k >= limits.max_messages:
-            verdicts[k] = _refusal(k, None, "over-capacity", f"message {k + 1} of a frame; the engine looks at "
-                                                            f"{limits.max_messages} at most (Limits.max_messages)")
+        if k not in looked:
+            verdicts[k] = _refusal(k, None, "over-capacity", f"the engine looks at {limits.max_messages} messages of a "
+                                                            "frame at most (Limits.max_messages), shared out among the "
+                                                            "credentials they carry")
             continue
         try:
             examined.append(_read(engine, k, data, ego, now, max_bytes))
@@ -184,6 +188,24 @@ def receive_frame(engine: "Engine", messages: Sequence[bytes], ego: np.ndarray, 
     kept = _remember(engine, kept, verdicts, now)
     return Reception(features[[i for i, _ in kept]] if kept else _none(engine, features), [c.index for _, c in kept],
                      verdicts)
+
+
+def _fair_share(messages: Sequence, limit: int) -> set[int]:
+    """The indices of the at most ``limit`` messages a frame looks at: taken in turn from each credential the
+    messages carry (unchecked; messages without one share a turn), in the order given, so that no sender, nor
+    anyone copying its credential, crowds the others out of a frame."""
+    if len(messages) <= limit:
+        return set(range(len(messages)))
+    queues: dict[bytes | None, list[int]] = {}
+    for k, data in enumerate(messages):
+        key = credential_bytes(data) if isinstance(data, (bytes, bytearray, memoryview)) else None
+        queues.setdefault(key, []).append(k)
+    chosen: list[int] = []
+    for turn in itertools.zip_longest(*queues.values()):
+        chosen += [k for k in turn if k is not None][: limit - len(chosen)]
+        if len(chosen) == limit:
+            break
+    return set(chosen)
 
 
 def _refusal(k: int, sender, reason: str, text: str, group=None) -> Verdict:

@@ -103,6 +103,8 @@ def _string_field(name: str, value: Any) -> bytes:
         raise TrustError(f"credential {name} is not valid Unicode (lone surrogate): {show(value)}") from None
     if not 1 <= len(raw) <= 255:
         raise TrustError(f"credential {name} must be 1 to 255 bytes of UTF-8, got {len(raw)}: {show(value)}")
+    if not value.isprintable():
+        raise TrustError(f"credential {name} has a character that is not printable: {show(value)}")
     return bytes([len(raw)]) + raw
 
 
@@ -140,6 +142,8 @@ def read_credential(data: Any) -> Credential:
             strings.append(raw[pos + 1 : pos + 1 + n].decode("utf-8"))
         except UnicodeDecodeError as exc:
             _bad(f"credential {name} is not valid UTF-8: {exc}")
+        if not strings[-1].isprintable():  # a member id is shown in refusal texts and logs
+            _bad(f"credential {name} has a character that is not printable: {show(strings[-1])}")
         pos += 1 + n
     rest = len(raw) - pos
     want = POINT_BYTES + 2 * _TIME + KEY_ID_BYTES + SIGNATURE_BYTES

@@ -80,6 +80,14 @@ class _Envelope:
     signature: bytes
 
 
+def credential_bytes(data: bytes) -> bytes | None:
+    """The credential a signed envelope carries, read without any check (None when ``data`` is no envelope): what a
+    receiver groups a frame's messages by before it spends anything on them. Nothing it says is trusted."""
+    if not is_signed(data) or len(data) < _ENVELOPE_PREFIX:
+        return None
+    return bytes(data[_ENVELOPE_PREFIX : _ENVELOPE_PREFIX + int.from_bytes(data[5:7], "little")])
+
+
 def _open_envelope(data: bytes) -> _Envelope:
     view = memoryview(data)
     total = len(view)
