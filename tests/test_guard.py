@@ -384,3 +384,76 @@ def test_the_engine_refuses_a_map_out_of_register_with_its_reason(tmp_path, guar
     assert same.accepted and same.guard.registration > 0.0 == same.guard.registration_floor
     apart = ego.receive_frame([send(smooth_field(rng, LOCAL.shape)[None], 2.0)], EGO, now=2.0, own=local).verdicts[0]
     assert not apart.accepted and apart.reason == "guard:registration" and apart.guard.registration < 0.0
+
+
+def test_the_detail_is_each_covered_cell_less_the_mean_of_the_covered_cells_of_its_box():
+    """:func:`detail` against its definition, cell by cell, on a map covered in two separate patches (the part of
+    the grid it computes on spans both) and on one covered in a corner."""
+    from stamp_deploy.runtime.guard import DETAIL_CELLS, POOL, detail
+
+    rng = np.random.default_rng(9)
+    x = rng.standard_normal((2, 13, 17)).astype(np.float32)
+    half = max(3, DETAIL_CELLS // POOL) // 2
+    patches, corner = np.zeros((13, 17), bool), np.zeros((13, 17), bool)
+    patches[1:5, 2:6] = patches[8:12, 9:16] = True
+    corner[10:, 14:] = True
+    for covered in (patches, corner, np.ones((13, 17), bool)):
+        want = []
+        for r, q in zip(*np.nonzero(covered)):
+            box = (slice(max(0, r - half), r + half + 1), slice(max(0, q - half), q + half + 1))
+            want.append(x[:, r, q] - x[:, box[0], box[1]][:, covered[box]].mean(1))
+        assert np.allclose(detail(x, covered), np.array(want).T, atol=1e-5)
+
+
+def test_a_frames_scores_are_those_of_the_guards_primitives():
+    """What :meth:`Guard.decide` computes once per frame and shares between messages (each message's detail, the
+    correlation of two messages, every map's spectrum) gives each message the scores the primitives give it alone,
+    exactly: the export's calibration measures them with the primitives."""
+    from stamp_deploy.runtime.guard import best_witness, overlap_correlation, pooled, registration, spectrum
+
+    rng = np.random.default_rng(10)
+    scene = smooth_field(rng, (4, 32, 32))
+    own = scene + 0.5 * smooth_field(rng, (4, 32, 32))
+    spec = FeatureSpec.square(4, 32, 64.0)
+    models = ["a", "b", "c"]
+    g = Guard(GuardProfile(spread=[0.0] * 4, gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0,
+                           model_witness=dict.fromkeys(models, -1.0), model_registration=dict.fromkeys(models, -1.0)))
+    poses = [[2.0, -1.0, 0, 0, 5.0, 0], [-3.0, 2.5, 0, 0, -12.0, 0], [6.0, 4.0, 0, 0, 25.0, 0]]
+    maps = [(scene + 0.3 * smooth_field(rng, scene.shape)).astype(np.float16) for _ in poses]
+    views = [g.view(x, message_theta(p, EGO, spec), m) for x, p, m in zip(maps, poses, models)]
+    judged = g.decide(views, own)
+    mine = pooled(own)
+    ego = spectrum(mine, np.ones(mine.shape[1:], bool))
+    for i, (v, j) in enumerate(zip(views, judged)):
+        others = [w for k, w in enumerate(views) if k != i]
+        assert j.accepted and (j.agreement, j.overlap) == overlap_correlation(mine, v.warped, v.covered)
+        assert j.witness == best_witness(v.warped, v.covered, [(w.warped, w.covered) for w in others], 0.1)
+        refs = [ego] + [spectrum(w.warped, w.covered) for w in others]
+        assert j.registration == registration(spectrum(v.warped, v.covered), refs, 0.1)
+        assert None not in (j.agreement, j.witness, j.registration)
+
+
+def test_a_float16_message_is_judged_as_its_exact_float32_values():
+    """Messages travel as float16; the guard reads every one of the 65536 float16 values as numpy's cast does."""
+    from stamp_deploy.runtime.guard import _float32
+
+    every = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16)
+    assert np.array_equal(_float32(every).view(np.uint32), every.astype(np.float32).view(np.uint32))
+    rng = np.random.default_rng(11)
+    x = smooth_field(rng, PROTO.shape).astype(np.float16)
+    guard = Guard(profile_of([smooth_field(rng, PROTO.shape) for _ in range(4)]))
+    here = message_theta([3.0, 1.0, 0, 0, 10.0, 0], EGO, PROTO)
+    half, single = guard.view(x, here, "a"), guard.view(x.astype(np.float32), here, "a")
+    assert (half.gain, half.smoothness) == (single.gain, single.smoothness)
+    assert np.array_equal(half.warped, single.warped) and np.array_equal(half.covered, single.covered)
+
+
+def test_a_header_pose_that_is_not_finite_or_far_off_warps_to_nothing():
+    """A sample outside the map reads zeros wherever it is, however far or not a number at all: such a message
+    covers no cell of the ego's grid, and the consensus tests abstain."""
+    rng = np.random.default_rng(12)
+    x = smooth_field(rng, (3, 8, 8))
+    for bad in (np.nan, np.inf, -np.inf, 1e30):
+        theta = np.array([[1.0, 0.0, bad], [0.0, 1.0, 0.0]])
+        warped, covered = warp_map(x, theta)
+        assert not covered.any() and np.array_equal(warped, np.zeros_like(x))

@@ -181,7 +181,7 @@ class Judgement:
 
 def plausibility(protocol_bev: np.ndarray, spread: np.ndarray) -> tuple[float, float]:
     """(gain, smoothness) of a (C, H, W) protocol feature against the reference log spreads ``spread`` (C,)."""
-    x = np.asarray(protocol_bev, dtype=np.float32)
+    x = _float32(protocol_bev)
     c = x - x.mean((1, 2), keepdims=True)
     energy = np.einsum("chw,chw->c", c, c)
     std = np.sqrt(energy / (x.shape[1] * x.shape[2]))
@@ -192,57 +192,173 @@ def plausibility(protocol_bev: np.ndarray, spread: np.ndarray) -> tuple[float, f
     return gain, smooth
 
 
+@functools.cache
+def _half_table() -> np.ndarray:
+    """(65536,) float32: the value of every float16, by its bits."""
+    return np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
+
+
+def _float32(x: np.ndarray) -> np.ndarray:
+    """``x`` as float32: a float16 map (as messages travel) looked up in :func:`_half_table` by its bits, the
+    values numpy's cast gives, in less time."""
+    x = np.asarray(x)
+    if x.dtype == np.float16:
+        return np.take(_half_table(), x.view(np.uint16))
+    return np.asarray(x, dtype=np.float32)
+
+
+def _channel_rows(c: int, n: int) -> np.ndarray:
+    """(C, n) float32 zeros whose rows lie an odd number of 64-byte lines apart: at a power-of-two distance (a
+    32 x 32 map's 4 KiB) the channels of a cell fall in the same cache sets, which makes a copy that turns channels
+    into cells, or back, much slower."""
+    lines = -(-n // 16)
+    return np.zeros((c, 16 * (lines | 1)), np.float32)[:, :n]
+
+
 def pooled(x: np.ndarray) -> np.ndarray:
     """(C, H // POOL, W // POOL): POOL x POOL means of a (C, H, W) map (a ragged last row or column left out);
-    a map smaller than POOL cells as it is."""
-    x = np.asarray(x, dtype=np.float32)
-    h, w = x.shape[1] // POOL, x.shape[2] // POOL
+    a map smaller than POOL cells as it is. Each channel's cells are contiguous, the channels
+    :func:`_channel_rows` apart."""
+    x = _float32(x)
+    c, h, w = x.shape[0], x.shape[1] // POOL, x.shape[2] // POOL
     if not h or not w:
         return x
-    out = np.zeros((x.shape[0], h, w), np.float32)
-    for i in range(POOL):
-        for j in range(POOL):
-            out += x[:, i : h * POOL : POOL, j : w * POOL : POOL]
-    return out * (1.0 / POOL**2)
+    cells = x[:, : h * POOL, : w * POOL].reshape(c, h, POOL, w, POOL)
+    total = cells[:, :, 0, :, 0] + cells[:, :, 0, :, 1]  # the cells of a pool added row by row, left to right
+    for i, j in [(i, j) for i in range(POOL) for j in range(POOL)][2:]:
+        total += cells[:, :, i, :, j]
+    total *= 1.0 / POOL**2
+    out = _channel_rows(c, h * w)
+    out[...] = total.reshape(c, -1)
+    return out.reshape(c, h, w)
 
 
 def _box_sum(x: np.ndarray, k: int) -> np.ndarray:
-    """Sums over the k x k box centred on every cell of the last two axes (zeros outside; k odd): k shifted
-    additions along each axis."""
-    p, (h, w), lead = k // 2, x.shape[-2:], [(0, 0)] * (x.ndim - 2)
-    rows = np.pad(x, lead + [(p, p), (0, 0)])
-    rows = sum(rows[..., i : i + h, :] for i in range(k))
-    cols = np.pad(rows, lead + [(0, 0), (p, p)])
-    return sum(cols[..., i : i + w] for i in range(k))
+    """Sums over the k x k box centred on every cell of an (H, W) map (zeros outside; k odd): k shifted additions
+    along each axis, the nearer-to-the-start neighbours first."""
+    p = k // 2
+    h, w = x.shape
+    bordered = np.zeros((h + 2 * p, w + 2 * p), x.dtype)
+    bordered[p : p + h, p : p + w] = x
+    rows = _shifted_sums(bordered.reshape(-1), p, w + 2 * p)
+    return _shifted_sums(rows, p, 1).reshape(bordered.shape)[p : p + h, p : p + w]
+
+
+def _shifted_sums(flat: np.ndarray, p: int, step: int) -> np.ndarray:
+    """For a map bordered by p zero cells on every side and flattened, ``step`` elements apart from one cell to the
+    next along the axis summed over: the sums over the 2p + 1 cells centred on every cell along that axis, added in
+    the order of the offsets -p, ..., p, each shift one addition over the whole map (a shift never reaches past the
+    border into another row; the border's own sums are not meaningful)."""
+    n, out = flat.size, np.zeros_like(flat)
+    for s in range(-p, p + 1):
+        out[p * step : n - p * step] += flat[(p + s) * step : n + (s - p) * step]
+    return out
+
+
+def _hwc(x: np.ndarray) -> np.ndarray:
+    """A (C, H, W) map as a C-contiguous (H, W, C) array, each cell's channels side by side (no copy when ``x`` is
+    the transpose of one)."""
+    t = np.moveaxis(np.asarray(x), 0, -1)
+    return t if t.flags.c_contiguous else np.ascontiguousarray(t)
+
+
+def _box() -> int:
+    """The side, in pooled cells, of the box whose local mean :func:`detail` subtracts."""
+    return max(3, DETAIL_CELLS // POOL) | 1
 
 
 def detail(x: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """(C, K): a (C, H, W) map less its local mean over the covered cells of a box of :data:`DETAIL_CELLS` // POOL
     pooled cells, at the K covered cells (``covered``: (H, W) boolean, on the map's pooled grid)."""
-    k = max(3, DETAIL_CELLS // POOL) | 1
-    m = covered.astype(np.float32)
-    mean = _box_sum(x * m, k) / np.maximum(_box_sum(m, k), 1.0)
-    return (x - mean)[:, covered]
+    return _Detail(x, covered).values
+
+
+class _Detail:
+    """The :func:`detail` of a (C, H, W) map over its ``covered`` cells, computed on the part of the grid within a
+    box of a covered cell (no other cell takes part) with each cell's channels side by side, read at the covered
+    cells (``values``, (C, K), stored cell by cell) or laid out on the whole grid (:meth:`on_grid`)."""
+
+    def __init__(self, x: np.ndarray, covered: np.ndarray):
+        x, covered = _hwc(x), np.asarray(covered, dtype=bool)
+        height, width, c = x.shape
+        self.shape, dtype = (c, height, width), np.result_type(x.dtype, np.float32)
+        rows, cols = np.flatnonzero(covered.any(1)), np.flatnonzero(covered.any(0))
+        if not len(rows):
+            self.cells, self._values = np.zeros(0, np.int64), np.zeros((0, c), dtype)
+            return
+        k = _box()
+        p = k // 2
+        ys = slice(max(0, rows[0] - p), rows[-1] + p + 1)
+        xs = slice(max(0, cols[0] - p), cols[-1] + p + 1)
+        m = covered[ys, xs]
+        h, w = m.shape
+        weight = m.astype(np.float32)
+        bordered = np.zeros((h + 2 * p, w + 2 * p, c), dtype)
+        np.multiply(x[ys, xs], weight[..., None], out=bordered[p : p + h, p : p + w])
+        sums = _shifted_sums(_shifted_sums(bordered.reshape(-1), p, (w + 2 * p) * c), p, c).reshape(-1, c)
+        counts = np.maximum(_box_sum(weight, k), 1.0).reshape(-1)
+        inside = np.flatnonzero(m)  # the covered cells, row-major, within the part
+        row, col = inside // w, inside % w
+        self.cells = (row + ys.start) * width + col + xs.start  # within the grid
+        self._values = (np.take(x.reshape(-1, c), self.cells, axis=0)
+                        - np.take(sums, (row + p) * (w + 2 * p) + col + p, axis=0) / counts[inside][:, None])
+
+    @property
+    def values(self) -> np.ndarray:
+        """(C, K): the detail at the K covered cells, row-major."""
+        return self._values.T
+
+    def on_grid(self) -> np.ndarray:
+        """(C, H, W) float32: the detail at the covered cells, zero elsewhere (each channel's cells contiguous)."""
+        c, h, w = self.shape
+        cells = np.zeros((h * w, c), np.float32)
+        cells[self.cells] = self._values
+        full = _channel_rows(c, h * w)
+        full[...] = cells.T
+        return full.reshape(c, h, w)
 
 
 def warp_map(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(the (C, H, W) map ``x`` warped by the 2x3 ``theta`` onto a grid of its own size, (H, W) boolean: the cells
     whose sample falls inside ``x``): ``affine_grid`` and bilinear ``grid_sample`` with zero padding and
-    align_corners=False, as :func:`stamp_deploy.geometry.pose.bev_affine_theta` means its theta."""
+    align_corners=False, as :func:`stamp_deploy.geometry.pose.bev_affine_theta` means its theta. Each corner of the
+    samples is gathered at once, every cell's channels together, from the map bordered by a row and column of zeros,
+    where a corner outside the map reads zero (a sample that is not finite reads zeros only); the warped map is the
+    transpose of an (H, W, C) array."""
     x = np.asarray(x, dtype=np.float32)
     t = np.asarray(theta, dtype=np.float64).reshape(2, 3)
     c, h, w = x.shape
-    u, v = np.meshgrid((2 * np.arange(w) + 1) / w - 1, (2 * np.arange(h) + 1) / h - 1)
+    u, v = _cell_centres(h, w)
     su, sv = t[0, 0] * u + t[0, 1] * v + t[0, 2], t[1, 0] * u + t[1, 1] * v + t[1, 2]
-    ix, iy = ((su + 1) * w - 1) / 2, ((sv + 1) * h - 1) / 2
-    x0, y0 = np.floor(ix).astype(np.int64), np.floor(iy).astype(np.int64)
-    fx, fy = (ix - x0).astype(np.float32), (iy - y0).astype(np.float32)
-    out = np.zeros_like(x)
+    # a sample more than a cell outside the map reads only zeros wherever it is: clamp it there
+    ix = np.clip(np.nan_to_num(((su + 1) * w - 1) / 2, nan=-2.0), -2.0, w + 1.0)
+    iy = np.clip(np.nan_to_num(((sv + 1) * h - 1) / 2, nan=-2.0), -2.0, h + 1.0)
+    x0, y0 = np.floor(ix), np.floor(iy)
+    fx, fy = (ix - x0).astype(np.float32).reshape(-1, 1), (iy - y0).astype(np.float32).reshape(-1, 1)
+    x0, y0 = x0.astype(np.int64).reshape(-1), y0.astype(np.int64).reshape(-1)
+    bordered = np.zeros((h + 2, w + 2, c), np.float32)
+    bordered[1:-1, 1:-1] = np.moveaxis(x, 0, -1)
+    flat = bordered.reshape(-1, c)
+    rows = [(np.clip(y0 + d, -1, h) + 1) * (w + 2) for d in (0, 1)]  # of the bordered map; outside: its border
+    cols = [np.clip(x0 + d, -1, w) + 1 for d in (0, 1)]
+    out = None
     for dy, dx, weight in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
-        yy, xx = y0 + dy, x0 + dx
-        ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
-        out[:, ok] += x[:, yy[ok], xx[ok]] * weight[ok]
-    return out, (np.abs(su) <= 1) & (np.abs(sv) <= 1)
+        corner = flat[rows[dy] + cols[dx]]
+        corner *= weight
+        if out is None:
+            out = corner
+        else:
+            out += corner
+    return np.moveaxis(out.reshape(h, w, c), -1, 0), (np.abs(su) <= 1) & (np.abs(sv) <= 1)
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_centres(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """((H, W) u, (H, W) v): the normalised coordinates of the cell centres of an (H, W) grid, as ``affine_grid``
+    with align_corners=False places them (read-only)."""
+    u, v = np.meshgrid((2 * np.arange(w) + 1) / w - 1, (2 * np.arange(h) + 1) / h - 1)
+    u.flags.writeable = v.flags.writeable = False
+    return u, v
 
 
 def message_theta(sender_pose, ego_pose, spec) -> np.ndarray:
@@ -255,9 +371,14 @@ def message_theta(sender_pose, ego_pose, spec) -> np.ndarray:
 
 def _correlation(a: np.ndarray, b: np.ndarray, covered: np.ndarray) -> float | None:
     """The Pearson correlation of the :func:`detail` of two pooled (C, H, W) maps over ``covered`` (None: constant)."""
-    da, db = detail(a, covered), detail(b, covered)
-    da -= da.mean(1, keepdims=True)
-    db -= db.mean(1, keepdims=True)
+    return _pearson(detail(a, covered), detail(b, covered))
+
+
+def _pearson(da: np.ndarray, db: np.ndarray) -> float | None:
+    """The Pearson correlation of two (C, K) details over their K cells, each channel about its mean (None:
+    constant)."""
+    da = da - da.mean(1, keepdims=True)
+    db = db - db.mean(1, keepdims=True)
     den = math.sqrt(float(np.einsum("ck,ck->", da, da)) * float(np.einsum("ck,ck->", db, db)))
     return float(np.einsum("ck,ck->", da, db)) / den if den > _EPS else None
 
@@ -321,6 +442,7 @@ class Guard:
         x = np.asarray(protocol_bev)
         if x.ndim != 3 or x.shape[0] != len(self._spread):
             raise ValueError(f"guard: protocol feature of shape {list(x.shape)}, the profile has {len(self._spread)} channels")
+        x = _float32(x)  # once, for the plausibility tests and the pooled map alike
         gain, smooth = plausibility(x, self._spread)
         warped, covered = (None, None) if theta is None else warp_pooled(x, theta)
         return View(gain, smooth, model if isinstance(model, str) and model else None, warped, covered)
@@ -329,7 +451,7 @@ class Guard:
         """The judgements of one frame's messages (their :meth:`view`), with the ego's own protocol feature ``own``
         (C', H', W'; None: no consensus with the ego's view): each message's witnesses are the others that pass the
         plausibility tests and whose senders run another known model."""
-        mine = None if own is None else pooled(own)
+        mine = None if own is None else np.moveaxis(_hwc(pooled(own)), -1, 0)  # laid out as the warped maps are
         for v in views:
             if mine is not None and v.warped is not None and mine.shape != v.warped.shape:
                 raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
@@ -356,14 +478,13 @@ class Guard:
 
     def _judge(self, i: int, frame: "_Frame") -> Judgement:
         p, v, mine = self.profile, frame.views[i], frame.mine
-        agree, overlap = (None, None) if mine is None or v.warped is None else overlap_correlation(mine, v.warped, v.covered)
+        agree, overlap = (None, None) if mine is None or v.warped is None else frame.agreement(i)
         floor = p.model_agreement.get(v.model, p.min_agreement) if v.model else p.min_agreement
         witness_floor = p.model_witness.get(v.model) if v.model else None
         registration_floor = p.model_registration.get(v.model) if v.model else None
         witness = score = None
         if witness_floor is not None and v.warped is not None:
-            witness = best_witness(v.warped, v.covered, [(frame.views[j].warped, frame.views[j].covered)
-                                                         for j in frame.witnesses(i)], p.min_overlap)
+            witness = _best_of([frame.pair(i, j) for j in frame.witnesses(i)], p.min_overlap)
         if registration_floor is not None and v.warped is not None and frame.plausible[i]:
             score = registration(frame.spectrum(i), frame.references(i), p.min_overlap)
         reason = self._implausible(v) or consensus_refusal(
@@ -376,10 +497,14 @@ class Guard:
 
 class _Frame:
     """One frame's views as :meth:`Guard.decide` judges them: which pass the plausibility tests, the ego's pooled
-    view, and each map's :class:`Spectrum`, computed once when a registration test first needs it."""
+    view, and what the tests read of them, each computed once when a test first needs it: every message's
+    :func:`detail` over the cells it covers, the correlation of every two messages over the cells both cover (the
+    same whichever of the two is judged) and every map's :class:`Spectrum`."""
 
     def __init__(self, views: list[View], plausible: list[bool], mine: np.ndarray | None):
         self.views, self.plausible, self.mine = views, plausible, mine
+        self._details: dict = {}
+        self._pairs: dict = {}
         self._spectra: dict = {}
 
     def witnesses(self, i: int) -> list[int]:
@@ -388,12 +513,36 @@ class _Frame:
         return [j for j, w in enumerate(self.views) if j != i and self.plausible[j] and w.model and w.model != v.model
                 and w.warped is not None]
 
+    def detail(self, i: int | None) -> "_Detail | None":
+        """The :func:`detail` of message ``i`` over the cells it covers (None: the ego's own view over its whole
+        grid); None when it covers fewer than 4 cells."""
+        if i not in self._details:
+            x, covered = (self.mine, np.ones(self.mine.shape[1:], bool)) if i is None else (self.views[i].warped,
+                                                                                              self.views[i].covered)
+            self._details[i] = _Detail(x, covered) if covered.sum() >= 4 else None
+        return self._details[i]
+
+    def agreement(self, i: int) -> tuple[float | None, float]:
+        """:func:`overlap_correlation` of the ego's view and message ``i`` over the cells the message covers."""
+        covered = self.views[i].covered
+        d = self.detail(i)
+        return (None if d is None else _pearson(detail(self.mine, covered), d.values)), float(covered.mean())
+
+    def pair(self, i: int, j: int) -> tuple[float | None, float]:
+        """:func:`overlap_correlation` of messages ``i`` and ``j`` over the cells both cover."""
+        key = (min(i, j), max(i, j))
+        if key not in self._pairs:
+            a, b = self.views[key[0]], self.views[key[1]]
+            self._pairs[key] = overlap_correlation(a.warped, b.warped, a.covered & b.covered)
+        return self._pairs[key]
+
     def spectrum(self, i: int | None) -> "Spectrum":
         """Message ``i``'s :class:`Spectrum` (None: the ego's own view, covering its whole grid)."""
         if i not in self._spectra:
-            v = None if i is None else self.views[i]
-            self._spectra[i] = (spectrum(self.mine, np.ones(self.mine.shape[1:], bool)) if v is None
-                                else spectrum(v.warped, v.covered))
+            x = self.mine if i is None else self.views[i].warped
+            covered = np.ones(x.shape[1:], bool) if i is None else self.views[i].covered
+            d = self.detail(i)
+            self._spectra[i] = _spectrum(np.zeros(x.shape, np.float32) if d is None else d.on_grid(), covered)
         return self._spectra[i]
 
     def references(self, i: int) -> list["Spectrum"]:
@@ -412,9 +561,14 @@ def best_witness(warped: np.ndarray, covered: np.ndarray, witnesses, min_overlap
     """The best :func:`_correlation` of one pooled, warped message ``warped`` (its ``covered`` cells) with the
     ``witnesses`` ((warped, covered) each, in the same frame) over the cells both cover, among those that cover at
     least ``min_overlap`` of the grid together; None without one."""
+    return _best_of([overlap_correlation(warped, other, covered & theirs) for other, theirs in witnesses], min_overlap)
+
+
+def _best_of(correlations, min_overlap: float) -> float | None:
+    """The best correlation of ``correlations`` ((correlation or None, overlap fraction) each, in the witnesses'
+    order; the first of equals) over an overlap of at least ``min_overlap``; None without one."""
     best = None
-    for other, theirs in witnesses:
-        r, frac = overlap_correlation(warped, other, covered & theirs)
+    for r, frac in correlations:
         if r is not None and frac >= min_overlap and (best is None or r > best):
             best = r
     return best
@@ -434,12 +588,17 @@ class Spectrum:
 
 def spectrum(warped: np.ndarray, covered: np.ndarray) -> Spectrum:
     """The :class:`Spectrum` of a pooled (C, H, W) map ``warped`` over its ``covered`` (H, W) cells."""
+    covered = np.asarray(covered, dtype=bool)
+    return _spectrum(_Detail(warped, covered).on_grid() if covered.sum() >= 4 else np.zeros(np.shape(warped), np.float32),
+                     covered)
+
+
+def _spectrum(full: np.ndarray, covered: np.ndarray) -> Spectrum:
+    """The :class:`Spectrum` of a map whose :func:`detail` over its ``covered`` cells is ``full`` (C, H, W; zero
+    elsewhere)."""
     h, w = covered.shape
-    d = np.zeros(warped.shape, np.float32)
-    if covered.sum() >= 4:
-        d[:, covered] = detail(warped, covered)
     pad = _padded((h, w))
-    return Spectrum(np.fft.rfft2(d, pad), np.fft.rfft2(np.einsum("chw,chw->hw", d, d), pad),
+    return Spectrum(np.fft.rfft2(full, pad), np.fft.rfft2(np.einsum("chw,chw->hw", full, full), pad),
                     np.fft.rfft2(covered.astype(np.float32), pad), (h, w))
 
 
@@ -450,25 +609,30 @@ def registration(message: Spectrum, references, min_overlap: float) -> float | N
     :data:`REGISTRATION_OFFSETS` pooled cells (message shifted by the offset, over the cells both then cover, at
     least ``min_overlap`` of them). A map in register agrees best where its header puts it; a shifted or wrongly
     posed one agrees better somewhere else, whatever its agreement's level. None without a reference."""
-    contrasts = []
+    contrasts, conj = [], None
     for ref in references:
-        c, ok = _shifted_correlations(ref, message, min_overlap)
+        conj = np.conj(message.detail) if conj is None else conj  # the message's, for every reference
+        c, ok = _shifted_correlations(ref, message, min_overlap, conj)
         ring = _ring(message.size) & ok
         if ok[0, 0] and ring.any():
             contrasts.append(float(c[0, 0] - c[ring].max()))
     return float(np.mean(contrasts)) if contrasts else None
 
 
-def _shifted_correlations(ref: Spectrum, msg: Spectrum, min_overlap: float) -> tuple[np.ndarray, np.ndarray]:
+def _shifted_correlations(ref: Spectrum, msg: Spectrum, min_overlap: float,
+                          conj_detail: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """((H', W') correlation of the reference's detail with the message's shifted by every offset, indexed by the
     offset modulo the padded grid; where it is defined: both details live and the overlap is at least
-    ``min_overlap``). The detail being locally mean-free, the correlation is taken about zero."""
+    ``min_overlap``). The detail being locally mean-free, the correlation is taken about zero. ``conj_detail``: the
+    complex conjugate of the message's detail spectrum, when the caller has it. The four inverse transforms run as
+    one."""
     h, w = msg.size
     pad = _padded(msg.size)
-    num = np.fft.irfft2(np.einsum("chw,chw->hw", ref.detail, np.conj(msg.detail)), pad)
-    e_ref = np.fft.irfft2(ref.energy * np.conj(msg.covered), pad)
-    e_msg = np.fft.irfft2(ref.covered * np.conj(msg.energy), pad)
-    overlap = np.fft.irfft2(ref.covered * np.conj(msg.covered), pad) / (h * w)
+    conj_detail = np.conj(msg.detail) if conj_detail is None else conj_detail
+    products = np.stack([np.einsum("chw,chw->hw", ref.detail, conj_detail), ref.energy * np.conj(msg.covered),
+                         ref.covered * np.conj(msg.energy), ref.covered * np.conj(msg.covered)])
+    num, e_ref, e_msg, overlap = np.fft.irfft2(products, pad)
+    overlap = overlap / (h * w)
     den = np.sqrt(np.maximum(e_ref, 0.0) * np.maximum(e_msg, 0.0))
     ok = (den > _EPS) & (overlap >= min_overlap - 1e-6)
     return np.where(ok, num / np.where(ok, den, 1.0), 0.0), ok
