@@ -275,7 +275,7 @@ def _newest_per_sender(engine: "Engine", examined: list[_Candidate], verdicts: l
     for c in examined:
         by_sender.setdefault((c.header.group, c.header.sender), []).append(c)
     kept = []
-    for group_sender, cands in by_sender.items():
+    for cands in by_sender.values():
         chosen = None
         for c in sorted(cands, key=lambda c: (-c.header.timestamp, c.index)):
             h = c.header
@@ -297,6 +297,7 @@ def _newest_per_sender(engine: "Engine", examined: list[_Candidate], verdicts: l
                 verdicts[c.index] = _refusal(c.index, h.sender, "malformed", f"malformed message from {h.sender!r}: "
                                                                              f"{exc}", h.group)
                 continue
+            msg = replace(msg, feature=np.asarray(msg.feature, np.float32))  # cast once: for the guard and the reverter
             c.verified = Verified(msg, c.credential, (h.group, h.sender, h.timestamp))
             chosen = c
         if chosen is not None:
