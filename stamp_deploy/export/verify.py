@@ -1,4 +1,7 @@
-"""``stamp verify``: a pack's integrity, then torch/ONNX parity, as one report (group packs and agent packs)."""
+"""``stamp verify``: a pack's integrity, then torch/ONNX parity, as one report (group packs and agent packs).
+
+The integrity checks (:mod:`stamp_deploy.pack.integrity`) need no torch; parity imports the training side only
+when it runs, so ``parity=False`` is what a vehicle without it can check."""
 
 from __future__ import annotations
 
@@ -10,25 +13,40 @@ from ..pack.manifest import PackError, pack_kind
 __all__ = ["verify_pack", "verify_report"]
 
 
-def verify_pack(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0) -> dict:
+def verify_pack(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0,
+                parity: bool = True) -> dict:
     """The verification report of the pack in ``pack_dir`` (JSON-ready): ``ok``, ``kind``, ``integrity`` (digests,
     files, ONNX graphs against the manifest, the signature by ``trust`` when given), ``parity`` (golden samples and
     the torch model against onnxruntime), and for int8 twins their task metric measured now on ``task_scenes`` test
-    scenes."""
-    return verify_report(pack_dir, trust, task_scenes, root, seed)[0]
+    scenes. ``parity=False`` checks the integrity alone (no torch): ``parity`` is then None and ``ok`` the
+    integrity's."""
+    return verify_report(pack_dir, trust, task_scenes, root, seed, parity)[0]
 
 
-def verify_report(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0):
+def verify_report(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0,
+                  parity: bool = True):
     """``(report, manifest)``: :func:`verify_pack`'s report and the validated manifest (None when unreadable)."""
     try:
         kind = pack_kind(pack_dir)
     except PackError:
         kind = "pair"  # check_pack reports what is wrong with the manifest
-    report = _agent_report(pack_dir, trust) if kind == "agent" else _pair_report(pack_dir, trust, task_scenes, root, seed)
+    if not parity:
+        report = _integrity_report(pack_dir, trust, kind)
+    elif kind == "agent":
+        report = _agent_report(pack_dir, trust)
+    else:
+        report = _pair_report(pack_dir, trust, task_scenes, root, seed)
     manifest = report.pop("manifest")
-    report["ok"] = (report["integrity"]["ok"] and report.get("parity", {}).get("ok", False)
-                    and report.get("int8_task_metric", {}).get("ok", True))
+    parity_ok = report.get("parity", {}).get("ok", False) if parity else True
+    report["ok"] = report["integrity"]["ok"] and parity_ok and report.get("int8_task_metric", {}).get("ok", True)
     return report, manifest
+
+
+def _integrity_report(pack_dir, trust, kind: str) -> dict:
+    manifest, problems = (check_agent_pack if kind == "agent" else check_pack)(pack_dir, trust)
+    return {"pack": str(pack_dir), **({"kind": "agent"} if kind == "agent" else {}),
+            "integrity": {"ok": not problems, "problems": problems}, "manifest": manifest, "parity": None,
+            "signed": trust is not None}
 
 
 def _pair_report(pack_dir, trust, task_scenes: int, root, seed: int) -> dict:
