@@ -1,7 +1,8 @@
 # A pack served by `stamp serve` (KServe's ModelServer: REST v2 on 8080, gRPC v2 on 8081, Prometheus at /metrics).
 # Build from the repository root with the pack folder copied in (docs/formats/serving.md, section Kubernetes):
 #   docker build -f deploy/Dockerfile --build-arg PACK=exports/packs/protocol--agent1-lidar-voxel-attn-det -t stamp-pack .
-# The image holds no torch at run time: the vehicle runtime and the server need numpy, onnxruntime and KServe only.
+# The vehicle install: the package without its training side, with the `serve` extra (KServe); no torch (the
+# build fails if anything pulls it in).
 FROM python:3.11-slim
 
 ARG PACK
@@ -10,10 +11,7 @@ COPY pyproject.toml README.md ./
 COPY stamp_deploy ./stamp_deploy
 COPY cli ./cli
 COPY zoo ./zoo
-# torch is a dependency of the package as a whole; the CPU wheel keeps the image small, and `stamp serve` never
-# imports it.
-RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch \
-    && pip install --no-cache-dir '.[serve]'
+RUN pip install --no-cache-dir '.[serve]' && ! pip show torch >/dev/null 2>&1
 # KServe's storage initializer puts the model at /mnt/models when the InferenceService names a storageUri;
 # a pack baked into the image is served from the same place.
 COPY ${PACK} /mnt/models

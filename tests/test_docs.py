@@ -19,7 +19,7 @@ MARKDOWN = [README, *DOCS]
 CODE_DIRS = ("stamp_deploy", "cli", "examples", "tests")
 
 QUICK_START = (
-    "python3 -m venv .venv && .venv/bin/pip install torch==2.13.0 '.[serve]' && .venv/bin/stamp demo",
+    "python3 -m venv .venv && .venv/bin/pip install torch==2.13.0 '.[train,serve]' && .venv/bin/stamp demo",
     "python3 -m venv .venv && .venv/bin/pip install torch==2.13.0 '.[test]' && .venv/bin/python -m pytest -q",
 )
 
