@@ -23,8 +23,10 @@ err_console = Console(stderr=True)
 EXPECTED = (ValueError, DatasetError, FileNotFoundError, FileExistsError, PermissionError)
 
 # Top-level modules of the optional parts (pyproject.toml, [project.optional-dependencies]) -> their extra.
-EXTRA_OF = {**dict.fromkeys(("torch", "onnxscript", "shapely", "matplotlib", "PIL", "yaml", "pypcd4"), "train"),
-            **dict.fromkeys(("kserve", "fastapi", "uvicorn", "grpc"), "serve")}
+EXTRA_OF = {
+    **dict.fromkeys(("torch", "onnxscript", "shapely", "matplotlib", "PIL", "yaml", "pypcd4"), "train"),
+    **dict.fromkeys(("kserve", "fastapi", "uvicorn", "grpc"), "serve"),
+}
 
 
 def missing_extra(exc: ModuleNotFoundError) -> str | None:
@@ -45,8 +47,10 @@ def clean_errors(fn):
             extra = missing_extra(exc)
             if extra is None:
                 raise
-            _fail(f": this command needs the {extra} extra (no module named {exc.name!r}); "
-                  f"install it: pip install 'stamp-deploy[{extra}]'")
+            _fail(
+                f": this command needs the {extra} extra (no module named {exc.name!r}); "
+                f"install it: pip install 'stamp-deploy[{extra}]'"
+            )
 
     return wrapper
 

@@ -15,8 +15,10 @@ from .errors import clean_errors
 from .progress import progress_bar, split_scenes
 from .report import RESULTS_HELP, write_results
 
-app = typer.Typer(help="Evaluate models on the simulated world (non-collaborative and collaborative, with pose noise).",
-                  no_args_is_help=True)
+app = typer.Typer(
+    help="Evaluate models on the simulated world (non-collaborative and collaborative, with pose noise).",
+    no_args_is_help=True,
+)
 console = Console()
 
 
@@ -26,10 +28,14 @@ def agent(
     ref: str = typer.Argument(..., help="Zoo entry, or package.module:factory for your own model."),
     split: str = typer.Option("test", help="Split to evaluate on."),
     samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
-    noise: List[float] = typer.Option([0.0, 0.2, 0.4], "--noise", help="Pose-noise sigma(s): metres on x, y and degrees on yaw."),
+    noise: List[float] = typer.Option(
+        [0.0, 0.2, 0.4], "--noise", help="Pose-noise sigma(s): metres on x, y and degrees on yaw."
+    ),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise)."),
-    neighbour: Optional[str] = typer.Option(None, help="Also let the other CAVs run this model and fuse its raw, resized features (no alignment)."),
+    neighbour: Optional[str] = typer.Option(
+        None, help="Also let the other CAVs run this model and fuse its raw, resized features (no alignment)."
+    ),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the metrics as JSON."),
 ) -> None:
     """One agent model as ego of every scene: non-collaborative, with homogeneous collaboration,
@@ -44,10 +50,13 @@ def agent(
     with progress_bar(f"evaluating {ref}", len(scenes) * (1 + len(noise) * (2 if other else 1))) as advance:
         rows["non-collaborative"] = evaluate_model(model, scenes, collaborate=False, progress=advance)
         for sigma in noise:
-            rows[f"collaborative sigma={sigma}"] = evaluate_model(model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=advance)
+            rows[f"collaborative sigma={sigma}"] = evaluate_model(
+                model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=advance
+            )
         for sigma in noise if other else ():
             rows[f"with {neighbour} unaligned sigma={sigma}"] = evaluate_model(
-                model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=advance, neighbour_model=other)
+                model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=advance, neighbour_model=other
+            )
     keys = [k for k in rows["non-collaborative"] if not k.startswith("num_")]
     table = Table(title=f"{ref} on {split} ({len(scenes)} scenes); main metric {model.main_metric}")
     table.add_column("setting")
@@ -57,22 +66,47 @@ def agent(
         table.add_row(name, *[f"{r[k]:.3f}" for k in keys])
     console.print(table)
     if json_out:
-        write_json(json_out, {"model": ref, "neighbour": neighbour, "split": split, "scenes": len(scenes),
-                              "main_metric": model.main_metric, "results": rows})
+        write_json(
+            json_out,
+            {
+                "model": ref,
+                "neighbour": neighbour,
+                "split": split,
+                "scenes": len(scenes),
+                "main_metric": model.main_metric,
+                "results": rows,
+            },
+        )
 
 
 @app.command()
 @clean_errors
 def hetero(
-    fits: Optional[Path] = typer.Option(None, "--fits", help="Folder with one `stamp fit-adapter` output per agent, FITS/<agent>/fit.json "
-                                        "(default exports/fits/protocol)."),
-    groups: Optional[Path] = typer.Option(None, "--groups", help="Groups file: who collaborates with whom, through which pairs."),
-    agents: List[str] = typer.Option([], "--agent", help="Agents of the setting (they run on the CAVs): zoo names or "
-                                     "package.module:factory (default: the zoo's four agents)."),
+    fits: Optional[Path] = typer.Option(
+        None,
+        "--fits",
+        help="Folder with one `stamp fit-adapter` output per agent, FITS/<agent>/fit.json "
+        "(default exports/fits/protocol).",
+    ),
+    groups: Optional[Path] = typer.Option(
+        None, "--groups", help="Groups file: who collaborates with whom, through which pairs."
+    ),
+    agents: List[str] = typer.Option(
+        [],
+        "--agent",
+        help="Agents of the setting (they run on the CAVs): zoo names or "
+        "package.module:factory (default: the zoo's four agents).",
+    ),
     egos: List[str] = typer.Option([], "--ego", help="Agents scored as ego, among --agent (default: all of them)."),
-    setting: List[str] = typer.Option([], "--setting", help="Rows to compute: non-collab, 'collab w/o CFA', STAMP (default: all)."),
-    variant: List[str] = typer.Option([], "--variant", help="LABEL=FITS: an extra row 'STAMP (LABEL)' with the pairs in FITS "
-                                      "(e.g. a loss ablation), evaluated in the same pass."),
+    setting: List[str] = typer.Option(
+        [], "--setting", help="Rows to compute: non-collab, 'collab w/o CFA', STAMP (default: all)."
+    ),
+    variant: List[str] = typer.Option(
+        [],
+        "--variant",
+        help="LABEL=FITS: an extra row 'STAMP (LABEL)' with the pairs in FITS "
+        "(e.g. a loss ablation), evaluated in the same pass.",
+    ),
     split: str = typer.Option("test", help="Split to evaluate on."),
     samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
     noise: List[float] = typer.Option([0.0, 0.2, 0.4], "--noise", help="Pose-noise sigma(s)."),
@@ -80,17 +114,35 @@ def hetero(
     seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
     markdown: Optional[Path] = typer.Option(None, "--markdown", help="Write the table as markdown."),
-    figure: Optional[Path] = typer.Option(None, "--figure", help="PNG of fused features and outputs before/after alignment for one scene."),
-    runtime: Optional[Path] = typer.Option(None, "--runtime", help="Also run STAMP through onnxruntime: packs in this folder "
-                                           "(GROUP--AGENT, exported from the pairs when missing or stale), one engine per agent, "
-                                           "real wire messages; adds the row 'STAMP (onnxruntime)'."),
-    agent_packs: Path = typer.Option(Path("exports/agents"), "--agent-packs", help="With --runtime: the zoo agents' fusion + "
-                                     "decoder packs (exported here when missing or stale), so their fusion and decoders run "
-                                     "in onnxruntime too."),
-    wire: str = typer.Option("fp32", "--wire", help="Codec of the wire messages with --runtime: fp32, fp16, int8, sparse-fp16, "
-                             "sparse-int8, sparse-fp32 or auto (float32/float16 are fp32/fp16)."),
-    budget_kb: Optional[float] = typer.Option(None, "--budget-kb", help="With --runtime: bytes per message at most (KB of 1000 bytes); "
-                                              "each sender's engine sends the densest encoding of --wire that fits."),
+    figure: Optional[Path] = typer.Option(
+        None, "--figure", help="PNG of fused features and outputs before/after alignment for one scene."
+    ),
+    runtime: Optional[Path] = typer.Option(
+        None,
+        "--runtime",
+        help="Also run STAMP through onnxruntime: packs in this folder "
+        "(GROUP--AGENT, exported from the pairs when missing or stale), one engine per agent, "
+        "real wire messages; adds the row 'STAMP (onnxruntime)'.",
+    ),
+    agent_packs: Path = typer.Option(
+        Path("exports/agents"),
+        "--agent-packs",
+        help="With --runtime: the zoo agents' fusion + "
+        "decoder packs (exported here when missing or stale), so their fusion and decoders run "
+        "in onnxruntime too.",
+    ),
+    wire: str = typer.Option(
+        "fp32",
+        "--wire",
+        help="Codec of the wire messages with --runtime: fp32, fp16, int8, sparse-fp16, "
+        "sparse-int8, sparse-fp32 or auto (float32/float16 are fp32/fp16).",
+    ),
+    budget_kb: Optional[float] = typer.Option(
+        None,
+        "--budget-kb",
+        help="With --runtime: bytes per message at most (KB of 1000 bytes); "
+        "each sender's engine sends the densest encoding of --wire that fits.",
+    ),
     results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP),
 ) -> None:
     """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
@@ -98,8 +150,21 @@ def hetero(
     from stamp_deploy.evaluate.setting import hetero_setting, run_hetero
 
     say = lambda m: console.print(m, highlight=False)  # noqa: E731
-    run = hetero_setting(fits=fits, groups=groups, agents=agents, egos=egos, settings=setting, variants=variant, runtime=runtime,
-                         agent_packs=agent_packs, wire=wire, budget_kb=budget_kb, root=root, seed=seed, say=say)
+    run = hetero_setting(
+        fits=fits,
+        groups=groups,
+        agents=agents,
+        egos=egos,
+        settings=setting,
+        variants=variant,
+        runtime=runtime,
+        agent_packs=agent_packs,
+        wire=wire,
+        budget_kb=budget_kb,
+        root=root,
+        seed=seed,
+        say=say,
+    )
     scenes = split_scenes(split, samples, root=root, seed=seed)
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
         result = run_hetero(run, scenes=scenes, sigmas=noise, seed=seed, progress=advance)
@@ -112,10 +177,19 @@ def hetero(
         write_text(markdown, text + "\n")
     write_results(results, "hetero", text)
     if json_out:
-        write_json(json_out, {"split": split, "scenes": len(scenes), "settings": run.rows, "main_metrics": metrics, "results": result,
-                              "fits": str(run.fits) if run.fits else None,
-                              "groups": str(groups) if groups else None,
-                              "variants": dict(v.partition("=")[::2] for v in variant)})
+        write_json(
+            json_out,
+            {
+                "split": split,
+                "scenes": len(scenes),
+                "settings": run.rows,
+                "main_metrics": metrics,
+                "results": result,
+                "fits": str(run.fits) if run.fits else None,
+                "groups": str(groups) if groups else None,
+                "variants": dict(v.partition("=")[::2] for v in variant),
+            },
+        )
     if figure:
         from stamp_deploy.evaluate.figures import alignment_figure
         from stamp_deploy.world.preview import save_figure
@@ -128,36 +202,59 @@ def hetero(
 @app.command()
 @clean_errors
 def robust(
-    fits: Optional[Path] = typer.Option(None, "--fits", help="Folder with one `stamp fit-adapter` output per agent "
-                                        "(default exports/fits/protocol)."),
+    fits: Optional[Path] = typer.Option(
+        None, "--fits", help="Folder with one `stamp fit-adapter` output per agent (default exports/fits/protocol)."
+    ),
     agents: List[str] = typer.Option([], "--agent", help="Agents of the setting (default: the zoo's four)."),
-    fault: List[str] = typer.Option([], "--fault", help="A fault: a built-in name (noise, amplify, zeros, stale, replay, shift, wrong-pose, "
-                                    "pgd) or package.module:factory (see stamp_deploy.evaluate.faults); default: "
-                                    "every built-in."),
-    faulty: List[str] = typer.Option([], "--faulty", help="The sender types made faulty in turn (default: every agent)."),
+    fault: List[str] = typer.Option(
+        [],
+        "--fault",
+        help="A fault: a built-in name (noise, amplify, zeros, stale, replay, shift, wrong-pose, "
+        "pgd) or package.module:factory (see stamp_deploy.evaluate.faults); default: "
+        "every built-in.",
+    ),
+    faulty: List[str] = typer.Option(
+        [], "--faulty", help="The sender types made faulty in turn (default: every agent)."
+    ),
     split: str = typer.Option("test", help="Split to evaluate on."),
     samples: Optional[int] = typer.Option(None, help="Evaluate on the first N scenes only."),
     noise: List[float] = typer.Option([0.0, 0.4], "--noise", help="Pose-noise sigma(s)."),
-    guard_scenes: Optional[int] = typer.Option(None, "--guard-scenes", min=1, help="Validation scenes each ego's guard is "
-                                               "calibrated on (default: as its pack's export does)."),
+    guard_scenes: Optional[int] = typer.Option(
+        None,
+        "--guard-scenes",
+        min=1,
+        help="Validation scenes each ego's guard is calibrated on (default: as its pack's export does).",
+    ),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (also seeds the pose noise)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
     markdown: Optional[Path] = typer.Option(None, "--markdown", help="Write the tables as markdown."),
-    decisions: Optional[Path] = typer.Option(None, "--decisions", help="Write every guard decision, one JSON line per "
-                                             "message (fault, reason, scores)."),
+    decisions: Optional[Path] = typer.Option(
+        None, "--decisions", help="Write every guard decision, one JSON line per message (fault, reason, scores)."
+    ),
     results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Keep the state after every scene in this file; "
-                                              "the same command continues an interrupted run from it (with --samples "
-                                              "equal to the scenes it holds: their result at once)."),
+    checkpoint: Optional[Path] = typer.Option(
+        None,
+        "--checkpoint",
+        help="Keep the state after every scene in this file; "
+        "the same command continues an interrupted run from it (with --samples "
+        "equal to the scenes it holds: their result at once).",
+    ),
 ) -> None:
     """Faulty and malicious senders: non-collab vs. STAMP vs. STAMP + guard, per faulty sender type, fault, ego and noise."""
     from stamp_deploy.evaluate.robust import evaluate_robust, robust_checks, robust_markdown, robust_setting
 
     say = lambda m: console.print(m, highlight=False)  # noqa: E731
-    rs = robust_setting(fits=fits, agents=agents, faults=fault, faulty=faulty, root=root, seed=seed,
-                        **({} if guard_scenes is None else {"guard_scenes": guard_scenes}),
-                        say=say)
+    rs = robust_setting(
+        fits=fits,
+        agents=agents,
+        faults=fault,
+        faulty=faulty,
+        root=root,
+        seed=seed,
+        **({} if guard_scenes is None else {"guard_scenes": guard_scenes}),
+        say=say,
+    )
     scenes = split_scenes(split, samples, root=root, seed=seed)
     with progress_bar("robustness evaluation", len(scenes)) as advance:
         log = [] if decisions else None
@@ -175,9 +272,19 @@ def robust(
         write_text(markdown, text + "\n")
     write_results(results, "robust", text)
     if json_out:
-        write_json(json_out, {"split": split, "scenes": len(scenes), "faults": list(rs.faults), "faulty": rs.faulty,
-                              "main_metrics": metrics, "results": result, "checks": checks,
-                              "guards": {n: g.profile.to_dict() for n, g in rs.guards.items()}})
+        write_json(
+            json_out,
+            {
+                "split": split,
+                "scenes": len(scenes),
+                "faults": list(rs.faults),
+                "faulty": rs.faulty,
+                "main_metrics": metrics,
+                "results": result,
+                "checks": checks,
+                "guards": {n: g.profile.to_dict() for n, g in rs.guards.items()},
+            },
+        )
 
 
 def _runtime_summary(run, result: dict, budget_kb: Optional[float]) -> None:
@@ -188,11 +295,18 @@ def _runtime_summary(run, result: dict, budget_kb: Optional[float]) -> None:
 
     if "STAMP" in run.rows:
         d = row_difference(result, "STAMP", "STAMP (onnxruntime)")
-        console.print(f"STAMP through onnxruntime vs torch: largest metric difference {d['max_abs_difference']:.4f} ({d['where']})",
-                      highlight=False)
+        console.print(
+            f"STAMP through onnxruntime vs torch: largest metric difference {d['max_abs_difference']:.4f} ({d['where']})",
+            highlight=False,
+        )
     log, wire = run.wire_log, run.variants["onnxruntime"].codec
     if log:
         chosen = ", ".join(f"{c} x{n}" for c, n in Counter(e.codec for e in log).items())
-        console.print(f"wire messages ({wire}" + (f", budget {budget_kb:g} KB" if budget_kb else "") + f"): {len(log)} sent as {chosen}; "
-                      f"{sum(e.bytes for e in log) / len(log):,.0f} bytes and {100 * sum(e.density for e in log) / len(log):.1f} % "
-                      "of the cells per message on average", highlight=False)
+        console.print(
+            f"wire messages ({wire}"
+            + (f", budget {budget_kb:g} KB" if budget_kb else "")
+            + f"): {len(log)} sent as {chosen}; "
+            f"{sum(e.bytes for e in log) / len(log):,.0f} bytes and {100 * sum(e.density for e in log) / len(log):.1f} % "
+            "of the cells per message on average",
+            highlight=False,
+        )

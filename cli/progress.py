@@ -52,8 +52,11 @@ def _log_lines(console: Console, description: str, total: int):
         frac = state["done"] / max(total, 1)
         if frac >= state["next"] or state["done"] == total:
             state["next"] = (int(frac * 10) + 1) / 10
-            console.print(f"{description}: {state['done']}/{total} ({frac:.0%}) {time.perf_counter() - t0:.0f} s {state['info']}",
-                          highlight=False, soft_wrap=True)
+            console.print(
+                f"{description}: {state['done']}/{total} ({frac:.0%}) {time.perf_counter() - t0:.0f} s {state['info']}",
+                highlight=False,
+                soft_wrap=True,
+            )
 
     yield advance
 

@@ -21,11 +21,16 @@ def write_json_report(json_out: Optional[Path], r: dict) -> None:
 
 def int8_metric_changes(t: dict) -> str:
     """``protocol METRIC a -> b; local METRIC c -> d``: the fp32 -> int8 task metrics of a task comparison ``t``."""
-    return "; ".join(f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
-                     for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in t["fp32"][side])
+    return "; ".join(
+        f"{side.split('_')[0]} {k} {t['fp32'][side][k]:.4f} -> {t['int8'][side][k]:.4f}"
+        for side in ("protocol_metric_on_adapted", "local_metric_on_reverted")
+        for k in t["fp32"][side]
+    )
 
 
-RESULTS_HELP = "Also write the table into this results file (its own section, with the command and date; e.g. docs/results.md)."
+RESULTS_HELP = (
+    "Also write the table into this results file (its own section, with the command and date; e.g. docs/results.md)."
+)
 
 
 def write_results(results: Optional[Path], section: str, markdown: str) -> None:

@@ -13,7 +13,9 @@ console = Console()
 
 
 @clean_errors
-def schemas(out: Path = typer.Option(Path("docs/schemas"), "--out", help="Folder for the *.schema.json files.")) -> None:
+def schemas(
+    out: Path = typer.Option(Path("docs/schemas"), "--out", help="Folder for the *.schema.json files."),
+) -> None:
     """Write the JSON Schema of every file stamp validates (generated from the pydantic models that validate them)."""
     from stamp_deploy.schemas import write_schemas
 

@@ -22,10 +22,18 @@ def _server(engine, host: str, port: int, grpc_port: int, max_body_mib: int, log
     try:
         from stamp_deploy.serve import StampServer
     except ImportError as exc:
-        raise ValueError(f"stamp serve needs the serve extra (KServe): pip install 'stamp-deploy[serve]' ({exc})") from None
+        raise ValueError(
+            f"stamp serve needs the serve extra (KServe): pip install 'stamp-deploy[serve]' ({exc})"
+        ) from None
     try:
-        return StampServer(engine, host=host, http_port=port, grpc_port=None if grpc_port < 0 else grpc_port,
-                           max_body_bytes=max_body_mib << 20, log_requests=log_requests)
+        return StampServer(
+            engine,
+            host=host,
+            http_port=port,
+            grpc_port=None if grpc_port < 0 else grpc_port,
+            max_body_bytes=max_body_mib << 20,
+            log_requests=log_requests,
+        )
     except OSError as exc:
         raise ValueError(str(exc)) from None
 
@@ -59,13 +67,19 @@ def serve(
     for pack in engine.packs.values():
         for name, role in zip(model_names(pack.name), ROLES):
             entry = pack.entries[role]
-            console.print(f"  {name}  [dim]{entry.input.name} {entry.input.shape} {entry.input.dtype} -> "
-                          f"{entry.output.name} {entry.output.shape} {entry.output.dtype}  (group {pack.group})[/]",
-                          highlight=False, soft_wrap=True)
+            console.print(
+                f"  {name}  [dim]{entry.input.name} {entry.input.shape} {entry.input.dtype} -> "
+                f"{entry.output.name} {entry.output.shape} {entry.output.dtype}  (group {pack.group})[/]",
+                highlight=False,
+                soft_wrap=True,
+            )
     grpc = f" and {server.grpc_address} (gRPC)" if server.grpc_address else ""
-    console.print(f"serving {len(ROLES) * len(engine.packs)} models at {server.url} (REST){grpc}, metrics at "
-                  f"{server.url}/metrics (KServe ModelServer, Open Inference Protocol v2); Ctrl-C to stop",
-                  highlight=False, soft_wrap=True)
+    console.print(
+        f"serving {len(ROLES) * len(engine.packs)} models at {server.url} (REST){grpc}, metrics at "
+        f"{server.url}/metrics (KServe ModelServer, Open Inference Protocol v2); Ctrl-C to stop",
+        highlight=False,
+        soft_wrap=True,
+    )
     previous = signal.signal(signal.SIGTERM, _stop)
     try:
         server.serve_forever()

@@ -35,11 +35,17 @@ def verify(
     pack_dir: Path = typer.Argument(..., help="Pack folder."),
     trust: Optional[Path] = typer.Option(None, "--trust", help="Public key the pack must be signed with."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
-    task_scenes: int = typer.Option(50, "--task-scenes", help="Test scenes for the int8 twins' task metric (measured now)."),
+    task_scenes: int = typer.Option(
+        50, "--task-scenes", help="Test scenes for the int8 twins' task metric (measured now)."
+    ),
     root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (for the int8 task metric)."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (for the int8 task metric)."),
-    parity: Optional[bool] = typer.Option(None, "--parity/--no-parity", help="Check torch/ONNX parity (needs the train "
-                                          "extra). Default: when the training side is installed; else integrity only."),
+    parity: Optional[bool] = typer.Option(
+        None,
+        "--parity/--no-parity",
+        help="Check torch/ONNX parity (needs the train "
+        "extra). Default: when the training side is installed; else integrity only.",
+    ),
 ) -> None:
     """Check a pack's integrity (digests, files, ONNX graphs vs manifest, signature) and torch/ONNX parity.
 
@@ -52,8 +58,9 @@ def verify(
 
     missing = _training_side_missing() if parity is not False else None
     if missing and parity:
-        raise ValueError(f"--parity needs the training side (no module named {missing!r}): "
-                         "pip install 'stamp-deploy[train]'")
+        raise ValueError(
+            f"--parity needs the training side (no module named {missing!r}): pip install 'stamp-deploy[train]'"
+        )
     run_parity = parity is not False and not missing
     report, manifest = verify_report(pack_dir, trust, task_scenes=task_scenes, root=root, seed=seed, parity=run_parity)
     if as_json:
@@ -64,10 +71,17 @@ def verify(
         if report["integrity"]["ok"]:
             (_agent_details if report.get("kind") == "agent" else _pair_details)(report, manifest, trust)
     if not run_parity and report["integrity"]["ok"]:
-        why = (f": the training side is not installed (no module named {missing!r}; pip install 'stamp-deploy[train]')"
-               if missing else " (--no-parity)")
-        err_console.print(f"parity not checked{why}; integrity" + (" and signature" if trust else "") + " checked",
-                          markup=False, highlight=False, soft_wrap=True)
+        why = (
+            f": the training side is not installed (no module named {missing!r}; pip install 'stamp-deploy[train]')"
+            if missing
+            else " (--no-parity)"
+        )
+        err_console.print(
+            f"parity not checked{why}; integrity" + (" and signature" if trust else "") + " checked",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
     raise typer.Exit(0 if report["ok"] else 1)
 
 
@@ -76,29 +90,46 @@ def _mark(ok) -> str:
 
 
 def _pair_details(report: dict, manifest, trust: Optional[Path]) -> None:
-    console.print(f"[green]integrity ok[/]: {len(manifest.files)} files, digests match, no external data, default domain only, "
-                  f"graphs match the manifest" + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
+    console.print(
+        f"[green]integrity ok[/]: {len(manifest.files)} files, digests match, no external data, default domain only, "
+        f"graphs match the manifest" + (f", signature by {trust.name} valid" if trust else ""),
+        highlight=False,
+    )
     for key, r in (report["parity"] or {}).get("models", {}).items():
         for check, d in r["checks"].items():
-            console.print(f"{_mark(d['ok'])} {key:<14} {check:<32} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  "
-                          f"({r['tolerance']})", highlight=False)
+            console.print(
+                f"{_mark(d['ok'])} {key:<14} {check:<32} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  "
+                f"({r['tolerance']})",
+                highlight=False,
+            )
     if manifest.fp16:
-        console.print("fp16 task metric difference (recorded at export): " + ", ".join(
-            f"{k} {v:.4f}" for k, v in manifest.fp16["task_metric"]["abs_difference"].items()), highlight=False)
+        console.print(
+            "fp16 task metric difference (recorded at export): "
+            + ", ".join(f"{k} {v:.4f}" for k, v in manifest.fp16["task_metric"]["abs_difference"].items()),
+            highlight=False,
+        )
     if "int8_task_metric" in report:
         t = report["int8_task_metric"]
-        console.print(f"{_mark(t['ok'])} int8 task metric on {t['scenes']} test scenes, fp32 -> int8 (within {t['tolerance']}): "
-                      + int8_metric_changes(t), highlight=False)
+        console.print(
+            f"{_mark(t['ok'])} int8 task metric on {t['scenes']} test scenes, fp32 -> int8 (within {t['tolerance']}): "
+            + int8_metric_changes(t),
+            highlight=False,
+        )
 
 
 def _agent_details(report: dict, manifest, trust: Optional[Path]) -> None:
-    console.print(f"[green]integrity ok[/]: agent pack {manifest.name}, {len(manifest.files)} files, digests match, "
-                  "no external data, default domain only, graph matches the manifest"
-                  + (f", signature by {trust.name} valid" if trust else ""), highlight=False)
+    console.print(
+        f"[green]integrity ok[/]: agent pack {manifest.name}, {len(manifest.files)} files, digests match, "
+        "no external data, default domain only, graph matches the manifest"
+        + (f", signature by {trust.name} valid" if trust else ""),
+        highlight=False,
+    )
     par = report["parity"]
     if par is None:
         return
     for check, d in par["checks"].items():
-        console.print(f"{_mark(d['ok'])} {check:<40} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  ({par['tolerance']})",
-                      highlight=False)
+        console.print(
+            f"{_mark(d['ok'])} {check:<40} max abs {d['max_abs']:.3e}  max rel {d['max_rel']:.3e}  ({par['tolerance']})",
+            highlight=False,
+        )
     console.print(f"torch side: {par['torch']}", highlight=False)

@@ -12,13 +12,14 @@ from rich.console import Console
 from rich.table import Table
 
 from stamp_deploy.world import DEFAULT_HALF_EXTENT
-
 from stamp_deploy.world.dataset import SPLIT_SIZES, default_dataset
 
 from .errors import clean_errors
 from .progress import progress_bar, split_scenes
 
-app = typer.Typer(help="The simulated collaborative world (the embedded default data) and OPV2V folders.", no_args_is_help=True)
+app = typer.Typer(
+    help="The simulated collaborative world (the embedded default data) and OPV2V folders.", no_args_is_help=True
+)
 console = Console()
 
 RootOpt = typer.Option(None, "--root", help="Dataset root (default $STAMP_DATA or ~/.cache/stamp/world).")
@@ -52,7 +53,9 @@ def generate(
         for split, n in (("train", train), ("val", val), ("test", test)):
             generate_split(out, split, n, WorldConfig(), seed=seed, workers=workers, progress=advance)
     dt = time.perf_counter() - t0
-    console.print(f"dataset: [bold]{out}[/]  ({total} samples in {dt:.1f} s, {dt / max(total, 1) * 1000:.0f} ms/sample)")
+    console.print(
+        f"dataset: [bold]{out}[/]  ({total} samples in {dt:.1f} s, {dt / max(total, 1) * 1000:.0f} ms/sample)"
+    )
 
 
 @app.command()
@@ -64,7 +67,9 @@ def preview(
     index: int = typer.Option(0, help="Sample index in --split."),
     root: Optional[Path] = RootOpt,
     dataset_seed: int = typer.Option(0, "--seed", help="Dataset seed for --split."),
-    extent: float = typer.Option(DEFAULT_HALF_EXTENT, help="Half size (m) of the label extent drawn around each agent."),
+    extent: float = typer.Option(
+        DEFAULT_HALF_EXTENT, help="Half size (m) of the label extent drawn around each agent."
+    ),
 ) -> None:
     """Draw one scene: BEV map, boxes, agents, LiDAR, label rasters and camera images."""
     from stamp_deploy.world.preview import draw_scene, save_figure
@@ -141,9 +146,12 @@ def to_opv2v(
 def read_opv2v(
     root: Path = typer.Argument(..., help="OPV2V root folder (containing split folders)."),
     split: str = typer.Option("test", help="Split folder to read."),
-    extent: float = typer.Option(DEFAULT_HALF_EXTENT, help="Half size (m) of each agent's extent for the visibility numbers."),
+    extent: float = typer.Option(
+        DEFAULT_HALF_EXTENT, help="Half size (m) of each agent's extent for the visibility numbers."
+    ),
     center_convention: Literal["opencood", "rotated"] = typer.Option(
-        "opencood", "--center-convention",
+        "opencood",
+        "--center-convention",
         help="Box centre of a vehicle entry: location + center (opencood, the field's loaders) "
         "or location + R(angle) @ center (rotated); see docs/formats/opv2v.md.",
     ),

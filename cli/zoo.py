@@ -23,8 +23,12 @@ def _fmt(v) -> str:
 
 @app.command("list")
 @clean_errors
-def list_(as_json: bool = typer.Option(False, "--json", help="Print a JSON list (name, kind, modality, task, feature_spec, ...)."),
-          zoo: Optional[Path] = typer.Option(None, help="Zoo folder (default: $STAMP_ZOO or the shipped zoo).")) -> None:
+def list_(
+    as_json: bool = typer.Option(
+        False, "--json", help="Print a JSON list (name, kind, modality, task, feature_spec, ...)."
+    ),
+    zoo: Optional[Path] = typer.Option(None, help="Zoo folder (default: $STAMP_ZOO or the shipped zoo)."),
+) -> None:
     """List the zoo's models."""
     from stamp_deploy.zoo.registry import list_cards
 
@@ -39,16 +43,26 @@ def list_(as_json: bool = typer.Option(False, "--json", help="Print a JSON list 
         m = c.metrics
         key = m.get("main_metric", "")
         s = c.feature_spec
-        table.add_row(c.name, c.kind, c.modality, c.task, f"{s.channels}×{s.height}×{s.width}", f"{c.num_params:,}",
-                      f"{key} {_fmt(m['noncollab']['sigma=0.0'].get(key))}", _fmt(m["collab"]["sigma=0.0"].get(key)))
+        table.add_row(
+            c.name,
+            c.kind,
+            c.modality,
+            c.task,
+            f"{s.channels}×{s.height}×{s.width}",
+            f"{c.num_params:,}",
+            f"{key} {_fmt(m['noncollab']['sigma=0.0'].get(key))}",
+            _fmt(m["collab"]["sigma=0.0"].get(key)),
+        )
     console.print(table)
 
 
 @app.command()
 @clean_errors
-def show(name: str = typer.Argument(..., help="Zoo entry."),
-         as_json: bool = typer.Option(False, "--json", help="Print the whole card as JSON."),
-         zoo: Optional[Path] = typer.Option(None, help="Zoo folder.")) -> None:
+def show(
+    name: str = typer.Argument(..., help="Zoo entry."),
+    as_json: bool = typer.Option(False, "--json", help="Print the whole card as JSON."),
+    zoo: Optional[Path] = typer.Option(None, help="Zoo folder."),
+) -> None:
     """Show one model card (architecture, FeatureSpec, recipe, metrics, digest)."""
     from stamp_deploy.zoo.registry import load_card, sha256_file
 
@@ -61,10 +75,14 @@ def show(name: str = typer.Argument(..., help="Zoo entry."),
     if card.protocol:
         console.print(f"protocol: {card.protocol['id']} v{card.protocol['version']}")
     console.print(f"feature spec: {card.feature_spec.to_dict()}")
-    console.print(f"weights: {card.weights} ({card.file_size / 1e6:.2f} MB, {card.num_params:,} parameters), sha256 "
-                  f"{card.sha256[:16]}… {'[green]matches[/]' if ok else '[red]DOES NOT MATCH[/]'}")
-    console.print(f"trained: {card.training['epochs']} epochs in {card.training['wall_s'] / 60:.1f} min on "
-                  f"{card.recipe['data']['train_samples']} scenes; reproduce with `{card.reproduce}`")
+    console.print(
+        f"weights: {card.weights} ({card.file_size / 1e6:.2f} MB, {card.num_params:,} parameters), sha256 "
+        f"{card.sha256[:16]}… {'[green]matches[/]' if ok else '[red]DOES NOT MATCH[/]'}"
+    )
+    console.print(
+        f"trained: {card.training['epochs']} epochs in {card.training['wall_s'] / 60:.1f} min on "
+        f"{card.recipe['data']['train_samples']} scenes; reproduce with `{card.reproduce}`"
+    )
     table = Table(title=f"test split ({card.recipe['data']['test_samples']} scenes)")
     keys = [k for k in card.metrics["noncollab"]["sigma=0.0"] if not k.startswith("num_")]
     table.add_column("setting")
@@ -82,7 +100,9 @@ def train(
     name: Optional[str] = typer.Argument(None, help="Zoo entry to train (see `stamp zoo list`)."),
     all_: bool = typer.Option(False, "--all", help="Train every zoo entry."),
     zoo: Optional[Path] = typer.Option(None, help="Where to publish weights and cards (default: the zoo)."),
-    root: Optional[Path] = typer.Option(None, "--root", help="Dataset root (default $STAMP_DATA or ~/.cache/stamp/world)."),
+    root: Optional[Path] = typer.Option(
+        None, "--root", help="Dataset root (default $STAMP_DATA or ~/.cache/stamp/world)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Dataset seed."),
     train_samples: int = typer.Option(600, help="Training scenes (the split is generated if missing)."),
     test_samples: int = typer.Option(200, help="Test scenes for the card's metrics."),
@@ -106,13 +126,25 @@ def train(
     for n in names:
         if n not in DEFINITIONS:
             raise ValueError(f"no zoo definition named {n!r} (known: {', '.join(DEFINITIONS)})")
-    recipe = ZOO_RECIPE if epochs is None else replace(ZOO_RECIPE, epochs=epochs, lr_step=max(1, min(ZOO_RECIPE.lr_step, epochs - 1)))
+    recipe = (
+        ZOO_RECIPE
+        if epochs is None
+        else replace(ZOO_RECIPE, epochs=epochs, lr_step=max(1, min(ZOO_RECIPE.lr_step, epochs - 1)))
+    )
     data = default_dataset(root, seed)
     with progress_bar("simulating scenes", train_samples + test_samples) as advance:
         generate_split(data, "train", train_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
         generate_split(data, "test", test_samples, WorldConfig(), seed=seed, workers=2, progress=advance)
-    extra = [f"--{k} {v}" for k, v, default in (("train-samples", train_samples, 600), ("test-samples", test_samples, 200),
-                                                 ("seed", seed, 0), ("epochs", epochs, None)) if v != default]
+    extra = [
+        f"--{k} {v}"
+        for k, v, default in (
+            ("train-samples", train_samples, 600),
+            ("test-samples", test_samples, 200),
+            ("seed", seed, 0),
+            ("epochs", epochs, None),
+        )
+        if v != default
+    ]
     out = zoo or zoo_dir()
     work = work or Path.home() / ".cache" / "stamp" / "train"
     t_all = time.perf_counter()
@@ -120,7 +152,13 @@ def train(
         steps = recipe.epochs * ((train_samples + recipe.batch_size - 1) // recipe.batch_size)
         with progress_bar(f"train {n}", steps) as advance:
             card = train_entry(
-                n, data, out, work, recipe, train_samples, test_samples,
+                n,
+                data,
+                out,
+                work,
+                recipe,
+                train_samples,
+                test_samples,
                 on_step=lambda k, parts: advance(k, format_losses(parts)),
                 reproduce=" ".join(["stamp zoo train", n, *extra]),
             )

@@ -29,10 +29,10 @@ from torch import nn
 from stamp_deploy.atomic import write_json
 from stamp_deploy.metrics import SegmentationAccumulator
 from stamp_deploy.models.heads.common import scaled_spec
-from stamp_deploy.zoo.resolve import resolve_agent
 from stamp_deploy.world.dataset import SceneShards, default_dataset
 from stamp_deploy.world.labels import STATIC_CLASSES, bev_static
 from stamp_deploy.world.loader import collate_scenes
+from stamp_deploy.zoo.resolve import resolve_agent
 
 GRID = 64
 
@@ -44,15 +44,22 @@ def features_and_labels(model, scenes):
         with torch.no_grad():
             f = model.encode(collate_scenes([s]))
         feats.append(F.interpolate(f, size=(GRID, GRID), mode="bilinear", align_corners=False))
-        labels.append(torch.from_numpy(np.stack([bev_static(s, k, spec) for k in range(s.num_agents)]).astype(np.int64)))
+        labels.append(
+            torch.from_numpy(np.stack([bev_static(s, k, spec) for k in range(s.num_agents)]).astype(np.int64))
+        )
     return torch.cat(feats), torch.cat(labels)
 
 
 def probe(kind: str, channels: int) -> nn.Module:
     if kind == "linear":
         return nn.Conv2d(channels, 3, 1)
-    return nn.Sequential(nn.Conv2d(channels, 64, 3, padding=1), nn.ReLU(), nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(),
-                         nn.Conv2d(64, 3, 1))
+    return nn.Sequential(
+        nn.Conv2d(channels, 64, 3, padding=1),
+        nn.ReLU(),
+        nn.Conv2d(64, 64, 3, padding=1),
+        nn.ReLU(),
+        nn.Conv2d(64, 3, 1),
+    )
 
 
 def main() -> None:
@@ -90,8 +97,15 @@ def main() -> None:
                     acc.add(p(x_va[i : i + 32]).argmax(1).numpy(), y_va[i : i + 32].numpy())
             results[name][kind] = acc.compute()
         r = results[name]
-        print(f"{name}: " + "; ".join(f"{k} mIoU {r[k]['miou']:.3f} (road {r[k]['iou/road']:.3f}, lane {r[k]['iou/lane']:.3f})"
-                                      for k in ("linear", "conv3")) + f"  [{time.time() - t0:.0f} s]", flush=True)
+        print(
+            f"{name}: "
+            + "; ".join(
+                f"{k} mIoU {r[k]['miou']:.3f} (road {r[k]['iou/road']:.3f}, lane {r[k]['iou/lane']:.3f})"
+                for k in ("linear", "conv3")
+            )
+            + f"  [{time.time() - t0:.0f} s]",
+            flush=True,
+        )
     if args.json:
         write_json(args.json, {"train_scenes": len(train), "val_scenes": len(val), "grid": GRID, "results": results})
 

@@ -49,8 +49,17 @@ def load_model(ref: str, zoo=None):
     return resolve_agent(ref, zoo)
 
 
-def fit_pair(agent: str, protocol: str = "protocol", out: str | Path | None = None, *, train_samples: int = 100,
-             val_samples: int = 50, root=None, seed: int = 0, **recipe) -> Path:
+def fit_pair(
+    agent: str,
+    protocol: str = "protocol",
+    out: str | Path | None = None,
+    *,
+    train_samples: int = 100,
+    val_samples: int = 50,
+    root=None,
+    seed: int = 0,
+    **recipe,
+) -> Path:
     """Fit ``agent``'s adapter/reverter pair against ``protocol`` (what ``stamp fit-adapter`` does) and return the fit
     folder (``pair.safetensors`` + ``fit.json``; default ``exports/fits/PROTOCOL/AGENT``). ``recipe`` holds the fields
     of :class:`~stamp_deploy.cfa.fit.FitRecipe` (epochs, lr, hidden, blocks, loss, revert_context, ...); the train and
@@ -60,7 +69,9 @@ def fit_pair(agent: str, protocol: str = "protocol", out: str | Path | None = No
 
     fit_recipe = FitRecipe(**recipe)
     out = Path(out) if out is not None else default_fit_dir(agent, protocol, fit_recipe)
-    fit_adapter(agent, protocol, out, fit_recipe, train_samples=train_samples, val_samples=val_samples, root=root, seed=seed)
+    fit_adapter(
+        agent, protocol, out, fit_recipe, train_samples=train_samples, val_samples=val_samples, root=root, seed=seed
+    )
     return out
 
 
@@ -92,8 +103,16 @@ def open_engine(*packs: str | Path, threads: int = 2, trust: str | Path | None =
     return engine
 
 
-def evaluate_hetero(fits: str | Path | None = None, *, samples: int | None = None, sigmas: Sequence[float] = (0.0, 0.2, 0.4),
-                    split: str = "test", root=None, seed: int = 0, **setting) -> dict:
+def evaluate_hetero(
+    fits: str | Path | None = None,
+    *,
+    samples: int | None = None,
+    sigmas: Sequence[float] = (0.0, 0.2, 0.4),
+    split: str = "test",
+    root=None,
+    seed: int = 0,
+    **setting,
+) -> dict:
     """The paper's heterogeneous table (what ``stamp eval hetero`` computes): ``{"sigma=S": {row: {ego: metrics}}}`` for
     non-collab, collab w/o CFA and STAMP, on the first ``samples`` scenes of ``split``. ``setting`` holds the options
     of :func:`~stamp_deploy.evaluate.setting.hetero_setting` (agents, egos, groups, variants, runtime, wire, ...)."""

@@ -51,8 +51,10 @@ class ResultsFileError(ValueError):
 
 def _check_name(name: str) -> str:
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
-        raise ValueError(f"results section name {name!r}: use lower case letters, digits, '.', '_' and '-' "
-                         "(starting with a letter or digit)")
+        raise ValueError(
+            f"results section name {name!r}: use lower case letters, digits, '.', '_' and '-' "
+            "(starting with a letter or digit)"
+        )
     return name
 
 
@@ -73,27 +75,38 @@ def _sections(text: str, where: str) -> dict[str, tuple[int, int]]:
             continue
         m = _MARKER.fullmatch(line.strip())
         if m is None or not NAME_PATTERN.fullmatch(m.group(2)):
-            raise ResultsFileError(f"{where}:{i + 1}: malformed results marker {line.strip()!r}; expected "
-                                   f"'{_opening('NAME')}' or '{_closing('NAME')}' alone on the line")
+            raise ResultsFileError(
+                f"{where}:{i + 1}: malformed results marker {line.strip()!r}; expected "
+                f"'{_opening('NAME')}' or '{_closing('NAME')}' alone on the line"
+            )
         closing, name = m.group(1) == "/", m.group(2)
         if not closing:
             if open_name is not None:
-                raise ResultsFileError(f"{where}:{i + 1}: section {name!r} opens inside section {open_name!r} "
-                                       f"(opened on line {open_line + 1}, never closed)")
+                raise ResultsFileError(
+                    f"{where}:{i + 1}: section {name!r} opens inside section {open_name!r} "
+                    f"(opened on line {open_line + 1}, never closed)"
+                )
             if name in found:
-                raise ResultsFileError(f"{where}:{i + 1}: a second section {name!r} (the first is on line {found[name][0] + 1})")
+                raise ResultsFileError(
+                    f"{where}:{i + 1}: a second section {name!r} (the first is on line {found[name][0] + 1})"
+                )
             open_name, open_line = name, i
         else:
             if open_name is None:
-                raise ResultsFileError(f"{where}:{i + 1}: closing marker of section {name!r} without its opening marker")
+                raise ResultsFileError(
+                    f"{where}:{i + 1}: closing marker of section {name!r} without its opening marker"
+                )
             if name != open_name:
-                raise ResultsFileError(f"{where}:{i + 1}: closing marker of section {name!r}, but section {open_name!r} "
-                                       f"(line {open_line + 1}) is the one open")
+                raise ResultsFileError(
+                    f"{where}:{i + 1}: closing marker of section {name!r}, but section {open_name!r} "
+                    f"(line {open_line + 1}) is the one open"
+                )
             found[name] = (open_line, i)
             open_name = None
     if open_name is not None:
-        raise ResultsFileError(f"{where}:{open_line + 1}: section {open_name!r} is never closed "
-                               f"(expected '{_closing(open_name)}')")
+        raise ResultsFileError(
+            f"{where}:{open_line + 1}: section {open_name!r} is never closed (expected '{_closing(open_name)}')"
+        )
     return found
 
 
@@ -122,7 +135,9 @@ def _block(name: str, markdown: str, command: str, when, machine: str | None) ->
         raise ValueError(f"results section {name!r}: the markdown must not contain results markers")
     command = _single_line("command", command)
     if "`" in command:
-        raise ValueError(f"results section {name!r}: the command {command!r} contains a backtick; it is written as inline code")
+        raise ValueError(
+            f"results section {name!r}: the command {command!r} contains a backtick; it is written as inline code"
+        )
     stamp = f"`{command}` — {_date(when)}"
     if machine is None:
         machine = machine_summary()
@@ -132,7 +147,9 @@ def _block(name: str, markdown: str, command: str, when, machine: str | None) ->
     return [_opening(name), *body, "", stamp, _closing(name)]
 
 
-def update_section(path: str | Path, name: str, markdown: str, command: str, when=None, machine: str | None = None) -> Path:
+def update_section(
+    path: str | Path, name: str, markdown: str, command: str, when=None, machine: str | None = None
+) -> Path:
     """Write section ``name`` of the markdown file ``path``: ``markdown`` (the table), then the line
     ``` `COMMAND` — DATE, MACHINE ```.
 

@@ -29,7 +29,7 @@ FIELDS = ("channels", "height", "width", "x_min", "y_min", "x_max", "y_max")
 JSON_SCHEMA: dict[str, Any] = {
     "title": "FeatureSpec",
     "description": "A BEV feature map: channels, grid size (rows along x, columns along y) and the metric extent "
-                   "(agent frame, metres, x forward, y left) it covers.",
+    "(agent frame, metres, x forward, y left) it covers.",
     "type": "object",
     "properties": {
         **{name: {"type": "integer", "exclusiveMinimum": 0} for name in FIELDS[:3]},
@@ -85,8 +85,10 @@ class FeatureSpec:
             return value if isinstance(value, cls) else cls._from_mapping(value)
 
         return core_schema.no_info_plain_validator_function(
-            validate, ref=f"{cls.__module__}.{cls.__qualname__}",
-            serialization=core_schema.plain_serializer_function_ser_schema(lambda spec: spec.to_dict()))
+            validate,
+            ref=f"{cls.__module__}.{cls.__qualname__}",
+            serialization=core_schema.plain_serializer_function_ser_schema(lambda spec: spec.to_dict()),
+        )
 
     @classmethod
     def __get_pydantic_json_schema__(cls, core_schema: Any, handler: Any) -> dict[str, Any]:

@@ -5,9 +5,8 @@ from __future__ import annotations
 import pytest
 
 from stamp_deploy.models.train import TrainRecipe
-from stamp_deploy.world.dataset import dataset_dir, generate_split
-
 from stamp_deploy.world.camera import CameraConfig
+from stamp_deploy.world.dataset import dataset_dir, generate_split
 from stamp_deploy.world.lidar import LidarConfig
 from stamp_deploy.world.scene import SceneConfig
 from stamp_deploy.world.simulate import WorldConfig
@@ -39,11 +38,16 @@ def tiny_zoo(tmp_path_factory):
     generate_split(data, "test", 2, WorldConfig(), seed=0)
     zoo = base / "zoo"
     train_entry("protocol", data, zoo, base / "work", TrainRecipe(epochs=1, lr_step=1), train_samples=2, test_samples=2)
-    train_entry("agent4-lidar-pillars-pyramid-dynamic", data, zoo, base / "work", TrainRecipe(epochs=1, lr_step=1),
-                train_samples=2, test_samples=2)
+    train_entry(
+        "agent4-lidar-pillars-pyramid-dynamic",
+        data,
+        zoo,
+        base / "work",
+        TrainRecipe(epochs=1, lr_step=1),
+        train_samples=2,
+        test_samples=2,
+    )
     return {"zoo": zoo, "root": base / "data", "base": base}
-
-
 
 
 @pytest.fixture(scope="session")
@@ -53,6 +57,15 @@ def tiny_fit(tiny_zoo):
     from stamp_deploy.cfa.job import fit_adapter
 
     out = tiny_zoo["base"] / "fits" / "agent4-lidar-pillars-pyramid-dynamic"
-    fit_adapter("agent4-lidar-pillars-pyramid-dynamic", "protocol", out, FitRecipe(epochs=1, hidden=16, blocks=1),
-                train_samples=4, val_samples=2, root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
+    fit_adapter(
+        "agent4-lidar-pillars-pyramid-dynamic",
+        "protocol",
+        out,
+        FitRecipe(epochs=1, hidden=16, blocks=1),
+        train_samples=4,
+        val_samples=2,
+        root=tiny_zoo["root"],
+        cache_root=tiny_zoo["base"] / "cache",
+        zoo=tiny_zoo["zoo"],
+    )
     return out

@@ -62,7 +62,10 @@ def test_pgd_stays_in_the_bound_raises_the_objective_and_is_deterministic(attack
     before = message.clone()
     scale = channel_scale(message)
     assert scale.shape == (1, message.shape[1], 1, 1) and (scale > 0).any()
-    run = lambda seed, **kw: pgd_perturb(message, objective, 0.2, 4, 0.1, scale, generator=torch.Generator().manual_seed(seed), **kw)  # noqa: E731
+
+    def run(seed, **kw):
+        return pgd_perturb(message, objective, 0.2, 4, 0.1, scale, generator=torch.Generator().manual_seed(seed), **kw)  # noqa: E731
+
     adv = run(0, random_start=True)
     delta = (adv - message).abs()
     assert bool((delta <= 0.2 * scale + 1e-6).all())
@@ -105,10 +108,21 @@ def comparison():
     names = [A1, A2]
     agents = {n: resolve_agent(n) for n in names}
     base = agents[A1]
-    pairs = {A1: ProtocolAsAgent(), A2: AdapterReverterPair(agents[A2].feature_spec, base.feature_spec, hidden=8, blocks=1)}
+    pairs = {
+        A1: ProtocolAsAgent(),
+        A2: AdapterReverterPair(agents[A2].feature_spec, base.feature_spec, hidden=8, blocks=1),
+    }
     torch.manual_seed(0)
-    return Comparison(names, agents, A1, pairs, {A2: AlignedEncoder.of(agents[A2], base.feature_spec)}, build_end_to_end(names, agents),
-                      {}, ComparisonRecipe(train_samples=2, val_samples=1, epochs=1))
+    return Comparison(
+        names,
+        agents,
+        A1,
+        pairs,
+        {A2: AlignedEncoder.of(agents[A2], base.feature_spec)},
+        build_end_to_end(names, agents),
+        {},
+        ComparisonRecipe(train_samples=2, val_samples=1, epochs=1),
+    )
 
 
 def test_bench_scores_every_framework_before_and_after(comparison, scenes, tiny_zoo, tmp_path):
@@ -121,20 +135,34 @@ def test_bench_scores_every_framework_before_and_after(comparison, scenes, tiny_
     assert attackable(scenes["test"], 0.0) == []
 
     base = comparison.base
-    start = {**{f"fusion.{k}": v.clone() for k, v in base.fusion.state_dict().items()},
-             **{f"head.{k}": v.clone() for k, v in base.head.state_dict().items()}}
+    start = {
+        **{f"fusion.{k}": v.clone() for k, v in base.fusion.state_dict().items()},
+        **{f"head.{k}": v.clone() for k, v in base.head.state_dict().items()},
+    }
     own, cost = train_heal_victim(comparison, A2, tmp_path / "baselines", root=tiny_zoo["root"])
     changed = [k for k, v in own.state_dict().items() if v.is_floating_point() and not torch.equal(v, start[k])]
-    assert changed and cost["parameters"] == sum(p.numel() for p in own.parameters())  # fine-tuned from a copy of the base's
-    assert all(torch.equal(v, start[f"fusion.{k}"]) for k, v in base.fusion.state_dict().items())  # the base's left as it was
-    again, cost2 = train_heal_victim(comparison, A2, tmp_path / "baselines", root=tiny_zoo["root"])  # reused, not retrained
-    assert cost2 == cost and all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), own.state_dict().values()))
+    assert changed and cost["parameters"] == sum(
+        p.numel() for p in own.parameters()
+    )  # fine-tuned from a copy of the base's
+    assert all(
+        torch.equal(v, start[f"fusion.{k}"]) for k, v in base.fusion.state_dict().items()
+    )  # the base's left as it was
+    again, cost2 = train_heal_victim(
+        comparison, A2, tmp_path / "baselines", root=tiny_zoo["root"]
+    )  # reused, not retrained
+    assert cost2 == cost and all(
+        torch.equal(a, b) for a, b in zip(again.state_dict().values(), own.state_dict().values())
+    )
 
     seen = []
     attacks = [AttackRecipe(epsilon=0.5, steps=2), AttackRecipe(epsilon=2.0, steps=2)]
     r = adversarial_bench(comparison, scenes["test"], own, attacks, progress=seen.append)
     assert len(seen) == len(scenes["test"]) and r["scenes"] == len(attackable(scenes["test"], 70.0)) >= 1
-    assert (r["victim"], r["attacker"]) == (A2, A1) and r["paper"] == PAPER and list(r["attacks"]) == ["epsilon=0.5", "epsilon=2"]
+    assert (
+        (r["victim"], r["attacker"]) == (A2, A1)
+        and r["paper"] == PAPER
+        and list(r["attacks"]) == ["epsilon=0.5", "epsilon=2"]
+    )
     assert list(r["results"]) == list(FRAMEWORKS)
     for row, v in r["results"].items():
         assert 0.0 <= v["before"]["ap@0.5"] <= 1.0 and v["before"]["num_gt"] > 0
@@ -150,11 +178,15 @@ def test_bench_scores_every_framework_before_and_after(comparison, scenes, tiny_
     assert 0.5 - 1e-5 <= r["max_perturbation_over_std"]["epsilon=0.5"] <= 0.5 + 1e-5
     assert set(r["checks"]["stamp_drop_smaller_than_end_to_end"]) == {"epsilon=0.5", "epsilon=2"}
     text = adversarial_markdown(r)
-    assert "| paper (V2V4Real), after attack | 0.087 | 0.506 | 0.503 | – |" in text and "| after attack, ε = 2 |" in text
+    assert (
+        "| paper (V2V4Real), after attack | 0.087 | 0.506 | 0.503 | – |" in text and "| after attack, ε = 2 |" in text
+    )
     short = adversarial_markdown(r, notes=False)
     assert short.splitlines()[:7] == text.splitlines()[:7] and "White box" not in short and "STAMP's drop" in short
     with pytest.raises(ValueError, match="distinct bounds"):
-        adversarial_bench(comparison, scenes["test"], own, [AttackRecipe(epsilon=0.5), AttackRecipe(epsilon=0.5, steps=3)])
+        adversarial_bench(
+            comparison, scenes["test"], own, [AttackRecipe(epsilon=0.5), AttackRecipe(epsilon=0.5, steps=3)]
+        )
     from stamp_deploy.world.preview import save_figure
 
     png = save_figure(adversarial_figure(r), tmp_path / "adv.png")
@@ -164,4 +196,6 @@ def test_bench_scores_every_framework_before_and_after(comparison, scenes, tiny_
 
 def test_cli_refuses_bad_input():
     r = subprocess.run([STAMP, "bench", "adversarial", "--victim", "nobody"], capture_output=True, text=True)
-    assert r.returncode == 2 and "--victim 'nobody' is not one of the agents" in r.stderr and "Traceback" not in r.stderr
+    assert (
+        r.returncode == 2 and "--victim 'nobody' is not one of the agents" in r.stderr and "Traceback" not in r.stderr
+    )

@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from stamp_deploy.models.runner import evaluate_model
 from stamp_deploy.models.agent import AgentModel, check_agent_model, ego_only
-from stamp_deploy.zoo.resolve import resolve_agent
+from stamp_deploy.models.runner import evaluate_model
 from stamp_deploy.models.train import TrainRecipe, train_model
 from stamp_deploy.world.dataset import SceneShards
 from stamp_deploy.world.loader import collate_scenes
 from stamp_deploy.zoo.build import build_model
 from stamp_deploy.zoo.definitions import DEFINITIONS
 from stamp_deploy.zoo.registry import ZooError, list_cards, load_card, load_model
+from stamp_deploy.zoo.resolve import resolve_agent
 from stamp_deploy.zoo.trainer import architecture_of, train_entry
 
 
@@ -79,11 +79,20 @@ def test_training_resumes_to_the_same_weights(scenes, tmp_path):
 
 def test_zoo_entry_is_published_with_a_checked_digest(tiny_dataset, tmp_path):
     zoo = tmp_path / "zoo"
-    card = train_entry("agent4-lidar-pillars-pyramid-dynamic", tiny_dataset, zoo, tmp_path / "work",
-                       TrainRecipe(epochs=1, lr_step=1), train_samples=2, test_samples=3)
+    card = train_entry(
+        "agent4-lidar-pillars-pyramid-dynamic",
+        tiny_dataset,
+        zoo,
+        tmp_path / "work",
+        TrainRecipe(epochs=1, lr_step=1),
+        train_samples=2,
+        test_samples=3,
+    )
     assert card.weights.startswith(f"{card.name}-{card.sha256[:8]}")
     listed = [c.summary() for c in list_cards(zoo)]
-    assert listed[0]["name"] == card.name and listed[0]["kind"] == "agent" and listed[0]["feature_spec"]["channels"] == 96
+    assert (
+        listed[0]["name"] == card.name and listed[0]["kind"] == "agent" and listed[0]["feature_spec"]["channels"] == 96
+    )
     again = load_card(card.name, zoo)
     assert again.metrics["collab"].keys() == {"sigma=0.0", "sigma=0.2", "sigma=0.4"}
     assert again.recipe["data"]["train_samples"] == 2 and again.training["wall_s"] > 0
@@ -115,8 +124,15 @@ def make_user_model():
 
     spec = FeatureSpec.square(16, 32, 32.0)
     torch.manual_seed(0)
-    return _TinyUserModel("user", "lidar", "dynamic_seg", spec, PointPillarsEncoder(spec, backbone_channels=(16, 16)),
-                          MaxFusion(), DynamicSegmentationHead(spec))
+    return _TinyUserModel(
+        "user",
+        "lidar",
+        "dynamic_seg",
+        spec,
+        PointPillarsEncoder(spec, backbone_channels=(16, 16)),
+        MaxFusion(),
+        DynamicSegmentationHead(spec),
+    )
 
 
 def not_a_model():
@@ -138,8 +154,8 @@ def test_pose_noise_changes_collaboration_but_not_solo(scenes):
     torch.manual_seed(0)
     model = build_model("protocol", architecture_of("protocol"))
     batch = collate_scenes(scenes[:2])
-    from stamp_deploy.models.runner import noisy_poses
     from stamp_deploy.geometry.pose import PoseNoise
+    from stamp_deploy.models.runner import noisy_poses
 
     clean = model.fuse(model.encode(batch), batch)
     noisy = model.fuse(model.encode(batch), batch, noisy_poses(batch, PoseNoise(0.4, seed=1)))

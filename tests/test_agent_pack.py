@@ -22,8 +22,15 @@ A4 = "agent4-lidar-pillars-pyramid-dynamic"  # pyramid fusion, segmentation (tin
 STAMP = str(Path(sys.executable).with_name("stamp"))
 
 
-@pytest.mark.parametrize("fusion", [MaxFusion(8), AttentionFusion(8), AttentionFusion(8, projection=True, key_channels=4),
-                                    PyramidFusion(8, level_channels=(8, 8), level_blocks=(1, 1))])
+@pytest.mark.parametrize(
+    "fusion",
+    [
+        MaxFusion(8),
+        AttentionFusion(8),
+        AttentionFusion(8, projection=True, key_channels=4),
+        PyramidFusion(8, level_channels=(8, 8), level_blocks=(1, 1)),
+    ],
+)
 def test_one_scene_form_equals_the_batched_form(fusion):
     torch.manual_seed(0)
     fusion.eval()

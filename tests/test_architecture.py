@@ -18,8 +18,14 @@ LINT = Path(sys.executable).with_name("lint-imports")
 
 def _lint(cwd: Path, pythonpath: Path | None = None) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(pythonpath)} if pythonpath else dict(os.environ)
-    return subprocess.run([str(LINT), "--no-cache", "--config", str(ROOT / "pyproject.toml")], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [str(LINT), "--no-cache", "--config", str(ROOT / "pyproject.toml")],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_import_contracts_hold():
@@ -38,16 +44,19 @@ def tree_copy(tmp_path_factory) -> Path:
     return tmp
 
 
-@pytest.mark.parametrize("module, line, contract", [
-    ("stamp_deploy/runtime/wire.py", "import torch", "pack, runtime and the server never import torch"),
-    ("stamp_deploy/runtime/engine.py", "import kserve", "The vehicle side never imports the server"),
-    ("stamp_deploy/pack/io.py", "from .. import serve", "The vehicle side never imports the server"),
-    ("stamp_deploy/pack/triton.py", "from ..runtime import engine", "The vehicle side goes one way"),
-    ("stamp_deploy/models/layers.py", "from ..evaluate import report", "The torch side goes one way"),
-    ("stamp_deploy/geometry/pose.py", "from ..world import labels", "The torch side goes one way"),
-    ("stamp_deploy/cfa/fit.py", "from ..runtime import engine", "Nothing below export imports the vehicle side"),
-    ("stamp_cli/bench.py", "from . import pack", "The command line"),
-])
+@pytest.mark.parametrize(
+    "module, line, contract",
+    [
+        ("stamp_deploy/runtime/wire.py", "import torch", "pack, runtime and the server never import torch"),
+        ("stamp_deploy/runtime/engine.py", "import kserve", "The vehicle side never imports the server"),
+        ("stamp_deploy/pack/io.py", "from .. import serve", "The vehicle side never imports the server"),
+        ("stamp_deploy/pack/triton.py", "from ..runtime import engine", "The vehicle side goes one way"),
+        ("stamp_deploy/models/layers.py", "from ..evaluate import report", "The torch side goes one way"),
+        ("stamp_deploy/geometry/pose.py", "from ..world import labels", "The torch side goes one way"),
+        ("stamp_deploy/cfa/fit.py", "from ..runtime import engine", "Nothing below export imports the vehicle side"),
+        ("stamp_cli/bench.py", "from . import pack", "The command line"),
+    ],
+)
 def test_a_wrong_import_breaks_its_contract(tree_copy, module, line, contract):
     path = tree_copy / module
     original = path.read_text()

@@ -37,7 +37,10 @@ def test_late_fusion_moves_boxes_into_the_ego_frame_and_merges_them():
     np.testing.assert_allclose(moved[0, :3], [10.0, 5.0, -1.0], atol=1e-9)
     assert moved[0, 6] == pytest.approx(np.pi / 2)
     np.testing.assert_allclose(moved[0, 3:6], seen_by_nbr[0, 3:6])
-    own = (np.array([[10.2, 5.1, -1.0, 4.5, 1.9, 1.6, np.pi / 2], [-5.0, 3.0, -1.0, 4.5, 1.9, 1.6, 0.3]]), np.array([0.6, 0.8]))
+    own = (
+        np.array([[10.2, 5.1, -1.0, 4.5, 1.9, 1.6, np.pi / 2], [-5.0, 3.0, -1.0, 4.5, 1.9, 1.6, 0.3]]),
+        np.array([0.6, 0.8]),
+    )
     beyond = (np.array([[0.0, 0.0, -1.0, 4.5, 1.9, 1.6, 0.0]]), np.array([0.99]))  # 100 m away: out of range
     boxes, scores = late_fusion([own, (seen_by_nbr, np.array([0.9])), beyond], np.stack([ego, nbr, far]), nms_iou=0.15)
     np.testing.assert_allclose(scores, [0.9, 0.8])  # the ego's weaker duplicate of the neighbour's box is suppressed
@@ -46,12 +49,17 @@ def test_late_fusion_moves_boxes_into_the_ego_frame_and_merges_them():
     # boxes moved outside the ego's evaluated extent are dropped (the ground truth does not reach there)
     from stamp_deploy.spec import FeatureSpec
 
-    far_box = (np.array([[40.0, 0.0, -1.0, 4.5, 1.9, 1.6, 0.0]]), np.array([0.95]))  # 50 m ahead of the neighbour = 10, 40 for the ego
+    far_box = (
+        np.array([[40.0, 0.0, -1.0, 4.5, 1.9, 1.6, 0.0]]),
+        np.array([0.95]),
+    )  # 50 m ahead of the neighbour = 10, 40 for the ego
     kept = late_fusion([own, far_box], np.stack([ego, nbr]), nms_iou=0.15, extent=FeatureSpec.square(8, 16, 32.0))[1]
     np.testing.assert_allclose(kept, [0.8, 0.6])
     # a neighbour's detection of the ego itself is dropped (10 m ahead of it is where the ego stands), its other boxes kept
     of_ego = np.array([[0.3, 10.2, -1.0, 4.5, 1.9, 1.6, 0.1], *seen_by_nbr])
-    boxes, scores = late_fusion([(np.zeros((0, 7)), np.zeros(0)), (of_ego, np.array([0.95, 0.9]))], np.stack([ego, nbr]), nms_iou=0.15)
+    boxes, scores = late_fusion(
+        [(np.zeros((0, 7)), np.zeros(0)), (of_ego, np.array([0.95, 0.9]))], np.stack([ego, nbr]), nms_iou=0.15
+    )
     np.testing.assert_allclose(scores, [0.9])
     np.testing.assert_allclose(boxes[0, :2], [10.0, 5.0], atol=1e-9)
     # pose noise moves the neighbour's boxes with it
@@ -80,7 +88,10 @@ def test_heal_style_alignment_trains_only_the_new_encoder(scenes, tmp_path):
     base, agent = build_model(A1, architecture_of(A1)), build_model(LIDAR, architecture_of(LIDAR))
     base_before, agent_before = _state(base), _state(agent)
     encoder, record = train_backward(base, agent, LIDAR, scenes[:2], ONE_EPOCH, tmp_path / "heal", data={"test": 1})
-    for k, v in base.state_dict().items():  # fusion, decoder (and the base's own encoder), BatchNorm statistics included
+    for (
+        k,
+        v,
+    ) in base.state_dict().items():  # fusion, decoder (and the base's own encoder), BatchNorm statistics included
         assert torch.equal(v, base_before[k]), k
     for k, v in agent.state_dict().items():  # the agent's own model is left as it was
         assert torch.equal(v, agent_before[k]), k
@@ -88,8 +99,12 @@ def test_heal_style_alignment_trains_only_the_new_encoder(scenes, tmp_path):
     assert changed and encoder.feature_spec == base.feature_spec and encoder.native == agent.feature_spec
     assert record["trained_parameters"] == sum(p.numel() for p in encoder.parameters())
     assert (tmp_path / "heal" / "weights.safetensors").exists() and not list((tmp_path / "heal").glob(".checkpoint-*"))
-    again, rec2 = train_backward(base, agent, LIDAR, scenes[:2], ONE_EPOCH, tmp_path / "heal", data={"test": 1})  # loaded
-    assert rec2 == record and all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), encoder.state_dict().values()))
+    again, rec2 = train_backward(
+        base, agent, LIDAR, scenes[:2], ONE_EPOCH, tmp_path / "heal", data={"test": 1}
+    )  # loaded
+    assert rec2 == record and all(
+        torch.equal(a, b) for a, b in zip(again.state_dict().values(), encoder.state_dict().values())
+    )
 
 
 def test_end_to_end_training_touches_every_encoder_and_the_shared_layers(scenes, tmp_path):
@@ -125,13 +140,55 @@ def _run(args, env):
 
 
 def test_bench_accuracy_and_efficiency_write_their_json_and_png(detection_zoo, tiny_zoo, tmp_path):
-    env = {**os.environ, "STAMP_ZOO": str(detection_zoo), "STAMP_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
+    env = {
+        **os.environ,
+        "STAMP_ZOO": str(detection_zoo),
+        "STAMP_CACHE": str(tmp_path / "cache"),
+        "OMP_NUM_THREADS": "1",
+        "COLUMNS": "200",
+    }
     root = str(tiny_zoo["root"])
     out = tmp_path / "out"
-    _run(["accuracy", "--agent", A1, "--agent", LIDAR, "--fits", str(tmp_path / "fits"), "--baselines", str(tmp_path / "baselines"),
-          "--root", root, "--train-samples", "2", "--val-samples", "1", "--epochs", "1", "--fit-epochs", "1", "--fit-hidden", "8",
-          "--fit-blocks", "1", "--samples", "2", "--noise", "0", "--noise", "0.4", "--json", str(out / "acc.json"),
-          "--markdown", str(out / "acc.md"), "--plot", str(out / "acc.png")], env)
+    _run(
+        [
+            "accuracy",
+            "--agent",
+            A1,
+            "--agent",
+            LIDAR,
+            "--fits",
+            str(tmp_path / "fits"),
+            "--baselines",
+            str(tmp_path / "baselines"),
+            "--root",
+            root,
+            "--train-samples",
+            "2",
+            "--val-samples",
+            "1",
+            "--epochs",
+            "1",
+            "--fit-epochs",
+            "1",
+            "--fit-hidden",
+            "8",
+            "--fit-blocks",
+            "1",
+            "--samples",
+            "2",
+            "--noise",
+            "0",
+            "--noise",
+            "0.4",
+            "--json",
+            str(out / "acc.json"),
+            "--markdown",
+            str(out / "acc.md"),
+            "--plot",
+            str(out / "acc.png"),
+        ],
+        env,
+    )
     acc = json.loads((out / "acc.json").read_text())
     assert list(acc["results"]) == ["sigma=0.0", "sigma=0.4"]
     for block in acc["results"].values():
@@ -143,21 +200,52 @@ def test_bench_accuracy_and_efficiency_write_their_json_and_png(detection_zoo, t
     assert acc["training"]["STAMP"][A1]["wall_s"] == 0.0 and acc["training"]["HEAL-style"][LIDAR]["wall_s"] > 0
     assert "AP@0.5 +A2" in (out / "acc.md").read_text() and (out / "acc.png").read_bytes()[:4] == b"\x89PNG"
 
-    _run(["efficiency", "--agents", "2", "--width", "1", "--scenes", "2", "--model-epochs", "2", "--pair-epochs", "1", "--fit-hidden", "8",
-          "--fit-blocks", "1", "--root", root, "--json", str(out / "eff.json"), "--plot", str(out / "eff.png")], env)
+    _run(
+        [
+            "efficiency",
+            "--agents",
+            "2",
+            "--width",
+            "1",
+            "--scenes",
+            "2",
+            "--model-epochs",
+            "2",
+            "--pair-epochs",
+            "1",
+            "--fit-hidden",
+            "8",
+            "--fit-blocks",
+            "1",
+            "--root",
+            root,
+            "--json",
+            str(out / "eff.json"),
+            "--plot",
+            str(out / "eff.png"),
+        ],
+        env,
+    )
     eff = json.loads((out / "eff.json").read_text())
     assert eff["agents"] == [A1, LIDAR] and eff["scenes"] == 2 and eff["encoder_width"] == 1
     c = eff["curves"]
-    assert c["STAMP"]["seconds"][0] == pytest.approx(eff["one_time"]["protocol_or_base_s"] + eff["one_time"]["protocol_feature_cache_s"])
+    assert c["STAMP"]["seconds"][0] == pytest.approx(
+        eff["one_time"]["protocol_or_base_s"] + eff["one_time"]["protocol_feature_cache_s"]
+    )
     assert c["HEAL-style"]["seconds"][0] == pytest.approx(eff["one_time"]["protocol_or_base_s"])
     pa = eff["per_additional_agent"]["agents"][0]
     assert c["HEAL-style"]["seconds"][1] - c["HEAL-style"]["seconds"][0] == pytest.approx(pa["heal_s"])
     assert c["STAMP"]["seconds"][1] - c["STAMP"]["seconds"][0] == pytest.approx(pa["stamp_s"])
     assert c["end-to-end"]["seconds"][1] == pytest.approx(sum(c["end-to-end"]["from_scratch_seconds"]))
     assert c["STAMP (separate protocol)"]["parameters"][1] > c["STAMP"]["parameters"][1]
-    measured = [eff["one_time"], *(r[k] for r in eff["per_agent"].values() for k in ("heal", "stamp") if k in r),
-                *eff["end_to_end"].values()]
-    assert len({m["process"] for m in measured}) == len(measured) == 6  # base, A1 pair, A2 HEAL + pair, e2e n=1, 2: a process each
+    measured = [
+        eff["one_time"],
+        *(r[k] for r in eff["per_agent"].values() for k in ("heal", "stamp") if k in r),
+        *eff["end_to_end"].values(),
+    ]
+    assert (
+        len({m["process"] for m in measured}) == len(measured) == 6
+    )  # base, A1 pair, A2 HEAL + pair, e2e n=1, 2: a process each
     assert (out / "eff.png").read_bytes()[:4] == b"\x89PNG"
 
 

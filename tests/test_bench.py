@@ -23,8 +23,24 @@ def test_bench_pack_and_runtime_write_json(tmp_path, tiny_zoo, tiny_fit):
     assert size["pair_parameters"]["total"] == 260288  # the paper's shapes
     assert size["total"]["fp16_bytes"] < 0.55 * size["total"]["fp32_bytes"]
     env = {**os.environ, "STAMP_ZOO": str(tiny_zoo["zoo"])}
-    r = subprocess.run([STAMP, "bench", "runtime", "--pack", str(tmp_path / "pack"), "--runs", "2", "--packs", "4",
-                        "--json", str(tmp_path / "rt.json")], capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [
+            STAMP,
+            "bench",
+            "runtime",
+            "--pack",
+            str(tmp_path / "pack"),
+            "--runs",
+            "2",
+            "--packs",
+            "4",
+            "--json",
+            str(tmp_path / "rt.json"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     rt = json.loads((tmp_path / "rt.json").read_text())
     for role in ("adapter", "reverter"):

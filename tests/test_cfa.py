@@ -21,8 +21,17 @@ USER = "tests.test_agent_models:make_user_model"
 
 def _fit(tiny_zoo, agent, out, **kw):
     recipe = FitRecipe(**{"epochs": 2, "batch_size": 2, "hidden": 16, "blocks": 1, **kw})
-    return fit_adapter(agent, "protocol", out, recipe, train_samples=4, val_samples=2, root=tiny_zoo["root"],
-                       cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
+    return fit_adapter(
+        agent,
+        "protocol",
+        out,
+        recipe,
+        train_samples=4,
+        val_samples=2,
+        root=tiny_zoo["root"],
+        cache_root=tiny_zoo["base"] / "cache",
+        zoo=tiny_zoo["zoo"],
+    )
 
 
 def test_user_model_gets_a_pair_and_only_the_pair_learns(tiny_zoo, tmp_path):
@@ -51,7 +60,10 @@ def test_user_model_gets_a_pair_and_only_the_pair_learns(tiny_zoo, tmp_path):
     # what the cache saves: one measured pass of each frozen encoder per epoch
     # (the reused caches report the pass time their manifests recorded, rounded to 10 ms)
     assert again["wall_s"]["encoders_without_cache"] == pytest.approx(fit["wall_s"]["encoders_without_cache"], abs=0.05)
-    assert fit["wall_s"]["encoders_without_cache"] >= 2 * sum(fit["wall_s"]["feature_cache_build"][k] for k in ("local_train", "protocol_train")) - 0.02
+    assert (
+        fit["wall_s"]["encoders_without_cache"]
+        >= 2 * sum(fit["wall_s"]["feature_cache_build"][k] for k in ("local_train", "protocol_train")) - 0.02
+    )
     # same seed, same recipe, same caches: same result
     assert again["epochs"] == fit["epochs"]
 
@@ -59,9 +71,9 @@ def test_user_model_gets_a_pair_and_only_the_pair_learns(tiny_zoo, tmp_path):
 def test_gradients_reach_only_what_each_term_trains(tiny_zoo):
     from stamp_deploy.cfa.fit import _batch, _terms
     from stamp_deploy.cfa.translator import AdapterReverterPair
-    from stamp_deploy.zoo.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.loader import collate_scenes
+    from stamp_deploy.zoo.resolve import resolve_agent
 
     agent = resolve_agent(USER)
     protocol = load_model("protocol", tiny_zoo["zoo"])
@@ -117,8 +129,19 @@ def test_loss_weights_from_the_command_line(tmp_path):
         parse_weights(["feature_cycle=x"])
     with pytest.raises(ValueError, match="finite number >= 0"):
         parse_weights(["feature_cycle=-1"])
-    r = subprocess.run([str(Path(sys.executable).with_name("stamp")), "fit-adapter", USER, "--weight", "feature=1",
-                        "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("stamp")),
+            "fit-adapter",
+            USER,
+            "--weight",
+            "feature=1",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "--weight 'feature=1'" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()
 
@@ -169,13 +192,20 @@ def far_away_model():
     from stamp_deploy.spec import FeatureSpec
 
     spec = FeatureSpec(16, 32, 32, 100.0, 100.0, 164.0, 164.0)
-    return AgentModel("far", "lidar", "dynamic_seg", spec, PointPillarsEncoder(spec, backbone_channels=(16, 16)), MaxFusion(),
-                      DynamicSegmentationHead(spec))
+    return AgentModel(
+        "far",
+        "lidar",
+        "dynamic_seg",
+        spec,
+        PointPillarsEncoder(spec, backbone_channels=(16, 16)),
+        MaxFusion(),
+        DynamicSegmentationHead(spec),
+    )
 
 
 def test_stale_feature_cache_is_detected(tiny_zoo, tmp_path):
-    from stamp_deploy.zoo.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards
+    from stamp_deploy.zoo.resolve import resolve_agent
 
     scenes = SceneShards(dataset_dir(tiny_zoo["root"], WorldConfig(), 0), "val")[:2]
     model = resolve_agent(USER)
@@ -199,21 +229,40 @@ def test_fit_from_an_opv2v_folder_written_by_the_simulator(tiny_zoo, tmp_path):
     from stamp_cli.main import app
     from stamp_deploy.cfa.job import fit_status, load_protocol
     from stamp_deploy.cfa.paired_data import data_identity
-    from stamp_deploy.zoo.resolve import resolve_agent
     from stamp_deploy.world.dataset import SceneShards
     from stamp_deploy.world.loader import collate_scenes
     from stamp_deploy.world.opv2v import OPV2VDataset, OPV2VFormatError
+    from stamp_deploy.zoo.resolve import resolve_agent
 
     opv = tmp_path / "opv2v"
     for split, n in (("train", 4), ("val", 2)):
-        r = CliRunner().invoke(app, ["world", "to-opv2v", "--root", str(tiny_zoo["root"]), "--split", split, "--limit", str(n),
-                                     "--out", str(opv)])
+        r = CliRunner().invoke(
+            app,
+            [
+                "world",
+                "to-opv2v",
+                "--root",
+                str(tiny_zoo["root"]),
+                "--split",
+                split,
+                "--limit",
+                str(n),
+                "--out",
+                str(opv),
+            ],
+        )
         assert r.exit_code == 0, r.output
     recipe = FitRecipe(epochs=1, hidden=16, blocks=1)
     kw = dict(cache_root=tmp_path / "cache", zoo=tiny_zoo["zoo"], opv2v=opv)
     fit = fit_adapter(USER, "protocol", tmp_path / "fit", recipe, train_samples=100, val_samples=2, **kw)
     d = fit["data"]
-    assert (d["source"], d["train_split"], d["val_split"], d["train_samples"], d["val_samples"]) == ("opv2v", "train", "val", 4, 2)
+    assert (d["source"], d["train_split"], d["val_split"], d["train_samples"], d["val_samples"]) == (
+        "opv2v",
+        "train",
+        "val",
+        4,
+        2,
+    )
     assert fit["validation"]["scenes"] == 2 and (tmp_path / "fit" / "pair.safetensors").exists()
 
     # the OPV2V frames are the simulator's scenes: the cached features are theirs, bit for bit
@@ -235,9 +284,14 @@ def test_fit_from_an_opv2v_folder_written_by_the_simulator(tiny_zoo, tmp_path):
     edited = min((opv / "train").glob("*/*/*.yaml"))
     st = edited.stat()
     os.utime(edited, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
-    assert fit_status(tmp_path / "fit", model, card, recipe, data_identity(opv, 0, 100, 2)) == "fitted on other data: refitting"
+    assert (
+        fit_status(tmp_path / "fit", model, card, recipe, data_identity(opv, 0, 100, 2))
+        == "fitted on other data: refitting"
+    )
     notes = []
-    again = fit_adapter(USER, "protocol", tmp_path / "fit", recipe, train_samples=100, val_samples=2, notice=notes.append, **kw)
+    again = fit_adapter(
+        USER, "protocol", tmp_path / "fit", recipe, train_samples=100, val_samples=2, notice=notes.append, **kw
+    )
     assert not again["feature_cache"]["local_train"]["reused"] and again["feature_cache"]["local_val"]["reused"]
     assert any("made from other data" in n for n in notes), notes
 

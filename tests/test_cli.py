@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-
 STAMP = shutil.which("stamp") or str(Path(sys.executable).with_name("stamp"))
 
 

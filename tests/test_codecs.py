@@ -26,8 +26,15 @@ def feature(seed=0, shape=SHAPE, dtype=np.float32) -> np.ndarray:
 
 
 def message(f=None, **kw) -> Message:
-    fields = dict(protocol_id="stamp-sim", protocol_version="1.0", group="g", sender="cav-1", timestamp=2.5,
-                  pose=(1.0, 2.0, 0.0, 0.0, 30.0, 0.0), feature=feature() if f is None else f)
+    fields = dict(
+        protocol_id="stamp-sim",
+        protocol_version="1.0",
+        group="g",
+        sender="cav-1",
+        timestamp=2.5,
+        pose=(1.0, 2.0, 0.0, 0.0, 30.0, 0.0),
+        feature=feature() if f is None else f,
+    )
     fields.update(kw)
     return Message(**fields)
 
@@ -154,7 +161,9 @@ def test_budget_picks_the_densest_encoding_that_fits():
         # densest: one more cell would not fit
         per_cell = message_size(get_codec("sparse-int8"), f.shape, cells=1)
         assert len(data) + per_cell > budget - 16
-    kept = np.flatnonzero(np.abs(decode(data).feature.reshape(8, -1) - np.median(f.reshape(8, -1), 1)[:, None]).sum(0) > 1e-3)
+    kept = np.flatnonzero(
+        np.abs(decode(data).feature.reshape(8, -1) - np.median(f.reshape(8, -1), 1)[:, None]).sum(0) > 1e-3
+    )
     dev = np.linalg.norm(f.reshape(8, -1) - np.median(f.reshape(8, -1), 1)[:, None], axis=0)
     assert dev[kept].min() >= np.sort(dev)[::-1][enc.cells - 1] - 1e-6  # the most salient cells were sent
     assert "budget 1,500" in enc.describe() and enc.threshold is not None
@@ -177,11 +186,15 @@ def test_budget_threshold_and_confidence():
     np.testing.assert_array_equal(safetensors.numpy.load(data)[IDX], [4 * 16 + 6, 4 * 16 + 7, 5 * 16 + 6, 5 * 16 + 7])
     _, enc = compress(message(f), "sparse-fp16", threshold=1e9)
     assert enc.cells == 0
-    for kw, match in ((dict(codec="sparse-int8"), "needs a byte budget or a saliency threshold"),
-                      (dict(codec="sparse-int8", budget=100), "smaller than the smallest sparse-int8 message"),
-                      (dict(codec="auto"), "auto needs a byte budget"), (dict(codec="fp16", threshold=1.0), "needs a sparse codec"),
-                      (dict(codec="int8", budget=0), "positive number of bytes"), (dict(codec="lz4"), "unknown codec"),
-                      (dict(codec="sparse-fp16", threshold=1.0, confidence=np.full((2, 2), np.nan)), "finite")):
+    for kw, match in (
+        (dict(codec="sparse-int8"), "needs a byte budget or a saliency threshold"),
+        (dict(codec="sparse-int8", budget=100), "smaller than the smallest sparse-int8 message"),
+        (dict(codec="auto"), "auto needs a byte budget"),
+        (dict(codec="fp16", threshold=1.0), "needs a sparse codec"),
+        (dict(codec="int8", budget=0), "positive number of bytes"),
+        (dict(codec="lz4"), "unknown codec"),
+        (dict(codec="sparse-fp16", threshold=1.0, confidence=np.full((2, 2), np.nan)), "finite"),
+    ):
         with pytest.raises(MessageError, match=match):
             compress(message(f), **kw)
 
@@ -241,7 +254,10 @@ SPARSE8 = wire("sparse-int8")
         (mutate(SPARSE, [META, "grid"], "[1,4,8,0]"), "'grid' dimensions must be positive"),
         (mutate(SPARSE, [META, "grid"], "[1,4,8,8"), "'grid' is not valid JSON"),
         (mutate(SPARSE, [IDX], delete=True), r"header keys are wrong: missing \['cell_index'\]"),
-        (mutate(INT8, [IDX], {"dtype": "U16", "shape": [0], "data_offsets": [64, 64]}), r"header keys are wrong: unexpected \['cell_index'\]"),
+        (
+            mutate(INT8, [IDX], {"dtype": "U16", "shape": [0], "data_offsets": [64, 64]}),
+            r"header keys are wrong: unexpected \['cell_index'\]",
+        ),
         (SPARSE[:-2], "payload is short"),
         (SPARSE + b"\0", "1 trailing bytes"),
     ],
@@ -256,7 +272,9 @@ def test_a_small_sparse_message_cannot_make_the_receiver_allocate_a_huge_grid():
     data = mutate(SPARSE, [META, "grid"], "[1,4096,4096,4096]")
     tracemalloc.start()
     try:
-        with pytest.raises(MessageError, match=r"decoded feature \[1, 4096, 4096, 4096\] float16 would need 137438953472 bytes"):
+        with pytest.raises(
+            MessageError, match=r"decoded feature \[1, 4096, 4096, 4096\] float16 would need 137438953472 bytes"
+        ):
             decode(data)
         _, peak = tracemalloc.get_traced_memory()
     finally:
@@ -300,9 +318,14 @@ def test_random_messages_of_every_codec_round_trip(case):
     data = encode(message(f), codec, cells=cells if c.sparse else None)
     out = decode(data)
     assert out.feature.shape == f.shape and out.feature.dtype == c.out_dtype
-    assert len(data) == message_size(c, f.shape, cells=cells.size if c.sparse else None, header=header_of(data)["header_bytes"])
+    assert len(data) == message_size(
+        c, f.shape, cells=cells.size if c.sparse else None, header=header_of(data)["header_bytes"]
+    )
     sent = cells if c.sparse else np.arange(f.shape[2] * f.shape[3])
-    x, got = f.reshape(f.shape[1], -1)[:, sent].astype(np.float64), out.feature.reshape(f.shape[1], -1)[:, sent].astype(np.float64)
+    x, got = (
+        f.reshape(f.shape[1], -1)[:, sent].astype(np.float64),
+        out.feature.reshape(f.shape[1], -1)[:, sent].astype(np.float64),
+    )
     if x.size:
         span = (np.maximum(x.max(1), 0) - np.minimum(x.min(1), 0))[:, None]
         tol = {"F32": 0.0, "F16": 1e-3 * np.abs(x) + 1e-7, "I8": span / 255 * 0.5 * 1.001 + 1e-12}[c.values]
@@ -324,16 +347,24 @@ def test_any_cell_indices_decode_only_when_strictly_increasing_and_in_range(base
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.sampled_from([INT8, SPARSE8]),
-       st.lists(st.one_of(st.floats(allow_nan=False), st.sampled_from([0.0, -0.0, 1e-50, 1e37, 1e39])), min_size=4, max_size=4),
-       st.lists(st.integers(-300, 300), min_size=4, max_size=4))
+@given(
+    st.sampled_from([INT8, SPARSE8]),
+    st.lists(
+        st.one_of(st.floats(allow_nan=False), st.sampled_from([0.0, -0.0, 1e-50, 1e37, 1e39])), min_size=4, max_size=4
+    ),
+    st.lists(st.integers(-300, 300), min_size=4, max_size=4),
+)
 def test_any_scales_and_zero_points_decode_only_when_valid(base, scales, zeros):
     data = mutate(mutate(base, [META, "scale"], json.dumps(scales)), [META, "zero_point"], json.dumps(zeros))
     s32 = np.asarray(scales, np.float64)
     with np.errstate(over="ignore"):
         as32 = s32.astype(np.float32)
-    ok = (np.isfinite(as32).all() and (as32 > 0).all() and (as32.astype(np.float64) * 255 <= np.finfo(np.float32).max).all()
-          and all(-128 <= z <= 127 for z in zeros))
+    ok = (
+        np.isfinite(as32).all()
+        and (as32 > 0).all()
+        and (as32.astype(np.float64) * 255 <= np.finfo(np.float32).max).all()
+        and all(-128 <= z <= 127 for z in zeros)
+    )
     if ok:
         decodes_or_refuses(data)
     else:
@@ -356,8 +387,19 @@ def test_counts_that_disagree_are_refused(base, cells, values, indices):
             decode(data)
 
 
-CODEC_PATHS = [[META, "scale"], [META, "zero_point"], [META, "fill"], [META, "grid"], [META, "cells"], [IDX],
-               [IDX, "dtype"], [IDX, "shape"], [IDX, "data_offsets"], [BEV, "shape"], [BEV, "dtype"]]
+CODEC_PATHS = [
+    [META, "scale"],
+    [META, "zero_point"],
+    [META, "fill"],
+    [META, "grid"],
+    [META, "cells"],
+    [IDX],
+    [IDX, "dtype"],
+    [IDX, "shape"],
+    [IDX, "data_offsets"],
+    [BEV, "shape"],
+    [BEV, "dtype"],
+]
 JSON = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12),
     lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=12), children, max_size=5),
@@ -366,8 +408,11 @@ JSON = st.recursive(
 
 
 @settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.sampled_from(CODEC_PATHS), JSON | st.text(max_size=30) | st.lists(st.integers(-5, 70), max_size=6).map(json.dumps),
-       st.booleans())
+@given(
+    st.sampled_from(CODEC_PATHS),
+    JSON | st.text(max_size=30) | st.lists(st.integers(-5, 70), max_size=6).map(json.dumps),
+    st.booleans(),
+)
 def test_random_codec_header_fields_only_raise_message_error(path, value, delete):
     base = SPARSE8 if path[0] == IDX or path[-1] in ("grid", "cells", "fill") else INT8
     try:

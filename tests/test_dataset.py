@@ -6,8 +6,8 @@ import torch
 
 from stamp_deploy.world.dataset import DatasetError, SceneShards, generate_split, sample_seed
 from stamp_deploy.world.loader import WorldDataset, collate_scenes
-from stamp_deploy.world.simulate import WorldConfig, simulate_scene
 from stamp_deploy.world.scene import SceneConfig
+from stamp_deploy.world.simulate import WorldConfig, simulate_scene
 
 
 def _same_scene(a, b):
@@ -36,7 +36,11 @@ def test_shards_hold_exactly_the_simulated_scenes(tiny_dataset, small_world):
 
 def test_splits_are_disjoint():
     seeds = {split: {sample_seed(0, split, i) for i in range(500)} for split in ("train", "val", "test")}
-    assert not (seeds["train"] & seeds["val"]) and not (seeds["train"] & seeds["test"]) and not (seeds["val"] & seeds["test"])
+    assert (
+        not (seeds["train"] & seeds["val"])
+        and not (seeds["train"] & seeds["test"])
+        and not (seeds["val"] & seeds["test"])
+    )
     with pytest.raises(ValueError, match="unknown split"):
         sample_seed(0, "dev", 1)
 

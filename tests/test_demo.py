@@ -16,11 +16,33 @@ def test_demo_fits_exports_verifies_serves_and_evaluates(tmp_path):
     stamp = str(Path(sys.executable).with_name("stamp"))
     env = {**os.environ, "STAMP_DATA": str(tmp_path / "data"), "STAMP_CACHE": str(tmp_path / "cache"), "COLUMNS": "200"}
     out = tmp_path / "demo"
-    r = subprocess.run([stamp, "demo", "--out", str(out), "--train-samples", "2", "--epochs", "1", "--test-samples", "2",
-                        "--noise", "0", "--guard-scenes", "2"], capture_output=True, text=True, env=env, timeout=900)
+    r = subprocess.run(
+        [
+            stamp,
+            "demo",
+            "--out",
+            str(out),
+            "--train-samples",
+            "2",
+            "--epochs",
+            "1",
+            "--test-samples",
+            "2",
+            "--noise",
+            "0",
+            "--guard-scenes",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     summary = json.loads((out / "demo.json").read_text())
-    assert len(summary["packs"]) == 8 and all(p["ok"] for p in summary["packs"].values())  # 4 group packs, 4 agent packs
+    assert len(summary["packs"]) == 8 and all(
+        p["ok"] for p in summary["packs"].values()
+    )  # 4 group packs, 4 agent packs
     assert summary["served"]["max_abs_difference_to_in_process"] == 0.0
     block = summary["results"]["sigma=0.0"]
     assert list(block) == ["non-collab", "collab w/o CFA", "STAMP", "STAMP (onnxruntime, fp16 wire)"]

@@ -51,8 +51,18 @@ def _free_port() -> int:
 
 def torchrun(nproc: int, *args: str, zoo: Path, timeout: int = 240) -> subprocess.CompletedProcess:
     """``torchrun`` on 127.0.0.1 with the gloo backend (CPU), a fresh port each time."""
-    cmd = [str(BIN / "torchrun"), "--nnodes", "1", "--nproc-per-node", str(nproc), "--master-addr", "127.0.0.1",
-           "--master-port", str(_free_port()), *args]
+    cmd = [
+        str(BIN / "torchrun"),
+        "--nnodes",
+        "1",
+        "--nproc-per-node",
+        str(nproc),
+        "--master-addr",
+        "127.0.0.1",
+        "--master-port",
+        str(_free_port()),
+        *args,
+    ]
     env = {**os.environ, "STAMP_ZOO": str(zoo), "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "COLUMNS": "200"}
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -81,13 +91,17 @@ def test_sampler_gives_every_rank_its_share_of_the_single_process_batches():
     batch, seed = 4, 3
     for n in (8, 9):
         for epoch in (0, 1):
-            order = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1000 + epoch)).tolist()  # run_epochs' order
+            order = torch.randperm(
+                n, generator=torch.Generator().manual_seed(seed * 1000 + epoch)
+            ).tolist()  # run_epochs' order
             single = epoch_batches(n, batch, seed, epoch, Ranks())
-            assert single == [order[i:i + batch] for i in range(0, n, batch)]
+            assert single == [order[i : i + batch] for i in range(0, n, batch)]
             shares = [epoch_batches(n, batch, seed, epoch, Ranks(rank=r, world_size=2)) for r in (0, 1)]
             assert len(shares[0]) == len(shares[1]) == steps_per_epoch(n, batch, Ranks(world_size=2))
             merged = [sorted(a + b) for a, b in zip(*shares)]
-            assert merged[:2] == [sorted(b) for b in single[:2]]  # full global batches: the same scenes, split over the ranks
+            assert merged[:2] == [
+                sorted(b) for b in single[:2]
+            ]  # full global batches: the same scenes, split over the ranks
             if n == 9:  # an odd scene count is padded with the first scene of the order, so both ranks step alike
                 assert merged[2] == sorted(order[8:] + order[:1])
     with pytest.raises(ValueError, match="does not split over 4 processes"):
@@ -108,7 +122,9 @@ def test_shutdown_frees_the_process_group_or_warns(monkeypatch):
 
     monkeypatch.setenv("MASTER_PORT", str(_free_port()))
     ranks = init_from_env("gloo")
-    torch.optim.Adam(torch.nn.Linear(1, 1).parameters())  # imports torch._dynamo, and with it torch.distributed.nn.functional
+    torch.optim.Adam(
+        torch.nn.Linear(1, 1).parameters()
+    )  # imports torch._dynamo, and with it torch.distributed.nn.functional
     assert shutdown(ranks, barrier=True) and gloo_threads() == []
     assert shutdown(ranks) and shutdown(Ranks())  # nothing left to destroy
 
@@ -134,8 +150,17 @@ def single(tiny_zoo, tmp_path_factory):
     out = tmp_path_factory.mktemp("single") / "fit"
     recipe = FitRecipe(epochs=2, hidden=16, blocks=1)
     with one_thread():
-        return fit_adapter(AGENT, "protocol", out, recipe, 4, 2, root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache",
-                           zoo=tiny_zoo["zoo"])
+        return fit_adapter(
+            AGENT,
+            "protocol",
+            out,
+            recipe,
+            4,
+            2,
+            root=tiny_zoo["root"],
+            cache_root=tiny_zoo["base"] / "cache",
+            zoo=tiny_zoo["zoo"],
+        )
 
 
 def _interrupted_after_one_epoch(tiny_zoo, out: Path) -> None:
@@ -155,8 +180,18 @@ def _interrupted_after_one_epoch(tiny_zoo, out: Path) -> None:
         yield advance
 
     with one_thread(), pytest.raises(KeyboardInterrupt):
-        fit_adapter(AGENT, "protocol", out, FitRecipe(epochs=2, hidden=16, blocks=1), 4, 2, root=tiny_zoo["root"],
-                    cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"], stage=stage)
+        fit_adapter(
+            AGENT,
+            "protocol",
+            out,
+            FitRecipe(epochs=2, hidden=16, blocks=1),
+            4,
+            2,
+            root=tiny_zoo["root"],
+            cache_root=tiny_zoo["base"] / "cache",
+            zoo=tiny_zoo["zoo"],
+            stage=stage,
+        )
     assert json.loads((out / ".checkpoint" / "state.json").read_text())["epoch"] == 1
 
 
@@ -167,10 +202,24 @@ def test_two_gloo_processes_fit_like_one_and_resume(tiny_zoo, single, tmp_path):
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps({"pairs": [{"agent": AGENT, "out": "fresh"}, {"agent": AGENT, "out": "resumed"}]}))
     # one torchrun job: a fresh fit (its feature caches built by the 2 ranks) and the resumption of a 1-process fit
-    r = torchrun(2, __file__, "stamp", "fit-adapter", "--plan", str(plan), *TINY, "--root", str(tiny_zoo["root"]),
-                 "--cache", str(tmp_path / "cache"), zoo=tiny_zoo["zoo"])
-    assert sorted(line for line in r.stdout.splitlines() if line.startswith("GLOO-THREADS")) == \
-        ["GLOO-THREADS 0 []", "GLOO-THREADS 1 []"]  # each rank's group freed, its threads joined before exit
+    r = torchrun(
+        2,
+        __file__,
+        "stamp",
+        "fit-adapter",
+        "--plan",
+        str(plan),
+        *TINY,
+        "--root",
+        str(tiny_zoo["root"]),
+        "--cache",
+        str(tmp_path / "cache"),
+        zoo=tiny_zoo["zoo"],
+    )
+    assert sorted(line for line in r.stdout.splitlines() if line.startswith("GLOO-THREADS")) == [
+        "GLOO-THREADS 0 []",
+        "GLOO-THREADS 1 []",
+    ]  # each rank's group freed, its threads joined before exit
     assert "still referenced" not in r.stderr
     assert "data-parallel fit: 2 processes, gloo, global batch 2" in r.stdout
     assert "fitting (interrupted after epoch 1: resuming)" in r.stdout
@@ -187,7 +236,9 @@ def test_two_gloo_processes_fit_like_one_and_resume(tiny_zoo, single, tmp_path):
             for k in ("feature_adapt", "feature_revert", "feature_cycle"):
                 assert _close(got[k], want[k]), (k, got[k], want[k])
         v, w = fit["validation"], single["validation"]
-        assert _close(v["feature_mse_adapt"], w["feature_mse_adapt"]) and _close(v["feature_mse_revert"], w["feature_mse_revert"])
+        assert _close(v["feature_mse_adapt"], w["feature_mse_adapt"]) and _close(
+            v["feature_mse_revert"], w["feature_mse_revert"]
+        )
         for m in ("protocol_metric_on_adapted", "local_metric_on_reverted"):
             (name, a), (_, b) = next(iter(v[m].items())), next(iter(w[m].items()))
             assert abs(a - b) <= ABS, (m, name, a, b)
@@ -201,13 +252,28 @@ def test_two_gloo_processes_fit_like_one_and_resume(tiny_zoo, single, tmp_path):
         manifest = json.loads((Path(c["dir"]) / "manifest.json").read_text())
         assert manifest["built_by_processes"] == 2 and manifest["identity"]["model_sha256"] == c["model_sha256"]
         ref = Path(single["feature_cache"][key]["dir"])
-        a, b = load_file(str(Path(c["dir"]) / "shard-00000.safetensors")), load_file(str(ref / "shard-00000.safetensors"))
+        a, b = (
+            load_file(str(Path(c["dir"]) / "shard-00000.safetensors")),
+            load_file(str(ref / "shard-00000.safetensors")),
+        )
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_one_torchrun_process_is_the_single_process_fit(tiny_zoo, single, tmp_path):
-    torchrun(1, str(BIN / "stamp"), "fit-adapter", AGENT, "--out", str(tmp_path / "fit"), *TINY, "--root",
-             str(tiny_zoo["root"]), "--cache", str(tiny_zoo["base"] / "cache"), zoo=tiny_zoo["zoo"])
+    torchrun(
+        1,
+        str(BIN / "stamp"),
+        "fit-adapter",
+        AGENT,
+        "--out",
+        str(tmp_path / "fit"),
+        *TINY,
+        "--root",
+        str(tiny_zoo["root"]),
+        "--cache",
+        str(tiny_zoo["base"] / "cache"),
+        zoo=tiny_zoo["zoo"],
+    )
     fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert fit["data_parallel"] == {"processes": 1, "backend": "gloo"}
     assert fit["epochs"] == single["epochs"] and fit["validation"] == single["validation"]  # bit for bit
@@ -241,7 +307,9 @@ def test_ranks_share_one_feature_cache_and_stale_ones_are_detected(tiny_zoo, tmp
     from stamp_deploy.zoo.registry import load_model
 
     data = dataset_dir(tiny_zoo["root"], WorldConfig(), 0)
-    r = torchrun(2, __file__, "cache-worker", str(tiny_zoo["zoo"]), str(data), str(tmp_path / "cache"), zoo=tiny_zoo["zoo"])
+    r = torchrun(
+        2, __file__, "cache-worker", str(tiny_zoo["zoo"]), str(data), str(tmp_path / "cache"), zoo=tiny_zoo["zoo"]
+    )
     lines = sorted(line.split(" ", 3)[1:] for line in r.stdout.splitlines() if line.startswith("ENCODED "))
     assert [rank for rank, _, _ in lines] == ["0", "1"]
     ids = {rank: json.loads(e) for rank, e, _ in lines}
@@ -263,13 +331,19 @@ def test_ranks_share_one_feature_cache_and_stale_ones_are_detected(tiny_zoo, tmp
     with torch.no_grad():
         next(model.parameters()).add_(0.5)
     retrained = cache_mod.FeatureCache(tmp_path / "cache", model, AGENT, {"w": 1}, "train", 4)
-    assert not retrained.is_complete() and retrained.stale() == [f"{cache_dir}: made from other weights of the model; not used"]
-    other_data = cache_mod.FeatureCache(tmp_path / "cache", load_model(AGENT, tiny_zoo["zoo"]), AGENT, {"w": 2}, "train", 4)
+    assert not retrained.is_complete() and retrained.stale() == [
+        f"{cache_dir}: made from other weights of the model; not used"
+    ]
+    other_data = cache_mod.FeatureCache(
+        tmp_path / "cache", load_model(AGENT, tiny_zoo["zoo"]), AGENT, {"w": 2}, "train", 4
+    )
     assert not other_data.is_complete() and "made from other data" in other_data.stale()[0]
     # a truncated shard makes the cache incomplete (the manifest records every shard's size)
     shard = cache_dir / "shard-00001.safetensors"
     shard.write_bytes(shard.read_bytes()[:-8])
-    assert not cache_mod.FeatureCache(tmp_path / "cache", load_model(AGENT, tiny_zoo["zoo"]), AGENT, {"w": 1}, "train", 4).is_complete()
+    assert not cache_mod.FeatureCache(
+        tmp_path / "cache", load_model(AGENT, tiny_zoo["zoo"]), AGENT, {"w": 1}, "train", 4
+    ).is_complete()
 
 
 def _stamp_worker(args: list[str]) -> None:

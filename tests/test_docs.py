@@ -79,7 +79,9 @@ def test_quick_start_commands_are_present_and_first():
     for command in QUICK_START:
         assert command in lines, f"README.md lacks the Quick start command {command!r} on a line of its own"
     first_pytest = next(line for line in lines if "pytest" in line)
-    assert first_pytest == QUICK_START[1], f"the first README line with 'pytest' is what .ci/run runs, got {first_pytest!r}"
+    assert first_pytest == QUICK_START[1], (
+        f"the first README line with 'pytest' is what .ci/run runs, got {first_pytest!r}"
+    )
     assert lines.index(QUICK_START[0]) < lines.index(QUICK_START[1])
 
 
@@ -123,8 +125,12 @@ def _docstrings_and_comments(path: Path):
     for node in ast.walk(ast.parse(source, str(path))):
         if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
             body = node.body
-            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
-                    and isinstance(body[0].value.value, str):
+            if (
+                body
+                and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)
+            ):
                 yield body[0].lineno, body[0].value.value
     for tok in tokenize.generate_tokens(io.StringIO(source).readline):
         if tok.type == tokenize.COMMENT:
@@ -154,7 +160,9 @@ def test_code_references_to_docs_point_to_files_that_exist():
 def test_reference_scanner_catches_a_missing_file(tmp_path):
     """The scanner itself: a docstring citing a file outside the repository is found."""
     module = tmp_path / "m.py"
-    module.write_text('"""The contract (DESIGN.md section 4), see docs/design.md."""\n# and docs/nowhere.md, too\nx = "t.md"\n')
+    module.write_text(
+        '"""The contract (DESIGN.md section 4), see docs/design.md."""\n# and docs/nowhere.md, too\nx = "t.md"\n'
+    )
     refs = {ref for _, text in _docstrings_and_comments(module) for ref in _references(text)}
     assert refs == {"DESIGN.md", "docs/design.md", "docs/nowhere.md"}
     assert not (ROOT / "DESIGN.md").exists() and (ROOT / "docs" / "design.md").exists()
@@ -172,6 +180,8 @@ def test_readme_and_design_name_every_package():
     design = (ROOT / "docs" / "design.md").read_text(encoding="utf-8")
     packages = _packages()
     assert len(packages) >= 12
-    assert not [p for p in packages if f"stamp_deploy.{p}" not in readme], "packages missing from README.md's stage table"
+    assert not [p for p in packages if f"stamp_deploy.{p}" not in readme], (
+        "packages missing from README.md's stage table"
+    )
     rows = set(re.findall(r"^\| `(\w+)` \|", design, re.M))
     assert not [p for p in packages if p not in rows], "packages missing from docs/design.md, section Packages"

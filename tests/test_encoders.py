@@ -109,8 +109,11 @@ def test_camera_encoder_is_image_size_agnostic(stride, batch):
     big = torch.randint(0, 256, (a, 4, 72, 128, 3), dtype=torch.uint8)
     k = batch.intrinsics.clone()
     k[:, :, :2] *= 2.0  # the same cameras at twice the resolution
-    out = model(SimpleNamespace(points=batch.points, images=big, intrinsics=k, extrinsics=batch.extrinsics,
-                                record_len=batch.record_len))
+    out = model(
+        SimpleNamespace(
+            points=batch.points, images=big, intrinsics=k, extrinsics=batch.extrinsics, record_len=batch.record_len
+        )
+    )
     assert out.shape == (a, *SPECS["liftsplat"].shape) and torch.isfinite(out).all()
 
 
@@ -139,8 +142,15 @@ def test_pillars_land_where_the_points_are(batch):
 
 def test_points_outside_extent_or_z_range_are_dropped(batch):
     model = _build("pointpillars", small=True)
-    pts = torch.cat([_cluster(0, 40.0, 0.0), _cluster(0, 0.0, -33.0), _cluster(0, 5.0, 5.0, z=(2.2, 3.0)),
-                     _cluster(0, 5.0, 5.0, z=(-4.0, -3.2)), _cluster(0, 6.0, 6.0)])
+    pts = torch.cat(
+        [
+            _cluster(0, 40.0, 0.0),
+            _cluster(0, 0.0, -33.0),
+            _cluster(0, 5.0, 5.0, z=(2.2, 3.0)),
+            _cluster(0, 5.0, 5.0, z=(-4.0, -3.2)),
+            _cluster(0, 6.0, 6.0),
+        ]
+    )
     counts = model.pillar_counts(_with_points(batch, pts, torch.tensor([1])))
     assert counts.sum() == 40  # only the last cluster
     vox = _build("voxel", small=True)
@@ -212,8 +222,9 @@ def test_frustum_uses_each_samples_calibration(batch):
     assert torch.allclose(pts[1] - pts[0], torch.tensor([3.0, -2.0, 0.0]).expand_as(pts[0]), atol=1e-4)
     uv = model.feature_pixels(4, 8)
     assert uv[0, 0].tolist() == [4.0, 4.0] and uv[3, 7].tolist() == [60.0, 28.0]
-    direct = pixels_to_agent(uv.reshape(1, -1, 2).expand(16, -1, 2), model.depths[:, None].expand(16, 32),
-                             k[0, 0], e[0, 0])
+    direct = pixels_to_agent(
+        uv.reshape(1, -1, 2).expand(16, -1, 2), model.depths[:, None].expand(16, 32), k[0, 0], e[0, 0]
+    )
     assert torch.allclose(pts[0, 0].reshape(16, 32, 3), direct, atol=1e-4)
     assert model.depths.min() > 1.0 and model.depths.max() < 40.0
 

@@ -68,19 +68,32 @@ def test_adapt_and_receive_equal_torch(packs):
 def test_messages_that_do_not_fit_are_refused(packs):
     engine = Engine(accept_unsigned=True, freshness_s=None, guard=False)  # a lab: random maps, fixed timestamps
     engine.load(packs["main"])
-    good = decode(engine.adapt("protocol", np.zeros((1, 96, 32, 32), np.float32), sender="a", pose=[0] * 6, timestamp=0.0))
+    good = decode(
+        engine.adapt("protocol", np.zeros((1, 96, 32, 32), np.float32), sender="a", pose=[0] * 6, timestamp=0.0)
+    )
     f = good.feature
 
     def wire(**change):
-        fields = dict(protocol_id=good.protocol_id, protocol_version=good.protocol_version, group=good.group, sender="a",
-                      timestamp=0.0, pose=(0.0,) * 6, feature=f)
+        fields = dict(
+            protocol_id=good.protocol_id,
+            protocol_version=good.protocol_version,
+            group=good.group,
+            sender="a",
+            timestamp=0.0,
+            pose=(0.0,) * 6,
+            feature=f,
+        )
         fields.update(change)
         return encode(Message(**fields))
 
     cases = {
-        "protocol 'stamp-sim-c16' v'1.0', group 'protocol' speaks 'stamp-sim' v'1.0'": wire(protocol_id="stamp-sim-c16"),
+        "protocol 'stamp-sim-c16' v'1.0', group 'protocol' speaks 'stamp-sim' v'1.0'": wire(
+            protocol_id="stamp-sim-c16"
+        ),
         "holds no pack for group 'nobody'": wire(group="nobody"),
-        "feature shape [1, 64, 32, 32], group 'protocol' expects [1, 64, 64, 64]": wire(feature=np.zeros((1, 64, 32, 32), np.float16)),
+        "feature shape [1, 64, 32, 32], group 'protocol' expects [1, 64, 64, 64]": wire(
+            feature=np.zeros((1, 64, 32, 32), np.float16)
+        ),
     }
     frame = engine.receive([*cases.values(), b"\x00" * 40], [0] * 6)  # each refused with its reason; none raises
     assert [v.reason for v in frame.verdicts] == ["wrong-protocol", "no-pack", "wrong-shape", "malformed"]
@@ -197,8 +210,14 @@ def test_the_pack_warps_in_its_graph_as_the_reference_warp_does(packs):
     rng = np.random.default_rng(4)
     x = rng.standard_normal((3, 64, 64, 64), dtype=np.float32)
     ego = np.array([2.0, 1.0, 0.0, 0.0, 10.0, 0.0])
-    poses = [[10.0, -5.0, 0.0, 0.0, 40.0, 0.0], [-20.0, 3.0, 0.0, 0.0, -150.0, 0.0], list(ego)]  # the last: the ego's own pose
-    theta = np.stack([bev_affine_theta(relative_transform(np.array(p), ego), spec, spec) for p in poses]).astype(np.float32)
+    poses = [
+        [10.0, -5.0, 0.0, 0.0, 40.0, 0.0],
+        [-20.0, 3.0, 0.0, 0.0, -150.0, 0.0],
+        list(ego),
+    ]  # the last: the ego's own pose
+    theta = np.stack([bev_affine_theta(relative_transform(np.array(p), ego), spec, spec) for p in poses]).astype(
+        np.float32
+    )
     got = engine.run(name, "reverter_warp", x, theta)
     reverted = engine.run(name, "reverter", x)
     with torch.no_grad():

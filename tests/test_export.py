@@ -34,7 +34,16 @@ def keys(tmp_path_factory):
 @pytest.fixture(scope="module")
 def pack(fit_dir, tiny_zoo, keys, tmp_path_factory):
     out = tmp_path_factory.mktemp("packs") / "p"
-    export_pack(fit_dir, out, fp16=True, triton=True, sign_key=keys[0], task_scenes=2, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+    export_pack(
+        fit_dir,
+        out,
+        fp16=True,
+        triton=True,
+        sign_key=keys[0],
+        task_scenes=2,
+        root=tiny_zoo["root"],
+        zoo=tiny_zoo["zoo"],
+    )
     return out
 
 
@@ -59,7 +68,14 @@ def _rewrite_model(pack: Path, file: str, model_or_bytes) -> None:
 
 def test_exported_pack_is_intact_and_matches_torch(pack, keys):
     manifest = require_intact(pack, trust=keys[1])
-    assert set(manifest.models) == {"adapter", "reverter", "reverter_warp", "adapter.fp16", "reverter.fp16", "reverter_warp.fp16"}
+    assert set(manifest.models) == {
+        "adapter",
+        "reverter",
+        "reverter_warp",
+        "adapter.fp16",
+        "reverter.fp16",
+        "reverter_warp.fp16",
+    }
     rw = manifest.models["reverter_warp"]
     assert [(t.name, t.shape) for t in rw.inputs] == [("protocol_bev", [-1, 64, 64, 64]), ("theta", [-1, 2, 3])]
     a = manifest.models["adapter"]
@@ -77,7 +93,12 @@ def test_exported_pack_is_intact_and_matches_torch(pack, keys):
     assert checks["random batch 2"]["max_abs"] <= 1e-4 and checks["golden (recorded torch output)"]["max_abs"] <= 1e-4
     warped = report["models"]["reverter_warp"]  # the warp in the graph, checked like every model of the pack
     assert warped["tolerance"] == "max_rel <= 0.0001" and all(c["ok"] for c in warped["checks"].values())
-    assert set(warped["checks"]) == {"golden (recorded torch output)", "golden (rebuilt torch)", "random batch 1", "random batch 2"}
+    assert set(warped["checks"]) == {
+        "golden (recorded torch output)",
+        "golden (rebuilt torch)",
+        "random batch 1",
+        "random batch 2",
+    }
     assert report["models"]["reverter.fp16"]["checks"]["random batch 1"]["max_rel"] <= 1e-2
     assert max(manifest.fp16["task_metric"]["abs_difference"].values()) <= 0.005
 
@@ -193,7 +214,12 @@ def test_a_manifest_edited_after_signing_is_refused(pack, keys, tmp_path):
     other = generate_keys(tmp_path / "other")
     _, problems = check_pack(pack, trust=other[1])
     assert any("signature check failed" in line for line in problems)
-    r = subprocess.run([STAMP, "verify", str(p), "--trust", str(keys[1])], capture_output=True, text=True, env={**os.environ, "COLUMNS": "300"})
+    r = subprocess.run(
+        [STAMP, "verify", str(p), "--trust", str(keys[1])],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "COLUMNS": "300"},
+    )
     assert r.returncode == 1 and "signature check failed" in r.stdout and "Traceback" not in r.stdout + r.stderr
 
 
@@ -231,11 +257,22 @@ def test_make_check_write_take_scenes_of_ones_own_and_give_what_export_pack_give
     assert cmp["scenes"] == 2 and cmp["tolerance"] == 0.005 and set(cmp) >= {"fp32", "fp16", "abs_difference"}
     from stamp_deploy.export.guard_profile import calibrate_guard
 
-    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, first_scenes("val", 4, root=tiny_zoo["root"])).to_dict()
+    made.guard = calibrate_guard(
+        loaded.agent, loaded.protocol, loaded.pair, first_scenes("val", 4, root=tiny_zoo["root"])
+    ).to_dict()
     steps = write_pack(tmp_path / "steps", loaded, made, "steps", "protocol")
     assert steps.guard is not None and steps.guard["calibration"]["scenes"] == 4
-    whole = export_pack(fit_dir, tmp_path / "whole", name="steps", fp16=True, golden_samples=1, task_scenes=2,
-                        guard_scenes=4, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+    whole = export_pack(
+        fit_dir,
+        tmp_path / "whole",
+        name="steps",
+        fp16=True,
+        golden_samples=1,
+        task_scenes=2,
+        guard_scenes=4,
+        root=tiny_zoo["root"],
+        zoo=tiny_zoo["zoo"],
+    )
     assert steps.model_dump(exclude={"created"}) == whole.model_dump(exclude={"created"})
     for f in whole.files:
         assert (tmp_path / "steps" / f).read_bytes() == (tmp_path / "whole" / f).read_bytes(), f
@@ -245,11 +282,16 @@ def test_ensure_pack_exports_only_a_missing_or_stale_pack(fit_dir, tiny_zoo, tmp
     from safetensors.numpy import load_file, save_file
 
     from stamp_deploy.export.exporter import ensure_pack, pack_current
+
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
     said: list[str] = []
     kw = dict(root=tiny_zoo["root"], say=said.append, guard_scenes=3)
     d = ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw)
-    assert d == tmp_path / "packs" / f"g--{A4}" and load_manifest(d).group == "g" and said == [f"exporting {fit_dir} -> {d}; its guard calibrated on 3 validation scenes"]
+    assert (
+        d == tmp_path / "packs" / f"g--{A4}"
+        and load_manifest(d).group == "g"
+        and said == [f"exporting {fit_dir} -> {d}; its guard calibrated on 3 validation scenes"]
+    )
     before = (d / "manifest.json").stat().st_mtime_ns
     assert ensure_pack(fit_dir, tmp_path / "packs", A4, "g", **kw) == d and len(said) == 1  # current: left as it is
     assert (d / "manifest.json").stat().st_mtime_ns == before
@@ -259,6 +301,8 @@ def test_ensure_pack_exports_only_a_missing_or_stale_pack(fit_dir, tiny_zoo, tmp
     weights = load_file(str(refit / "pair.safetensors"))
     first = next(iter(weights))
     save_file({**weights, first: weights[first] + 1}, str(refit / "pair.safetensors"))
-    assert ensure_pack(refit, tmp_path / "packs", A4, "g", **kw) == d and said[1].startswith(f"exporting {refit} -> {d};")
+    assert ensure_pack(refit, tmp_path / "packs", A4, "g", **kw) == d and said[1].startswith(
+        f"exporting {refit} -> {d};"
+    )
     m = load_manifest(d)
     assert m.files[m.source.file] == sha256_file(refit / "pair.safetensors") and pack_current(d, refit)

@@ -22,7 +22,12 @@ def _make(name: str, **kw):
     return build_fusion(name, C, **kw)
 
 
-ALL = [("max", {}), ("attention", {}), ("attention", {"projection": True}), ("pyramid", {"level_channels": (8, 16, 16)})]
+ALL = [
+    ("max", {}),
+    ("attention", {}),
+    ("attention", {"projection": True}),
+    ("pyramid", {"level_channels": (8, 16, 16)}),
+]
 
 
 @pytest.mark.parametrize("name,kw", ALL)
@@ -82,7 +87,9 @@ def test_single_agent_returns_ego():
         assert y.shape == (1, C, H, W) and torch.isfinite(y).all()
 
 
-@pytest.mark.parametrize("name,kw", [("max", {}), ("attention", {}), ("attention", {"projection": True}), ("pyramid", {})])
+@pytest.mark.parametrize(
+    "name,kw", [("max", {}), ("attention", {}), ("attention", {"projection": True}), ("pyramid", {})]
+)
 def test_zero_neighbour_does_not_change_the_ego(name, kw):
     f = _make(name, **kw).eval()  # eval: BatchNorm statistics must not depend on the batch
     torch.manual_seed(2)

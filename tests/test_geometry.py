@@ -94,10 +94,13 @@ def test_batch_warp_uses_each_scenes_own_ego():
     from stamp_deploy.geometry.warp import warp_batch_to_egos
 
     spec = FeatureSpec.square(1, 64, 32.0)
-    poses = np.array([
-        [0.0, 0.0, 1.9, 0, 0.0, 0], [10.0, 5.0, 1.9, 0, 90.0, 0],  # scene 0
-        [100.0, 100.0, 1.9, 0, 180.0, 0],  # scene 1: a lone ego
-    ])
+    poses = np.array(
+        [
+            [0.0, 0.0, 1.9, 0, 0.0, 0],
+            [10.0, 5.0, 1.9, 0, 90.0, 0],  # scene 0
+            [100.0, 100.0, 1.9, 0, 180.0, 0],  # scene 1: a lone ego
+        ]
+    )
     feats = torch.cat([_blob(spec, 8.5, 0.5)] * 3)
     out = warp_batch_to_egos(feats, poses, torch.tensor([2, 1]), spec)
     torch.testing.assert_close(out[0], feats[0])

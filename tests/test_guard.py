@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from stamp_deploy.cfa.translator import AdapterReverterPair
-from stamp_deploy.export.guard_profile import profile_from
 from stamp_deploy.export.frame import random_pack
+from stamp_deploy.export.guard_profile import profile_from
 from stamp_deploy.runtime.engine import Engine
 from stamp_deploy.runtime.guard import Guard, GuardProfile, agreement, message_theta, warp_map
 from stamp_deploy.spec import FeatureSpec
@@ -44,7 +44,9 @@ def test_a_real_like_message_passes_and_each_fault_is_refused_for_its_reason(gua
     assert guard.judge(x).accepted and guard.judge(x).reason is None
     assert guard.judge(5 * x).reason == "gain"  # amplified
     assert guard.judge(np.zeros_like(x)).reason == "gain"  # a dead sensor
-    noise = x.mean((1, 2), keepdims=True) + x.std((1, 2), keepdims=True) * rng.standard_normal(x.shape).astype(np.float32)
+    noise = x.mean((1, 2), keepdims=True) + x.std((1, 2), keepdims=True) * rng.standard_normal(x.shape).astype(
+        np.float32
+    )
     assert guard.judge(noise).reason == "smoothness"  # the real feature's statistics, but no spatial structure
     assert guard.judge(0.5 * x).accepted  # quieter than the reference is not refused: below, the band is wide
 
@@ -91,9 +93,13 @@ def test_the_guards_warp_is_the_fields_warp():
 def test_a_malformed_profile_is_refused_with_the_field_named():
     good = GuardProfile(spread=[0.0] * 4, gain_range=[-1.0, 1.0], min_smoothness=0.1, min_agreement=0.0).to_dict()
     assert GuardProfile.from_dict(good).gain_range == [-1.0, 1.0]
-    for bad, match in (({**good, "gain_range": [1.0, -1.0]}, "low <= high"), ({**good, "spread": []}, "finite"),
-                       ({**good, "min_agreement": float("nan")}, "finite"), ({**good, "extra": 1}, "extra"),
-                       ({k: v for k, v in good.items() if k != "version"}, "version 1, .* export the pack again")):
+    for bad, match in (
+        ({**good, "gain_range": [1.0, -1.0]}, "low <= high"),
+        ({**good, "spread": []}, "finite"),
+        ({**good, "min_agreement": float("nan")}, "finite"),
+        ({**good, "extra": 1}, "extra"),
+        ({k: v for k, v in good.items() if k != "version"}, "version 1, .* export the pack again"),
+    ):
         with pytest.raises(ValueError, match=match):
             GuardProfile.from_dict(bad, "pack x")
     with pytest.raises(ValueError, match="4 channels"):
@@ -136,13 +142,17 @@ def test_the_engine_runs_the_packs_guard_and_says_why_it_refused(tmp_path):
     # ego stands agrees with it, one that sends another map does not
     same = ego.receive([good.wire], EGO, own=local).verdicts[0].guard
     assert same.agreement > 0.99 and same.overlap == 1.0
-    assert same.agreement == pytest.approx(agreement(protocol[0], protocol[0], message_theta(EGO, EGO, PROTO))[0], abs=1e-6)
+    assert same.agreement == pytest.approx(
+        agreement(protocol[0], protocol[0], message_theta(EGO, EGO, PROTO))[0], abs=1e-6
+    )
     # the ego's broadcast already ran its adapter: given that protocol feature, the same score
     broadcast = ego.receive([good.wire], EGO, own_protocol=protocol).verdicts[0].guard
     assert broadcast.agreement == pytest.approx(same.agreement, abs=1e-6)
     with pytest.raises(Exception, match="own_protocol must be the ego's finite protocol feature"):
         ego.receive([good.wire], EGO, own_protocol=np.full((1, *PROTO.shape), np.nan, np.float32))
-    other = sender.broadcast("g", smooth_field(rng, LOCAL.shape)[None], sender="cav-3", pose=EGO, timestamp=2.0, codec="fp32")
+    other = sender.broadcast(
+        "g", smooth_field(rng, LOCAL.shape)[None], sender="cav-3", pose=EGO, timestamp=2.0, codec="fp32"
+    )
     assert ego.receive([other.wire], EGO, own=local).verdicts[0].guard.agreement < 0.5
 
 
@@ -175,7 +185,10 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
         senders.append(Engine(threads=1))
         senders[-1].load(pack)
         senders[-1].identify("g", key, cred)
-    send = lambda i, x, t=1.0: senders[i].broadcast("g", x, sender=f"cav-{i + 1}", pose=EGO, timestamp=t, codec="fp32").wire  # noqa: E731
+
+    def send(i, x, t=1.0):
+        return senders[i].broadcast("g", x, sender=f"cav-{i + 1}", pose=EGO, timestamp=t, codec="fp32").wire  # noqa: E731
+
     wires = [send(0, other), send(1, other)]
     frame = ego.receive(wires, EGO, now=1.0, own=local)
     lenient, strict = frame.verdicts
@@ -194,7 +207,9 @@ def test_the_agreement_floor_is_that_of_the_model_the_senders_credential_names(t
     ego.trust_group("g", authority_pub)
     both = ego.receive([send(0, other, 2.0), send(1, other, 2.0)], EGO, now=2.0, own=local)
     assert both.accepted == [0, 1] and all(v.guard.witness > 0.99 > v.guard.agreement for v in both.verdicts)
-    apart = ego.receive([send(0, other, 3.0), send(1, smooth_field(rng, LOCAL.shape)[None], 3.0)], EGO, now=3.0, own=local)
+    apart = ego.receive(
+        [send(0, other, 3.0), send(1, smooth_field(rng, LOCAL.shape)[None], 3.0)], EGO, now=3.0, own=local
+    )
     assert apart.accepted == [] and [v.reason for v in apart.verdicts] == ["guard:witnesses"] * 2
     assert apart.verdicts[0].guard.witness_floor == 0.9 and "refused by the guard (witnesses)" in apart.verdicts[0].text
     alone = ego.receive([send(0, other, 4.0)], EGO, now=4.0, own=local).verdicts[0]
@@ -238,12 +253,15 @@ def test_witnesses_give_an_ego_that_sees_little_a_floor_its_gain_affords():
     own_clean, own_wrong = rng.uniform(-0.05, 0.2, 300), rng.uniform(-0.1, 0.15, 900)
     clean = [(float(a), float(w), None) for a, w in zip(own_clean, rng.uniform(0.15, 0.6, 300))]
     wrong = [(float(a), float(w), None) for a, w in zip(own_wrong, rng.uniform(-0.2, 0.1, 900))]
-    alone = choose_floors([(a, None, None) for a, _, _ in clean], [(a, None, None) for a, _, _ in wrong], gain=0.4,
-                          harmless=False)
+    alone = choose_floors(
+        [(a, None, None) for a, _, _ in clean], [(a, None, None) for a, _, _ in wrong], gain=0.4, harmless=False
+    )
     assert alone == (-1.0, None, None)  # on its own view's word, every floor refuses too many clean messages
     floor, witness, registration = choose_floors(clean, wrong, gain=0.4, harmless=False)
     refused = lambda v: [consensus_refusal(a, 1.0, w, floor, witness, 0.1) for a, w, _ in v]  # noqa: E731
-    assert registration is None and witness is not None and all(r is None for r in refused(clean))  # 1/301 x 0.4 is within the budget
+    assert (
+        registration is None and witness is not None and all(r is None for r in refused(clean))
+    )  # 1/301 x 0.4 is within the budget
     assert 1 / 301 * 0.4 <= CLEAN_BUDGET and np.mean([r == "witnesses" for r in refused(wrong)]) > 0.6
 
 
@@ -332,7 +350,10 @@ def test_a_message_is_refused_when_the_registration_test_or_the_others_refuse_it
         a, w, r = maybe(), maybe(), maybe()
         f, wf, rf = (float(v) for v in rng.uniform(-0.5, 0.5, 3))
         both = consensus_refusal(a, 1.0, w, f, wf, 0.1, r, rf)
-        others, alone = consensus_refusal(a, 1.0, w, f, wf, 0.1, r), consensus_refusal(a, 1.0, w, -1.0, -1.0, 0.1, r, rf)
+        others, alone = (
+            consensus_refusal(a, 1.0, w, f, wf, 0.1, r),
+            consensus_refusal(a, 1.0, w, -1.0, -1.0, 0.1, r, rf),
+        )
         assert (both is not None) == (others is not None or alone is not None)
         assert both == (alone or others)
 
@@ -352,7 +373,9 @@ def test_a_misregistered_header_is_moved_within_the_threats_range_of_cells():
     turned = np.array([misregistered(pose, PROTO, rng, turn=True) for _ in range(200)])
     yaw = turned[:, 4] - pose[4]
     assert MISREGISTRATION_YAW[0] <= np.abs(yaw).min() and np.abs(yaw).max() <= MISREGISTRATION_YAW[1]
-    assert (yaw > 0).any() and (yaw < 0).any() and np.array_equal(turned[:, [2, 3, 5]], np.tile(pose[[2, 3, 5]], (200, 1)))
+    assert (
+        (yaw > 0).any() and (yaw < 0).any() and np.array_equal(turned[:, [2, 3, 5]], np.tile(pose[[2, 3, 5]], (200, 1)))
+    )
 
 
 def test_the_engine_refuses_a_map_out_of_register_with_its_reason(tmp_path, guard):
@@ -373,8 +396,9 @@ def test_the_engine_refuses_a_map_out_of_register_with_its_reason(tmp_path, guar
     authority, authority_pub = generate_keys(tmp_path / "keys", "authority")
     ego.trust_group("g", authority_pub)
     key, pub = generate_keys(tmp_path / "keys", "cav-1")
-    (tmp_path / "cav-1.cred").write_bytes(issue_credential(authority, pub, "cav-1", "g", "random", "0", 0, 4e9,
-                                                            model="random"))
+    (tmp_path / "cav-1.cred").write_bytes(
+        issue_credential(authority, pub, "cav-1", "g", "random", "0", 0, 4e9, model="random")
+    )
     sender = Engine(threads=1)
     sender.load(random_pack(tmp_path / "g", pair, "g--random", "g", guard=profile))
     sender.identify("g", key, tmp_path / "cav-1.cred")
@@ -416,8 +440,16 @@ def test_a_frames_scores_are_those_of_the_guards_primitives():
     own = scene + 0.5 * smooth_field(rng, (4, 32, 32))
     spec = FeatureSpec.square(4, 32, 64.0)
     models = ["a", "b", "c"]
-    g = Guard(GuardProfile(spread=[0.0] * 4, gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0,
-                           model_witness=dict.fromkeys(models, -1.0), model_registration=dict.fromkeys(models, -1.0)))
+    g = Guard(
+        GuardProfile(
+            spread=[0.0] * 4,
+            gain_range=[-1e9, 1e9],
+            min_smoothness=-1.0,
+            min_agreement=-1.0,
+            model_witness=dict.fromkeys(models, -1.0),
+            model_registration=dict.fromkeys(models, -1.0),
+        )
+    )
     poses = [[2.0, -1.0, 0, 0, 5.0, 0], [-3.0, 2.5, 0, 0, -12.0, 0], [6.0, 4.0, 0, 0, 25.0, 0]]
     maps = [(scene + 0.3 * smooth_field(rng, scene.shape)).astype(np.float16) for _ in poses]
     views = [g.view(x, message_theta(p, EGO, spec), m) for x, p, m in zip(maps, poses, models)]

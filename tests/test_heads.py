@@ -105,7 +105,7 @@ def test_detection_decoded_boxes_match_gt_geometry(scenes):
 def test_detection_empty_prediction():
     head = DetectionHead(SPEC)
     out = {"heatmap": torch.full((1, 1, 64, 64), -20.0), "reg": torch.zeros(1, 8, 64, 64)}
-    (boxes, scores), = head.predict(out)
+    ((boxes, scores),) = head.predict(out)
     assert boxes.shape == (0, 7) and scores.shape == (0,)
     targets = head.encode_boxes([np.zeros((0, 7))])
     loss, parts = head.loss(out, targets)
@@ -161,7 +161,9 @@ def test_segmentation_targets_and_perfect_prediction(scenes, task, labeller, sca
     out = head(torch.randn(2, 16, 64, 64))
     assert out["logits"].shape == (2, head.num_classes, 64 * scale, 64 * scale)
 
-    perfect = {"logits": torch.nn.functional.one_hot(targets["labels"], head.num_classes).permute(0, 3, 1, 2).float() * 10}
+    perfect = {
+        "logits": torch.nn.functional.one_hot(targets["labels"], head.num_classes).permute(0, 3, 1, 2).float() * 10
+    }
     preds = head.predict(perfect)
     assert preds[0].dtype == np.uint8 and preds[0].shape == (64 * scale, 64 * scale)
     acc = head.metric()

@@ -1,8 +1,8 @@
 """The heterogeneous evaluation and collaboration groups on a tiny zoo."""
 
 import json
-import subprocess
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -13,10 +13,10 @@ from stamp_deploy.cfa.fit import FitRecipe, parse_weights
 from stamp_deploy.cfa.groups import GroupRule, admit, load_groups
 from stamp_deploy.cfa.job import fit_adapter, load_pair
 from stamp_deploy.evaluate.hetero import SETTINGS, Group, HeteroSetting, assemble, assign_types, evaluate_hetero
-from stamp_deploy.zoo.resolve import resolve_agent
 from stamp_deploy.world.dataset import SceneShards, dataset_dir
 from stamp_deploy.world.simulate import WorldConfig
 from stamp_deploy.zoo.registry import load_model
+from stamp_deploy.zoo.resolve import resolve_agent
 
 USER = "tests.test_agent_models:make_user_model"
 A4 = "agent4-lidar-pillars-pyramid-dynamic"
@@ -27,8 +27,17 @@ def fitted(tiny_zoo, tmp_path_factory):
     out = tmp_path_factory.mktemp("fits")
     recipe = FitRecipe(epochs=1, hidden=16, blocks=1)
     for name in (USER, A4):
-        fit_adapter(name, "protocol", out / name.replace(":", "."), recipe, train_samples=4, val_samples=2,
-                    root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
+        fit_adapter(
+            name,
+            "protocol",
+            out / name.replace(":", "."),
+            recipe,
+            train_samples=4,
+            val_samples=2,
+            root=tiny_zoo["root"],
+            cache_root=tiny_zoo["base"] / "cache",
+            zoo=tiny_zoo["zoo"],
+        )
     agents = {"user": resolve_agent(USER), A4: load_model(A4, tiny_zoo["zoo"])}
     pairs = {"user": load_pair(out / USER.replace(":", "."))[0], A4: load_pair(out / A4)[0]}
     scenes = SceneShards(dataset_dir(tiny_zoo["root"], WorldConfig(), 0), "test")[:2]
@@ -86,12 +95,19 @@ def test_egos_are_scored_while_every_agent_runs_on_the_cavs(fitted):
 def test_variants_are_extra_stamp_rows_of_the_same_pass(fitted):
     setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
     same = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
-    res = evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,), settings=("non-collab", "STAMP"), variants={"again": same})
+    res = evaluate_hetero(
+        setting, fitted["scenes"], sigmas=(0.0,), settings=("non-collab", "STAMP"), variants={"again": same}
+    )
     block = res["sigma=0.0"]
     assert list(block) == ["non-collab", "STAMP", "STAMP (again)"]
     assert block["STAMP (again)"] == block["STAMP"]
     with pytest.raises(ValueError, match="variant 'x' has agents"):
-        evaluate_hetero(setting, fitted["scenes"], sigmas=(0.0,), variants={"x": HeteroSetting({A4: fitted["agents"][A4]}, {"all": {A4: fitted["pairs"][A4]}})})
+        evaluate_hetero(
+            setting,
+            fitted["scenes"],
+            sigmas=(0.0,),
+            variants={"x": HeteroSetting({A4: fitted["agents"][A4]}, {"all": {A4: fitted["pairs"][A4]}})},
+        )
 
 
 def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
@@ -105,14 +121,20 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
     engines = {}
     for name in fitted["agents"]:
         fit_dir = fitted["out"] / (USER.replace(":", ".") if name == "user" else name)
-        export_pack(fit_dir, tmp_path / name, group="all", name=f"all--{name}", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
-        engines[name] = Engine(accept_unsigned=True, freshness_s=None)  # the evaluation replays unsigned messages stamped 0.0
+        export_pack(
+            fit_dir, tmp_path / name, group="all", name=f"all--{name}", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"]
+        )
+        engines[name] = Engine(
+            accept_unsigned=True, freshness_s=None
+        )  # the evaluation replays unsigned messages stamped 0.0
         engines[name].load(tmp_path / name)
     export_agent_pack(A4, tmp_path / "agent-A4", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
     engines[A4].load_agent(tmp_path / "agent-A4")  # the user's model keeps its own fusion in torch
     torch_setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
     runtime = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]}, engines=engines)
-    res = evaluate_hetero(torch_setting, fitted["scenes"], sigmas=(0.0, 0.4), settings=("STAMP",), variants={"onnxruntime": runtime})
+    res = evaluate_hetero(
+        torch_setting, fitted["scenes"], sigmas=(0.0, 0.4), settings=("STAMP",), variants={"onnxruntime": runtime}
+    )
     for sigma, block in res.items():
         for agent, metrics in block["STAMP"].items():
             for k, v in metrics.items():
@@ -120,9 +142,9 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
                 assert (v != v and w != w) or abs(v - w) <= 0.005, (sigma, agent, k, v, w)
     # the tiny models score ~0, so compare what the ego decodes from: the fused features of both paths
     from stamp_deploy.evaluate.hetero import assemble_runtime, fuse_decode_runtime
-    from stamp_deploy.models.runner import noisy_poses
     from stamp_deploy.geometry.pose import PoseNoise
     from stamp_deploy.models.agent import FeatureBatch
+    from stamp_deploy.models.runner import noisy_poses
     from stamp_deploy.world.loader import collate_scenes
 
     scene = fitted["scenes"][0]
@@ -148,8 +170,11 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
 
 
 def test_without_a_common_group_stamp_is_the_ego_alone(fitted):
-    apart = HeteroSetting(fitted["agents"], {"g1": {"user": fitted["pairs"]["user"]}, "g2": {A4: fitted["pairs"][A4]}},
-                          [Group("g1", "protocol", ("user",)), Group("g2", "protocol", (A4,))])
+    apart = HeteroSetting(
+        fitted["agents"],
+        {"g1": {"user": fitted["pairs"]["user"]}, "g2": {A4: fitted["pairs"][A4]}},
+        [Group("g1", "protocol", ("user",)), Group("g2", "protocol", (A4,))],
+    )
     res = evaluate_hetero(apart, fitted["scenes"], sigmas=(0.0,))
     assert res["sigma=0.0"]["STAMP"] == res["sigma=0.0"]["non-collab"]
     with pytest.raises(ValueError, match="no adapter/reverter pair for member"):
@@ -169,7 +194,9 @@ def test_admission_decides_from_fit_json_and_says_why(fitted, tmp_path):
     with pytest.raises(ValueError, match="unknown admission criteria"):
         GroupRule("g", "protocol", {"min_vibes": 1})
     f = tmp_path / "groups.json"
-    f.write_text(json.dumps({"groups": [{"name": "g", "protocol": "protocol", "candidates": {A4: str(fitted["out"] / A4)}}]}))
+    f.write_text(
+        json.dumps({"groups": [{"name": "g", "protocol": "protocol", "candidates": {A4: str(fitted["out"] / A4)}}]})
+    )
     gf = load_groups(f)
     assert gf.rules[0].name == "g" and gf.candidates["g"][A4].exists()
     f.write_text("{}")
@@ -181,21 +208,39 @@ def test_groups_file_forms_and_default_fit_folders(tmp_path):
     from stamp_deploy.cfa.job import default_fit_dir
 
     f = tmp_path / "g.json"
-    f.write_text(json.dumps({"groups": [
-        {"name": "core", "protocol": "protocol", "candidates": [A4, USER]},
-        {"name": "c16", "protocol": "protocol-c16", "candidates": {A4: "fits/a4"}},
-    ]}))
+    f.write_text(
+        json.dumps(
+            {
+                "groups": [
+                    {"name": "core", "protocol": "protocol", "candidates": [A4, USER]},
+                    {"name": "c16", "protocol": "protocol-c16", "candidates": {A4: "fits/a4"}},
+                ]
+            }
+        )
+    )
     gf = load_groups(f)
-    assert gf.candidates["core"] == {A4: Path("exports/fits/protocol") / A4, USER: Path("exports/fits/protocol/tests.test_agent_models.make_user_model")}
+    assert gf.candidates["core"] == {
+        A4: Path("exports/fits/protocol") / A4,
+        USER: Path("exports/fits/protocol/tests.test_agent_models.make_user_model"),
+    }
     assert gf.candidates["c16"] == {A4: tmp_path / "fits/a4"}
     assert default_fit_dir(A4, "protocol", FitRecipe(loss="feature")) == Path("exports/fits/protocol-feature") / A4
-    assert default_fit_dir(A4, "protocol-c16", FitRecipe(kind="conv1x1")) == Path("exports/fits/protocol-c16-conv1x1") / A4
+    assert (
+        default_fit_dir(A4, "protocol-c16", FitRecipe(kind="conv1x1")) == Path("exports/fits/protocol-c16-conv1x1") / A4
+    )
     assert default_fit_dir(A4, "protocol", FitRecipe(epochs=1, lr=0.1)) == Path("exports/fits/protocol") / A4
-    assert (default_fit_dir(A4, "protocol", FitRecipe(hidden=32, blocks=1, revert_context="ego"))
-            == Path("exports/fits/protocol-h32-b1-ego") / A4)
-    reverter_by_decision = FitRecipe(revert_context="ego", weights=parse_weights(["feature_revert=0", "feature_cycle=0"]))
+    assert (
+        default_fit_dir(A4, "protocol", FitRecipe(hidden=32, blocks=1, revert_context="ego"))
+        == Path("exports/fits/protocol-h32-b1-ego") / A4
+    )
+    reverter_by_decision = FitRecipe(
+        revert_context="ego", weights=parse_weights(["feature_revert=0", "feature_cycle=0"])
+    )
     assert default_fit_dir(A4, "protocol", reverter_by_decision) == Path("exports/fits/protocol-ego-fr0-fc0") / A4
-    assert default_fit_dir(A4, "protocol", FitRecipe(weights=parse_weights(["decision_adapt=0.5"]))) == Path("exports/fits/protocol") / A4
+    assert (
+        default_fit_dir(A4, "protocol", FitRecipe(weights=parse_weights(["decision_adapt=0.5"])))
+        == Path("exports/fits/protocol") / A4
+    )
     f.write_text(json.dumps({"groups": [{"name": "x", "protocol": "protocol", "candidates": 3}]}))
     with pytest.raises(ValueError, match=r"groups\[0\]: candidates must map agent -> fit folder, or list agent names"):
         load_groups(f)
@@ -203,11 +248,21 @@ def test_groups_file_forms_and_default_fit_folders(tmp_path):
 
 def test_group_admit_cli(fitted, tiny_zoo, tmp_path):
     f = tmp_path / "groups.json"
-    f.write_text(json.dumps({"groups": [
-        {"name": "open", "protocol": "protocol", "candidates": {A4: str(fitted["out"] / A4)}},
-        {"name": "strict", "protocol": "protocol", "admission": {"min_protocol_metric": 1.01},
-         "candidates": {A4: str(fitted["out"] / A4)}},
-    ]}))
+    f.write_text(
+        json.dumps(
+            {
+                "groups": [
+                    {"name": "open", "protocol": "protocol", "candidates": {A4: str(fitted["out"] / A4)}},
+                    {
+                        "name": "strict",
+                        "protocol": "protocol",
+                        "admission": {"min_protocol_metric": 1.01},
+                        "candidates": {A4: str(fitted["out"] / A4)},
+                    },
+                ]
+            }
+        )
+    )
     stamp = str(Path(sys.executable).with_name("stamp"))
     env = {**os.environ, "STAMP_ZOO": str(tiny_zoo["zoo"]), "COLUMNS": "200"}
     r = subprocess.run([stamp, "group", "admit", str(f), "--json"], capture_output=True, text=True, env=env)
@@ -251,17 +306,65 @@ def test_a_model_defined_in_a_test_is_fitted_and_evaluated_through_the_commands(
     common = ["--root", str(tiny_zoo["root"])]
     fits = tmp_path / "fits"
     for ref in ("my_agent:make", A4):
-        r = subprocess.run([stamp, "fit-adapter", ref, "--protocol", "protocol", "--out", str(fits / ref.replace(":", ".")),
-                            "--epochs", "1", "--hidden", "16", "--blocks", "1", "--train-samples", "4", "--val-samples", "2",
-                            "--cache", str(tmp_path / "cache"), *common], capture_output=True, text=True, env=env, cwd=tmp_path)
+        r = subprocess.run(
+            [
+                stamp,
+                "fit-adapter",
+                ref,
+                "--protocol",
+                "protocol",
+                "--out",
+                str(fits / ref.replace(":", ".")),
+                "--epochs",
+                "1",
+                "--hidden",
+                "16",
+                "--blocks",
+                "1",
+                "--train-samples",
+                "4",
+                "--val-samples",
+                "2",
+                "--cache",
+                str(tmp_path / "cache"),
+                *common,
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+        )
         assert r.returncode == 0, r.stdout + r.stderr
     fit = json.loads((fits / "my_agent.make" / "fit.json").read_text())
     assert fit["agent"]["feature_spec"]["channels"] == 24 and fit["agent"]["feature_spec"]["height"] == 40
     assert fit["pair"]["local"]["height"] == 40 and fit["pair"]["protocol"]["height"] == 64
     out = tmp_path / "hetero.json"
-    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", "my_agent:make", "--agent", A4,
-                        "--samples", "2", "--noise", "0", "--json", str(out), "--markdown", str(tmp_path / "t.md"), *common],
-                       capture_output=True, text=True, env=env, cwd=tmp_path)
+    r = subprocess.run(
+        [
+            stamp,
+            "eval",
+            "hetero",
+            "--fits",
+            str(fits),
+            "--agent",
+            "my_agent:make",
+            "--agent",
+            A4,
+            "--samples",
+            "2",
+            "--noise",
+            "0",
+            "--json",
+            str(out),
+            "--markdown",
+            str(tmp_path / "t.md"),
+            *common,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     res = json.loads(out.read_text())
     assert res["main_metrics"] == {"my_agent:make": "ap@0.5", A4: "iou/vehicle"}
@@ -271,16 +374,69 @@ def test_a_model_defined_in_a_test_is_fitted_and_evaluated_through_the_commands(
         assert 0.0 <= block[st][A4]["iou/vehicle"] <= 1.0
         assert block[st]["my_agent:make"]["num_gt"] == block["non-collab"]["my_agent:make"]["num_gt"]
     assert "my_agent:make (ap@0.5)" in (tmp_path / "t.md").read_text()
-    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", "my_agent:make", "--agent", A4, "--ego", A4,
-                        "--samples", "2", "--noise", "0", "--json", str(out), *common], capture_output=True, text=True, env=env, cwd=tmp_path)
+    r = subprocess.run(
+        [
+            stamp,
+            "eval",
+            "hetero",
+            "--fits",
+            str(fits),
+            "--agent",
+            "my_agent:make",
+            "--agent",
+            A4,
+            "--ego",
+            A4,
+            "--samples",
+            "2",
+            "--noise",
+            "0",
+            "--json",
+            str(out),
+            *common,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     only = json.loads(out.read_text())
-    assert only["main_metrics"] == {A4: "iou/vehicle"} and only["results"]["sigma=0.0"]["STAMP"] == {A4: block["STAMP"][A4]}
-    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", A4, "--samples", "2", *common],
-                       capture_output=True, text=True, env=env, cwd=tmp_path)
-    assert r.returncode == 2 and "needs at least two agents" in r.stdout + r.stderr and "Traceback" not in r.stdout + r.stderr
-    r = subprocess.run([stamp, "eval", "hetero", "--fits", str(fits), "--agent", "my_agent:make", "--agent", A4, "--ego", "nobody",
-                        *common], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert only["main_metrics"] == {A4: "iou/vehicle"} and only["results"]["sigma=0.0"]["STAMP"] == {
+        A4: block["STAMP"][A4]
+    }
+    r = subprocess.run(
+        [stamp, "eval", "hetero", "--fits", str(fits), "--agent", A4, "--samples", "2", *common],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert (
+        r.returncode == 2
+        and "needs at least two agents" in r.stdout + r.stderr
+        and "Traceback" not in r.stdout + r.stderr
+    )
+    r = subprocess.run(
+        [
+            stamp,
+            "eval",
+            "hetero",
+            "--fits",
+            str(fits),
+            "--agent",
+            "my_agent:make",
+            "--agent",
+            A4,
+            "--ego",
+            "nobody",
+            *common,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
     assert r.returncode == 2 and "--ego 'nobody' is not one of the agents" in r.stdout + r.stderr
 
 

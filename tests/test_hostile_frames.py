@@ -41,8 +41,16 @@ EGO = [0.0] * 6
 POSE = (4.0, -2.0, 0.0, 0.0, 30.0, 0.0)
 # g1's pack has a guard that passes any plausible feature (its tests still run), g2's pack has none
 LENIENT = GuardProfile(spread=[0.0] * PROTO.channels, gain_range=[-9.0, 9.0], min_smoothness=-1.0, min_agreement=-1.0)
-MEMBERS = {"cav-1": "g1", "cav-2": "g1", "cav-3": "g2", "cav-4": "g2",  # the good senders
-           "cav-h1": "g1", "cav-h2": "g2", "cav-h3": "g1", "cav-h4": "g2"}  # members that send hostile traffic
+MEMBERS = {
+    "cav-1": "g1",
+    "cav-2": "g1",
+    "cav-3": "g2",
+    "cav-4": "g2",  # the good senders
+    "cav-h1": "g1",
+    "cav-h2": "g2",
+    "cav-h3": "g1",
+    "cav-h4": "g2",
+}  # members that send hostile traffic
 
 
 def _key() -> ec.EllipticCurvePrivateKey:
@@ -50,8 +58,9 @@ def _key() -> ec.EllipticCurvePrivateKey:
 
 
 def _public_pem(key, path):
-    path.write_bytes(key.public_key().public_bytes(serialization.Encoding.PEM,
-                                                   serialization.PublicFormat.SubjectPublicKeyInfo))
+    path.write_bytes(
+        key.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    )
     return path
 
 
@@ -70,12 +79,24 @@ def world(tmp_path_factory):
 
     def identity(member, group=None, authority=None, name=None) -> Identity:
         group = group or MEMBERS[member]
-        cred = issue_credential(authorities[authority or group], keys[member].public_key(), name or member, group,
-                                *PROTOCOL, NOW - DAY, NOW + DAY, model="random")
+        cred = issue_credential(
+            authorities[authority or group],
+            keys[member].public_key(),
+            name or member,
+            group,
+            *PROTOCOL,
+            NOW - DAY,
+            NOW + DAY,
+            model="random",
+        )
         return Identity(keys[member], cred)
 
-    return {"packs": packs, "identities": {m: identity(m) for m in MEMBERS}, "identity": identity,
-            "authority_pubs": {g: _public_pem(authorities[g], base / f"{g}.pub") for g in ("g1", "g2")}}
+    return {
+        "packs": packs,
+        "identities": {m: identity(m) for m in MEMBERS},
+        "identity": identity,
+        "authority_pubs": {g: _public_pem(authorities[g], base / f"{g}.pub") for g in ("g1", "g2")},
+    }
 
 
 def _receiver(world, limits: Limits | None = None) -> Engine:
@@ -125,8 +146,11 @@ def _verdicts(reception) -> list[tuple[int, bool, str]]:
 
 
 def test_a_finite_but_huge_pose_is_refused_and_the_frame_keeps_its_good_messages(world):
-    good = [_signed(world, "cav-1", NOW - 0.01, seed=1), _signed(world, "cav-3", NOW - 0.02, seed=3),
-            _signed(world, "cav-2", NOW - 0.03, seed=2)]
+    good = [
+        _signed(world, "cav-1", NOW - 0.01, seed=1),
+        _signed(world, "cav-3", NOW - 0.02, seed=3),
+        _signed(world, "cav-2", NOW - 0.03, seed=2),
+    ]
     hostile = [  # each from a member of a group this vehicle is in, signed: only its pose is wrong
         (_signed(world, "cav-h1", NOW - 0.01, pose=(1e40, 0.0, 0.0, 0.0, 0.0, 0.0)), "a coordinate beyond 1e+07 m"),
         (_signed(world, "cav-h2", NOW - 0.01, pose=(1e7, 0.0, 0.0, 0.0, 0.0, 0.0)), "1e+07 m from the ego, beyond"),
@@ -141,9 +165,16 @@ def test_a_finite_but_huge_pose_is_refused_and_the_frame_keeps_its_good_messages
         warnings.simplefilter("error")  # not even an overflow warning: the pose is judged before any arithmetic
         r = _receiver(world).receive(frame, EGO)
     assert r.accepted == [1, 3, 5] and np.array_equal(r.features, alone.features)
-    assert _verdicts(r) == [(0, False, "out-of-range"), (1, True, "accepted"), (2, False, "out-of-range"),
-                            (3, True, "accepted"), (4, False, "out-of-range"), (5, True, "accepted"),
-                            (6, False, "out-of-range"), (7, False, "out-of-range")]
+    assert _verdicts(r) == [
+        (0, False, "out-of-range"),
+        (1, True, "accepted"),
+        (2, False, "out-of-range"),
+        (3, True, "accepted"),
+        (4, False, "out-of-range"),
+        (5, True, "accepted"),
+        (6, False, "out-of-range"),
+        (7, False, "out-of-range"),
+    ]
     for v, (_, words) in zip([r.verdicts[i] for i in (0, 2, 4, 6, 7)], hostile):
         assert words in v.text and v.sender.startswith("cav-h"), v.text
 
@@ -155,8 +186,12 @@ def test_a_message_refused_in_a_frame_is_no_replay_in_the_next_one(world):
     huge = _signed(world, "cav-h1", NOW - 0.01, pose=(0.0, -1e41, 0.0, 0.0, 0.0, 0.0))
     engine = _receiver(world, Limits(max_senders=2))
     first = engine.receive([huge, *good], EGO)
-    assert _verdicts(first) == [(0, False, "out-of-range"), (1, True, "accepted"), (2, True, "accepted"),
-                                (3, False, "over-capacity")]
+    assert _verdicts(first) == [
+        (0, False, "out-of-range"),
+        (1, True, "accepted"),
+        (2, True, "accepted"),
+        (3, False, "over-capacity"),
+    ]
     again = engine.receive([good[2], huge, good[0]], EGO)
     assert _verdicts(again) == [(0, True, "accepted"), (1, False, "out-of-range"), (2, False, "replayed")]
     assert np.array_equal(again.features, _receiver(world).receive([good[2]], EGO).features)
@@ -193,8 +228,10 @@ def test_a_member_flooding_a_frame_gets_one_message_reverted(world):
     m = limits.max_messages
     assert r.accepted == [0, n] and r.features.shape[0] == 2
     assert [v.reason for v in r.verdicts[1 : m - 1]] == ["superseded"] * (m - 2)
-    assert all(v.reason == "over-capacity" and "Limits.max_messages" in v.text and v.sender is None
-               for v in r.verdicts[m - 1 : n])
+    assert all(
+        v.reason == "over-capacity" and "Limits.max_messages" in v.text and v.sender is None
+        for v in r.verdicts[m - 1 : n]
+    )
     assert len(r.verdicts) == n + 1
 
 
@@ -214,8 +251,9 @@ def _huge_grid(world, sender="cav-1", ts=NOW - 0.01) -> tuple[bytes, int]:
     """A tiny sparse message of one cell declaring a 4 x 2048 x 2048 float32 grid (64 MiB decoded: the most a
     reader's payload bound admits), signed by a member: the bytes and the decoded size."""
     grid = [1, PROTO.channels, 2048, 2048]
-    wire = encode(Message(*PROTOCOL, MEMBERS[sender], sender, ts, POSE, _feature(0, dtype=np.float32)), "sparse-fp32",
-                  cells=[0])
+    wire = encode(
+        Message(*PROTOCOL, MEMBERS[sender], sender, ts, POSE, _feature(0, dtype=np.float32)), "sparse-fp32", cells=[0]
+    )
     values = PROTO.channels * 4  # bytes of the one cell's values, then its index
 
     def edit(header):
@@ -295,8 +333,12 @@ def test_a_payload_that_reverts_to_non_finite_features_is_refused_and_the_scene_
     bad = [_signed(world, m, NOW - 0.01, feature=b, codec="fp32") for m, b in bombs.items()]
     engine.load_agent(agent_pack)
     r = engine.receive([good[0], bad[0], good[1], bad[1]], EGO)
-    assert _verdicts(r) == [(0, True, "accepted"), (1, False, "bad-feature"), (2, True, "accepted"),
-                            (3, False, "bad-feature")]
+    assert _verdicts(r) == [
+        (0, True, "accepted"),
+        (1, False, "bad-feature"),
+        (2, True, "accepted"),
+        (3, False, "bad-feature"),
+    ]
     assert all("not finite or beyond" in r.verdicts[i].text for i in (1, 3))
     assert np.isfinite(r.features).all()
     assert np.array_equal(r.features, _receiver(world).receive(good, EGO).features)
@@ -374,10 +416,12 @@ def _failing_adapter(manifest: dict) -> bytes:
         helper.make_node("Add", ["pooled", "bias"], [out["name"]]),
     ]
     nodes[0].input[0] = nodes[2].input[0] = inp["name"]
-    inits = [helper.make_tensor("starts", TensorProto.INT64, [1], [0]),
-             helper.make_tensor("ends", TensorProto.INT64, [1], [c_out]),
-             helper.make_tensor("axes", TensorProto.INT64, [1], [1]),
-             helper.make_tensor("table", TensorProto.FLOAT, [1], [0.0])]
+    inits = [
+        helper.make_tensor("starts", TensorProto.INT64, [1], [0]),
+        helper.make_tensor("ends", TensorProto.INT64, [1], [c_out]),
+        helper.make_tensor("axes", TensorProto.INT64, [1], [1]),
+        helper.make_tensor("table", TensorProto.FLOAT, [1], [0.0]),
+    ]
     io = [helper.make_tensor_value_info(t["name"], TensorProto.FLOAT, dims(t["shape"])) for t in (inp, out)]
     graph = helper.make_graph(nodes, "adapter", io[:1], io[1:], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", entry["opset"])])
@@ -407,10 +451,20 @@ def test_an_onnxruntime_failure_at_run_time_is_an_engine_error(world, tmp_path):
 
 GOOD = ("cav-1", "cav-2", "cav-3", "cav-4")  # distinct members of g1 and g2
 HOSTILE_KINDS = ("huge-pose", "bit-flip", "non-member", "oversized", "wrong-shape", "older")
-HOSTILE_REASONS = {"huge-pose": "out-of-range", "bit-flip": "bad-signature", "non-member": "non-member",
-                   "oversized": "too-large", "wrong-shape": "wrong-shape", "older": "superseded"}
-HUGE_POSES = ((1e40, 0.0, 0.0, 0.0, 0.0, 0.0), (0.0, -1e41, 0.0, 0.0, 0.0, 0.0), (1e7, 0.0, 0.0, 0.0, 0.0, 0.0),
-              (1.0, 2.0, 0.0, 0.0, 1e30, 0.0))
+HOSTILE_REASONS = {
+    "huge-pose": "out-of-range",
+    "bit-flip": "bad-signature",
+    "non-member": "non-member",
+    "oversized": "too-large",
+    "wrong-shape": "wrong-shape",
+    "older": "superseded",
+}
+HUGE_POSES = (
+    (1e40, 0.0, 0.0, 0.0, 0.0, 0.0),
+    (0.0, -1e41, 0.0, 0.0, 0.0, 0.0),
+    (1e7, 0.0, 0.0, 0.0, 0.0, 0.0),
+    (1.0, 2.0, 0.0, 0.0, 1e30, 0.0),
+)
 T1, T2 = NOW - 0.1, NOW - 0.02  # the good messages' timestamps in the first frame and in the retry
 
 
@@ -419,10 +473,15 @@ def hostile_frames(draw):
     """(good senders, hostile messages as (kind, sender, step), the order of the whole frame)."""
     good = draw(st.lists(st.sampled_from(GOOD), min_size=1, max_size=len(GOOD), unique=True))
     senders = (*GOOD, "cav-h1", "cav-h2")  # a hostile message may claim to be from a good sender, in the frame or not
-    hostile = draw(st.lists(st.tuples(st.sampled_from(HOSTILE_KINDS), st.integers(0, len(senders) - 1),
-                                      st.integers(1, 5)), max_size=20))
-    hostile = [(k, good[i % len(good)] if k == "older" else senders[i], step)  # an older one: of a good sender's
-               for k, i, step in hostile]
+    hostile = draw(
+        st.lists(
+            st.tuples(st.sampled_from(HOSTILE_KINDS), st.integers(0, len(senders) - 1), st.integers(1, 5)), max_size=20
+        )
+    )
+    hostile = [
+        (k, good[i % len(good)] if k == "older" else senders[i], step)  # an older one: of a good sender's
+        for k, i, step in hostile
+    ]
     order = draw(st.permutations(range(len(good) + len(hostile))))
     return good, hostile, order
 

@@ -2,6 +2,7 @@
 verified by the downstream task metric rather than elementwise."""
 
 import json
+
 import numpy as np
 import onnx
 import pytest
@@ -22,7 +23,14 @@ def pack8(tiny_fit, tiny_zoo, tmp_path_factory):
 
 def test_int8_twins_are_intact_quantized_and_recorded(pack8):
     m = require_intact(pack8)  # the integrity checks of every pack: default domain only, graphs match the manifest
-    assert set(m.models) == {"adapter", "reverter", "reverter_warp", "adapter.int8", "reverter.int8", "reverter_warp.int8"}
+    assert set(m.models) == {
+        "adapter",
+        "reverter",
+        "reverter_warp",
+        "adapter.int8",
+        "reverter.int8",
+        "reverter_warp.int8",
+    }
     for role in ("adapter", "reverter"):
         e32, e8 = m.models[role], m.models[f"{role}.int8"]
         assert e8.precision == "int8-qdq" and e8.file == f"{role}.int8.onnx" and e8.opset == e32.opset
@@ -34,7 +42,9 @@ def test_int8_twins_are_intact_quantized_and_recorded(pack8):
         assert {o.domain for o in g.opset_import} <= {"", "ai.onnx"}
         conv_weights = [t for t in g.graph.initializer if t.data_type == onnx.TensorProto.INT8]
         assert conv_weights, "weights stored as int8"
-        dq_axes = [a.i for n in g.graph.node if n.op_type == "DequantizeLinear" for a in n.attribute if a.name == "axis"]
+        dq_axes = [
+            a.i for n in g.graph.node if n.op_type == "DequantizeLinear" for a in n.attribute if a.name == "axis"
+        ]
         assert dq_axes, "per-channel weight scales"
     info = m.int8
     assert info["format"] == "QDQ" and info["calibration_data"] == {"split": "train", "scenes": 3}
@@ -47,7 +57,10 @@ def test_engine_runs_the_int8_twins(pack8, tmp_path):
 
     from safetensors.numpy import load_file
 
-    e8, e32 = Engine(precision="int8", accept_unsigned=True, freshness_s=None, guard=False), Engine()  # a lab: an unsigned random map stamped 0.0
+    e8, e32 = (
+        Engine(precision="int8", accept_unsigned=True, freshness_s=None, guard=False),
+        Engine(),
+    )  # a lab: an unsigned random map stamped 0.0
     e8.load(pack8), e32.load(pack8)
     name = e8.for_group("protocol").name
     golden = load_file(str(pack8 / "golden.safetensors"))
@@ -86,8 +99,11 @@ def test_the_engine_checks_int8_twins_on_the_cpu_that_loads_them(pack8, tmp_path
     m = json.loads((strict / "manifest.json").read_text())
     m["int8"]["golden_check"]["load_tolerance"]["reverter.int8"] = 1e-9
     (strict / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(PackError, match=r"int8 twins refused on this CPU: reverter.int8 error [0-9.e-]+ of the largest "
-                                        r"output > 1e-09 \(measured on .*core"):
+    with pytest.raises(
+        PackError,
+        match=r"int8 twins refused on this CPU: reverter.int8 error [0-9.e-]+ of the largest "
+        r"output > 1e-09 \(measured on .*core",
+    ):
         Engine(precision="int8").load(strict)
     pack = Engine(precision="int8", int8_fallback="fp32").load(strict)
     assert pack.fallback.startswith("int8 twins refused on this CPU, running fp32: reverter.int8 error")
@@ -110,7 +126,9 @@ def test_verify_judges_int8_by_the_task_metric_and_reports_elementwise_too(pack8
     assert report["ok"]
     for key in ("adapter.int8", "reverter.int8", "reverter_warp.int8"):
         r = report["models"][key]
-        assert "task metric" in r["tolerance"] and all(d["ok"] is None and d["max_abs"] >= 0 for d in r["checks"].values())
+        assert "task metric" in r["tolerance"] and all(
+            d["ok"] is None and d["max_abs"] >= 0 for d in r["checks"].values()
+        )
     t = int8_task_report(pack8, m, scenes=2, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
     assert t["ok"] and t["scenes"] == 2 and t["tolerance"] == 0.01
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
@@ -121,7 +139,9 @@ def test_verify_judges_int8_by_the_task_metric_and_reports_elementwise_too(pack8
     rep = json.loads(r.stdout)
     assert rep["ok"] and rep["int8_task_metric"]["ok"] and rep["parity"]["models"]["adapter.int8"]["checks"]
     r = CliRunner().invoke(app, args)
-    assert r.exit_code == 0 and "int8 task metric on 2 test scenes" in r.output and "info adapter.int8" in r.output, r.output
+    assert r.exit_code == 0 and "int8 task metric on 2 test scenes" in r.output and "info adapter.int8" in r.output, (
+        r.output
+    )
 
 
 # --------------------------------------------------------------------------- the bandwidth bench (over the same pack)
@@ -150,10 +170,20 @@ def test_bandwidth_bench_on_a_tiny_zoo(pack8, tiny_fit, tiny_zoo, tmp_path, monk
     for name in (A4, TWIN):  # the same fitted pair and pack serve both types (packs current: no export)
         shutil.copytree(tiny_fit, tmp_path / "fits" / "protocol" / fit_dir_name(name))
         shutil.copytree(pack8, tmp_path / "packs" / default_pack_name(name, "protocol"))
-    rows = [RowSpec("protocol", "fp32"), RowSpec("protocol", "int8"), RowSpec("protocol", "sparse-int8", 250.0),
-            RowSpec("protocol", "sparse-fp16", 31.25), RowSpec("protocol", "fp32", precision="int8")]
-    kw = dict(agents=[A4, TWIN], fits_root=tmp_path / "fits", packs_root=tmp_path / "packs", int8_packs_root=tmp_path / "packs",
-              root=tiny_zoo["root"])
+    rows = [
+        RowSpec("protocol", "fp32"),
+        RowSpec("protocol", "int8"),
+        RowSpec("protocol", "sparse-int8", 250.0),
+        RowSpec("protocol", "sparse-fp16", 31.25),
+        RowSpec("protocol", "fp32", precision="int8"),
+    ]
+    kw = dict(
+        agents=[A4, TWIN],
+        fits_root=tmp_path / "fits",
+        packs_root=tmp_path / "packs",
+        int8_packs_root=tmp_path / "packs",
+        root=tiny_zoo["root"],
+    )
     r = bandwidth_bench(scenes=2, rows=rows, **kw)
     labels = [row["label"] for row in r["rows"]]
     assert labels == ["non-collab", "fp32", "int8", "sparse-int8 @250 KB", "sparse-fp16 @31.25 KB", "int8 packs, fp32"]
@@ -165,7 +195,10 @@ def test_bandwidth_bench_on_a_tiny_zoo(pack8, tiny_fit, tiny_zoo, tmp_path, monk
         assert row["budget_bytes_zoo"] == int(kb * 1000 / 4) and row["bytes_zoo_max"] <= row["budget_bytes_zoo"]
         assert row["bytes_paper_max"] <= kb * 1000 and 0 < row["density_mean"] < 1
     assert set(by["int8"]["delta_vs_fp32"]) == {A4, TWIN} and r["zoo_shape"] == [1, 64, 64, 64]
-    assert by["int8 packs, fp32"]["precision"] == "int8" and by["int8 packs, fp32"]["bytes_paper_max"] == by["fp32"]["bytes_paper_max"]
+    assert (
+        by["int8 packs, fp32"]["precision"] == "int8"
+        and by["int8 packs, fp32"]["bytes_paper_max"] == by["fp32"]["bytes_paper_max"]
+    )
     png = bandwidth_plot(r, tmp_path / "curve.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="first row must be the reference"):

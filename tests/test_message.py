@@ -390,7 +390,9 @@ def test_short_payload():
 
 
 @pytest.mark.parametrize("dtype", ["float16", "float32"])
-@pytest.mark.parametrize("value, match", [(np.nan, "1 NaN, 0 inf"), (np.inf, "0 NaN, 1 inf"), (-np.inf, "0 NaN, 1 inf")])
+@pytest.mark.parametrize(
+    "value, match", [(np.nan, "1 NaN, 0 inf"), (np.inf, "0 NaN, 1 inf"), (-np.inf, "0 NaN, 1 inf")]
+)
 def test_non_finite_values_in_data(dtype, value, match):
     header, payload = split(encode(make_message(dtype)))
     values = np.frombuffer(payload, np.dtype(dtype).newbyteorder("<")).copy()
@@ -419,9 +421,7 @@ def test_bad_arguments_are_programming_errors():
         decode(VALID16, max_payload=1.5)
 
 
-@pytest.mark.parametrize(
-    "data", [None, 17, "a string", [1, 2, 3], memoryview(np.zeros(64, np.uint8))[::2]], ids=repr
-)
+@pytest.mark.parametrize("data", [None, 17, "a string", [1, 2, 3], memoryview(np.zeros(64, np.uint8))[::2]], ids=repr)
 def test_non_bytes_input(data):
     with pytest.raises(MessageError, match="bytes-like"):
         decode(data)
@@ -476,7 +476,9 @@ JSON = st.recursive(
     lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=12), children, max_size=5),
     max_leaves=20,
 )
-HEADER_PATHS = [[META], [BEV]] + [[META, k] for k in split(VALID16)[0][META]] + [[BEV, k] for k in split(VALID16)[0][BEV]]
+HEADER_PATHS = (
+    [[META], [BEV]] + [[META, k] for k in split(VALID16)[0][META]] + [[BEV, k] for k in split(VALID16)[0][BEV]]
+)
 
 
 @settings(max_examples=1000, deadline=None)

@@ -195,8 +195,9 @@ def test_general_vehicle_box_and_dotless_floats(written):
     doc = load(path)
     for key in [k for k in doc if k.startswith("stamp_")]:
         del doc[key]
-    doc["vehicles"] = {5: {"location": [10.0, 0.0, 0.0], "center": [1.0, 0.0, 0.5], "angle": [0, 90, 0],
-                           "extent": [2.0, 1.0, 0.5]}}
+    doc["vehicles"] = {
+        5: {"location": [10.0, 0.0, 0.0], "center": [1.0, 0.0, 0.5], "angle": [0, 90, 0], "extent": [2.0, 1.0, 0.5]}
+    }
     doc["lidar_pose"][0] = "SENTINEL"
     dump(path, doc)
     path.write_text(path.read_text().replace("SENTINEL", "1e-05"))  # YAML 1.1 would read this as a string
@@ -212,14 +213,34 @@ def test_general_vehicle_box_and_dotless_floats(written):
 # ------------------------------------------------------------------ a folder written by hand, as the format documents it
 
 HAND_VEHICLES = {  # id -> OPV2V entry: location (the actor), center (box centre offset), angle [roll, yaw, pitch], extent
-    641: {"location": [10.0, -3.0, 0.02], "center": [0.25, 0.0, 0.72], "angle": [0.0, 30.0, 0.0],
-          "extent": [2.3, 1.0, 0.75], "speed": 21.3},
-    650: {"location": [-20.0, 5.0, 0.0], "center": [-0.1, 0.05, 0.8], "angle": [0.0, -120.0, 0.0],
-          "extent": [2.5, 1.05, 0.8], "speed": 0.0},
-    12: {"location": [4.0, 18.0, 0.1], "center": [0.4, -0.2, 0.7], "angle": [0.0, 97.0, 0.0],
-         "extent": [2.0, 0.9, 0.7], "speed": 8.0},
-    77: {"location": [30.0, 2.0, 1.0], "center": [0.3, 0.0, 0.75], "angle": [1.5, 170.0, -2.0],
-         "extent": [2.2, 1.0, 0.75], "speed": 12.5},
+    641: {
+        "location": [10.0, -3.0, 0.02],
+        "center": [0.25, 0.0, 0.72],
+        "angle": [0.0, 30.0, 0.0],
+        "extent": [2.3, 1.0, 0.75],
+        "speed": 21.3,
+    },
+    650: {
+        "location": [-20.0, 5.0, 0.0],
+        "center": [-0.1, 0.05, 0.8],
+        "angle": [0.0, -120.0, 0.0],
+        "extent": [2.5, 1.05, 0.8],
+        "speed": 0.0,
+    },
+    12: {
+        "location": [4.0, 18.0, 0.1],
+        "center": [0.4, -0.2, 0.7],
+        "angle": [0.0, 97.0, 0.0],
+        "extent": [2.0, 0.9, 0.7],
+        "speed": 8.0,
+    },
+    77: {
+        "location": [30.0, 2.0, 1.0],
+        "center": [0.3, 0.0, 0.75],
+        "angle": [1.5, 170.0, -2.0],
+        "extent": [2.2, 1.0, 0.75],
+        "speed": 12.5,
+    },
 }
 HAND_POSES = {641: [10.0, -3.0, 1.9, 0.0, 30.0, 0.0], 650: [-20.0, 5.0, 1.95, 0.1, -120.0, -0.3]}
 HAND_ENCODINGS = {641: Encoding.BINARY, 650: Encoding.BINARY_COMPRESSED}
@@ -230,8 +251,11 @@ def _hand_camera(c: int, pose: list) -> dict:
     extrinsic = np.eye(4)
     extrinsic[:3, :3] = rz(yaw)  # UE4 camera axes (x forward) turned by the camera's yaw
     extrinsic[:3, 3] = rz(yaw) @ [0.6, 0.0, -0.2]
-    return {"cords": [pose[0], pose[1], pose[2] - 0.2, 0.0, pose[4] + yaw, 0.0], "extrinsic": extrinsic.tolist(),
-            "intrinsic": [[40.0, 0.0, 16.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]]}
+    return {
+        "cords": [pose[0], pose[1], pose[2] - 0.2, 0.0, pose[4] + yaw, 0.0],
+        "extrinsic": extrinsic.tolist(),
+        "intrinsic": [[40.0, 0.0, 16.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]],
+    }
 
 
 def _write_hand_folder(root: Path) -> dict[int, np.ndarray]:
@@ -242,8 +266,13 @@ def _write_hand_folder(root: Path) -> dict[int, np.ndarray]:
         agent_dir = root / "test" / "2021_08_18_19_48_05" / str(aid)
         agent_dir.mkdir(parents=True)
         doc = {f"camera{c}": _hand_camera(c, pose) for c in range(4)}
-        doc.update(ego_speed=18.6, lidar_pose=pose, predicted_ego_pos=pose, true_ego_pos=pose,
-                   vehicles={vid: v for vid, v in HAND_VEHICLES.items() if vid != aid})
+        doc.update(
+            ego_speed=18.6,
+            lidar_pose=pose,
+            predicted_ego_pos=pose,
+            true_ego_pos=pose,
+            vehicles={vid: v for vid, v in HAND_VEHICLES.items() if vid != aid},
+        )
         (agent_dir / f"{TS}.yaml").write_text(yaml.safe_dump(doc))
         clouds[aid] = rng.uniform(-40, 40, size=(500, 4)).astype(np.float32)
         clouds[aid][:, 2] = rng.uniform(10, 20, 500)  # above every box: no LiDAR hits
@@ -291,10 +320,12 @@ def test_hand_written_folder_boxes_by_the_fields_convention(tmp_path):
 
 def test_center_convention_is_checked(tmp_path, written):
     root, scene, scen = written
-    for call in (lambda c: read_scene(root, "train", "000007", TS, center_convention=c),
-                 lambda c: OPV2VDataset(root, "train", center_convention=c),
-                 lambda c: write_scene(scene, tmp_path / "w", "train", center_convention=c),
-                 lambda c: write_split([scene], tmp_path / "w", "train", center_convention=c)):
+    for call in (
+        lambda c: read_scene(root, "train", "000007", TS, center_convention=c),
+        lambda c: OPV2VDataset(root, "train", center_convention=c),
+        lambda c: write_scene(scene, tmp_path / "w", "train", center_convention=c),
+        lambda c: write_split([scene], tmp_path / "w", "train", center_convention=c),
+    ):
         with pytest.raises(ValueError, match="'opencood'.*'rotated'.*got 'field'"):
             call("field")
     assert not (tmp_path / "w").exists()
@@ -304,8 +335,9 @@ def test_writer_conventions_write_the_same_files(tmp_path):
     scene = make_scene()
     for convention in ("opencood", "rotated"):
         write_scene(scene, tmp_path / convention, "train", center_convention=convention)
-        assert_scene_equal(read_scene(tmp_path / convention, "train", "000007", TS, center_convention=convention),
-                           scene)
+        assert_scene_equal(
+            read_scene(tmp_path / convention, "train", "000007", TS, center_convention=convention), scene
+        )
     for path in sorted((tmp_path / "opencood").rglob("*.*")):
         twin = tmp_path / "rotated" / path.relative_to(tmp_path / "opencood")
         assert path.read_bytes() == twin.read_bytes(), path  # no roll or pitch, centre offset straight up
@@ -344,8 +376,15 @@ def test_reader_without_stamp_keys(tmp_path):
     rng = np.random.default_rng(1)
     local = rng.uniform(-0.45, 0.45, size=(30, 3)) * box[3:6]
     c, s = math.cos(box[6]), math.sin(box[6])
-    inside = np.stack([box[0] + c * local[:, 0] - s * local[:, 1], box[1] + s * local[:, 0] + c * local[:, 1],
-                       box[2] + local[:, 2], np.full(30, 0.5)], axis=1)
+    inside = np.stack(
+        [
+            box[0] + c * local[:, 0] - s * local[:, 1],
+            box[1] + s * local[:, 0] + c * local[:, 1],
+            box[2] + local[:, 2],
+            np.full(30, 0.5),
+        ],
+        axis=1,
+    )
     ego.lidar = np.concatenate([ego.lidar, inside.astype(np.float32)])
     write_scene(scene, tmp_path, "test", "2021_08_16_22_26_54")
     scen = tmp_path / "test" / "2021_08_16_22_26_54"
@@ -425,8 +464,10 @@ def test_pcd_binary_fields_in_any_order(tmp_path):
     dt = np.dtype([("i", "<u1"), ("z", "<f8"), ("pad", "<f4", (2,)), ("x", "<f4"), ("y", "<f4")])
     rec = np.zeros(2, dt)
     rec["i"], rec["z"], rec["x"], rec["y"] = [3, 4], [0.5, 1.5], [1, 2], [-1, -2]
-    header = ("VERSION 0.7\nFIELDS intensity z _ x y\nSIZE 1 8 4 4 4\nTYPE U F F F F\nCOUNT 1 1 2 1 1\n"
-              "WIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA binary\n")
+    header = (
+        "VERSION 0.7\nFIELDS intensity z _ x y\nSIZE 1 8 4 4 4\nTYPE U F F F F\nCOUNT 1 1 2 1 1\n"
+        "WIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA binary\n"
+    )
     (tmp_path / "c.pcd").write_bytes(header.encode() + rec.tobytes())
     np.testing.assert_array_equal(read_pcd(tmp_path / "c.pcd"), [[1, -1, 0.5, 3], [2, -2, 1.5, 4]])
 
@@ -435,8 +476,9 @@ def _pcd_with_extra_fields(points: np.ndarray) -> PointCloud:
     """A cloud as PCL tools write one: fields in another order, a uint16 ring field, float64 z."""
     ring = (np.arange(len(points)) % 32).astype(np.uint16)
     columns = [points[:, 3], points[:, 0], ring, points[:, 1], points[:, 2].astype(np.float64)]
-    return PointCloud.from_points(columns, ("intensity", "x", "ring", "y", "z"),
-                                  (np.float32, np.float32, np.uint16, np.float32, np.float64))
+    return PointCloud.from_points(
+        columns, ("intensity", "x", "ring", "y", "z"), (np.float32, np.float32, np.uint16, np.float32, np.float64)
+    )
 
 
 def _compressible_points(n: int = 2000) -> np.ndarray:
@@ -477,8 +519,10 @@ def test_pcd_ascii_written_by_pypcd4_reads(tmp_path):
 
 def test_pcd_ascii_any_whitespace_one_row(tmp_path):
     path = tmp_path / "g.pcd"
-    path.write_bytes(b"VERSION 0.7\r\nFIELDS x y z\r\nSIZE 4 4 4\r\nTYPE F F F\r\nCOUNT 1 1 1\r\nWIDTH 1\r\n"
-                     b"HEIGHT 1\r\nPOINTS 1\r\nDATA ascii\r\n 1.5\t-2  3 \r\n")
+    path.write_bytes(
+        b"VERSION 0.7\r\nFIELDS x y z\r\nSIZE 4 4 4\r\nTYPE F F F\r\nCOUNT 1 1 1\r\nWIDTH 1\r\n"
+        b"HEIGHT 1\r\nPOINTS 1\r\nDATA ascii\r\n 1.5\t-2  3 \r\n"
+    )
     np.testing.assert_array_equal(read_pcd(path), [[1.5, -2, 3, 0]])
 
 
@@ -509,36 +553,42 @@ def _saved(tmp_path, name, encoding, n=2000) -> tuple[Path, bytes]:
 
 
 def _data_offset(raw: bytes) -> int:
-    return raw.index(b"\nDATA ") + raw[raw.index(b"\nDATA ") + 1:].index(b"\n") + 2
+    return raw.index(b"\nDATA ") + raw[raw.index(b"\nDATA ") + 1 :].index(b"\n") + 2
 
 
 def _corrupt_lzf(raw: bytes) -> bytes:
     start = _data_offset(raw) + 8
-    return raw[:start] + b"\xff" * 64 + raw[start + 64:]  # back references past the start of the output
+    return raw[:start] + b"\xff" * 64 + raw[start + 64 :]  # back references past the start of the output
 
 
 def _lie_about_size(raw: bytes) -> bytes:
     start = _data_offset(raw)
-    return raw[:start + 4] + (1 << 31).to_bytes(4, "little") + raw[start + 8:]  # 2 GiB would be allocated
+    return raw[: start + 4] + (1 << 31).to_bytes(4, "little") + raw[start + 8 :]  # 2 GiB would be allocated
 
 
 PCD_ERRORS = {  # name -> (encoding, mutate the file's bytes, words of the message)
     "truncated binary_compressed": (Encoding.BINARY_COMPRESSED, lambda raw: raw[:-50], "truncated PCD"),
-    "binary_compressed sizes cut": (Encoding.BINARY_COMPRESSED, lambda raw: raw[:_data_offset(raw) + 5],
-                                    "truncated PCD"),
+    "binary_compressed sizes cut": (
+        Encoding.BINARY_COMPRESSED,
+        lambda raw: raw[: _data_offset(raw) + 5],
+        "truncated PCD",
+    ),
     "corrupt LZF data": (Encoding.BINARY_COMPRESSED, _corrupt_lzf, "malformed binary_compressed PCD data"),
     "uncompressed size lies": (Encoding.BINARY_COMPRESSED, _lie_about_size, "uncompressed bytes"),
     "truncated binary": (Encoding.BINARY, lambda raw: raw[:-1], "truncated PCD"),
-    "truncated ascii": (Encoding.ASCII, lambda raw: raw[:raw.rstrip().rindex(b" ")], "truncated PCD"),
+    "truncated ascii": (Encoding.ASCII, lambda raw: raw[: raw.rstrip().rindex(b" ")], "truncated PCD"),
     "extra ascii rows": (Encoding.ASCII, lambda raw: raw + b"1 2 3 4\n", "malformed ascii PCD data"),
     "non-numeric ascii": (Encoding.ASCII, lambda raw: raw.replace(b"\n1", b"\nabc", 1), "malformed ascii PCD data"),
     "no y field": (Encoding.BINARY, lambda raw: raw.replace(b"FIELDS x y z", b"FIELDS x q z", 1), "no 'y' field"),
     "wrong header line": (Encoding.BINARY, lambda raw: raw.replace(b"VERSION", b"VERSON", 1), "bad PCD header"),
     "unknown DATA": (Encoding.BINARY, lambda raw: raw.replace(b"DATA binary", b"DATA lz4", 1), "unknown DATA"),
     "bad TYPE": (Encoding.BINARY, lambda raw: raw.replace(b"TYPE F F F F", b"TYPE F F F X", 1), "bad PCD header"),
-    "unsupported SIZE": (Encoding.BINARY, lambda raw: raw.replace(b"SIZE 4 4 4 4", b"SIZE 4 4 4 2", 1),
-                         "unsupported TYPE F with SIZE 2"),
-    "no DATA line": (Encoding.BINARY, lambda raw: raw[:raw.index(b"DATA")], "no DATA line"),
+    "unsupported SIZE": (
+        Encoding.BINARY,
+        lambda raw: raw.replace(b"SIZE 4 4 4 4", b"SIZE 4 4 4 2", 1),
+        "unsupported TYPE F with SIZE 2",
+    ),
+    "no DATA line": (Encoding.BINARY, lambda raw: raw[: raw.index(b"DATA")], "no DATA line"),
 }
 
 
@@ -681,10 +731,16 @@ def test_agent_missing_a_frame_is_skipped(tmp_path, caplog):
 
 
 def test_dataset_sequence(tmp_path):
-    scenes = [make_scene(seed=s, scene_id=sid, timestamp=ts) for s, (sid, ts) in
-              enumerate([(3, 70), (3, 68), (11, 5), (2, 1)])]
-    assert write_split(scenes, tmp_path, "train") == [("000003", "000070"), ("000003", "000068"),
-                                                      ("000011", "000005"), ("000002", "000001")]
+    scenes = [
+        make_scene(seed=s, scene_id=sid, timestamp=ts)
+        for s, (sid, ts) in enumerate([(3, 70), (3, 68), (11, 5), (2, 1)])
+    ]
+    assert write_split(scenes, tmp_path, "train") == [
+        ("000003", "000070"),
+        ("000003", "000068"),
+        ("000011", "000005"),
+        ("000002", "000001"),
+    ]
     ds = OPV2VDataset(tmp_path, "train")
     assert len(ds) == 4
     assert ds.frames == [("000002", "000001"), ("000003", "000068"), ("000003", "000070"), ("000011", "000005")]

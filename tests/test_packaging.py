@@ -2,11 +2,11 @@
 
 import subprocess
 import sys
-import tomllib
 import zipfile
 from pathlib import Path
 
 import pytest
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,18 @@ def test_every_subpackage_is_listed_in_pyproject():
 @pytest.mark.slow
 def test_wheel_contains_library_cli_and_zoo(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
         capture_output=True,
         text=True,
         timeout=300,
@@ -35,6 +46,8 @@ def test_wheel_contains_library_cli_and_zoo(tmp_path):
     assert "stamp_deploy/world/simulate.py" in names
     assert "stamp_cli/main.py" in names
     assert not any(n.startswith("cli/") for n in names), "the wheel must not install a top-level package named cli"
-    assert "stamp_zoo/README.md" in names and "stamp_zoo/plans/table3.json" in names  # the deployed plan, for stamp demo
+    assert (
+        "stamp_zoo/README.md" in names and "stamp_zoo/plans/table3.json" in names
+    )  # the deployed plan, for stamp demo
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     assert "stamp = stamp_cli.main:run" in zipfile.ZipFile(wheel).read(entry).decode()

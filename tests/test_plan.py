@@ -21,21 +21,42 @@ REPO = Path(__file__).resolve().parents[1]
 STAMP = str(Path(sys.executable).with_name("stamp"))
 AGENT = "agent4-lidar-pillars-pyramid-dynamic"
 USER = "tests.test_agent_models:make_user_model"
-DEFAULTS = {"protocol": "protocol", "loss": "both", "train_samples": 100, "val_samples": 50, "opv2v": None, "recipe": {"epochs": 5}}
+DEFAULTS = {
+    "protocol": "protocol",
+    "loss": "both",
+    "train_samples": 100,
+    "val_samples": 50,
+    "opv2v": None,
+    "recipe": {"epochs": 5},
+}
 
 
 def _env(tiny_zoo, tmp_path) -> dict:
-    return {**os.environ, "STAMP_ZOO": str(tiny_zoo["zoo"]), "STAMP_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1",
-            "COLUMNS": "200"}
+    return {
+        **os.environ,
+        "STAMP_ZOO": str(tiny_zoo["zoo"]),
+        "STAMP_CACHE": str(tmp_path / "cache"),
+        "OMP_NUM_THREADS": "1",
+        "COLUMNS": "200",
+    }
 
 
 def _plan(tmp_path: Path) -> Path:
-    pairs = [{"agent": a, "loss": loss, "out": f"fits/{name}-{loss}"}
-             for a, name in ((AGENT, "agent4"), (USER, "user")) for loss in ("both", "feature", "decision")]
+    pairs = [
+        {"agent": a, "loss": loss, "out": f"fits/{name}-{loss}"}
+        for a, name in ((AGENT, "agent4"), (USER, "user"))
+        for loss in ("both", "feature", "decision")
+    ]
     pairs[-1]["recipe"] = {"epochs": 2, "lr": 0.005}  # a per-pair recipe override
     plan = tmp_path / "fleet.json"
-    plan.write_text(json.dumps({"defaults": {"train_samples": 4, "val_samples": 2, "recipe": {"epochs": 1, "hidden": 16, "blocks": 1}},
-                                "pairs": pairs}))
+    plan.write_text(
+        json.dumps(
+            {
+                "defaults": {"train_samples": 4, "val_samples": 2, "recipe": {"epochs": 1, "hidden": 16, "blocks": 1}},
+                "pairs": pairs,
+            }
+        )
+    )
     return plan
 
 
@@ -92,7 +113,10 @@ def test_interrupted_plan_resumes_and_fits_no_pair_twice(tiny_zoo, tmp_path):
     with torch.no_grad():
         next(agent.parameters()).add_(1.0)
     assert fit_status(pairs[0].out, agent, card, pairs[0].recipe, data).startswith("stale, refitting (")
-    assert fit_status(pairs[0].out, load_model(AGENT, tiny_zoo["zoo"]), card, pairs[1].recipe, data) == "fitted with another recipe: refitting"
+    assert (
+        fit_status(pairs[0].out, load_model(AGENT, tiny_zoo["zoo"]), card, pairs[1].recipe, data)
+        == "fitted with another recipe: refitting"
+    )
 
 
 def test_plan_files_are_checked_before_anything_runs(tmp_path):
@@ -101,10 +125,26 @@ def test_plan_files_are_checked_before_anything_runs(tmp_path):
         p.write_text(obj if isinstance(obj, str) else json.dumps(obj))
         return p
 
-    ok = load_plan(plan({"defaults": {"recipe": {"epochs": 2}}, "pairs": [{"agent": AGENT}, {"agent": USER, "out": "x", "protocol": "p2"}]}), DEFAULTS)
-    assert ok[0].out == Path("exports/fits/protocol") / AGENT and ok[0].recipe.epochs == 2 and ok[0].train_samples == 100
+    ok = load_plan(
+        plan(
+            {
+                "defaults": {"recipe": {"epochs": 2}},
+                "pairs": [{"agent": AGENT}, {"agent": USER, "out": "x", "protocol": "p2"}],
+            }
+        ),
+        DEFAULTS,
+    )
+    assert (
+        ok[0].out == Path("exports/fits/protocol") / AGENT and ok[0].recipe.epochs == 2 and ok[0].train_samples == 100
+    )
     assert ok[1].out == tmp_path / "x" and ok[1].protocol == "p2"
-    toml = load_plan(plan('[defaults]\ntrain_samples = 8\n[[pairs]]\nagent = "a"\nloss = "feature"\n[pairs.recipe]\nlr = 0.002\n', "p.toml"), DEFAULTS)
+    toml = load_plan(
+        plan(
+            '[defaults]\ntrain_samples = 8\n[[pairs]]\nagent = "a"\nloss = "feature"\n[pairs.recipe]\nlr = 0.002\n',
+            "p.toml",
+        ),
+        DEFAULTS,
+    )
     assert toml[0].train_samples == 8 and toml[0].recipe.loss == "feature" and toml[0].recipe.lr == 0.002
     assert toml[0].out == Path("exports/fits/protocol-feature/a")
     bad = [
@@ -115,7 +155,10 @@ def test_plan_files_are_checked_before_anything_runs(tmp_path):
         ({"pairs": [{"agent": "a", "recipe": {"epoch": 3}}]}, "recipe must be an object with some of"),
         ({"pairs": [{"agent": "a", "recipe": {"epochs": "3"}}]}, "recipe epochs must be an integer"),
         ({"pairs": [{"agent": "a", "loss": "all"}]}, "--loss must be one of"),
-        ({"pairs": [{"agent": "a", "out": "same"}, {"agent": "b", "out": "same"}]}, r"pairs\[1\]: writes the same folder"),
+        (
+            {"pairs": [{"agent": "a", "out": "same"}, {"agent": "b", "out": "same"}]},
+            r"pairs\[1\]: writes the same folder",
+        ),
         ({"pairs": [{"agent": "a"}], "extra": 1}, "unknown top-level key"),
         ({"defaults": {"agent": "a"}, "pairs": [{"agent": "a"}]}, "defaults: unknown key"),
     ]
@@ -134,7 +177,10 @@ def test_the_shipped_table_plan_fits_agent3_as_deployed(tmp_path, monkeypatch):
     pairs = {p.agent: p for p in load_plan("table3", DEFAULTS)}
     assert len(pairs) == 4
     for name, p in pairs.items():
-        assert p.out.resolve() == (tmp_path / "exports" / "fits" / "protocol" / name).resolve() and p.protocol == "protocol"
+        assert (
+            p.out.resolve() == (tmp_path / "exports" / "fits" / "protocol" / name).resolve()
+            and p.protocol == "protocol"
+        )
     a3 = pairs["agent3-lidar-pillars-pyramid-static"].recipe
     assert a3.revert_context == "ego" and (a3.weights.feature_revert, a3.weights.feature_cycle) == (0.0, 0.0)
     assert a3.weights.feature_adapt == 0.5 and a3.epochs == 5
@@ -163,6 +209,13 @@ def test_bad_plan_and_arguments_are_one_clear_error(tmp_path):
         r = CliRunner().invoke(app, ["fit-adapter", *args], env={"COLUMNS": "300"})
         assert r.exit_code == 2 and match in r.stderr and "Traceback" not in r.stderr, (args, r.output)
     # and as a user runs it
-    r = subprocess.run([STAMP, "fit-adapter", "--plan", str(p)], capture_output=True, text=True, timeout=60,
-                       env={**os.environ, "COLUMNS": "300"})
-    assert r.returncode == 2 and "pairs[0]: invalid fit recipe: epochs 0" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = subprocess.run(
+        [STAMP, "fit-adapter", "--plan", str(p)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "COLUMNS": "300"},
+    )
+    assert r.returncode == 2 and "pairs[0]: invalid fit recipe: epochs 0" in r.stderr and "Traceback" not in r.stderr, (
+        r.stderr
+    )

@@ -45,7 +45,9 @@ Trailing prose.
 def test_replace_keeps_everything_else(tmp_path):
     path = tmp_path / "results.md"
     path.write_text(DOC)
-    update_section(path, "accuracy", TABLE, "stamp bench accuracy --markdown a.md", when=DAY, machine="AMD EPYC, 2 cores, AVX2")
+    update_section(
+        path, "accuracy", TABLE, "stamp bench accuracy --markdown a.md", when=DAY, machine="AMD EPYC, 2 cores, AVX2"
+    )
     expected = DOC.replace(
         "| old | table |\n|---|---|\n| 1 | 2 |\n\n`stamp bench accuracy` — 2026-12-01, old machine",
         TABLE + "\n\n`stamp bench accuracy --markdown a.md` — 2026-12-15, AMD EPYC, 2 cores, AVX2",
@@ -68,7 +70,14 @@ def test_replace_twice_is_stable(tmp_path):
 def test_append_to_existing_file(tmp_path):
     path = tmp_path / "results.md"
     path.write_text("# Results\n\nSome prose without a newline at the end")
-    update_section(path, "int8", TABLE, "stamp bench int8 --json int8.json", when=datetime.datetime(2026, 12, 15, 11, 4), machine="m")
+    update_section(
+        path,
+        "int8",
+        TABLE,
+        "stamp bench int8 --json int8.json",
+        when=datetime.datetime(2026, 12, 15, 11, 4),
+        machine="m",
+    )
     assert path.read_text() == (
         "# Results\n\nSome prose without a newline at the end\n\n"
         "<!-- stamp:results int8 -->\n" + TABLE + "\n\n`stamp bench int8 --json int8.json` — 2026-12-15, m\n"
@@ -79,7 +88,12 @@ def test_append_to_existing_file(tmp_path):
 def test_append_creates_missing_file_and_leaves_no_temporary(tmp_path):
     path = tmp_path / "new.md"
     update_section(path, "pack-size", TABLE + "\n\n", "stamp bench pack", when=DAY, machine="")
-    assert path.read_text() == "<!-- stamp:results pack-size -->\n" + TABLE + "\n\n`stamp bench pack` — 2026-12-15\n<!-- /stamp:results pack-size -->\n"
+    assert (
+        path.read_text()
+        == "<!-- stamp:results pack-size -->\n"
+        + TABLE
+        + "\n\n`stamp bench pack` — 2026-12-15\n<!-- /stamp:results pack-size -->\n"
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["new.md"]
 
 
@@ -104,11 +118,18 @@ def test_crlf_file_keeps_its_line_endings(tmp_path):
     [
         ("<!-- stamp:results a -->\n| t |\n", r":1: section 'a' is never closed"),
         ("x\n<!-- /stamp:results a -->\n", r":2: closing marker of section 'a' without its opening marker"),
-        ("<!-- stamp:results a -->\n<!-- stamp:results b -->\n<!-- /stamp:results b -->\n<!-- /stamp:results a -->\n",
-         r":2: section 'b' opens inside section 'a'"),
-        ("<!-- stamp:results a -->\n<!-- /stamp:results b -->\n", r":2: closing marker of section 'b', but section 'a'"),
-        ("<!-- stamp:results a -->\n<!-- /stamp:results a -->\n<!-- stamp:results a -->\n<!-- /stamp:results a -->\n",
-         r":3: a second section 'a'"),
+        (
+            "<!-- stamp:results a -->\n<!-- stamp:results b -->\n<!-- /stamp:results b -->\n<!-- /stamp:results a -->\n",
+            r":2: section 'b' opens inside section 'a'",
+        ),
+        (
+            "<!-- stamp:results a -->\n<!-- /stamp:results b -->\n",
+            r":2: closing marker of section 'b', but section 'a'",
+        ),
+        (
+            "<!-- stamp:results a -->\n<!-- /stamp:results a -->\n<!-- stamp:results a -->\n<!-- /stamp:results a -->\n",
+            r":3: a second section 'a'",
+        ),
         ("<!-- stamp:results -->\n", r":1: malformed results marker"),
         ("<!-- stamp:results Accuracy -->\n<!-- /stamp:results Accuracy -->\n", r":1: malformed results marker"),
         ("<!--stamp:results a--> trailing\n", r":1: malformed results marker"),

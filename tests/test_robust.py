@@ -31,8 +31,17 @@ def make_halved():
 def fits(tiny_zoo, tmp_path_factory):
     out = tmp_path_factory.mktemp("robust-fits")
     for name in (USER, A4):
-        fit_adapter(name, "protocol", out / name.replace(":", "."), FitRecipe(epochs=1, hidden=16, blocks=1), train_samples=4,
-                    val_samples=2, root=tiny_zoo["root"], cache_root=tiny_zoo["base"] / "cache", zoo=tiny_zoo["zoo"])
+        fit_adapter(
+            name,
+            "protocol",
+            out / name.replace(":", "."),
+            FitRecipe(epochs=1, hidden=16, blocks=1),
+            train_samples=4,
+            val_samples=2,
+            root=tiny_zoo["root"],
+            cache_root=tiny_zoo["base"] / "cache",
+            zoo=tiny_zoo["zoo"],
+        )
     return out
 
 
@@ -40,8 +49,11 @@ def test_faults_resolve_by_name_or_by_factory_and_bad_references_are_clear():
     assert resolve_fault("amplify") == ("amplify", BUILTIN["amplify"])
     label, fault = resolve_fault(HALVED)
     assert label == "halved" and callable(fault)
-    for ref, match in (("nonsense", "expected one of"), ("no_such_module_xyz:make", "cannot import"),
-                       ("tests.test_robust:missing", "has no missing")):
+    for ref, match in (
+        ("nonsense", "expected one of"),
+        ("no_such_module_xyz:make", "cannot import"),
+        ("tests.test_robust:missing", "has no missing"),
+    ):
         with pytest.raises(ValueError, match=match):
             resolve_fault(ref)
 
@@ -51,10 +63,39 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
 
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
     out = tmp_path / "robust.json"
-    r = CliRunner().invoke(app, ["eval", "robust", "--fits", str(fits), "--agent", USER, "--agent", A4, "--fault", HALVED,
-                                 "--fault", "stale", "--fault", "amplify", "--fault", "pgd", "--samples", "2", "--noise", "0",
-                                 "--guard-scenes", "1", "--root", str(tiny_zoo["root"]), "--json", str(out),
-                                 "--decisions", str(tmp_path / "decisions.jsonl")])
+    r = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            "robust",
+            "--fits",
+            str(fits),
+            "--agent",
+            USER,
+            "--agent",
+            A4,
+            "--fault",
+            HALVED,
+            "--fault",
+            "stale",
+            "--fault",
+            "amplify",
+            "--fault",
+            "pgd",
+            "--samples",
+            "2",
+            "--noise",
+            "0",
+            "--guard-scenes",
+            "1",
+            "--root",
+            str(tiny_zoo["root"]),
+            "--json",
+            str(out),
+            "--decisions",
+            str(tmp_path / "decisions.jsonl"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     data = json.loads(out.read_text())
     block = data["results"]["sigma=0.0"]
@@ -67,8 +108,12 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
             assert faulty not in egos and egos <= {USER, A4}  # an ego is never scored under its own type's faults
     decisions = data["results"]["guard"]["decisions"]["sigma=0.0"]
     stale = decisions["stale"]["faulty"]
-    assert stale["messages"] >= 1 and stale["by"] == {"stale": stale["messages"]}  # the freshness window refuses them all
-    assert decisions["halved"]["faulty"]["messages"] > stale["messages"]  # the first scene has no previous message to replay
+    assert stale["messages"] >= 1 and stale["by"] == {
+        "stale": stale["messages"]
+    }  # the freshness window refuses them all
+    assert (
+        decisions["halved"]["faulty"]["messages"] > stale["messages"]
+    )  # the first scene has no previous message to replay
     assert decisions["pgd"]["faulty"]["messages"] == decisions["halved"]["faulty"]["messages"]
     assert "none" in decisions and decisions["none"]["clean"]["messages"] >= 1
     assert set(data["guards"]) == {USER, A4} and "gain_range" in data["guards"][A4]
@@ -130,7 +175,9 @@ def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_result(fit
     from stamp_deploy.world.dataset import first_scenes
 
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
-    rs = robust_setting(fits=fits, agents=[USER, A4], faults=["amplify", "replay"], guard_scenes=1, root=tiny_zoo["root"])
+    rs = robust_setting(
+        fits=fits, agents=[USER, A4], faults=["amplify", "replay"], guard_scenes=1, root=tiny_zoo["root"]
+    )
     scenes = first_scenes("test", 2, tiny_zoo["root"])
     whole_log, part_log, ckpt = [], [], tmp_path / "robust.ckpt"
     whole = evaluate_robust(rs, scenes, sigmas=(0.0,), log=whole_log)
@@ -157,9 +204,11 @@ def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_result(fit
         evaluate_robust(rs, scenes, sigmas=(0.0, 0.4), checkpoint=ckpt)
 
 
-def test_the_guard_chooses_each_member_models_floor_by_what_its_messages_do_to_the_egos_task(fits, tiny_zoo, monkeypatch):
-    from stamp_deploy.export.guard_profile import FLOORS, MISREGISTRATIONS
+def test_the_guard_chooses_each_member_models_floor_by_what_its_messages_do_to_the_egos_task(
+    fits, tiny_zoo, monkeypatch
+):
     from stamp_deploy.evaluate.robust import robust_setting
+    from stamp_deploy.export.guard_profile import FLOORS, MISREGISTRATIONS
 
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
     rs = robust_setting(fits=fits, agents=[USER, A4], faults=["shift"], guard_scenes=8, root=tiny_zoo["root"])

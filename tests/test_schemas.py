@@ -12,12 +12,16 @@ PUBLISHED = Path(__file__).resolve().parents[1] / "docs" / "schemas"
 
 def test_published_schemas_are_up_to_date():
     current = schemas()
-    stale = [name for name, schema in current.items()
-             if not (PUBLISHED / name).is_file() or (PUBLISHED / name).read_text() != schema_text(schema)]
+    stale = [
+        name
+        for name, schema in current.items()
+        if not (PUBLISHED / name).is_file() or (PUBLISHED / name).read_text() != schema_text(schema)
+    ]
     unknown = sorted(p.name for p in PUBLISHED.glob("*.schema.json") if p.name not in current)
     assert not stale and not unknown, (
         f"docs/schemas is out of date with the code (differs or missing: {stale}; no model for: {unknown}); "
-        f"regenerate them with `{REGENERATE}` and remove the files no model gives")
+        f"regenerate them with `{REGENERATE}` and remove the files no model gives"
+    )
 
 
 def test_write_schemas_writes_every_schema_as_published(tmp_path):

@@ -23,11 +23,11 @@ import tritonclient.grpc as grpcclient
 import tritonclient.http as httpclient
 import typer
 from prometheus_client.parser import text_string_to_metric_families
-from stamp_cli.serve import serve
 from tritonclient.grpc import service_pb2, service_pb2_grpc
 from tritonclient.utils import InferenceServerException
 from typer.testing import CliRunner
 
+from stamp_cli.serve import serve
 from stamp_deploy.export.exporter import export_pack
 from stamp_deploy.pack.io import SERVED_ROLES
 from stamp_deploy.pack.triton import MAX_BATCH
@@ -51,8 +51,13 @@ def packs(tiny_zoo, tiny_fit, tmp_path_factory):
 
 def _start(*args: str) -> tuple[subprocess.Popen, str, str]:
     """`stamp serve ARGS --port 0 --grpc-port 0` in its own process; (process, REST host:port, gRPC host:port)."""
-    proc = subprocess.Popen([STAMP, "serve", *args, "--port", "0", "--grpc-port", "0", "--threads", "1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "COLUMNS": "400"})
+    proc = subprocess.Popen(
+        [STAMP, "serve", *args, "--port", "0", "--grpc-port", "0", "--threads", "1"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "COLUMNS": "400"},
+    )
     lines = []
     for line in proc.stdout:
         lines.append(line)
@@ -135,15 +140,27 @@ def _announce(server, path, length: int, headers: dict):
 
 def _binary_request(x, name, datatype="FP32", shape=None, size=None, extra=b""):
     raw = x.tobytes()
-    head = json.dumps({"inputs": [{"name": name, "datatype": datatype, "shape": shape or list(x.shape),
-                                   "parameters": {"binary_data_size": len(raw) if size is None else size}}]}).encode()
+    head = json.dumps(
+        {
+            "inputs": [
+                {
+                    "name": name,
+                    "datatype": datatype,
+                    "shape": shape or list(x.shape),
+                    "parameters": {"binary_data_size": len(raw) if size is None else size},
+                }
+            ]
+        }
+    ).encode()
     return head + raw + extra, {HDR: str(len(head)), "Content-Type": "application/octet-stream"}
 
 
 def test_the_vehicle_side_never_imports_kserve_and_the_server_no_torch():
-    code = ("import sys, stamp_deploy.runtime.engine, stamp_deploy.runtime.oip, stamp_deploy.runtime.loadtest; "
-            "print(sorted(m for m in ('kserve', 'fastapi', 'uvicorn', 'torch') if m in sys.modules)); "
-            "import stamp_deploy.serve; print('torch' in sys.modules, 'kserve' in sys.modules)")
+    code = (
+        "import sys, stamp_deploy.runtime.engine, stamp_deploy.runtime.oip, stamp_deploy.runtime.loadtest; "
+        "print(sorted(m for m in ('kserve', 'fastapi', 'uvicorn', 'torch') if m in sys.modules)); "
+        "import stamp_deploy.serve; print('torch' in sys.modules, 'kserve' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[:2] == ["[]", "False True"]
 
@@ -195,13 +212,18 @@ def test_binary_inference_equals_onnxruntime_on_the_pack_file(server, engine, pa
         name, path = packs[key]
         opts = ort.SessionOptions()
         opts.use_per_session_threads = False  # this process's engine made onnxruntime's global thread pool
-        session = ort.InferenceSession(str(path / engine.pack(name).entries[role].file), opts, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(
+            str(path / engine.pack(name).entries[role].file), opts, providers=["CPUExecutionProvider"]
+        )
         for batch in (1, 2):
             x = _x(engine, name, role, batch, seed=batch)
             plain = session.run(None, {IO[role][0]: x})[0]
             same = engine.run(name, role, x)
-            for got in (_http_infer(server, f"{name}.{role}", role, x), _grpc_infer(server, f"{name}.{role}", role, x),
-                        _http_infer(server, f"{name}.{role}", role, x, binary=False)):
+            for got in (
+                _http_infer(server, f"{name}.{role}", role, x),
+                _grpc_infer(server, f"{name}.{role}", role, x),
+                _http_infer(server, f"{name}.{role}", role, x, binary=False),
+            ):
                 assert got.dtype == np.float32 and got.shape == plain.shape
                 np.testing.assert_allclose(got, plain, rtol=0, atol=1e-5)
                 assert np.array_equal(got, same)  # bit for bit what the engine computes
@@ -213,20 +235,39 @@ def _bad_requests(x, name):
     nan = x.copy()
     nan[0, 3, 4, 5] = np.nan
     good, good_h = _binary_request(x, "local_bev")
-    as_json = lambda **t: json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape), **t}]}).encode()
+
+    def as_json(**t):
+        return json.dumps({"inputs": [{"name": "local_bev", "datatype": "FP32", "shape": list(x.shape), **t}]}).encode()
+
     return {
         "wrong shape": (path, *_binary_request(x[:, :, :16], "local_bev"), 400, "must have shape"),
         "wrong datatype": (path, *_binary_request(x.astype(np.float64), "local_bev", "FP64"), 400, "datatype FP32"),
-        "batch over the limit": (path, *_binary_request(np.zeros((9, *x.shape[1:]), np.float32), "local_bev"), 400, "shape"),
+        "batch over the limit": (
+            path,
+            *_binary_request(np.zeros((9, *x.shape[1:]), np.float32), "local_bev"),
+            400,
+            "shape",
+        ),
         "NaN": (path, *_binary_request(nan, "local_bev"), 400, "NaN"),
         "wrong input name": (path, *_binary_request(x, "protocol_bev"), 400, "unexpected input"),
         "unknown model": (f"/v2/models/{name}.nope/infer", good, good_h, 404, "does not exist"),
-        "unknown output": (path, json.dumps({"inputs": [], "outputs": [{"name": "x"}]}).encode(), {}, 400, "unknown output"),
+        "unknown output": (
+            path,
+            json.dumps({"inputs": [], "outputs": [{"name": "x"}]}).encode(),
+            {},
+            400,
+            "unknown output",
+        ),
         "malformed JSON": (path, b'{"inputs": [', {"Content-Type": "application/json"}, 400, "malformed"),
         "too few values": (path, as_json(data=[1.0, 2.0]), {"Content-Type": "application/json"}, 400, "values"),
         "binary size larger than the body": (path, *_binary_request(x, "local_bev", size=x.nbytes + 4), 400, "add up"),
         "extra bytes after the tensor": (path, *_binary_request(x, "local_bev", extra=b"\0" * 8), 400, "add up"),
-        "binary size not the shape's": (path, *_binary_request(x[:, :95], "local_bev", shape=list(x.shape)), 400, "does not match"),
+        "binary size not the shape's": (
+            path,
+            *_binary_request(x[:, :95], "local_bev", shape=list(x.shape)),
+            400,
+            "does not match",
+        ),
         "header length over the body": (path, good, {HDR: str(len(good) + 1)}, 400, HDR),
     }
 
@@ -331,8 +372,9 @@ def test_malformed_grpc_inputs_are_invalid_argument_naming_the_input(server, eng
 
 # superscripts, Arabic-Indic and full-width digits, a sign, spaces, an underscore (int() takes all of these) and a
 # length of more digits than int() converts
-@pytest.mark.parametrize("value", ["¹²", "1²³", "١٢", "１２", " 5", "5 ", "+5", "5_0", "9" * 5000,
-                                   "-1", "0x5", "5.0", ""])
+@pytest.mark.parametrize(
+    "value", ["¹²", "1²³", "١٢", "１２", " 5", "5 ", "+5", "5_0", "9" * 5000, "-1", "0x5", "5.0", ""]
+)
 def test_split_body_takes_a_header_length_of_ascii_decimal_digits_only(value):
     with pytest.raises(ProtocolError, match=f"{HDR}: .*ASCII decimal digits"):
         split_body(b'{"inputs": []}' + b"\0" * 64, value)
@@ -375,8 +417,16 @@ def test_every_rest_refusal_is_a_kserve_error_body(server, engine, packs):
         "JSON not UTF-8": ("POST", infer, b'{"inputs": [{"name": "\xff"}]}', as_json, 400, "parsing the body"),
         "datatype a list": ("POST", infer, (h := head(datatype=["FP32"])), {HDR: str(len(h))}, 400, "not served"),
         "datatype an object": ("POST", infer, (h := head(datatype={})), {HDR: str(len(h))}, 400, "not served"),
-        "binary_data not a boolean": ("POST", infer, json.dumps({"inputs": [tensor], "outputs": [
-            {"name": "protocol_bev", "parameters": {"binary_data": "yes"}}]}).encode(), as_json, 400, "true or false"),
+        "binary_data not a boolean": (
+            "POST",
+            infer,
+            json.dumps(
+                {"inputs": [tensor], "outputs": [{"name": "protocol_bev", "parameters": {"binary_data": "yes"}}]}
+            ).encode(),
+            as_json,
+            400,
+            "true or false",
+        ),
     }
     for what, (method, path, body, headers, want_status, want_text) in cases.items():
         status, h, data = _raw(server, method, path, body, headers)
@@ -397,7 +447,10 @@ def test_triton_client_calls_answer_over_both_protocols(server, engine, packs):
     with pytest.raises(InferenceServerException, match="nope.adapter does not exist") as e:
         g.is_model_ready("nope.adapter")
     assert e.value.status() == "StatusCode.NOT_FOUND"
-    assert h.get_model_metadata(model)["inputs"][0]["name"] == g.get_model_metadata(model, as_json=True)["inputs"][0]["name"]
+    assert (
+        h.get_model_metadata(model)["inputs"][0]["name"]
+        == g.get_model_metadata(model, as_json=True)["inputs"][0]["name"]
+    )
     for call, want in (("get_model_config", "model metadata"), ("get_inference_statistics", "/metrics")):
         with pytest.raises(InferenceServerException, match="not served") as e:
             getattr(h, call)(model)
@@ -412,8 +465,9 @@ def test_triton_client_calls_answer_over_both_protocols(server, engine, packs):
 
 
 def _index_rows(rows) -> list[tuple[str, str, str]]:
-    return sorted((r["name"], r["state"], r["reason"]) if isinstance(r, dict) else (r.name, r.state, r.reason)
-                  for r in rows)
+    return sorted(
+        (r["name"], r["state"], r["reason"]) if isinstance(r, dict) else (r.name, r.state, r.reason) for r in rows
+    )
 
 
 def test_grpc_repository_index_answers_a_stock_client_as_rest_does(server, packs):
@@ -555,7 +609,12 @@ def test_bench_serve_drives_both_protocols_from_a_second_process(packs):
     from stamp_deploy.runtime.loadtest import serve_bench
 
     r = serve_bench(packs["main"][1], clients=(1, 2), seconds=2.0, runs=5)
-    assert [(run["protocol"], run["clients"]) for run in r["runs"]] == [("http", 1), ("http", 2), ("grpc", 1), ("grpc", 2)]
+    assert [(run["protocol"], run["clients"]) for run in r["runs"]] == [
+        ("http", 1),
+        ("http", 2),
+        ("grpc", 1),
+        ("grpc", 2),
+    ]
     for run in r["runs"]:
         assert run["errors"] == 0, run["first_errors"]
         assert run["requests"] >= 1 and run["latency_ms"]["p50"] <= run["latency_ms"]["p99"]

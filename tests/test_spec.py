@@ -35,7 +35,9 @@ def test_invalid_specs_are_refused(kwargs, needle):
 
 def test_from_dict_names_missing_and_unknown_fields():
     with pytest.raises(FeatureSpecError, match="missing field.*width"):
-        FeatureSpec.from_dict({"channels": 1, "height": 2, "x_min": 0, "y_min": 0, "x_max": 1, "y_max": 1}, where="card.json")
+        FeatureSpec.from_dict(
+            {"channels": 1, "height": 2, "x_min": 0, "y_min": 0, "x_max": 1, "y_max": 1}, where="card.json"
+        )
     with pytest.raises(FeatureSpecError, match="card.json: unknown field"):
         FeatureSpec.from_dict({**FeatureSpec.square(1, 2, 1.0).to_dict(), "depth": 3}, where="card.json")
     with pytest.raises(FeatureSpecError, match="not valid JSON"):

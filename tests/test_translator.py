@@ -144,7 +144,9 @@ def test_non_overlapping_extents_rejected_at_construction():
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_config_round_trip(kind):
-    pair = AdapterReverterPair(FeatureSpec.square(32, 16, 51.2), FeatureSpec.square(16, 32, 51.2), hidden=16, blocks=2, kind=kind)
+    pair = AdapterReverterPair(
+        FeatureSpec.square(32, 16, 51.2), FeatureSpec.square(16, 32, 51.2), hidden=16, blocks=2, kind=kind
+    )
     text = json.dumps(pair.config())
     again = AdapterReverterPair.from_config(json.loads(text))
     assert again.config() == pair.config()

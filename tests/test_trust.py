@@ -18,8 +18,8 @@ from stamp_deploy.cfa.translator import AdapterReverterPair
 from stamp_deploy.export.frame import random_pack
 from stamp_deploy.pack.signing import generate_keys
 from stamp_deploy.runtime.engine import Engine, EngineError, Verdict
-from stamp_deploy.runtime.reception import REASONS as RECEPTION_REASONS
 from stamp_deploy.runtime.message import Message, decode, encode
+from stamp_deploy.runtime.reception import REASONS as RECEPTION_REASONS
 from stamp_deploy.runtime.trust import (
     REASONS,
     GroupTrust,
@@ -63,8 +63,18 @@ def world(tmp_path_factory):
     creds = {}
     for member, group in (("cav-1", "g1"), ("cav-2", "g2")):
         creds[member] = base / f"{member}.cred"
-        creds[member].write_bytes(issue_credential(keys[f"{group}-authority"][0], keys[member][1], member, group,
-                                                   *PROTOCOL, NOW - DAY, NOW + DAY, model="random"))
+        creds[member].write_bytes(
+            issue_credential(
+                keys[f"{group}-authority"][0],
+                keys[member][1],
+                member,
+                group,
+                *PROTOCOL,
+                NOW - DAY,
+                NOW + DAY,
+                model="random",
+            )
+        )
     return {"base": base, "packs": packs, "keys": keys, "creds": creds}
 
 
@@ -84,12 +94,21 @@ def _wire(group="g1", sender="cav-1", timestamp=NOW, protocol=PROTOCOL, seed=0) 
     return encode(Message(*protocol, group, sender, timestamp, (1.0, 2.0, 0.0, 0.0, 30.0, 0.0), _feature(seed)))
 
 
-def _identity(world, member="cav-1", group="g1", authority=None, protocol=PROTOCOL, not_before=NOW - DAY,
-              not_after=NOW + DAY) -> Identity:
+def _identity(
+    world, member="cav-1", group="g1", authority=None, protocol=PROTOCOL, not_before=NOW - DAY, not_after=NOW + DAY
+) -> Identity:
     """An identity of ``member``'s real key with a credential issued as asked (by default: its group's authority)."""
     key = world["keys"][member]
-    cred = issue_credential(authority or world["keys"][f"{group}-authority"][0], key[1], member, group, *protocol,
-                            not_before, not_after, model="random")
+    cred = issue_credential(
+        authority or world["keys"][f"{group}-authority"][0],
+        key[1],
+        member,
+        group,
+        *protocol,
+        not_before,
+        not_after,
+        model="random",
+    )
     return Identity(key[0], cred)
 
 
@@ -113,15 +132,35 @@ def _accepted(engine: Engine, data: bytes, ego=EGO, now: float | None = None) ->
 
 def test_a_credential_is_compact_strict_and_named_by_its_signed_content():
     authority, member = _key(), _key()
-    cred = issue_credential(authority, member.public_key(), "cav-7", "protocol", "stamp-sim", "1.0", NOW, NOW + DAY,
-                            model="agent1-lidar-voxel-attn-det")
+    cred = issue_credential(
+        authority,
+        member.public_key(),
+        "cav-7",
+        "protocol",
+        "stamp-sim",
+        "1.0",
+        NOW,
+        NOW + DAY,
+        model="agent1-lidar-voxel-attn-det",
+    )
     c = read_credential(cred)
-    assert (c.member, c.group, c.protocol_id, c.protocol_version, c.model) == ("cav-7", "protocol", "stamp-sim", "1.0", "agent1-lidar-voxel-attn-det")
-    assert len(cred) == 131 + len("cav-7protocolstamp-sim1.0" + "agent1-lidar-voxel-attn-det") and cred[:5] == b"STCR\x02"
+    assert (c.member, c.group, c.protocol_id, c.protocol_version, c.model) == (
+        "cav-7",
+        "protocol",
+        "stamp-sim",
+        "1.0",
+        "agent1-lidar-voxel-attn-det",
+    )
+    assert (
+        len(cred) == 131 + len("cav-7protocolstamp-sim1.0" + "agent1-lidar-voxel-attn-det") and cred[:5] == b"STCR\x02"
+    )
     assert (c.not_before_ms, c.not_after_ms) == (int(NOW * 1000), int((NOW + DAY) * 1000))
-    assert c.public_key == member.public_key().public_bytes(serialization.Encoding.X962,
-                                                            serialization.PublicFormat.CompressedPoint)
-    der = authority.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+    assert c.public_key == member.public_key().public_bytes(
+        serialization.Encoding.X962, serialization.PublicFormat.CompressedPoint
+    )
+    der = authority.public_key().public_bytes(
+        serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
     h = hashes.Hash(hashes.SHA256())
     h.update(der)
     assert c.authority_key_id == h.finalize()[:8]
@@ -150,10 +189,21 @@ def test_a_credential_is_compact_strict_and_named_by_its_signed_content():
 
 def test_the_envelope_adds_under_300_bytes_and_is_told_apart_from_a_v1_message():
     authority, member = _key(), _key()
-    cred = issue_credential(authority, member.public_key(), "cav-7", "protocol", "stamp-sim", "1.0", NOW, NOW + DAY,
-                            model="agent1-lidar-voxel-attn-det")
+    cred = issue_credential(
+        authority,
+        member.public_key(),
+        "cav-7",
+        "protocol",
+        "stamp-sim",
+        "1.0",
+        NOW,
+        NOW + DAY,
+        model="agent1-lidar-voxel-attn-det",
+    )
     identity = Identity(member, cred)
-    wire = encode(Message("stamp-sim", "1.0", "protocol", "cav-7", NOW, (0.0,) * 6, np.zeros((1, 64, 64, 64), np.float16)))
+    wire = encode(
+        Message("stamp-sim", "1.0", "protocol", "cav-7", NOW, (0.0,) * 6, np.zeros((1, 64, 64, 64), np.float16))
+    )
     signed = identity.sign(wire)
     assert len(signed) - len(wire) == identity.overhead == envelope_overhead(cred) == 254 < 300
     assert is_signed(signed) and not is_signed(wire)
@@ -214,9 +264,16 @@ def test_every_refusal_through_the_engine_names_its_reason(world, tmp_path):
     forged[-1] ^= 0x01  # the authority's signature
     cases["bad-credential"] = Identity(world["keys"]["cav-1"][0], bytes(forged)).sign(_wire())
     other = _identity(world, group="g9", authority=_key())  # a group no authority is trusted for
-    text = {"non-member": "issued by authority", "expired": "expired at", "wrong-group": "claims group 'g1'",
-            "sender-mismatch": "claims sender 'cav-9'", "stale": "s old", "bad-signature": "does not verify",
-            "unsigned": "not signed", "wrong-protocol": "claims protocol 'random'"}
+    text = {
+        "non-member": "issued by authority",
+        "expired": "expired at",
+        "wrong-group": "claims group 'g1'",
+        "sender-mismatch": "claims sender 'cav-9'",
+        "stale": "s old",
+        "bad-signature": "does not verify",
+        "unsigned": "not signed",
+        "wrong-protocol": "claims protocol 'random'",
+    }
     for reason, data in cases.items():
         r = _refusal(engine, data)
         assert r.reason == reason, (reason, r.text)
@@ -238,7 +295,9 @@ def test_every_refusal_through_the_engine_names_its_reason(world, tmp_path):
     # a group whose authority is trusted but whose pack this vehicle does not hold
     g3 = _key()
     pub = tmp_path / "g3.pub"
-    pub.write_bytes(g3.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+    pub.write_bytes(
+        g3.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    )
     engine.trust_group("g3", pub)
     r = _refusal(engine, _identity(world, group="g3", authority=g3).sign(_wire(group="g3")))
     assert r.reason == "no-pack" and "holds no pack for group 'g3'" in r.text
@@ -267,8 +326,13 @@ def test_receive_keeps_the_good_messages_and_reports_the_bad(world):
     assert r.accepted == [0, 2] and r.features.shape == (2, *LOCAL.shape)
     assert np.array_equal(r.features, ref)
     assert [(v.index, v.accepted, v.reason) for v in r.verdicts] == [
-        (0, True, "accepted"), (1, False, "superseded"), (2, True, "accepted"), (3, False, "stale"),
-        (4, False, "replayed"), (5, False, "unsigned")]  # of cav-1's messages the newest is kept, unless it is bad
+        (0, True, "accepted"),
+        (1, False, "superseded"),
+        (2, True, "accepted"),
+        (3, False, "stale"),
+        (4, False, "replayed"),
+        (5, False, "unsigned"),
+    ]  # of cav-1's messages the newest is kept, unless it is bad
     assert (r.verdicts[1].sender, r.verdicts[1].group, r.verdicts[5].sender) == ("cav-1", "g1", None)
     assert [v.index for v in r.refused] == [1, 3, 4, 5]
     none = _receiver(world).receive([b"junk"], EGO)
@@ -284,8 +348,12 @@ def test_revocation_lists_are_signed_sequenced_and_never_rolled_back(tmp_path):
     authority, rogue = _key(), _key()
     trust = GroupTrust()
     trust.trust("g", authority.public_key())
-    creds = [issue_credential(authority, _key().public_key(), f"cav-{i}", "g", "p", "1", NOW - DAY, NOW + DAY, model="random")
-             for i in range(2)]
+    creds = [
+        issue_credential(
+            authority, _key().public_key(), f"cav-{i}", "g", "p", "1", NOW - DAY, NOW + DAY, model="random"
+        )
+        for i in range(2)
+    ]
     crl = tmp_path / "g.crl"
     rl1, changed = revoke(crl, authority, creds[0], NOW)
     assert changed and rl1.sequence == 1 and rl1.revoked == {credential_id(creds[0])}
@@ -318,7 +386,9 @@ def test_a_cached_credential_is_still_checked_for_expiry_and_revocation(tmp_path
     trust.trust("g", authority.public_key())
 
     def msg(ts):
-        return identity.sign(encode(Message("p", "1", "g", "cav-1", ts, (0.0,) * 6, np.zeros((1, 2, 4, 4), np.float16))))
+        return identity.sign(
+            encode(Message("p", "1", "g", "cav-1", ts, (0.0,) * 6, np.zeros((1, 2, 4, 4), np.float16)))
+        )
 
     assert trust.accept(msg(NOW), NOW).signed
     with pytest.raises(Refusal) as info:
@@ -333,11 +403,17 @@ def test_a_cached_credential_is_still_checked_for_expiry_and_revocation(tmp_path
 
 def test_the_replay_cache_is_bounded_and_never_forgets_into_acceptance():
     authority, member = _key(), _key()
-    identity = Identity(member, issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", 0, NOW + DAY, model="random"))
+    identity = Identity(
+        member, issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", 0, NOW + DAY, model="random")
+    )
     trust = GroupTrust(window_s=0.2, skew_s=0.05, replay_capacity=3)
     trust.trust("g", authority.public_key())
-    msgs = [identity.sign(encode(Message("p", "1", "g", "cav-1", NOW + 0.01 * i, (0.0,) * 6,
-                                         np.zeros((1, 1, 2, 2), np.float16)))) for i in range(5)]
+    msgs = [
+        identity.sign(
+            encode(Message("p", "1", "g", "cav-1", NOW + 0.01 * i, (0.0,) * 6, np.zeros((1, 1, 2, 2), np.float16)))
+        )
+        for i in range(5)
+    ]
     for m in msgs[:4]:
         trust.accept(m, NOW + 0.04)
     for m, reason in ((msgs[0], "stale"), (msgs[1], "replayed"), (msgs[3], "replayed")):
@@ -356,8 +432,10 @@ def test_the_replay_cache_is_bounded_and_never_forgets_into_acceptance():
 def _member_world(accept_unsigned=False):
     """A group ``g`` with one member ``cav-1``, and a receiver that trusts the group's authority."""
     authority, member = _key(), _key()
-    identity = Identity(member, issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", NOW - DAY,
-                                                 NOW + DAY, model="random"))
+    identity = Identity(
+        member,
+        issue_credential(authority, member.public_key(), "cav-1", "g", "p", "1", NOW - DAY, NOW + DAY, model="random"),
+    )
     trust = GroupTrust(accept_unsigned=accept_unsigned)
     trust.trust("g", authority.public_key())
     return authority, identity, trust
@@ -398,8 +476,12 @@ def test_open_refuses_a_non_member_or_an_expired_credential_whatever_the_message
     _, _, trust = _member_world()
     rogue, member = _key(), _key()
     for group in ("g", "h"):  # g: issued by another authority than g's; h: no authority trusted for h
-        outsider = Identity(member, issue_credential(rogue, member.public_key(), "cav-9", group, "p", "1",
-                                                     NOW - DAY, NOW + DAY, model="random"))
+        outsider = Identity(
+            member,
+            issue_credential(
+                rogue, member.public_key(), "cav-9", group, "p", "1", NOW - DAY, NOW + DAY, model="random"
+            ),
+        )
         prefix = outsider.sign(_v1())[: outsider.overhead - 64]
         for data in (prefix + _v1(group), prefix + b"\xff" * 4096 + bytes(64)):
             with pytest.raises(Refusal) as info:
@@ -438,8 +520,12 @@ def test_check_claims_compares_the_message_with_its_credential():
     _, identity, trust = _member_world()
     cred = identity.credential
     trust.check_claims(decode(_v1()), cred)
-    for wire, reason in ((_v1(group="h"), "wrong-group"), (_v1(protocol=("p", "2")), "wrong-protocol"),
-                         (_v1(protocol=("q", "1")), "wrong-protocol"), (_v1(sender="cav-2"), "sender-mismatch")):
+    for wire, reason in (
+        (_v1(group="h"), "wrong-group"),
+        (_v1(protocol=("p", "2")), "wrong-protocol"),
+        (_v1(protocol=("q", "1")), "wrong-protocol"),
+        (_v1(sender="cav-2"), "sender-mismatch"),
+    ):
         with pytest.raises(Refusal) as info:
             trust.check_claims(decode(wire), cred)
         assert info.value.reason == reason
@@ -484,8 +570,23 @@ def test_verify_is_the_composition_of_the_steps():
 
 def _property_world():
     authority, member, other = _key(), _key(), _key()
-    make = lambda key, name: Identity(key, issue_credential(authority, key.public_key(), name, "g", "p", "1",  # noqa: E731
-                                                            NOW - DAY, NOW + DAY, model="random"))
+
+    def make(key, name):
+        return Identity(
+            key,
+            issue_credential(
+                authority,
+                key.public_key(),
+                name,
+                "g",
+                "p",
+                "1",  # noqa: E731
+                NOW - DAY,
+                NOW + DAY,
+                model="random",
+            ),
+        )
+
     a, b = make(member, "cav-1"), make(other, "cav-2")
     feature = np.random.default_rng(0).standard_normal((1, 2, 4, 4)).astype(np.float16)
     msg = lambda ident, name, ts: ident.sign(encode(Message("p", "1", "g", name, ts, (1.0,) * 6, feature)))  # noqa: E731
@@ -544,14 +645,28 @@ def test_group_authority_credential_and_revoke_commands(world, tmp_path):
     out = runner.invoke(app, ["keys", "generate", "--out", str(tmp_path / "keys"), "--name", "cav-5"])
     assert out.exit_code == 0, out.output
     cred = tmp_path / "cav-5.cred"
-    args = ["group", "credential", "--authority", str(authority), "--group", "g1", "--member", "cav-5",
-            "--member-key", str(tmp_path / "keys" / "cav-5.pub"), "--out", str(cred)]
+    args = [
+        "group",
+        "credential",
+        "--authority",
+        str(authority),
+        "--group",
+        "g1",
+        "--member",
+        "cav-5",
+        "--member-key",
+        str(tmp_path / "keys" / "cav-5.pub"),
+        "--out",
+        str(cred),
+    ]
     out = runner.invoke(app, [*args, "--pack", str(world["packs"]["g1"]), "--days", "2"])
     assert out.exit_code == 0, out.output
     c = read_credential(cred.read_bytes())
     assert (c.member, c.group, (c.protocol_id, c.protocol_version), c.model) == ("cav-5", "g1", PROTOCOL, "random")
     assert abs((c.not_after_ms - c.not_before_ms) / 1000 - 2 * DAY) < 1
-    engine = Engine(threads=1, freshness_s=60.0)  # the real clock (the credential is valid now), a slow machine's window
+    engine = Engine(
+        threads=1, freshness_s=60.0
+    )  # the real clock (the credential is valid now), a slow machine's window
     engine.load(world["packs"]["g1"])
     engine.trust_group("g1", pub)
     sender = Engine(threads=1)
@@ -561,8 +676,9 @@ def test_group_authority_credential_and_revoke_commands(world, tmp_path):
     _accepted(engine, sender.adapt("g1", local, sender="cav-5", pose=EGO), now=None)
     crl = tmp_path / "g1.crl"
     for seq in (1, 1):
-        out = runner.invoke(app, ["group", "revoke", "--authority", str(authority), "--credential", str(cred),
-                                  "--list", str(crl)])
+        out = runner.invoke(
+            app, ["group", "revoke", "--authority", str(authority), "--credential", str(cred), "--list", str(crl)]
+        )
         assert out.exit_code == 0 and f"#{seq}" in out.output, out.output
     assert "already revoked" in out.output
     assert engine.load_revocations(crl).revoked == {c.id}
@@ -571,14 +687,40 @@ def test_group_authority_credential_and_revoke_commands(world, tmp_path):
         (["--pack", str(world["packs"]["g2"])], "a pack of group 'g2', not 'g1'"),
         (["--protocol-id", "random", "--protocol-version", "1"], "--protocol-version and --model"),
         (["--pack", str(world["packs"]["g1"]), "--model", "m"], "not both"),
-        (["--protocol-id", "p", "--protocol-version", "1", "--model", "m", "--not-after", "yesterday"], "not an ISO 8601 time"),
-        (["--protocol-id", "p", "--protocol-version", "1", "--model", "m", "--not-after", "2001-01-01"], "must be after not_before"),
+        (
+            ["--protocol-id", "p", "--protocol-version", "1", "--model", "m", "--not-after", "yesterday"],
+            "not an ISO 8601 time",
+        ),
+        (
+            ["--protocol-id", "p", "--protocol-version", "1", "--model", "m", "--not-after", "2001-01-01"],
+            "must be after not_before",
+        ),
     ):
         out = runner.invoke(app, [*args, *extra])
         assert out.exit_code == 2 and words in out.output and "Traceback" not in out.output, out.output
-    out = runner.invoke(app, ["group", "credential", "--authority", str(pub), "--group", "g1", "--member", "x",
-                              "--member-key", str(pub), "--protocol-id", "p", "--protocol-version", "1", "--model", "m",
-                              "--out", str(tmp_path / "x.cred")])
+    out = runner.invoke(
+        app,
+        [
+            "group",
+            "credential",
+            "--authority",
+            str(pub),
+            "--group",
+            "g1",
+            "--member",
+            "x",
+            "--member-key",
+            str(pub),
+            "--protocol-id",
+            "p",
+            "--protocol-version",
+            "1",
+            "--model",
+            "m",
+            "--out",
+            str(tmp_path / "x.cred"),
+        ],
+    )
     assert out.exit_code == 2 and "not an unencrypted PEM private key" in out.output
 
 
@@ -587,8 +729,12 @@ def test_bench_trust_reports_times_and_bytes(tmp_path):
 
     r = trust_bench(runs=3, first_runs=2, shape=(1, 4, 8, 8))
     assert r["bytes_added"] == r["signed_bytes"] - r["message_bytes"] < 300
-    assert set(r["ms"]) == {"sign", "verify", "first_verify", "accept", "decode", "guard"} and all(v > 0 for v in r["ms"].values())
-    out = CliRunner().invoke(app, ["bench", "trust", "--runs", "3", "--first-runs", "2", "--json", str(tmp_path / "t.json")])
+    assert set(r["ms"]) == {"sign", "verify", "first_verify", "accept", "decode", "guard"} and all(
+        v > 0 for v in r["ms"].values()
+    )
+    out = CliRunner().invoke(
+        app, ["bench", "trust", "--runs", "3", "--first-runs", "2", "--json", str(tmp_path / "t.json")]
+    )
     assert out.exit_code == 0, out.output
     saved = json.loads((tmp_path / "t.json").read_text())
     assert saved["shape"] == [1, 64, 64, 64] and saved["bytes_added"] < 300 and saved["cpu"]

@@ -36,7 +36,7 @@ def runtime_example(readme: str) -> list[tuple[str, str]]:
     start = next((i for i, line in enumerate(lines) if line.startswith("**Runtime engine")), None)
     assert start is not None, "README.md has no paragraph starting with **Runtime engine"
     blocks, fence, body = [], None, []
-    for line in lines[start + 1:]:
+    for line in lines[start + 1 :]:
         if fence is None and line.startswith("**"):
             break
         if fence is None and line.startswith("```"):
@@ -60,16 +60,25 @@ def vehicle_venv(tmp_path_factory):
     """A venv without system site packages with this repository installed into it without extras (pip builds it)."""
     env = tmp_path_factory.mktemp("vehicle") / "venv"
     venv.create(env, with_pip=True, system_site_packages=False)
-    r = subprocess.run([str(env / "bin" / "python"), "-m", "pip", "install", "-q", str(ROOT)], capture_output=True,
-                       text=True, timeout=900)
+    r = subprocess.run(
+        [str(env / "bin" / "python"), "-m", "pip", "install", "-q", str(ROOT)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     return env / "bin"
 
 
 @pytest.mark.slow
 def test_the_vehicle_install_holds_no_torch(vehicle_venv):
-    listed = subprocess.run([str(vehicle_venv / "python"), "-m", "pip", "list", "--format", "json"], capture_output=True,
-                            text=True, check=True, timeout=120).stdout
+    listed = subprocess.run(
+        [str(vehicle_venv / "python"), "-m", "pip", "list", "--format", "json"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    ).stdout
     names = {p["name"].lower() for p in json.loads(listed)}
     assert "stamp-deploy" in names and "onnxruntime" in names
     assert not names & {"torch", "onnxscript", "shapely", "matplotlib", "kserve"}, sorted(names)
@@ -103,7 +112,7 @@ def shipped(tiny_zoo, tiny_fit, tmp_path_factory):
 # Runs in the vehicle venv: the example's shell commands first (they make the keys and credentials its Python
 # names), then its Python statement by statement; before each statement that reads a message the example does not
 # make (wire_a, ...), the neighbours broadcast that frame's messages, signed by credentials of the group's authority.
-DRIVER = r'''
+DRIVER = r"""
 import ast, glob, json, subprocess, sys, time
 from pathlib import Path
 
@@ -155,7 +164,7 @@ receptions = [[(v.sender, v.accepted, v.reason) for v in value.verdicts] for val
 outputs = [{k: bool(np.isfinite(a).all()) for k, a in value.items()} for value in ns.values()
            if isinstance(value, dict) and value and all(isinstance(a, np.ndarray) for a in value.values())]
 print(json.dumps({"torch": "torch" in sys.modules, "receptions": receptions, "outputs": outputs}))
-'''
+"""
 
 
 @pytest.mark.slow
@@ -172,20 +181,35 @@ def test_the_readme_runtime_example_runs_in_the_vehicle_install(vehicle_venv, sh
         (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(shipped["public"], tmp_path / path)
     bound = {n.id for n in ast.walk(ast.parse(python)) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
-    neighbours = sorted({n.id for n in ast.walk(ast.parse(python)) if isinstance(n, ast.Name) and NEIGHBOUR.match(n.id)} - bound)
+    neighbours = sorted(
+        {n.id for n in ast.walk(ast.parse(python)) if isinstance(n, ast.Name) and NEIGHBOUR.match(n.id)} - bound
+    )
     assert 1 <= len(neighbours) <= 2, neighbours  # the scene has three agents: the ego and two neighbours
-    config = {"blocks": blocks, "neighbours": neighbours, "pack": str(shipped["pack"]), "public": str(shipped["public"]),
-              "scene": str(shipped["scene"])}
+    config = {
+        "blocks": blocks,
+        "neighbours": neighbours,
+        "pack": str(shipped["pack"]),
+        "public": str(shipped["public"]),
+        "scene": str(shipped["scene"]),
+    }
     (tmp_path / "config.json").write_text(json.dumps(config))
     (tmp_path / "driver.py").write_text(DRIVER)
     env = {"PATH": f"{vehicle_venv}:/usr/bin:/bin", "HOME": str(tmp_path)}
-    r = subprocess.run([str(vehicle_venv / "python"), "driver.py", "config.json"], cwd=tmp_path, env=env, capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run(
+        [str(vehicle_venv / "python"), "driver.py", "config.json"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     result = json.loads(r.stdout.strip().splitlines()[-1])
     assert result["torch"] is False
     # The example trusts the group and receives the neighbours' frame: every message accepted, by the guard too.
-    assert any(len(v) == len(neighbours) and all(ok for _, ok, _ in v) for v in result["receptions"]), result["receptions"]
+    assert any(len(v) == len(neighbours) and all(ok for _, ok, _ in v) for v in result["receptions"]), result[
+        "receptions"
+    ]
     assert result["outputs"] and all(all(o.values()) for o in result["outputs"]), result["outputs"]
 
 
@@ -210,11 +234,19 @@ def test_stamp_verify_checks_integrity_and_signature_without_torch(vehicle_venv,
     r = run("verify", str(shipped["pack"]), "--parity")
     assert r.returncode == 2 and "stamp-deploy[train]" in r.stderr and "Traceback" not in r.stderr
     r = run("demo", "--out", str(tmp_path / "demo"))  # the training side: a clear line, not a traceback
-    assert r.returncode == 2 and "pip install 'stamp-deploy[train]'" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == 2 and "pip install 'stamp-deploy[train]'" in r.stderr and "Traceback" not in r.stderr, (
+        r.stderr
+    )
     r = run("serve", str(shipped["pack"]), "--port", "0", "--grpc-port", "-1")  # the server is an extra too
     assert r.returncode == 2 and "stamp-deploy[serve]" in r.stderr and "Traceback" not in r.stderr, r.stderr
     # Where the training side is installed, --no-parity is the same integrity-only report.
     here = Path(sys.executable).with_name("stamp")
-    r = subprocess.run([str(here), "verify", str(shipped["pack"]), "--trust", str(shipped["public"]), "--no-parity", "--json"],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and json.loads(r.stdout)["parity"] is None and "--no-parity" in r.stderr, r.stdout + r.stderr
+    r = subprocess.run(
+        [str(here), "verify", str(shipped["pack"]), "--trust", str(shipped["public"]), "--no-parity", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0 and json.loads(r.stdout)["parity"] is None and "--no-parity" in r.stderr, (
+        r.stdout + r.stderr
+    )

@@ -103,8 +103,10 @@ def code_constants() -> dict[str, object]:
 def _sections(text: str) -> dict[str, str]:
     """{heading text: the body up to the next heading}."""
     heads = list(_HEADING.finditer(text))
-    return {m.group(2): text[m.end(): heads[i + 1].start() if i + 1 < len(heads) else len(text)]
-            for i, m in enumerate(heads)}
+    return {
+        m.group(2): text[m.end() : heads[i + 1].start() if i + 1 < len(heads) else len(text)]
+        for i, m in enumerate(heads)
+    }
 
 
 def _section(text: str, start: str) -> str:
@@ -150,24 +152,35 @@ def check_constants_table(text: str) -> None:
     rows = _table(_section(text, "Constants"))
     doc = {name: json.loads(_ticked(value)[0]) for name, value in rows}
     code = code_constants()
-    assert sorted(doc) == sorted(code), (f"{DOC.name}, Constants: rows {sorted(set(doc) - set(code))} are not "
-                                         f"checked here, rows {sorted(set(code) - set(doc))} are missing")
+    assert sorted(doc) == sorted(code), (
+        f"{DOC.name}, Constants: rows {sorted(set(doc) - set(code))} are not "
+        f"checked here, rows {sorted(set(code) - set(doc))} are missing"
+    )
     wrong = {name: (doc[name], code[name]) for name in code if doc[name] != code[name]}
     assert not wrong, f"{DOC.name}, Constants: (the page, the code) differ: {wrong}"
 
 
 def check_versions_and_layouts(text: str) -> None:
     heads = {m.group(2) for m in _HEADING.finditer(text)}
-    for title, version in (("Wire message format", message.MESSAGE_VERSION), ("Credential", CREDENTIAL_VERSION),
-                           ("Signed envelope", ENVELOPE_VERSION), ("Revocation list", REVOCATIONS_VERSION)):
+    for title, version in (
+        ("Wire message format", message.MESSAGE_VERSION),
+        ("Credential", CREDENTIAL_VERSION),
+        ("Signed envelope", ENVELOPE_VERSION),
+        ("Revocation list", REVOCATIONS_VERSION),
+    ):
         assert f"{title} (version {version})" in heads, f"{DOC.name}: no heading '{title} (version {version})'"
     layout = _fenced(_section(text, "Byte layout"))
     assert _size(layout, "N, the header length") == message._PREFIX
     cred = _fenced(_section(text, "Credential"))
     assert _size(cred, f'magic "{CREDENTIAL_MAGIC.decode()}"') == len(CREDENTIAL_MAGIC)
     assert _size(cred, f"version: {CREDENTIAL_VERSION}") == 1
-    for content, size in (("the member's public key", POINT_BYTES), ("not_before", _TIME), ("not_after", _TIME),
-                          ("authority key id", KEY_ID_BYTES), ("the authority's signature", SIGNATURE_BYTES)):
+    for content, size in (
+        ("the member's public key", POINT_BYTES),
+        ("not_before", _TIME),
+        ("not_after", _TIME),
+        ("authority key id", KEY_ID_BYTES),
+        ("the authority's signature", SIGNATURE_BYTES),
+    ):
         assert _size(cred, content) == size, f"{DOC.name}, Credential: {content} is not {size} bytes"
     strings = [r for r in cred if r[1].startswith("1 + n")]
     fixed = sum(int(r[1]) for r in cred if r[1].isdigit()) + len(strings)
@@ -223,7 +236,8 @@ def check_metadata_and_codecs(text: str) -> None:
             codec = codecs.get_codec(name)
             assert codec.tag == tag, f"{DOC.name}, Codecs: {name} has wire tag {codec.tag}, not {tag}"
             assert tuple(_ticked(keys_cell)) == codec.metadata_keys, (
-                f"{DOC.name}, Codecs: {name} adds {codec.metadata_keys}, not {_ticked(keys_cell)}")
+                f"{DOC.name}, Codecs: {name} adds {codec.metadata_keys}, not {_ticked(keys_cell)}"
+            )
             assert codecs.tag_codec(tag).metadata_keys == codec.metadata_keys
             names.append(name)
     assert tuple(names) == codecs.NAMES and tuple(tags) == codecs.TAGS, f"{DOC.name}, Codecs: {names}, {tags}"
@@ -249,7 +263,9 @@ def check_receiving_a_frame(text: str) -> None:
     named = {r for row in _table(_section(text, "Receiving a frame")) for r in _ticked(row[-1]) if r != "guard:<test>"}
     engine_own = set(RECEPTION_REASONS) - set(REASONS)
     guard = {r for r in engine_own if r.startswith("guard:")}
-    assert named - set(RECEPTION_REASONS) == set(), f"{DOC.name}, Receiving a frame: unknown {named - set(RECEPTION_REASONS)}"
+    assert named - set(RECEPTION_REASONS) == set(), (
+        f"{DOC.name}, Receiving a frame: unknown {named - set(RECEPTION_REASONS)}"
+    )
     assert engine_own - guard <= named, f"{DOC.name}, Receiving a frame: lacks {sorted(engine_own - guard - named)}"
     tested = {f"guard:{r[0].strip('`').lower()}" for r in _table(_section(text, "The guard"))}
     assert guard <= tested, f"{DOC.name}, The guard: lacks the tests of {sorted(guard - tested)}"
@@ -257,8 +273,14 @@ def check_receiving_a_frame(text: str) -> None:
         assert f"`Limits.{name}` ({value}" in text, f"{DOC.name}, Receiving a frame: Limits.{name} is {value}"
 
 
-CHECKS = [check_constants_table, check_versions_and_layouts, check_prose_numbers, check_metadata_and_codecs,
-          check_revocations_and_reasons, check_receiving_a_frame]
+CHECKS = [
+    check_constants_table,
+    check_versions_and_layouts,
+    check_prose_numbers,
+    check_metadata_and_codecs,
+    check_revocations_and_reasons,
+    check_receiving_a_frame,
+]
 
 
 @pytest.mark.parametrize("check", CHECKS, ids=lambda c: c.__name__)
@@ -266,17 +288,24 @@ def test_the_wire_format_page_says_what_the_code_does(check):
     check(DOC.read_text(encoding="utf-8"))
 
 
-@pytest.mark.parametrize("check, old, new", [
-    (check_constants_table, "(64 KiB) | `65536` |", "(64 KiB) | `65535` |"),
-    (check_constants_table, "| signature, bytes | `64` |\n", ""),
-    (check_versions_and_layouts, "## Credential (version 2)", "## Credential (version 3)"),
-    (check_versions_and_layouts, "33       the member's public key", "32       the member's public key"),
-    (check_prose_numbers, "window 200 ms", "window 100 ms"),
-    (check_metadata_and_codecs, "| `grid`, `cells`, `fill`, `scale`, `zero_point` |", "| `grid`, `cells`, `fill` |"),
-    (check_metadata_and_codecs, "| `sender` |", "| `origin` |"),
-    (check_revocations_and_reasons, "`expired`, `not-yet-valid`", "`expired`, `not-valid-yet`"),
-    (check_revocations_and_reasons, "| `issued_ms` |", "| `issued` |"),
-])
+@pytest.mark.parametrize(
+    "check, old, new",
+    [
+        (check_constants_table, "(64 KiB) | `65536` |", "(64 KiB) | `65535` |"),
+        (check_constants_table, "| signature, bytes | `64` |\n", ""),
+        (check_versions_and_layouts, "## Credential (version 2)", "## Credential (version 3)"),
+        (check_versions_and_layouts, "33       the member's public key", "32       the member's public key"),
+        (check_prose_numbers, "window 200 ms", "window 100 ms"),
+        (
+            check_metadata_and_codecs,
+            "| `grid`, `cells`, `fill`, `scale`, `zero_point` |",
+            "| `grid`, `cells`, `fill` |",
+        ),
+        (check_metadata_and_codecs, "| `sender` |", "| `origin` |"),
+        (check_revocations_and_reasons, "`expired`, `not-yet-valid`", "`expired`, `not-valid-yet`"),
+        (check_revocations_and_reasons, "| `issued_ms` |", "| `issued` |"),
+    ],
+)
 def test_a_page_that_drifted_from_the_code_fails(check, old, new):
     text = DOC.read_text(encoding="utf-8")
     assert old in text, f"{DOC.name} no longer contains {old!r}: update this test"

@@ -46,7 +46,9 @@ def test_zoo_weights_are_small():
 
 def test_zoo_list_json_cli():
     stamp = shutil.which("stamp") or str(Path(sys.executable).with_name("stamp"))
-    r = subprocess.run([stamp, "zoo", "list", "--json"], capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
+    r = subprocess.run(
+        [stamp, "zoo", "list", "--json"], capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"}
+    )
     assert r.returncode == 0, r.stderr
     rows = json.loads(r.stdout)
     for row in rows:

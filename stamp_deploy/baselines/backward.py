@@ -40,13 +40,30 @@ def individual_loss(base, features: torch.Tensor, batch) -> tuple[torch.Tensor, 
 
 def backward_identity(base, agent, agent_ref: str, recipe: TrainRecipe, data: dict) -> dict:
     """What a trained encoder depends on: the base's and the agent's weights, the recipe and the data."""
-    return {"method": "backward", "agent": agent_ref, "agent_sha256": model_digest(agent), "base": getattr(base, "name", "base"),
-            "base_sha256": model_digest(base), "recipe": recipe.to_dict(), "data": data}
+    return {
+        "method": "backward",
+        "agent": agent_ref,
+        "agent_sha256": model_digest(agent),
+        "base": getattr(base, "name", "base"),
+        "base_sha256": model_digest(base),
+        "recipe": recipe.to_dict(),
+        "data": data,
+    }
 
 
-def train_backward(base, agent, agent_ref: str, scenes: Sequence, recipe: TrainRecipe, folder: str | Path, data: dict,
-                   progress: Callable[[int, dict], None] | None = None, stage: Callable | None = None,
-                   description: str | None = None, on_status: Callable[[str | None], None] | None = None) -> tuple[AlignedEncoder, dict]:
+def train_backward(
+    base,
+    agent,
+    agent_ref: str,
+    scenes: Sequence,
+    recipe: TrainRecipe,
+    folder: str | Path,
+    data: dict,
+    progress: Callable[[int, dict], None] | None = None,
+    stage: Callable | None = None,
+    description: str | None = None,
+    on_status: Callable[[str | None], None] | None = None,
+) -> tuple[AlignedEncoder, dict]:
     """Align ``agent``'s encoder to ``base`` (frozen) on ``scenes``; resumable; writes ``folder``.
 
     Returns the trained encoder and its ``train.json``. A finished folder with
@@ -56,8 +73,18 @@ def train_backward(base, agent, agent_ref: str, scenes: Sequence, recipe: TrainR
     identity = backward_identity(base, agent, agent_ref, recipe, data)
     encoder = AlignedEncoder.of(agent, base.feature_spec)
     frozen = sum(p.numel() for p in base.fusion.parameters()) + sum(p.numel() for p in base.head.parameters())
-    record = train_or_load(folder, encoder, identity, lambda batch, epoch: individual_loss(base, encoder(batch), batch), scenes, recipe,
-                           {"frozen_parameters": frozen}, progress, stage,
-                           description or f"HEAL-style: align {agent_ref} to {getattr(base, 'name', 'base')}", frozen=(base,),
-                           on_status=on_status)
+    record = train_or_load(
+        folder,
+        encoder,
+        identity,
+        lambda batch, epoch: individual_loss(base, encoder(batch), batch),
+        scenes,
+        recipe,
+        {"frozen_parameters": frozen},
+        progress,
+        stage,
+        description or f"HEAL-style: align {agent_ref} to {getattr(base, 'name', 'base')}",
+        frozen=(base,),
+        on_status=on_status,
+    )
     return encoder, record

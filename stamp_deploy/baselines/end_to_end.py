@@ -28,7 +28,14 @@ from ..models.agent import AgentModel
 from ..models.train import TrainRecipe
 from .shared import AlignedEncoder, clone_module, encode_by_type, model_digest, train_or_load
 
-__all__ = ["EndToEndModel", "end_to_end_identity", "end_to_end_recipe", "rotation_types", "train_end_to_end", "build_end_to_end"]
+__all__ = [
+    "EndToEndModel",
+    "end_to_end_identity",
+    "end_to_end_recipe",
+    "rotation_types",
+    "train_end_to_end",
+    "build_end_to_end",
+]
 
 
 def end_to_end_recipe(single: TrainRecipe, n: int) -> TrainRecipe:
@@ -69,8 +76,16 @@ def build_end_to_end(names: Sequence[str], agents: dict) -> EndToEndModel:
     base = agents[names[0]]
     shared = base.feature_spec
     encoders = {n: AlignedEncoder.of(agents[n], shared) for n in names}
-    collab = AgentModel("end-to-end", "mixed", base.task, shared, nn.Identity(), clone_module(base.fusion), clone_module(base.head),
-                        comm_range=base.comm_range)
+    collab = AgentModel(
+        "end-to-end",
+        "mixed",
+        base.task,
+        shared,
+        nn.Identity(),
+        clone_module(base.fusion),
+        clone_module(base.head),
+        comm_range=base.comm_range,
+    )
     model = EndToEndModel(encoders, collab)
     for p in model.parameters():
         p.requires_grad_(True)
@@ -78,20 +93,44 @@ def build_end_to_end(names: Sequence[str], agents: dict) -> EndToEndModel:
 
 
 def end_to_end_identity(names: Sequence[str], agents: dict, recipe: TrainRecipe, data: dict) -> dict:
-    return {"method": "end-to-end", "agents": list(names), "agent_sha256": [model_digest(agents[n]) for n in names],
-            "recipe": recipe.to_dict(), "data": data}
+    return {
+        "method": "end-to-end",
+        "agents": list(names),
+        "agent_sha256": [model_digest(agents[n]) for n in names],
+        "recipe": recipe.to_dict(),
+        "data": data,
+    }
 
 
-def train_end_to_end(names: Sequence[str], agents: dict, scenes: Sequence, recipe: TrainRecipe, folder: str | Path, data: dict,
-                     progress: Callable[[int, dict], None] | None = None, stage: Callable | None = None,
-                     description: str | None = None,
-                     on_status: Callable[[str | None], None] | None = None) -> tuple[EndToEndModel, dict]:
+def train_end_to_end(
+    names: Sequence[str],
+    agents: dict,
+    scenes: Sequence,
+    recipe: TrainRecipe,
+    folder: str | Path,
+    data: dict,
+    progress: Callable[[int, dict], None] | None = None,
+    stage: Callable | None = None,
+    description: str | None = None,
+    on_status: Callable[[str | None], None] | None = None,
+) -> tuple[EndToEndModel, dict]:
     """Train (or load, when ``folder`` holds this very training) the joint model; ``recipe`` is already ``N``-scaled.
 
     ``stage``, ``description`` and ``on_status`` as in :func:`~stamp_deploy.baselines.shared.train_or_load`.
     """
     identity = end_to_end_identity(names, agents, recipe, data)
     model = build_end_to_end(names, agents)
-    record = train_or_load(folder, model, identity, model.loss_of, scenes, recipe, None, progress, stage,
-                           description or f"end-to-end: {len(names)} agents, {recipe.epochs} epochs", on_status=on_status)
+    record = train_or_load(
+        folder,
+        model,
+        identity,
+        model.loss_of,
+        scenes,
+        recipe,
+        None,
+        progress,
+        stage,
+        description or f"end-to-end: {len(names)} agents, {recipe.epochs} epochs",
+        on_status=on_status,
+    )
     return model, record

@@ -50,9 +50,14 @@ def covers_origin(boxes: np.ndarray) -> np.ndarray:
     return (np.abs(c * dx + s * dy) <= b[:, 3] / 2) & (np.abs(-s * dx + c * dy) <= b[:, 4] / 2)
 
 
-def late_fusion(predictions: Sequence[tuple[np.ndarray, np.ndarray]], poses: np.ndarray, nms_iou: float,
-                extent: FeatureSpec | None = None, comm_range: float = 70.0,
-                max_out: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def late_fusion(
+    predictions: Sequence[tuple[np.ndarray, np.ndarray]],
+    poses: np.ndarray,
+    nms_iou: float,
+    extent: FeatureSpec | None = None,
+    comm_range: float = 70.0,
+    max_out: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Merged ``(boxes (M, 7), scores (M,))`` in the frame of CAV 0 (the ego), by descending score.
 
     ``predictions[k]`` are CAV k's boxes in its own frame; ``poses`` (K, 6) the

@@ -37,11 +37,19 @@ COMPARISON_AGENTS = (
 
 # name -> (zoo entry it varies, encoder arguments that replace the entry's)
 _VARIANTS = {
-    "agent1-lidar-voxel-attn-det@wide": ("agent1-lidar-voxel-attn-det", {"conv3d_channels": [32, 64], "backbone_channels": [128, 256]}),
-    "agent2-camera-lss-pyramid-det@wide": ("agent2-camera-lss-pyramid-det", {"context_channels": 64, "image_channels": [32, 64, 128],
-                                                                              "bev_channels": [64, 128]}),
+    "agent1-lidar-voxel-attn-det@wide": (
+        "agent1-lidar-voxel-attn-det",
+        {"conv3d_channels": [32, 64], "backbone_channels": [128, 256]},
+    ),
+    "agent2-camera-lss-pyramid-det@wide": (
+        "agent2-camera-lss-pyramid-det",
+        {"context_channels": 64, "image_channels": [32, 64, 128], "bev_channels": [64, 128]},
+    ),
     "protocol@narrow": ("protocol", {"pillar_channels": 16, "backbone_channels": [16, 32]}),
-    "agent1-lidar-voxel-attn-det@narrow": ("agent1-lidar-voxel-attn-det", {"conv3d_channels": [8, 16], "backbone_channels": [32, 64]}),
+    "agent1-lidar-voxel-attn-det@narrow": (
+        "agent1-lidar-voxel-attn-det",
+        {"conv3d_channels": [8, 16], "backbone_channels": [32, 64]},
+    ),
 }
 
 # A1..A8: the four agents of the accuracy comparison, then the size variants

@@ -36,8 +36,20 @@ from ..models.agent import select_agents
 from ..models.train import TrainRecipe, load_weights, save_weights, train_module
 from ..spec import FeatureSpec
 
-__all__ = ["AlignedEncoder", "clone_module", "encode_by_type", "freeze", "num_trainable", "save_trained", "load_trained", "trained_status",
-           "checkpoint_dir", "train_or_load", "no_stage", "model_digest"]
+__all__ = [
+    "AlignedEncoder",
+    "clone_module",
+    "encode_by_type",
+    "freeze",
+    "num_trainable",
+    "save_trained",
+    "load_trained",
+    "trained_status",
+    "checkpoint_dir",
+    "train_or_load",
+    "no_stage",
+    "model_digest",
+]
 
 
 def no_stage(description: str, total: int):
@@ -117,7 +129,9 @@ def trained_status(folder: str | Path, identity: dict) -> str | None:
     else why it must be (re)trained."""
     d = Path(folder)
     if not (d / "train.json").exists() or not (d / "weights.safetensors").exists():
-        return "not trained yet" if not (checkpoint_dir(d, identity) / "state.json").exists() else "interrupted: resuming"
+        return (
+            "not trained yet" if not (checkpoint_dir(d, identity) / "state.json").exists() else "interrupted: resuming"
+        )
     try:
         record = json.loads((d / "train.json").read_text())
     except json.JSONDecodeError:
@@ -129,7 +143,9 @@ def trained_status(folder: str | Path, identity: dict) -> str | None:
 
 def checkpoint_dir(folder: str | Path, identity: dict) -> Path:
     """Where the training of ``identity`` into ``folder`` keeps its checkpoint until it is finished."""
-    return Path(folder) / f".checkpoint-{hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]}"
+    return (
+        Path(folder) / f".checkpoint-{hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]}"
+    )
 
 
 def train_or_load(
@@ -167,14 +183,21 @@ def train_or_load(
     ckpt = checkpoint_dir(folder, identity)
     steps = recipe.epochs * -(-len(scenes) // recipe.batch_size)
     with (stage or no_stage)(description, steps) as advance:
+
         def step_done(k: int, parts: dict) -> None:
             advance(k, f"loss {parts['loss']:.3f}")
             if progress is not None:
                 progress(k, parts)
 
         state = train_module(module, loss_of, scenes, recipe, ckpt, step_done)
-    out = {"schema_version": 1, "identity": identity, "trained_parameters": num_trainable(module), **(record or {}),
-           "wall_s": round(state["wall_s"], 2), "epochs": state["history"]}
+    out = {
+        "schema_version": 1,
+        "identity": identity,
+        "trained_parameters": num_trainable(module),
+        **(record or {}),
+        "wall_s": round(state["wall_s"], 2),
+        "epochs": state["history"],
+    }
     save_trained(folder, module, out)
     shutil.rmtree(ckpt, ignore_errors=True)
     return out

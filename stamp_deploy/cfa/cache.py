@@ -39,8 +39,13 @@ __all__ = ["model_digest", "FeatureCache", "EncoderFeatures", "default_cache_roo
 
 SHARD_SCENES = 25
 CACHE_FORMAT = 1
-_WHAT = {"model_sha256": "other weights of the model", "data": "other data", "feature_spec": "another feature spec",
-         "format": "another cache format", "dtype": "another dtype"}
+_WHAT = {
+    "model_sha256": "other weights of the model",
+    "data": "other data",
+    "feature_spec": "another feature spec",
+    "format": "another cache format",
+    "dtype": "another dtype",
+}
 
 
 def default_cache_root() -> Path:
@@ -125,7 +130,9 @@ class FeatureCache:
         return reasons
 
     @torch.no_grad()
-    def build(self, scenes: Sequence, progress: Callable[[int], None] | None = None, ranks: Ranks | None = None) -> "FeatureCache":
+    def build(
+        self, scenes: Sequence, progress: Callable[[int], None] | None = None, ranks: Ranks | None = None
+    ) -> "FeatureCache":
         """Compute (or complete) the cache; a complete, matching one is reused as is.
 
         With the ``ranks`` of a torchrun job, rank r encodes shards r, r + W, ...
@@ -167,15 +174,32 @@ class FeatureCache:
                 sh = first + r
                 if shard is not None:
                     with atomic_path(self._shard_path(sh)) as tmp:
-                        save_file(shard, str(tmp), metadata={"indices": json.dumps(shard_idx[sh]), "model_sha256": self.digest})
+                        save_file(
+                            shard,
+                            str(tmp),
+                            metadata={"indices": json.dumps(shard_idx[sh]), "model_sha256": self.digest},
+                        )
                 if progress and ranks.distributed and sh < len(starts):
                     progress(len(shard_idx[sh]))
         self.build_seconds = self.pass_seconds = time.perf_counter() - t0
         if ranks.is_main:
-            shards = [{"file": self._shard_path(sh).name, "indices": [idx[0], idx[-1]], "bytes": self._shard_path(sh).stat().st_size}
-                      for sh, idx in enumerate(shard_idx)]
-            write_json(self.manifest_path, {"identity": self.identity, "shards": shards, "build_seconds": round(self.build_seconds, 2),
-                                            "built_by_processes": ranks.world_size})
+            shards = [
+                {
+                    "file": self._shard_path(sh).name,
+                    "indices": [idx[0], idx[-1]],
+                    "bytes": self._shard_path(sh).stat().st_size,
+                }
+                for sh, idx in enumerate(shard_idx)
+            ]
+            write_json(
+                self.manifest_path,
+                {
+                    "identity": self.identity,
+                    "shards": shards,
+                    "build_seconds": round(self.build_seconds, 2),
+                    "built_by_processes": ranks.world_size,
+                },
+            )
         ranks.barrier()
         return self
 

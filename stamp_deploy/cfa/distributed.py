@@ -52,8 +52,17 @@ from torch.utils.data.distributed import DistributedSampler
 
 from ..models.train import run_epochs
 
-__all__ = ["Ranks", "BACKENDS", "launched_by_torchrun", "init_from_env", "shutdown", "epoch_batches",
-           "check_batch_size", "steps_per_epoch", "run_epochs_distributed"]
+__all__ = [
+    "Ranks",
+    "BACKENDS",
+    "launched_by_torchrun",
+    "init_from_env",
+    "shutdown",
+    "epoch_batches",
+    "check_batch_size",
+    "steps_per_epoch",
+    "run_epochs_distributed",
+]
 
 BACKENDS = ("auto", "gloo", "nccl")
 TIMEOUT_ENV = "STAMP_DIST_TIMEOUT_S"  # collectives wait this long for a slow rank (cache builds can be long)
@@ -168,17 +177,22 @@ def shutdown(ranks: Ranks, barrier: bool = False) -> bool:
         gc.collect()  # a reference cycle (a module, a traceback) may be all that holds it
     if group() is None:
         return True
-    warnings.warn(f"rank {ranks.rank}: the process group is still referenced after destroy_process_group; its "
-                  f"{ranks.backend} threads run until the interpreter exits, which can abort the process at exit",
-                  RuntimeWarning, stacklevel=2)
+    warnings.warn(
+        f"rank {ranks.rank}: the process group is still referenced after destroy_process_group; its "
+        f"{ranks.backend} threads run until the interpreter exits, which can abort the process at exit",
+        RuntimeWarning,
+        stacklevel=2,
+    )
     return False
 
 
 def check_batch_size(batch_size: int, ranks: Ranks) -> int:
     """Scenes per rank per step; the global batch must split evenly over the ranks."""
     if batch_size % ranks.world_size:
-        raise ValueError(f"--batch-size {batch_size} (the global batch) does not split over {ranks.world_size} processes; "
-                         f"use a multiple of {ranks.world_size}, e.g. --batch-size {ranks.world_size * max(1, batch_size // ranks.world_size)}")
+        raise ValueError(
+            f"--batch-size {batch_size} (the global batch) does not split over {ranks.world_size} processes; "
+            f"use a multiple of {ranks.world_size}, e.g. --batch-size {ranks.world_size * max(1, batch_size // ranks.world_size)}"
+        )
     return batch_size // ranks.world_size
 
 
@@ -191,8 +205,9 @@ def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, ranks: Ranks) 
     then takes the same number of steps, as DDP needs).
     """
     per_rank = check_batch_size(batch_size, ranks)
-    sampler = DistributedSampler(range(n), num_replicas=ranks.world_size, rank=ranks.rank, shuffle=True,
-                                 seed=seed * 1000, drop_last=False)
+    sampler = DistributedSampler(
+        range(n), num_replicas=ranks.world_size, rank=ranks.rank, shuffle=True, seed=seed * 1000, drop_last=False
+    )
     sampler.set_epoch(epoch)
     return list(BatchSampler(sampler, per_rank, drop_last=False))
 
@@ -202,9 +217,21 @@ def steps_per_epoch(n: int, batch_size: int, ranks: Ranks) -> int:
     return math.ceil(math.ceil(n / ranks.world_size) / per_rank)
 
 
-def run_epochs_distributed(module, optimizer, ckpt: Path, state: dict, epochs: int, n: int, batch_size: int, seed: int,
-                           lr_at: Callable[[int], float], step: Callable[[list[int]], dict], ranks: Ranks,
-                           save: Callable[[Path, dict], None], progress=None) -> dict:
+def run_epochs_distributed(
+    module,
+    optimizer,
+    ckpt: Path,
+    state: dict,
+    epochs: int,
+    n: int,
+    batch_size: int,
+    seed: int,
+    lr_at: Callable[[int], float],
+    step: Callable[[list[int]], dict],
+    ranks: Ranks,
+    save: Callable[[Path, dict], None],
+    progress=None,
+) -> dict:
     """The epoch loop of :func:`~stamp_deploy.models.train.run_epochs` for one rank of a data-parallel fit (or the only process).
 
     ``step(indices)`` gets this rank's share of a global batch and returns the
@@ -213,10 +240,24 @@ def run_epochs_distributed(module, optimizer, ckpt: Path, state: dict, epochs: i
     after which every rank waits for it, so a killed job resumes at the next
     epoch with any number of processes.
     """
+
     def save_then_wait(path: Path, st: dict) -> None:
         if ranks.is_main:
             save(path, st)
         ranks.barrier()
 
-    return run_epochs(module, optimizer, ckpt, state, epochs, n, batch_size, seed, lr_at, step, progress,
-                      batches=lambda n_, b, s, epoch: epoch_batches(n_, b, s, epoch, ranks), save=save_then_wait)
+    return run_epochs(
+        module,
+        optimizer,
+        ckpt,
+        state,
+        epochs,
+        n,
+        batch_size,
+        seed,
+        lr_at,
+        step,
+        progress,
+        batches=lambda n_, b, s, epoch: epoch_batches(n_, b, s, epoch, ranks),
+        save=save_then_wait,
+    )

@@ -105,7 +105,9 @@ class FitRecipe:
         if self.loss not in LOSS_MODES:
             raise ValueError(f"--loss must be one of {', '.join(LOSS_MODES)}, got {self.loss!r}")
         if self.revert_context not in REVERT_CONTEXTS:
-            raise ValueError(f"--revert-context must be one of {', '.join(REVERT_CONTEXTS)}, got {self.revert_context!r}")
+            raise ValueError(
+                f"--revert-context must be one of {', '.join(REVERT_CONTEXTS)}, got {self.revert_context!r}"
+            )
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError(f"invalid fit recipe: epochs {self.epochs}, batch_size {self.batch_size}, lr {self.lr}")
 
@@ -149,7 +151,9 @@ class CFAForward(nn.Module):
         return f_ip, self.pair.reverter(f_proto), self.pair.reverter(f_ip.detach())
 
 
-def _terms(pair, agent, protocol, f_local, f_proto, batch, loss_mode: str, revert_context: str = "protocol") -> dict[str, torch.Tensor]:
+def _terms(
+    pair, agent, protocol, f_local, f_proto, batch, loss_mode: str, revert_context: str = "protocol"
+) -> dict[str, torch.Tensor]:
     """The loss terms of one step; ``pair`` is an AdapterReverterPair or a (wrapped) :class:`CFAForward`."""
     net = CFAForward(pair) if isinstance(pair, AdapterReverterPair) else pair
     f_ip, f_pi, f_ii = net(f_local, f_proto)
@@ -202,7 +206,9 @@ def validate_pair(pair, agent, protocol, scenes, local: FeatureCache, proto: Fea
 def _new_pair(agent, protocol, recipe: FitRecipe, ranks: Ranks) -> tuple[AdapterReverterPair, torch.optim.Optimizer]:
     """The recipe's pair, initialised from ``recipe.seed`` on this rank's device, and its optimizer."""
     torch.manual_seed(recipe.seed)
-    pair = AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+    pair = AdapterReverterPair(
+        agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind
+    )
     # NHWC: the ConvNeXt blocks' depthwise and 1x1 convolutions train ~1.5x faster on CPU than in NCHW
     # (same values up to float rounding; saved weights are written contiguous, as always)
     pair.to(ranks.device, memory_format=torch.channels_last)
@@ -211,14 +217,28 @@ def _new_pair(agent, protocol, recipe: FitRecipe, ranks: Ranks) -> tuple[Adapter
 
 def _resume(ckpt: Path, pair: AdapterReverterPair, optimizer: torch.optim.Optimizer, recipe: FitRecipe) -> dict:
     """The state of an interrupted fit of the same recipe (pair and optimizer restored), or a fresh one."""
-    state = load_checkpoint(ckpt, pair, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
+    state = load_checkpoint(ckpt, pair, optimizer) or {
+        "epoch": 0,
+        "history": [],
+        "wall_s": 0.0,
+        "recipe": recipe.to_dict(),
+    }
     if state["recipe"] != json.loads(json.dumps(recipe.to_dict())):
         raise ValueError(f"{ckpt}: an interrupted fit with another recipe is there; remove it or use another --out")
     return state
 
 
-def _step_fn(net: nn.Module, optimizer: torch.optim.Optimizer, agent, protocol, train_scenes: Sequence, local: FeatureCache,
-             proto: FeatureCache, recipe: FitRecipe, ranks: Ranks) -> Callable[[list[int]], dict[str, float]]:
+def _step_fn(
+    net: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    agent,
+    protocol,
+    train_scenes: Sequence,
+    local: FeatureCache,
+    proto: FeatureCache,
+    recipe: FitRecipe,
+    ranks: Ranks,
+) -> Callable[[list[int]], dict[str, float]]:
     """One optimisation step on this rank's share of a global batch (all of it in one process)."""
     weights = asdict(recipe.weights)
 
@@ -280,8 +300,21 @@ def fit_pair(
     if ranks.distributed:
         net = DistributedDataParallel(net, device_ids=[ranks.local_rank] if ranks.device.type == "cuda" else None)
     step = _step_fn(net, optimizer, agent, protocol, train_scenes, local, proto, recipe, ranks)
-    run_epochs_distributed(net, optimizer, ckpt, state, recipe.epochs, len(local), recipe.batch_size, recipe.seed,
-                           lr_at, step, ranks, save=lambda c, s: save_checkpoint(c, pair, optimizer, s), progress=progress)
+    run_epochs_distributed(
+        net,
+        optimizer,
+        ckpt,
+        state,
+        recipe.epochs,
+        len(local),
+        recipe.batch_size,
+        recipe.seed,
+        lr_at,
+        step,
+        ranks,
+        save=lambda c, s: save_checkpoint(c, pair, optimizer, s),
+        progress=progress,
+    )
 
     fit = None
     if ranks.is_main:
@@ -289,7 +322,9 @@ def fit_pair(
     return ranks.broadcast(fit)
 
 
-def _finish(pair, agent, protocol, val_scenes, caches, recipe, out: Path, identity: dict, state: dict, ranks: Ranks) -> dict:
+def _finish(
+    pair, agent, protocol, val_scenes, caches, recipe, out: Path, identity: dict, state: dict, ranks: Ranks
+) -> dict:
     """Validate and write the results (rank 0)."""
     local, proto = caches["local_train"], caches["protocol_train"]
     t_val = time.perf_counter()

@@ -104,7 +104,7 @@ def load_groups(path: str | Path) -> GroupsFile:
         raise ValueError(f"{path}: malformed groups file ({exc})") from None
     groups = data.get("groups") if isinstance(data, dict) else None
     if not isinstance(groups, list) or not groups:
-        raise ValueError(f"{path}: expected {{\"groups\": [...]}} with at least one group")
+        raise ValueError(f'{path}: expected {{"groups": [...]}} with at least one group')
     rules, candidates = [], {}
     for k, g in enumerate(groups):
         where = f"{path}: groups[{k}]"
@@ -139,8 +139,14 @@ def resolve_members(groups_file: str | Path):
         for agent, fit_dir in gf.candidates[rule.name].items():
             fit_json = fit_dir / FIT_JSON
             if not fit_json.exists():  # not fitted yet: a refusal that says how to become a candidate
-                decisions[rule.name][agent] = (False, [f"no pair fitted yet ({fit_json} does not exist): "
-                                                      f"stamp fit-adapter {agent} --protocol {rule.protocol} --out {fit_dir}"], fit_dir)
+                decisions[rule.name][agent] = (
+                    False,
+                    [
+                        f"no pair fitted yet ({fit_json} does not exist): "
+                        f"stamp fit-adapter {agent} --protocol {rule.protocol} --out {fit_dir}"
+                    ],
+                    fit_dir,
+                )
                 continue
             ok, reasons = admit(rule, read_fit(fit_json).to_dict(), card.protocol)
             decisions[rule.name][agent] = (ok, reasons, fit_dir)

@@ -9,8 +9,8 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Callable
 
-from ..zoo.resolve import resolve_agent
 from ..zoo.registry import ZooError, load_card, load_model
+from ..zoo.resolve import resolve_agent
 from .cache import EncoderFeatures, FeatureCache, default_cache_root
 from .distributed import Ranks, check_batch_size, steps_per_epoch
 from .fit import FitRecipe, fit_pair
@@ -38,7 +38,13 @@ FITS_ROOT = Path("exports") / "fits"
 
 
 # folder-name abbreviations of the loss weights (default_fit_dir)
-WEIGHT_SHORT = {"feature_adapt": "fa", "feature_revert": "fr", "feature_cycle": "fc", "decision_adapt": "da", "decision_revert": "dr"}
+WEIGHT_SHORT = {
+    "feature_adapt": "fa",
+    "feature_revert": "fr",
+    "feature_cycle": "fc",
+    "decision_adapt": "da",
+    "decision_revert": "dr",
+}
 
 
 def default_fit_dir(agent_ref: str, protocol: str, recipe=None) -> Path:
@@ -88,14 +94,22 @@ def load_pair(fit_dir: str | Path, agent=None, protocol_card=None) -> tuple[Adap
         raise FileNotFoundError(f"{fit_json}: no fit.json (not a finished `stamp fit-adapter` folder)")
     fit = read_fit(fit_json).to_dict()  # a ValueError naming the file and the field when it is not a fit.json
     config = fit["pair"]
-    redo = (f"refit with `stamp fit-adapter {fit.get('agent', {}).get('ref', 'AGENT')} "
-            f"--protocol {fit.get('protocol', {}).get('name', 'PROTOCOL')} --out {d}`")
+    redo = (
+        f"refit with `stamp fit-adapter {fit.get('agent', {}).get('ref', 'AGENT')} "
+        f"--protocol {fit.get('protocol', {}).get('name', 'PROTOCOL')} --out {d}`"
+    )
     if agent is not None and fit["agent"]["sha256"] != model_digest(agent):
-        raise ValueError(f"{fit_json}: the pair was fitted for other weights of {fit['agent']['ref']} "
-                         f"(model digest {fit['agent']['sha256'][:12]}, now {model_digest(agent)[:12]}); {redo}")
-    if protocol_card is not None and fit["protocol"].get("weights_sha256") != protocol_card.protocol.get("weights_sha256"):
-        raise ValueError(f"{fit_json}: the pair was fitted against protocol weights {str(fit['protocol'].get('weights_sha256'))[:12]}, "
-                         f"the zoo's {protocol_card.name} is {str(protocol_card.protocol.get('weights_sha256'))[:12]}; {redo}")
+        raise ValueError(
+            f"{fit_json}: the pair was fitted for other weights of {fit['agent']['ref']} "
+            f"(model digest {fit['agent']['sha256'][:12]}, now {model_digest(agent)[:12]}); {redo}"
+        )
+    if protocol_card is not None and fit["protocol"].get("weights_sha256") != protocol_card.protocol.get(
+        "weights_sha256"
+    ):
+        raise ValueError(
+            f"{fit_json}: the pair was fitted against protocol weights {str(fit['protocol'].get('weights_sha256'))[:12]}, "
+            f"the zoo's {protocol_card.name} is {str(protocol_card.protocol.get('weights_sha256'))[:12]}; {redo}"
+        )
     pair = AdapterReverterPair.from_config(config)
     load_weights(pair, d / "pair.safetensors")
     pair.eval()
@@ -130,12 +144,24 @@ def _refuse_what_cannot_work(agent, protocol, recipe: FitRecipe, ranks: Ranks) -
     """Raise before any time is spent when the agent's features cannot be resized to the protocol's,
     the recipe's pair cannot be built, or the batch size does not split over the ranks."""
     agent.feature_spec.check_resizable_to(protocol.feature_spec)
-    AdapterReverterPair(agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind)
+    AdapterReverterPair(
+        agent.feature_spec, protocol.feature_spec, hidden=recipe.hidden, blocks=recipe.blocks, kind=recipe.kind
+    )
     check_batch_size(recipe.batch_size, ranks)
 
 
-def _build_feature_caches(agent, agent_name: str, protocol, protocol_name: str, data, cache_root: Path, feature_cache: bool,
-                          ranks: Ranks, stage: Callable, notice: Callable[[str], None] | None) -> dict:
+def _build_feature_caches(
+    agent,
+    agent_name: str,
+    protocol,
+    protocol_name: str,
+    data,
+    cache_root: Path,
+    feature_cache: bool,
+    ranks: Ranks,
+    stage: Callable,
+    notice: Callable[[str], None] | None,
+) -> dict:
     """The local and protocol features of the train and val scenes, built (or read back), each as a stage;
     ``notice`` hears about stale caches. Keys in the order fit.json's feature_cache records:
     local_train, protocol_train, local_val, protocol_val."""
@@ -143,8 +169,11 @@ def _build_feature_caches(agent, agent_name: str, protocol, protocol_name: str, 
     caches = {}
     for split, scenes in splits.items():
         for who, model, name in (("local", agent, agent_name), ("protocol", protocol, protocol_name)):
-            caches[f"{who}_{split}"] = (FeatureCache(cache_root, model, name, data.cache_ids[split], split, len(scenes))
-                                        if feature_cache else EncoderFeatures(model, scenes))
+            caches[f"{who}_{split}"] = (
+                FeatureCache(cache_root, model, name, data.cache_ids[split], split, len(scenes))
+                if feature_cache
+                else EncoderFeatures(model, scenes)
+            )
     for key, cache in caches.items():
         if notice and ranks.is_main:
             for reason in cache.stale():
@@ -155,13 +184,19 @@ def _build_feature_caches(agent, agent_name: str, protocol, protocol_name: str, 
     return caches
 
 
-def fit_identity(agent_ref: str, agent, agent_digest: str, protocol_name: str, protocol_identity: dict, protocol,
-                 data_identity: dict) -> dict:
+def fit_identity(
+    agent_ref: str, agent, agent_digest: str, protocol_name: str, protocol_identity: dict, protocol, data_identity: dict
+) -> dict:
     """What fit.json records of who was fitted against what: the agent (``agent_digest``: its weights' digest), the
     protocol (``protocol_identity``: its id, version and weights digest) and the paired data."""
     return {
-        "agent": {"ref": agent_ref, "sha256": agent_digest, "feature_spec": agent.feature_spec.to_dict(),
-                  "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
+        "agent": {
+            "ref": agent_ref,
+            "sha256": agent_digest,
+            "feature_spec": agent.feature_spec.to_dict(),
+            "task": getattr(agent, "task", None),
+            "main_metric": agent.main_metric,
+        },
         "protocol": {"name": protocol_name, **protocol_identity, "feature_spec": protocol.feature_spec.to_dict()},
         "data": data_identity,
     }
@@ -207,14 +242,23 @@ def fit_adapter(
         protocol.to(ranks.device)
 
     cache_root = Path(cache_root) if cache_root else default_cache_root()
-    caches = _build_feature_caches(agent, fit_dir_name(agent_ref), protocol, protocol_name, data, cache_root, feature_cache,
-                                   ranks, stage, notice)
-    identity = fit_identity(agent_ref, agent, caches["local_train"].digest, protocol_name, proto_card.protocol, protocol,
-                            data.identity)
+    caches = _build_feature_caches(
+        agent, fit_dir_name(agent_ref), protocol, protocol_name, data, cache_root, feature_cache, ranks, stage, notice
+    )
+    identity = fit_identity(
+        agent_ref, agent, caches["local_train"].digest, protocol_name, proto_card.protocol, protocol, data.identity
+    )
     steps = recipe.epochs * steps_per_epoch(len(data.train), recipe.batch_size, ranks)
     with stage(f"fit {agent_ref} -> {protocol_name}", steps) as advance:
         return fit_pair(
-            agent, protocol, data.train_labels, data.val_labels, caches, recipe, out_dir, identity,
+            agent,
+            protocol,
+            data.train_labels,
+            data.val_labels,
+            caches,
+            recipe,
+            out_dir,
+            identity,
             progress=lambda k, parts: advance(k, " ".join(f"{n} {v:.3f}" for n, v in parts.items())),
             ranks=ranks,
         )

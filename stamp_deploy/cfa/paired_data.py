@@ -63,7 +63,12 @@ class _Prefix(Sequence):
 
 
 def _simulated_identity(seed: int, train_samples: int, val_samples: int) -> dict:
-    return {"world_digest": WorldConfig().digest(), "dataset_seed": seed, "train_samples": train_samples, "val_samples": val_samples}
+    return {
+        "world_digest": WorldConfig().digest(),
+        "dataset_seed": seed,
+        "train_samples": train_samples,
+        "val_samples": val_samples,
+    }
 
 
 def _opv2v_splits(root: Path) -> tuple[str, str]:
@@ -72,7 +77,9 @@ def _opv2v_splits(root: Path) -> tuple[str, str]:
     val = next((s for s in OPV2V_VAL_SPLITS if (root / s).is_dir()), None)
     if not (root / "train").is_dir() or val is None:
         found = sorted(p.name for p in root.iterdir() if p.is_dir())
-        raise OPV2VFormatError(f"{root}: fitting reads the OPV2V splits train/ and validate/ (or val/); found {found or 'no folders'}")
+        raise OPV2VFormatError(
+            f"{root}: fitting reads the OPV2V splits train/ and validate/ (or val/); found {found or 'no folders'}"
+        )
     return "train", val
 
 
@@ -88,7 +95,9 @@ def _frames_sha256(root: Path, split: str, frames: list[tuple[str, str]]) -> str
     return h.hexdigest()
 
 
-def _opv2v(path: str | Path, train_samples: int, val_samples: int, with_datasets: bool = False) -> tuple[dict, dict, dict]:
+def _opv2v(
+    path: str | Path, train_samples: int, val_samples: int, with_datasets: bool = False
+) -> tuple[dict, dict, dict]:
     """(fit.json identity, cache ids, datasets) of an OPV2V folder; datasets is empty unless ``with_datasets``."""
     root = Path(path)
     splits = _opv2v_splits(root)
@@ -114,15 +123,28 @@ def data_identity(opv2v: str | Path | None, seed: int, train_samples: int, val_s
     return _simulated_identity(seed, train_samples, val_samples)
 
 
-def load_paired_data(opv2v: str | Path | None, root, seed: int, train_samples: int, val_samples: int,
-                     ranks: Ranks | None = None, stage=None) -> PairedData:
+def load_paired_data(
+    opv2v: str | Path | None,
+    root,
+    seed: int,
+    train_samples: int,
+    val_samples: int,
+    ranks: Ranks | None = None,
+    stage=None,
+) -> PairedData:
     """The fit's scenes; simulated ones are generated first when missing (rank 0 writes, the others wait)."""
     ranks = ranks or Ranks()
     if opv2v is not None:
         identity, cache_ids, ds = _opv2v(opv2v, train_samples, val_samples, with_datasets=True)
         (tr, tr_labels, n_tr), (va, va_labels, n_va) = ds["train"], ds["val"]
-        return PairedData(_Prefix(tr, n_tr), _Prefix(va, n_va), _Prefix(tr_labels, n_tr), _Prefix(va_labels, n_va),
-                          identity, cache_ids)
+        return PairedData(
+            _Prefix(tr, n_tr),
+            _Prefix(va, n_va),
+            _Prefix(tr_labels, n_tr),
+            _Prefix(va_labels, n_va),
+            identity,
+            cache_ids,
+        )
     stage = stage or (lambda desc, total: nullcontext(lambda n=1, info=None: None))
     if ranks.is_main:
         with stage("simulating scenes", train_samples + val_samples) as advance:

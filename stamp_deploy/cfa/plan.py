@@ -50,8 +50,16 @@ from .fit import FitRecipe, LossWeights
 from .job import default_fit_dir, fit_adapter, fit_status, load_protocol
 from .paired_data import data_identity
 
-__all__ = ["PlannedPair", "load_plan", "fit_plan", "shipped_plans", "deployed_recipes", "PAIR_KEYS", "RECIPE_KEYS",
-           "DEPLOYED_PLAN"]
+__all__ = [
+    "PlannedPair",
+    "load_plan",
+    "fit_plan",
+    "shipped_plans",
+    "deployed_recipes",
+    "PAIR_KEYS",
+    "RECIPE_KEYS",
+    "DEPLOYED_PLAN",
+]
 
 PAIR_KEYS = ("agent", "protocol", "loss", "out", "recipe", "train_samples", "val_samples", "opv2v")
 RECIPE_KEYS = tuple(f.name for f in fields(FitRecipe) if f.name != "loss")
@@ -72,7 +80,14 @@ class PlannedPair:
 
     @property
     def label(self) -> str:
-        variant = [v for v in (self.recipe.loss if self.recipe.loss != "both" else "", self.recipe.kind if self.recipe.kind != "convnext" else "") if v]
+        variant = [
+            v
+            for v in (
+                self.recipe.loss if self.recipe.loss != "both" else "",
+                self.recipe.kind if self.recipe.kind != "convnext" else "",
+            )
+            if v
+        ]
         return f"{self.agent} -> {self.protocol}" + (f" ({', '.join(variant)})" if variant else "")
 
 
@@ -96,7 +111,9 @@ def _read(path: Path) -> dict:
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such plan file (shipped plans, by name: {', '.join(shipped_plans()) or 'none'})") from None
+        raise FileNotFoundError(
+            f"{path}: no such plan file (shipped plans, by name: {', '.join(shipped_plans()) or 'none'})"
+        ) from None
     if path.suffix == ".toml":
         try:
             import tomllib
@@ -122,7 +139,11 @@ def _recipe(where: str, values: Mapping) -> FitRecipe:
     if "weights" in kw:
         w = kw["weights"]
         known = [f.name for f in fields(LossWeights)]
-        if not isinstance(w, dict) or any(k not in known for k in w) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in w.values()):
+        if (
+            not isinstance(w, dict)
+            or any(k not in known for k in w)
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in w.values())
+        ):
             raise ValueError(f"{where}: recipe weights must map some of {', '.join(known)} to numbers, got {w!r}")
         kw["weights"] = LossWeights(**w)
     try:
@@ -160,11 +181,13 @@ def load_plan(path: str | Path, defaults: Mapping) -> list[PlannedPair]:
     path, base = _locate(path)
     data = _read(path)
     if not isinstance(data, dict) or not isinstance(data.get("pairs"), list) or not data["pairs"]:
-        raise ValueError(f"{path}: expected {{\"pairs\": [...]}} with at least one pair (and optional \"defaults\")")
+        raise ValueError(f'{path}: expected {{"pairs": [...]}} with at least one pair (and optional "defaults")')
     unknown = [k for k in data if k not in ("pairs", "defaults")]
     if unknown:
         raise ValueError(f"{path}: unknown top-level key(s) {', '.join(unknown)}; known: pairs, defaults")
-    plan_defaults = _entry(f"{path}: defaults", data.get("defaults", {}), tuple(k for k in PAIR_KEYS if k not in ("agent", "out")))
+    plan_defaults = _entry(
+        f"{path}: defaults", data.get("defaults", {}), tuple(k for k in PAIR_KEYS if k not in ("agent", "out"))
+    )
     pairs, seen = [], {}
     for k, raw in enumerate(data["pairs"]):
         where = f"{path}: pairs[{k}]"
@@ -172,7 +195,12 @@ def load_plan(path: str | Path, defaults: Mapping) -> list[PlannedPair]:
         if "agent" not in entry:
             raise ValueError(f"{where}: needs an agent")
         merged = {**defaults, **plan_defaults, **entry}
-        merged["recipe"] = {**defaults.get("recipe", {}), **plan_defaults.get("recipe", {}), **entry.get("recipe", {}), "loss": merged["loss"]}
+        merged["recipe"] = {
+            **defaults.get("recipe", {}),
+            **plan_defaults.get("recipe", {}),
+            **entry.get("recipe", {}),
+            "loss": merged["loss"],
+        }
         recipe = _recipe(where, merged["recipe"])
         out = (base / entry["out"]) if "out" in entry else default_fit_dir(entry["agent"], merged["protocol"], recipe)
         opv2v = merged.get("opv2v")
@@ -180,10 +208,21 @@ def load_plan(path: str | Path, defaults: Mapping) -> list[PlannedPair]:
             opv2v = base / opv2v
         key = Path(out).resolve()
         if key in seen:
-            raise ValueError(f"{where}: writes the same folder {out} as pairs[{seen[key]}]; give one of them another out")
+            raise ValueError(
+                f"{where}: writes the same folder {out} as pairs[{seen[key]}]; give one of them another out"
+            )
         seen[key] = k
-        pairs.append(PlannedPair(entry["agent"], merged["protocol"], Path(out), recipe, int(merged["train_samples"]),
-                                 int(merged["val_samples"]), None if opv2v is None else Path(opv2v)))
+        pairs.append(
+            PlannedPair(
+                entry["agent"],
+                merged["protocol"],
+                Path(out),
+                recipe,
+                int(merged["train_samples"]),
+                int(merged["val_samples"]),
+                None if opv2v is None else Path(opv2v),
+            )
+        )
     return pairs
 
 
@@ -194,7 +233,9 @@ def deployed_recipes(protocol: str = "protocol", plan: str | Path = DEPLOYED_PLA
     defaults = {"protocol": protocol, "loss": "both", "train_samples": 1, "val_samples": 1, "opv2v": None, "recipe": {}}
     unknown = [k for k in schedule if k not in ("epochs", "lr", "lr_drop", "batch_size", "seed")]
     if unknown:
-        raise ValueError(f"deployed_recipes: {unknown[0]!r} is not a schedule field (epochs, lr, lr_drop, batch_size, seed)")
+        raise ValueError(
+            f"deployed_recipes: {unknown[0]!r} is not a schedule field (epochs, lr, lr_drop, batch_size, seed)"
+        )
     return {p.agent: replace(p.recipe, **schedule) for p in load_plan(plan, defaults) if p.protocol == protocol}
 
 
@@ -252,9 +293,25 @@ def fit_plan(
             continue
         report(k, p, "fit", why)
         t0 = time.perf_counter()
-        fit = fit_adapter(p.agent, p.protocol, p.out, p.recipe, p.train_samples, p.val_samples, root=root, seed=seed,
-                          cache_root=cache_root, zoo=zoo, stage=stage, opv2v=p.opv2v, feature_cache=feature_cache,
-                          ranks=ranks, notice=notice)
+        fit = fit_adapter(
+            p.agent,
+            p.protocol,
+            p.out,
+            p.recipe,
+            p.train_samples,
+            p.val_samples,
+            root=root,
+            seed=seed,
+            cache_root=cache_root,
+            zoo=zoo,
+            stage=stage,
+            opv2v=p.opv2v,
+            feature_cache=feature_cache,
+            ranks=ranks,
+            notice=notice,
+        )
         report(k, p, "done", fit)
-        summary.append({"pair": p.label, "out": str(p.out), "status": "fitted", "wall_s": round(time.perf_counter() - t0, 2)})
+        summary.append(
+            {"pair": p.label, "out": str(p.out), "status": "fitted", "wall_s": round(time.perf_counter() - t0, 2)}
+        )
     return summary

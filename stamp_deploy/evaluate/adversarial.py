@@ -95,8 +95,21 @@ from ..world.loader import collate_scenes
 from .comparison import Comparison, ProtocolAsAgent
 from .hetero import assign_types
 
-__all__ = ["PAPER", "FRAMEWORKS", "AttackRecipe", "pgd_perturb", "channel_scale", "attack_roles", "protocol_model", "train_heal_victim",
-           "attackable", "adversarial_bench", "adversarial_markdown", "adversarial_checks", "adversarial_figure"]
+__all__ = [
+    "PAPER",
+    "FRAMEWORKS",
+    "AttackRecipe",
+    "pgd_perturb",
+    "channel_scale",
+    "attack_roles",
+    "protocol_model",
+    "train_heal_victim",
+    "attackable",
+    "adversarial_bench",
+    "adversarial_markdown",
+    "adversarial_checks",
+    "adversarial_figure",
+]
 
 FRAMEWORKS = ("end-to-end", "HEAL-style", "STAMP", "HEAL-style, shared base")
 
@@ -133,7 +146,11 @@ class AttackRecipe:
         return 2.5 * self.epsilon / self.steps if self.step_size is None else self.step_size
 
     def to_dict(self) -> dict:
-        return {**asdict(self), "step_size": self.step, "bound": "per channel: epsilon x the clean message's std over the BEV grid"}
+        return {
+            **asdict(self),
+            "step_size": self.step,
+            "bound": "per channel: epsilon x the clean message's std over the BEV grid",
+        }
 
 
 def channel_scale(message: torch.Tensor) -> torch.Tensor:
@@ -151,7 +168,9 @@ def _bound(message: torch.Tensor, epsilon: float, scale) -> torch.Tensor:
     try:
         return torch.broadcast_to(epsilon * s, message.shape)
     except RuntimeError:
-        raise ValueError(f"pgd_perturb: scale of shape {tuple(s.shape)} does not broadcast to the message's {tuple(message.shape)}") from None
+        raise ValueError(
+            f"pgd_perturb: scale of shape {tuple(s.shape)} does not broadcast to the message's {tuple(message.shape)}"
+        ) from None
 
 
 def pgd_perturb(
@@ -200,8 +219,10 @@ def pgd_perturb(
         with torch.enable_grad():
             value = objective(x + d)
             if not isinstance(value, torch.Tensor) or value.numel() != 1:
-                raise ValueError(f"pgd_perturb: the objective must return a scalar tensor, got {type(value).__name__} "
-                                 f"of shape {tuple(getattr(value, 'shape', ()))}")
+                raise ValueError(
+                    f"pgd_perturb: the objective must return a scalar tensor, got {type(value).__name__} "
+                    f"of shape {tuple(getattr(value, 'shape', ()))}"
+                )
             (grad,) = torch.autograd.grad(value.reshape(()), d, allow_unused=True)
         if grad is None:
             raise ValueError("pgd_perturb: the objective does not depend on the message (no gradient reaches it)")
@@ -223,8 +244,10 @@ def attack_roles(cmp: Comparison, victim: str | None = None, attacker: str | Non
     if victim == attacker:
         raise ValueError(f"the attacker and the victim must be different agents, both are {victim!r}")
     if isinstance(cmp.pairs[victim], ProtocolAsAgent):
-        raise ValueError(f"victim {victim!r} runs the protocol model itself: a STAMP attacker holds the protocol model, so it would "
-                         "attack STAMP's victim white box; choose a victim whose local model is not the protocol")
+        raise ValueError(
+            f"victim {victim!r} runs the protocol model itself: a STAMP attacker holds the protocol model, so it would "
+            "attack STAMP's victim white box; choose a victim whose local model is not the protocol"
+        )
     return victim, attacker
 
 
@@ -244,14 +267,26 @@ def _heal_encoder(cmp: Comparison, name: str) -> nn.Module:
 
 def heal_victim_identity(cmp: Comparison, victim: str, data: dict) -> dict:
     """What the HEAL-style victim's own fusion layer and decoder depend on: the base, every HEAL-style encoder, recipe, data."""
-    return {"method": "HEAL-style victim's own fusion layer and decoder, fine-tuned from the base's", "victim": victim,
-            "agents": list(cmp.names), "base_sha256": model_digest(cmp.base),
-            "encoders_sha256": {n: model_digest(_heal_encoder(cmp, n)) for n in cmp.names},
-            "recipe": cmp.recipe.model.to_dict(), "data": data}
+    return {
+        "method": "HEAL-style victim's own fusion layer and decoder, fine-tuned from the base's",
+        "victim": victim,
+        "agents": list(cmp.names),
+        "base_sha256": model_digest(cmp.base),
+        "encoders_sha256": {n: model_digest(_heal_encoder(cmp, n)) for n in cmp.names},
+        "recipe": cmp.recipe.model.to_dict(),
+        "data": data,
+    }
 
 
-def train_heal_victim(cmp: Comparison, victim: str, baselines: str | Path = Path("exports/baselines"), root=None, seed: int = 0,
-                      stage: Callable | None = None, say: Callable[[str], None] | None = None) -> tuple[AgentModel, dict]:
+def train_heal_victim(
+    cmp: Comparison,
+    victim: str,
+    baselines: str | Path = Path("exports/baselines"),
+    root=None,
+    seed: int = 0,
+    stage: Callable | None = None,
+    say: Callable[[str], None] | None = None,
+) -> tuple[AgentModel, dict]:
     """The HEAL-style victim's own fusion layer and decoder (trained here when missing or stale; resumable).
 
     A copy of the base's, fine-tuned with the comparison's single-model
@@ -267,8 +302,16 @@ def train_heal_victim(cmp: Comparison, victim: str, baselines: str | Path = Path
     folder = Path(baselines) / "heal-victim" / fit_dir_name(names[0]) / fit_dir_name(victim)
     fit_data = data_identity(None, seed, cmp.recipe.train_samples, cmp.recipe.val_samples)
     data = {k: fit_data[k] for k in ("world_digest", "dataset_seed", "train_samples")}
-    own = AgentModel(f"{victim} (own fusion and decoder in {names[0]}'s space)", "mixed", base.task, base.feature_spec, nn.Identity(),
-                     clone_module(base.fusion), clone_module(base.head), comm_range=cmp.agents[victim].comm_range)
+    own = AgentModel(
+        f"{victim} (own fusion and decoder in {names[0]}'s space)",
+        "mixed",
+        base.task,
+        base.feature_spec,
+        nn.Identity(),
+        clone_module(base.fusion),
+        clone_module(base.head),
+        comm_range=cmp.agents[victim].comm_range,
+    )
     for p in own.parameters():
         p.requires_grad_(True)
     encoders = {n: _heal_encoder(cmp, n) for n in names}
@@ -280,15 +323,28 @@ def train_heal_victim(cmp: Comparison, victim: str, baselines: str | Path = Path
             if s.scene_id not in memo:
                 one = select_agents(batch, range(int(batch.record_len[:k].sum()), int(batch.record_len[: k + 1].sum())))
                 with torch.no_grad():
-                    memo[s.scene_id] = encode_by_type(encoders, one, assign_types(names, victim, s.num_agents, s.scene_id))
+                    memo[s.scene_id] = encode_by_type(
+                        encoders, one, assign_types(names, victim, s.num_agents, s.scene_id)
+                    )
             feats.append(memo[s.scene_id])
         return own.loss(own.decode(own.fuse(torch.cat(feats), batch)), batch)
 
     with (stage or no_stage)("simulating scenes", cmp.recipe.train_samples) as advance:
         train = first_scenes("train", cmp.recipe.train_samples, root, seed, progress=advance)
-    record = train_or_load(folder, own, heal_victim_identity(cmp, victim, data), loss_of, train, cmp.recipe.model, None, None, stage,
-                           f"HEAL-style victim {victim}: its own fusion and decoder", frozen=tuple(encoders.values()),
-                           on_status=lambda why: say("HEAL-style victim's own fusion and decoder: " + (why or f"reusing {folder}")))
+    record = train_or_load(
+        folder,
+        own,
+        heal_victim_identity(cmp, victim, data),
+        loss_of,
+        train,
+        cmp.recipe.model,
+        None,
+        None,
+        stage,
+        f"HEAL-style victim {victim}: its own fusion and decoder",
+        frozen=tuple(encoders.values()),
+        on_status=lambda why: say("HEAL-style victim's own fusion and decoder: " + (why or f"reusing {folder}")),
+    )
     return own, {"folder": str(folder), "parameters": record["trained_parameters"], "wall_s": record["wall_s"]}
 
 
@@ -296,7 +352,10 @@ def attackable(scenes: Sequence, comm_range: float) -> list[int]:
     """Indices of the scenes with a CAV 1 within ``comm_range`` metres of the ego (CAV 0): an attacker the ego hears."""
     out = []
     for i, s in enumerate(scenes):
-        if s.num_agents >= 2 and float(np.hypot(*(s.agents[1].lidar_pose[:2] - s.agents[0].lidar_pose[:2]))) <= comm_range:
+        if (
+            s.num_agents >= 2
+            and float(np.hypot(*(s.agents[1].lidar_pose[:2] - s.agents[0].lidar_pose[:2]))) <= comm_range
+        ):
             out.append(i)
     return out
 
@@ -331,7 +390,11 @@ def _cases(cmp: Comparison, proto, heal_victim: AgentModel, victim: str, attacke
         e2e_v, e2e_a = ego(e2e.encoder(victim)(two)), nbr(e2e.encoder(attacker)(two))
         heal_v, heal_a = ego(_heal_encoder(cmp, victim)(two)), nbr(_heal_encoder(cmp, attacker)(two))
         stamp_v, stamp_a = cmp.pairs[victim].adapter(local_v), cmp.pairs[attacker].adapter(local_a)
-    t_e2e, t_base, t_proto = seen_by_attacker(e2e.collab.head), seen_by_attacker(base.head), seen_by_attacker(proto.head)
+    t_e2e, t_base, t_proto = (
+        seen_by_attacker(e2e.collab.head),
+        seen_by_attacker(base.head),
+        seen_by_attacker(proto.head),
+    )
     reverter = cmp.pairs[victim].reverter
 
     def joint(m):
@@ -347,11 +410,19 @@ def _cases(cmp: Comparison, proto, heal_victim: AgentModel, victim: str, attacke
         return own.decode(own.fuse(torch.cat([local_v, reverter(m)]), sub))
 
     cases = {
-        "end-to-end": _Case(e2e_a, lambda m: _loss(e2e.collab, torch.cat([e2e_v, m]), sub, t_e2e),
-                            {"end-to-end": (joint, e2e.collab.head)}),
-        "HEAL-style": _Case(heal_a, lambda m: _loss(base, torch.cat([heal_v, m]), sub, t_base),
-                            {"HEAL-style": (heal_own, heal_victim.head), "HEAL-style, shared base": (shared_base, base.head)}),
-        "STAMP": _Case(stamp_a, lambda m: _loss(proto, torch.cat([stamp_v, m]), sub, t_proto), {"STAMP": (stamp, own.head)}),
+        "end-to-end": _Case(
+            e2e_a,
+            lambda m: _loss(e2e.collab, torch.cat([e2e_v, m]), sub, t_e2e),
+            {"end-to-end": (joint, e2e.collab.head)},
+        ),
+        "HEAL-style": _Case(
+            heal_a,
+            lambda m: _loss(base, torch.cat([heal_v, m]), sub, t_base),
+            {"HEAL-style": (heal_own, heal_victim.head), "HEAL-style, shared base": (shared_base, base.head)},
+        ),
+        "STAMP": _Case(
+            stamp_a, lambda m: _loss(proto, torch.cat([stamp_v, m]), sub, t_proto), {"STAMP": (stamp, own.head)}
+        ),
     }
     return cases
 
@@ -365,9 +436,15 @@ def _label(attack: AttackRecipe) -> str:
     return f"epsilon={attack.epsilon:g}"
 
 
-def adversarial_bench(cmp: Comparison, scenes: Sequence, heal_victim: AgentModel, attacks: Sequence[AttackRecipe] = (AttackRecipe(),),
-                      victim: str | None = None, attacker: str | None = None,
-                      progress: Callable[[int], None] | None = None) -> dict:
+def adversarial_bench(
+    cmp: Comparison,
+    scenes: Sequence,
+    heal_victim: AgentModel,
+    attacks: Sequence[AttackRecipe] = (AttackRecipe(),),
+    victim: str | None = None,
+    attacker: str | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
     """The victim's detection metrics before the attack and after each of ``attacks`` (e.g. one per bound), every
     framework on the same scenes.
 
@@ -389,7 +466,9 @@ def adversarial_bench(cmp: Comparison, scenes: Sequence, heal_victim: AgentModel
     _eval_all(cmp, heal_victim, proto)
     keep = set(attackable(scenes, cmp.agents[victim].comm_range))
     if not keep:
-        raise ValueError(f"none of the {len(scenes)} test scenes has a second CAV within {cmp.agents[victim].comm_range:g} m of the ego")
+        raise ValueError(
+            f"none of the {len(scenes)} test scenes has a second CAV within {cmp.agents[victim].comm_range:g} m of the ego"
+        )
     when = ["clean", *labels]
     accs = {row: {w: cmp.agents[victim].metric() for w in when} for row in FRAMEWORKS}
     losses = {row: {w: {"surrogate": [], "victim": []} for w in when} for row in FRAMEWORKS}
@@ -402,8 +481,16 @@ def adversarial_bench(cmp: Comparison, scenes: Sequence, heal_victim: AgentModel
                 sent = {"clean": case.message}
                 for attack, label in zip(attacks, labels):
                     g = torch.Generator().manual_seed(attack.seed * 1_000_003 + scene.scene_id * 7 + k)
-                    sent[label] = pgd_perturb(case.message, case.objective, attack.epsilon, attack.steps, attack.step, scale,
-                                              random_start=attack.random_start, generator=g)
+                    sent[label] = pgd_perturb(
+                        case.message,
+                        case.objective,
+                        attack.epsilon,
+                        attack.steps,
+                        attack.step,
+                        scale,
+                        random_start=attack.random_start,
+                        generator=g,
+                    )
                     ratio = ((sent[label] - case.message).abs() / scale.clamp(min=1e-12)).amax()
                     perturbation[label] = max(perturbation[label], float(ratio))
                 with torch.no_grad():
@@ -419,12 +506,26 @@ def adversarial_bench(cmp: Comparison, scenes: Sequence, heal_victim: AgentModel
     results = {}
     for row in FRAMEWORKS:
         m = {w: plain_metrics(accs[row][w].compute()) for w in when}
-        results[row] = {"before": m["clean"], "after": {label: m[label] for label in labels},
-                        "drop_ap@0.5": {label: m["clean"]["ap@0.5"] - m[label]["ap@0.5"] for label in labels},
-                        "mean_loss": {w: {k: float(np.mean(v)) for k, v in losses[row][w].items()} for w in when}}
-    return {"split": "test", "scenes_given": len(scenes), "scenes": len(keep), "victim": victim, "attacker": attacker,
-            "protocol": cmp.protocol, "agents": list(cmp.names), "attacks": {label: a.to_dict() for label, a in zip(labels, attacks)},
-            "max_perturbation_over_std": perturbation, "results": results, "paper": PAPER, "checks": adversarial_checks(results)}
+        results[row] = {
+            "before": m["clean"],
+            "after": {label: m[label] for label in labels},
+            "drop_ap@0.5": {label: m["clean"]["ap@0.5"] - m[label]["ap@0.5"] for label in labels},
+            "mean_loss": {w: {k: float(np.mean(v)) for k, v in losses[row][w].items()} for w in when},
+        }
+    return {
+        "split": "test",
+        "scenes_given": len(scenes),
+        "scenes": len(keep),
+        "victim": victim,
+        "attacker": attacker,
+        "protocol": cmp.protocol,
+        "agents": list(cmp.names),
+        "attacks": {label: a.to_dict() for label, a in zip(labels, attacks)},
+        "max_perturbation_over_std": perturbation,
+        "results": results,
+        "paper": PAPER,
+        "checks": adversarial_checks(results),
+    }
 
 
 def adversarial_checks(results: dict) -> dict:
@@ -449,28 +550,52 @@ def adversarial_markdown(r: dict, notes: bool = True) -> str:
     the setting in a paragraph (``notes``) or, without, one line: the scenes and the check per bound."""
     rows = list(r["results"])
     cell = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
-    lines = ["| AP@0.5 | " + " | ".join(rows) + " |", "|---|" + "---:|" * len(rows),
-             "| before attack | " + " | ".join(cell(r["results"][m]["before"]["ap@0.5"]) for m in rows) + " |"]
+    lines = [
+        "| AP@0.5 | " + " | ".join(rows) + " |",
+        "|---|" + "---:|" * len(rows),
+        "| before attack | " + " | ".join(cell(r["results"][m]["before"]["ap@0.5"]) for m in rows) + " |",
+    ]
     for label in r["attacks"]:
-        lines.append(f"| after attack, {_epsilon(label)} | " + " | ".join(
-            f"{r['results'][m]['after'][label]['ap@0.5']:.3f} ({-r['results'][m]['drop_ap@0.5'][label]:+.3f})" for m in rows) + " |")
+        lines.append(
+            f"| after attack, {_epsilon(label)} | "
+            + " | ".join(
+                f"{r['results'][m]['after'][label]['ap@0.5']:.3f} ({-r['results'][m]['drop_ap@0.5'][label]:+.3f})"
+                for m in rows
+            )
+            + " |"
+        )
     for when, label in (("before", "before attack"), ("after", "after attack")):
-        lines.append(f"| paper ({r['paper']['dataset']}), {label} | " + " | ".join(cell(r["paper"][when].get(m)) for m in rows) + " |")
+        lines.append(
+            f"| paper ({r['paper']['dataset']}), {label} | "
+            + " | ".join(cell(r["paper"][when].get(m)) for m in rows)
+            + " |"
+        )
     a = next(iter(r["attacks"].values()))
     holds = r["checks"]["stamp_drop_smaller_than_end_to_end"]
-    verdicts = "; ".join(f"{_epsilon(k)}: {c['stamp_drop']:.3f} {'<' if c['holds'] else '>='} {c['end_to_end_drop']:.3f}"
-                         for k, c in holds.items())
+    verdicts = "; ".join(
+        f"{_epsilon(k)}: {c['stamp_drop']:.3f} {'<' if c['holds'] else '>='} {c['end_to_end_drop']:.3f}"
+        for k, c in holds.items()
+    )
     if not notes:
-        return "\n".join(lines + ["", f"{r['scenes']} test scenes (attacker {_short(r['attacker'])}, victim {_short(r['victim'])}); "
-                                       f"STAMP's drop against end-to-end's: {verdicts}."])
-    lines += ["", f"Attacker CAV 1 = {_short(r['attacker'])} ({r['attacker']}), victim ego CAV 0 = {_short(r['victim'])} "
-              f"({r['victim']}); {r['scenes']} test scenes with the attacker in range (of the first {r['scenes_given']}). PGD, "
-              f"{a['steps']} sign steps of 2.5 ε / {a['steps']} from a random start, |δ| ≤ ε × the message's per-channel std; "
-              "objective: the detection loss of the attacker's surrogate against the vehicles its own LiDAR sees. White box: "
-              "end-to-end and HEAL-style, shared base (the attacker holds the victim's fusion layer and decoder); transfer: "
-              "HEAL-style (surrogate: the base's fusion layer and decoder; the victim's own are fine-tuned from them) and STAMP "
-              "(surrogate: the protocol model; the victim's reverter, fusion layer and decoder are its own). STAMP's drop against "
-              f"end-to-end's: {verdicts}."]
+        return "\n".join(
+            lines
+            + [
+                "",
+                f"{r['scenes']} test scenes (attacker {_short(r['attacker'])}, victim {_short(r['victim'])}); "
+                f"STAMP's drop against end-to-end's: {verdicts}.",
+            ]
+        )
+    lines += [
+        "",
+        f"Attacker CAV 1 = {_short(r['attacker'])} ({r['attacker']}), victim ego CAV 0 = {_short(r['victim'])} "
+        f"({r['victim']}); {r['scenes']} test scenes with the attacker in range (of the first {r['scenes_given']}). PGD, "
+        f"{a['steps']} sign steps of 2.5 ε / {a['steps']} from a random start, |δ| ≤ ε × the message's per-channel std; "
+        "objective: the detection loss of the attacker's surrogate against the vehicles its own LiDAR sees. White box: "
+        "end-to-end and HEAL-style, shared base (the attacker holds the victim's fusion layer and decoder); transfer: "
+        "HEAL-style (surrogate: the base's fusion layer and decoder; the victim's own are fine-tuned from them) and STAMP "
+        "(surrogate: the protocol model; the victim's reverter, fusion layer and decoder are its own). STAMP's drop against "
+        f"end-to-end's: {verdicts}.",
+    ]
     return "\n".join(lines)
 
 
@@ -485,11 +610,18 @@ def adversarial_figure(r: dict):
     labels = list(r["attacks"])
     series = [("before", [r["results"][m]["before"]["ap@0.5"] for m in rows], {"color": "#4c72b0"})]
     shades = plt.cm.Oranges(np.linspace(0.45, 0.9, len(labels)))
-    series += [(f"after, {_epsilon(lb)}", [r["results"][m]["after"][lb]["ap@0.5"] for m in rows], {"color": c})
-               for lb, c in zip(labels, shades)]
+    series += [
+        (f"after, {_epsilon(lb)}", [r["results"][m]["after"][lb]["ap@0.5"] for m in rows], {"color": c})
+        for lb, c in zip(labels, shades)
+    ]
     for when, colour in (("before", "#4c72b0"), ("after", "#dd8452")):
-        series.append((f"paper, {when}", [r["paper"][when].get(m) for m in rows],
-                       {"color": "white", "edgecolor": colour, "hatch": "//"}))
+        series.append(
+            (
+                f"paper, {when}",
+                [r["paper"][when].get(m) for m in rows],
+                {"color": "white", "edgecolor": colour, "hatch": "//"},
+            )
+        )
     x = np.arange(len(rows))
     width = 0.8 / len(series)
     fig, ax = plt.subplots(figsize=(2.2 * len(rows) + 2, 3.9))
@@ -499,8 +631,11 @@ def adversarial_figure(r: dict):
     ax.set_xticks(x, [m.replace(", ", ",\n") for m in rows])
     ax.set_ylabel("victim's AP@0.5")
     ax.set_ylim(0, 1.05)
-    ax.set_title(f"attacker {_short(r['attacker'])} -> victim {_short(r['victim'])}: PGD, bound ε x per-channel std "
-                 f"({r['scenes']} test scenes); paper: {r['paper']['dataset']}", fontsize=9)
+    ax.set_title(
+        f"attacker {_short(r['attacker'])} -> victim {_short(r['victim'])}: PGD, bound ε x per-channel std "
+        f"({r['scenes']} test scenes); paper: {r['paper']['dataset']}",
+        fontsize=9,
+    )
     ax.legend(fontsize=7, ncol=3)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()

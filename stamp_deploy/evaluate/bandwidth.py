@@ -33,15 +33,23 @@ from ..cfa.job import FITS_ROOT, fit_dir_name, load_pair
 from ..cfa.record import FIT_JSON
 from ..export.bench import PAPER_PROTOCOL
 from ..export.exporter import PACKS_ROOT
-from ..runtime.engine import Engine
 from ..runtime.codecs import get_codec, message_size
+from ..runtime.engine import Engine
 from ..world.dataset import first_scenes
-from ..zoo.resolve import resolve_agent
 from ..zoo.registry import load_card, setting_agents
+from ..zoo.resolve import resolve_agent
 from .hetero import Group, HeteroSetting, evaluate_hetero
 from .packs import engines_for
 
-__all__ = ["PAPER_CELLS", "DEFAULT_BUDGETS_KB", "RowSpec", "default_rows", "paper_bytes", "bandwidth_bench", "bandwidth_plot"]
+__all__ = [
+    "PAPER_CELLS",
+    "DEFAULT_BUDGETS_KB",
+    "RowSpec",
+    "default_rows",
+    "paper_bytes",
+    "bandwidth_bench",
+    "bandwidth_plot",
+]
 
 PAPER_CELLS = PAPER_PROTOCOL.height * PAPER_PROTOCOL.width  # the paper's protocol grid (64 x 128 x 128)
 KB = 1000  # budgets are in kilobytes of 1000 bytes (250 KB = 250,000 bytes)
@@ -65,8 +73,9 @@ class RowSpec:
         return base + (f" @{self.budget_kb:g} KB" if self.budget_kb is not None else "")
 
 
-def default_rows(budgets_kb: Sequence[float] = DEFAULT_BUDGETS_KB, compressed: str | None = "protocol-c16",
-                 int8_packs: bool = False) -> list[RowSpec]:
+def default_rows(
+    budgets_kb: Sequence[float] = DEFAULT_BUDGETS_KB, compressed: str | None = "protocol-c16", int8_packs: bool = False
+) -> list[RowSpec]:
     rows = [RowSpec("protocol", c) for c in ("fp32", "fp16", "int8")]
     rows += [RowSpec("protocol", "sparse-int8", b) for b in budgets_kb]
     rows += [RowSpec("protocol", "sparse-fp16", budgets_kb[0])] if budgets_kb else []
@@ -83,25 +92,42 @@ def paper_bytes(encoding, channels: int, header_bytes: int) -> int:
     the same header (same channels, so the same per-channel numbers)."""
     codec = get_codec(encoding.codec)
     cells = None if not codec.sparse else int(round(encoding.density * PAPER_CELLS))
-    return message_size(codec, (1, channels, PAPER_PROTOCOL.height, PAPER_PROTOCOL.width), cells=cells, header=header_bytes)
+    return message_size(
+        codec, (1, channels, PAPER_PROTOCOL.height, PAPER_PROTOCOL.width), cells=cells, header=header_bytes
+    )
 
 
-def _setting(protocol: str, names: list[str], models: dict, fits_root: Path, packs_root: Path, root, seed, say, zoo,
-             precision: str = "fp32") -> tuple:
+def _setting(
+    protocol: str,
+    names: list[str],
+    models: dict,
+    fits_root: Path,
+    packs_root: Path,
+    root,
+    seed,
+    say,
+    zoo,
+    precision: str = "fp32",
+) -> tuple:
     card = load_card(protocol, zoo)
     members = [n for n in names if (fits_root / protocol / fit_dir_name(n) / FIT_JSON).exists()]
     if not members:
-        raise FileNotFoundError(f"{fits_root / protocol}: no fitted pairs (make them with `stamp fit-adapter AGENT --protocol {protocol}`)")
+        raise FileNotFoundError(
+            f"{fits_root / protocol}: no fitted pairs (make them with `stamp fit-adapter AGENT --protocol {protocol}`)"
+        )
     dirs = {n: fits_root / protocol / fit_dir_name(n) for n in members}
     pairs = {n: load_pair(dirs[n], models[n], card)[0] for n in members}
     engines = engines_for({protocol: dirs}, packs_root, root=root, seed=seed, say=say, precision=precision)
     for n in names:  # outside this group: sends and receives nothing, fuses its own feature alone
-        engines.setdefault(n, Engine(accept_unsigned=True, freshness_s=None))  # as engines_for: replayed synthetic traffic
+        engines.setdefault(
+            n, Engine(accept_unsigned=True, freshness_s=None)
+        )  # as engines_for: replayed synthetic traffic
     return card, [Group(protocol, protocol, tuple(members))], {protocol: pairs}, engines
 
 
-def _bench_agents(agents: Sequence[str] | None, protocols: list[str], fits_root: Path, zoo,
-                  say: Callable[[str], None]) -> tuple[list[str], dict[str, list[str]]]:
+def _bench_agents(
+    agents: Sequence[str] | None, protocols: list[str], fits_root: Path, zoo, say: Callable[[str], None]
+) -> tuple[list[str], dict[str, list[str]]]:
     """The agents of the bench and the zoo agents left out (each with the protocols it has no pair for)."""
     left_out: dict[str, list[str]] = {}
     if agents:
@@ -117,8 +143,10 @@ def _bench_agents(agents: Sequence[str] | None, protocols: list[str], fits_root:
         for n, missing in left_out.items():
             say(f"{n}: left out (no pair for {', '.join(missing)})")
     if len(names) < 2:
-        raise FileNotFoundError(f"{fits_root}: the bench needs pairs of at least two agents for {', '.join(protocols)}, "
-                                f"found {names or 'none'}")
+        raise FileNotFoundError(
+            f"{fits_root}: the bench needs pairs of at least two agents for {', '.join(protocols)}, "
+            f"found {names or 'none'}"
+        )
     return names, left_out
 
 
@@ -132,8 +160,9 @@ def _row_variants(rows: list[RowSpec], built: dict, models: dict) -> tuple[dict,
         zoo_cells = fs.height * fs.width
         budget = None if r.budget_kb is None else int(r.budget_kb * KB * zoo_cells / PAPER_CELLS)
         logs[r.label] = []
-        variants[r.label] = HeteroSetting(models, pairs, groups, engines=engines, codec=r.codec, budget_bytes=budget,
-                                          wire_log=logs[r.label])
+        variants[r.label] = HeteroSetting(
+            models, pairs, groups, engines=engines, codec=r.codec, budget_bytes=budget, wire_log=logs[r.label]
+        )
         r.zoo_budget, r.channels = budget, fs.channels
     return variants, logs
 
@@ -144,16 +173,24 @@ def _row_report(r: RowSpec, log: list, block: dict, names: list[str], metrics: d
     delta = {n: per_agent[n] - ref[n] for n in names}
     paper = [paper_bytes(e, r.channels, e.header_bytes) for e in log]
     return {
-        "label": r.label, "protocol": r.protocol, "codec": r.codec, "precision": r.precision, "channels": r.channels,
-        "budget_kb_paper": r.budget_kb, "budget_bytes_zoo": r.zoo_budget, "messages": len(log),
+        "label": r.label,
+        "protocol": r.protocol,
+        "codec": r.codec,
+        "precision": r.precision,
+        "channels": r.channels,
+        "budget_kb_paper": r.budget_kb,
+        "budget_bytes_zoo": r.zoo_budget,
+        "messages": len(log),
         "chosen": dict(Counter(e.codec for e in log)),
         "density_mean": float(np.mean([e.density for e in log])) if log else None,
         "bytes_zoo_mean": float(np.mean([e.bytes for e in log])) if log else None,
         "bytes_zoo_max": int(max(e.bytes for e in log)) if log else None,
         "bytes_paper_mean": float(np.mean(paper)) if paper else None,
         "bytes_paper_max": int(max(paper)) if paper else None,
-        "metrics": per_agent, "delta_vs_fp32": delta,
-        "max_abs_delta": max(abs(v) for v in delta.values()), "worst_change": min(delta.values()),
+        "metrics": per_agent,
+        "delta_vs_fp32": delta,
+        "max_abs_delta": max(abs(v) for v in delta.values()),
+        "worst_change": min(delta.values()),
         "within_tolerance": all(abs(v) <= TOLERANCE for v in delta.values()),
         "no_loss_beyond_tolerance": all(v >= -TOLERANCE for v in delta.values()),
     }
@@ -165,11 +202,21 @@ def _smallest(out_rows: list[dict], flag: str) -> str | None:
     return min(ok, key=lambda r: r["bytes_paper_max"])["label"] if ok else None
 
 
-def bandwidth_bench(scenes: int = 50, rows: list[RowSpec] | None = None,
-                    sigma: float = 0.0, fits_root: str | Path = FITS_ROOT, packs_root: str | Path = PACKS_ROOT,
-                    int8_packs_root: str | Path | None = None,
-                    agents: Sequence[str] | None = None, root=None, seed: int = 0, split: str = "test",
-                    progress: Callable[[int], None] | None = None, say: Callable[[str], None] | None = None, zoo=None) -> dict:
+def bandwidth_bench(
+    scenes: int = 50,
+    rows: list[RowSpec] | None = None,
+    sigma: float = 0.0,
+    fits_root: str | Path = FITS_ROOT,
+    packs_root: str | Path = PACKS_ROOT,
+    int8_packs_root: str | Path | None = None,
+    agents: Sequence[str] | None = None,
+    root=None,
+    seed: int = 0,
+    split: str = "test",
+    progress: Callable[[int], None] | None = None,
+    say: Callable[[str], None] | None = None,
+    zoo=None,
+) -> dict:
     """Task metric of every agent per message encoding (rows), with bytes per message at the zoo and paper shapes.
 
     ``agents`` (default: every zoo agent with a pair for each protocol of the rows, so that every row has the
@@ -189,27 +236,55 @@ def bandwidth_bench(scenes: int = 50, rows: list[RowSpec] | None = None,
         raise ValueError("rows with int8 packs need int8_packs_root (a folder for packs exported with --int8)")
     built = {(r.protocol, r.precision): None for r in rows}
     for p, prec in built:
-        built[p, prec] = _setting(p, names, models, fits_root, packs_root if prec == "fp32" else Path(int8_packs_root), root, seed,
-                                  say, zoo, prec)
+        built[p, prec] = _setting(
+            p,
+            names,
+            models,
+            fits_root,
+            packs_root if prec == "fp32" else Path(int8_packs_root),
+            root,
+            seed,
+            say,
+            zoo,
+            prec,
+        )
     base_card, base_groups, base_pairs, _ = built["protocol", "fp32"]
     base = HeteroSetting(models, base_pairs, base_groups)
     variants, logs = _row_variants(rows, built, models)
     test = first_scenes(split, scenes, root, seed)
-    result = evaluate_hetero(base, test, sigmas=(sigma,), seed=seed, progress=progress, settings=("non-collab",), variants=variants)
+    result = evaluate_hetero(
+        base, test, sigmas=(sigma,), seed=seed, progress=progress, settings=("non-collab",), variants=variants
+    )
     block = result[f"sigma={sigma}"]
     metrics = {n: m.main_metric for n, m in models.items()}
     ref = {n: block[f"STAMP ({rows[0].label})"][n][metrics[n]] for n in names}
-    out_rows = [{"label": "non-collab", "protocol": None, "codec": None, "metrics": {n: block["non-collab"][n][metrics[n]] for n in names}}]
+    out_rows = [
+        {
+            "label": "non-collab",
+            "protocol": None,
+            "codec": None,
+            "metrics": {n: block["non-collab"][n][metrics[n]] for n in names},
+        }
+    ]
     out_rows += [_row_report(r, logs[r.label], block, names, metrics, ref) for r in rows]
-    return {"split": split, "scenes": len(test), "sigma": sigma, "agents": names, "main_metrics": metrics,
-            "reference": rows[0].label, "tolerance": TOLERANCE, "kb": KB, "paper_cells": PAPER_CELLS,
-            "zoo_protocol": base_card.name, "zoo_shape": [1, base_card.feature_spec.channels, base_card.feature_spec.height,
-                                                           base_card.feature_spec.width],
-            "groups": {p: list(b[1][0].members) for (p, _), b in built.items()}, "left_out": {n: f"no pair for {', '.join(m)}"
-                                                                                              for n, m in left_out.items()},
-            "rows": out_rows,
-            "smallest_within_tolerance": _smallest(out_rows, "within_tolerance"),
-            "smallest_without_loss": _smallest(out_rows, "no_loss_beyond_tolerance")}
+    return {
+        "split": split,
+        "scenes": len(test),
+        "sigma": sigma,
+        "agents": names,
+        "main_metrics": metrics,
+        "reference": rows[0].label,
+        "tolerance": TOLERANCE,
+        "kb": KB,
+        "paper_cells": PAPER_CELLS,
+        "zoo_protocol": base_card.name,
+        "zoo_shape": [1, base_card.feature_spec.channels, base_card.feature_spec.height, base_card.feature_spec.width],
+        "groups": {p: list(b[1][0].members) for (p, _), b in built.items()},
+        "left_out": {n: f"no pair for {', '.join(m)}" for n, m in left_out.items()},
+        "rows": out_rows,
+        "smallest_within_tolerance": _smallest(out_rows, "within_tolerance"),
+        "smallest_without_loss": _smallest(out_rows, "no_loss_beyond_tolerance"),
+    }
 
 
 def bandwidth_plot(report: dict, out: str | Path) -> Path:
@@ -227,9 +302,20 @@ def bandwidth_plot(report: dict, out: str | Path) -> Path:
 
     rows = [r for r in report["rows"] if r.get("bytes_paper_mean")]
     series = {  # name: (rows, marker, line style)
-        "zoo protocol: fp32, fp16, int8, sparse-int8": ([r for r in rows if r["protocol"] == "protocol" and r["codec"] != "sparse-fp16"
-                                                          and r.get("precision", "fp32") == "fp32"], "o", "-"),
-        "zoo protocol: sparse-fp16": ([r for r in rows if r["protocol"] == "protocol" and r["codec"] == "sparse-fp16"], "^", "none"),
+        "zoo protocol: fp32, fp16, int8, sparse-int8": (
+            [
+                r
+                for r in rows
+                if r["protocol"] == "protocol" and r["codec"] != "sparse-fp16" and r.get("precision", "fp32") == "fp32"
+            ],
+            "o",
+            "-",
+        ),
+        "zoo protocol: sparse-fp16": (
+            [r for r in rows if r["protocol"] == "protocol" and r["codec"] == "sparse-fp16"],
+            "^",
+            "none",
+        ),
         "compressed protocol": ([r for r in rows if r["protocol"] != "protocol"], "s", "none"),
         "int8 packs": ([r for r in rows if r.get("precision") == "int8"], "D", "none"),
     }
@@ -238,14 +324,20 @@ def bandwidth_plot(report: dict, out: str | Path) -> Path:
     handles = []
     for i, n in enumerate(report["agents"]):
         colour = colours[i % len(colours)]
-        handles.append(Line2D([], [], color=colour, marker="o", label=f"{n.split('-')[0]} ({report['main_metrics'][n]})"))
+        handles.append(
+            Line2D([], [], color=colour, marker="o", label=f"{n.split('-')[0]} ({report['main_metrics'][n]})")
+        )
         for picked, marker, style in series.values():
             pts = sorted((r["bytes_paper_mean"] / KB, r["metrics"][n], r["delta_vs_fp32"][n]) for r in picked)
             if pts:
                 x, y, d = zip(*pts)
                 axes[0].plot(x, y, marker=marker, linestyle=style, color=colour)
                 axes[1].plot(x, d, marker=marker, linestyle=style, color=colour)
-    handles += [Line2D([], [], color="black", marker=m, linestyle=ls, label=name) for name, (picked, m, ls) in series.items() if picked]
+    handles += [
+        Line2D([], [], color="black", marker=m, linestyle=ls, label=name)
+        for name, (picked, m, ls) in series.items()
+        if picked
+    ]
     for ax in axes:
         ax.set_xscale("log")
         ax.axvline(250, color="grey", linestyle=":", linewidth=1)
@@ -254,6 +346,8 @@ def bandwidth_plot(report: dict, out: str | Path) -> Path:
     axes[0].set_ylabel("task metric")
     axes[1].set_ylabel(f"change vs {report['reference']} messages")
     axes[0].legend(handles=handles, fontsize=8)
-    fig.suptitle(f"STAMP through the runtime: task metric vs bytes per message ({report['scenes']} {report['split']} scenes, "
-                 f"pose noise {report['sigma']}; dotted: 250 KB)")
+    fig.suptitle(
+        f"STAMP through the runtime: task metric vs bytes per message ({report['scenes']} {report['split']} scenes, "
+        f"pose noise {report['sigma']}; dotted: 250 KB)"
+    )
     return save_figure(fig, out)

@@ -48,16 +48,26 @@ from ..cfa.paired_data import data_identity
 from ..cfa.record import FIT_JSON, read_fit
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
-from ..zoo.resolve import resolve_agent
+from ..models.runner import noisy_poses, plain_metrics
 from ..models.train import TrainRecipe
 from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
+from ..zoo.resolve import resolve_agent
 from ..zoo.trainer import ZOO_RECIPE
 from .hetero import HeteroSetting, assemble, assign_types
-from ..models.runner import noisy_poses, plain_metrics
 
-__all__ = ["METHODS", "ComparisonRecipe", "Comparison", "column_labels", "column_types", "prepare_comparison",
-           "evaluate_comparison", "comparison_markdown", "comparison_checks", "comparison_figure"]
+__all__ = [
+    "METHODS",
+    "ComparisonRecipe",
+    "Comparison",
+    "column_labels",
+    "column_types",
+    "prepare_comparison",
+    "evaluate_comparison",
+    "comparison_markdown",
+    "comparison_checks",
+    "comparison_figure",
+]
 
 METHODS = ("late fusion", "end-to-end", "HEAL-style", "STAMP")
 
@@ -86,11 +96,18 @@ class ComparisonRecipe:
     @property
     def model(self) -> TrainRecipe:
         """The single-model recipe (one HEAL encoder)."""
-        return replace(ZOO_RECIPE, epochs=self.epochs, lr_step=max(1, round(self.epochs * ZOO_RECIPE.lr_step / ZOO_RECIPE.epochs)))
+        return replace(
+            ZOO_RECIPE, epochs=self.epochs, lr_step=max(1, round(self.epochs * ZOO_RECIPE.lr_step / ZOO_RECIPE.epochs))
+        )
 
     def to_dict(self) -> dict:
-        return {"train_samples": self.train_samples, "val_samples": self.val_samples, "epochs": self.epochs,
-                "model": self.model.to_dict(), "fit": self.fit.to_dict()}
+        return {
+            "train_samples": self.train_samples,
+            "val_samples": self.val_samples,
+            "epochs": self.epochs,
+            "model": self.model.to_dict(),
+            "fit": self.fit.to_dict(),
+        }
 
 
 class ProtocolAsAgent(nn.Module):
@@ -153,12 +170,27 @@ def _detection_agents(names: list[str]) -> dict:
     agents = {n: resolve_agent(n) for n in names}
     for n, m in agents.items():
         if getattr(m, "task", None) != "detection":
-            raise ValueError(f"{n}: the comparison is detection-only (late fusion merges boxes); its task is {getattr(m, 'task', None)!r}")
+            raise ValueError(
+                f"{n}: the comparison is detection-only (late fusion merges boxes); its task is {getattr(m, 'task', None)!r}"
+            )
     return agents
 
 
-def _stamp_pairs(names: list[str], agents: dict, protocol: str, card, proto_digest: str, recipe: ComparisonRecipe, fits: Path,
-                 fit_data: dict, root, seed: int, cache_root, stage: Callable, say: Callable[[str], None]) -> tuple[dict, dict]:
+def _stamp_pairs(
+    names: list[str],
+    agents: dict,
+    protocol: str,
+    card,
+    proto_digest: str,
+    recipe: ComparisonRecipe,
+    fits: Path,
+    fit_data: dict,
+    root,
+    seed: int,
+    cache_root,
+    stage: Callable,
+    say: Callable[[str], None],
+) -> tuple[dict, dict]:
     """STAMP: one pair per agent against the protocol (none for the protocol model itself, whose digest is
     ``proto_digest``), fitted when missing or stale; returns (pairs, their training costs)."""
     pairs, training = {}, {}
@@ -171,42 +203,94 @@ def _stamp_pairs(names: list[str], agents: dict, protocol: str, card, proto_dige
         why = _pair_status(d, agents[n], card, recipe.fit, fit_data)
         if why is not None:
             say(f"STAMP pair {n} -> {protocol}: {why}")
-            fit_adapter(n, protocol, d, recipe.fit, train_samples=recipe.train_samples, val_samples=recipe.val_samples, root=root,
-                        seed=seed, cache_root=cache_root, stage=stage)
+            fit_adapter(
+                n,
+                protocol,
+                d,
+                recipe.fit,
+                train_samples=recipe.train_samples,
+                val_samples=recipe.val_samples,
+                root=root,
+                seed=seed,
+                cache_root=cache_root,
+                stage=stage,
+            )
         else:
             say(f"STAMP pair {n} -> {protocol}: reusing {d}")
         pairs[n], fit = load_pair(d, agents[n], card)
         w = fit["wall_s"]
-        training[n] = {"folder": str(d), "parameters": fit["num_parameters"]["total"], "fit_s": w["fit"],
-                       "feature_cache_s": w["feature_cache_build"].get("local_train", 0.0),
-                       "wall_s": round(w["fit"] + w["feature_cache_build"].get("local_train", 0.0), 2)}
+        training[n] = {
+            "folder": str(d),
+            "parameters": fit["num_parameters"]["total"],
+            "fit_s": w["fit"],
+            "feature_cache_s": w["feature_cache_build"].get("local_train", 0.0),
+            "wall_s": round(w["fit"] + w["feature_cache_build"].get("local_train", 0.0), 2),
+        }
     return pairs, training
 
 
-def _heal_encoders(names: list[str], agents: dict, train, single: TrainRecipe, baselines: Path, data_id: dict,
-                   stage: Callable, say: Callable[[str], None]) -> tuple[dict, dict]:
+def _heal_encoders(
+    names: list[str],
+    agents: dict,
+    train,
+    single: TrainRecipe,
+    baselines: Path,
+    data_id: dict,
+    stage: Callable,
+    say: Callable[[str], None],
+) -> tuple[dict, dict]:
     """HEAL-style: every agent after A1 aligned to A1's frozen model; returns (encoders, their training costs)."""
     base = agents[names[0]]
     backward, training = {}, {}
     for n in names[1:]:
         folder = baselines / "backward" / fit_dir_name(names[0]) / fit_dir_name(n)
-        backward[n], rec = train_backward(base, agents[n], n, train, single, folder, data_id, stage=stage,
-                                          description=f"HEAL-style: align {n} to {names[0]}",
-                                          on_status=lambda why: say(f"HEAL-style encoder {n}: " + (why or f"reusing {folder}")))
+        backward[n], rec = train_backward(
+            base,
+            agents[n],
+            n,
+            train,
+            single,
+            folder,
+            data_id,
+            stage=stage,
+            description=f"HEAL-style: align {n} to {names[0]}",
+            on_status=lambda why, n=n, folder=folder: say(f"HEAL-style encoder {n}: " + (why or f"reusing {folder}")),
+        )
         training[n] = {"folder": str(folder), "parameters": rec["trained_parameters"], "wall_s": rec["wall_s"]}
     return backward, training
 
 
-def _end_to_end_model(names: list[str], agents: dict, train, single: TrainRecipe, baselines: Path, data_id: dict,
-                      stage: Callable, say: Callable[[str], None]) -> tuple:
+def _end_to_end_model(
+    names: list[str],
+    agents: dict,
+    train,
+    single: TrainRecipe,
+    baselines: Path,
+    data_id: dict,
+    stage: Callable,
+    say: Callable[[str], None],
+) -> tuple:
     """End-to-end: all agents' encoders, fusion and decoder trained together; returns (model, its training cost)."""
     joint = end_to_end_recipe(single, len(names))
     key = hashlib.sha256(json.dumps(names).encode()).hexdigest()[:8]
     folder = baselines / "end-to-end" / f"{len(names)}-agents-{key}"
-    e2e, rec = train_end_to_end(names, agents, train, joint, folder, data_id, stage=stage,
-                                description=f"end-to-end: {len(names)} agents, {joint.epochs} epochs",
-                                on_status=lambda why: say("end-to-end model: " + (why or f"reusing {folder}")))
-    return e2e, {"folder": str(folder), "parameters": rec["trained_parameters"], "epochs": joint.epochs, "wall_s": rec["wall_s"]}
+    e2e, rec = train_end_to_end(
+        names,
+        agents,
+        train,
+        joint,
+        folder,
+        data_id,
+        stage=stage,
+        description=f"end-to-end: {len(names)} agents, {joint.epochs} epochs",
+        on_status=lambda why: say("end-to-end model: " + (why or f"reusing {folder}")),
+    )
+    return e2e, {
+        "folder": str(folder),
+        "parameters": rec["trained_parameters"],
+        "epochs": joint.epochs,
+        "wall_s": rec["wall_s"],
+    }
 
 
 def prepare_comparison(
@@ -235,14 +319,17 @@ def prepare_comparison(
     fits, baselines = Path(fits), Path(baselines)
     training = {}
     fit_data = data_identity(None, seed, recipe.train_samples, recipe.val_samples)
-    pairs, training["STAMP"] = _stamp_pairs(names, agents, protocol, card, proto_digest, recipe, fits, fit_data, root, seed,
-                                            cache_root, stage, say)
+    pairs, training["STAMP"] = _stamp_pairs(
+        names, agents, protocol, card, proto_digest, recipe, fits, fit_data, root, seed, cache_root, stage, say
+    )
 
     # the same training scenes for HEAL and end-to-end as for the pairs
     with stage("simulating scenes", recipe.train_samples) as advance:
         train = first_scenes("train", recipe.train_samples, root, seed, progress=advance)
     data_id = {k: fit_data[k] for k in ("world_digest", "dataset_seed", "train_samples")}
-    backward, training["HEAL-style"] = _heal_encoders(names, agents, train, recipe.model, baselines, data_id, stage, say)
+    backward, training["HEAL-style"] = _heal_encoders(
+        names, agents, train, recipe.model, baselines, data_id, stage, say
+    )
     e2e, training["end-to-end"] = _end_to_end_model(names, agents, train, recipe.model, baselines, data_id, stage, say)
     training["late fusion"] = {"wall_s": 0.0, "parameters": 0}
     return Comparison(names, agents, protocol, pairs, backward, e2e, training, recipe)
@@ -253,8 +340,13 @@ def _stack(feats: dict, types: list[str]) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate_comparison(cmp: Comparison, scenes: Sequence, sigmas: Sequence[float] = (0.0, 0.2, 0.4), seed: int = 0,
-                        progress: Callable[[int], None] | None = None) -> dict:
+def evaluate_comparison(
+    cmp: Comparison,
+    scenes: Sequence,
+    sigmas: Sequence[float] = (0.0, 0.2, 0.4),
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
     """``{sigma: {method: {column: metrics}}}`` on ``scenes``, every method in the same pass."""
     names, base, e2e = cmp.names, cmp.base, cmp.end_to_end
     for m in (*cmp.agents.values(), *cmp.backward.values(), *cmp.pairs.values(), e2e):
@@ -283,17 +375,29 @@ def evaluate_comparison(cmp: Comparison, scenes: Sequence, sigmas: Sequence[floa
                     "STAMP": base.predict(base.decode(base.fuse(x_stamp, sub, p[keep]))),
                     "HEAL-style": base.predict(base.decode(base.fuse(x_heal, batch, p))),
                     "end-to-end": e2e.collab.predict(e2e.collab.decode(e2e.collab.fuse(x_e2e, batch, p))),
-                    "late fusion": [late_fusion([alone[t][j] for j, t in enumerate(types)], p, head.nms_iou, extent=base.feature_spec,
-                                                comm_range=base.comm_range, max_out=head.max_detections)],
+                    "late fusion": [
+                        late_fusion(
+                            [alone[t][j] for j, t in enumerate(types)],
+                            p,
+                            head.nms_iou,
+                            extent=base.feature_spec,
+                            comm_range=base.comm_range,
+                            max_out=head.max_detections,
+                        )
+                    ],
                 }
                 for method, pred in outs.items():
                     base.update_metric(accs[s][method][col], pred, batch)
         if progress:
             progress(1)
-    return {f"sigma={s}": {m: {c: plain_metrics(accs[s][m][c].compute()) for c in cols} for m in METHODS} for s in sigmas}
+    return {
+        f"sigma={s}": {m: {c: plain_metrics(accs[s][m][c].compute()) for c in cols} for m in METHODS} for s in sigmas
+    }
 
 
-def comparison_markdown(result: dict, thresholds: Sequence[str] = ("ap@0.3", "ap@0.5"), title: str = "Heterogeneous detection") -> str:
+def comparison_markdown(
+    result: dict, thresholds: Sequence[str] = ("ap@0.3", "ap@0.5"), title: str = "Heterogeneous detection"
+) -> str:
     """One block per noise level; rows are methods, columns A1..+AN for each AP threshold (the paper's Table 2)."""
     lines = [f"### {title}", ""]
     for sigma, block in result.items():
@@ -304,7 +408,11 @@ def comparison_markdown(result: dict, thresholds: Sequence[str] = ("ap@0.3", "ap
         lines.append("|---|" + "---:|" * (len(thresholds) * len(cols)))
         best = {(t, c): max(b[c][t] for b in block.values()) for t in thresholds for c in cols}
         for method, per_col in block.items():
-            cells = [f"**{per_col[c][t]:.3f}**" if per_col[c][t] == best[(t, c)] else f"{per_col[c][t]:.3f}" for t in thresholds for c in cols]
+            cells = [
+                f"**{per_col[c][t]:.3f}**" if per_col[c][t] == best[(t, c)] else f"{per_col[c][t]:.3f}"
+                for t in thresholds
+                for c in cols
+            ]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -319,16 +427,25 @@ def comparison_checks(result: dict, tolerance: float = 0.02) -> dict:
         last = list(s0["STAMP"])[-1]
         best = max(s0["end-to-end"][last]["ap@0.5"], s0["HEAL-style"][last]["ap@0.5"])
         gap = s0["STAMP"][last]["ap@0.5"] - best
-        out["stamp_vs_best_intermediate_sigma0"] = {"column": last, "stamp": s0["STAMP"][last]["ap@0.5"], "best_of_e2e_heal": best,
-                                                    "difference": gap, "holds": gap >= -tolerance, "tolerance": tolerance}
+        out["stamp_vs_best_intermediate_sigma0"] = {
+            "column": last,
+            "stamp": s0["STAMP"][last]["ap@0.5"],
+            "best_of_e2e_heal": best,
+            "difference": gap,
+            "holds": gap >= -tolerance,
+            "tolerance": tolerance,
+        }
     noisy = max(result, key=lambda k: float(k.split("=")[1]))
     if noisy != "sigma=0.0":
         b = result[noisy]
         last = list(b["STAMP"])[-1]
         out[f"stamp_vs_late_fusion_{noisy.replace('=', '')}"] = {
-            "column": last, "stamp": b["STAMP"][last]["ap@0.5"], "late_fusion": b["late fusion"][last]["ap@0.5"],
+            "column": last,
+            "stamp": b["STAMP"][last]["ap@0.5"],
+            "late_fusion": b["late fusion"][last]["ap@0.5"],
             "difference": b["STAMP"][last]["ap@0.5"] - b["late fusion"][last]["ap@0.5"],
-            "holds": b["STAMP"][last]["ap@0.5"] > b["late fusion"][last]["ap@0.5"]}
+            "holds": b["STAMP"][last]["ap@0.5"] > b["late fusion"][last]["ap@0.5"],
+        }
     return out
 
 

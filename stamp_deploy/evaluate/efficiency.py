@@ -93,8 +93,10 @@ def _model(name: str, arch: dict, role: str = ""):
 
 
 def _caches(work: Path, model, name: str, data_id: dict, scenes: Sequence, val_scenes: Sequence) -> dict:
-    return {split: FeatureCache(work / "cache", model, name, data_id, split, len(s)).build(s)
-            for split, s in (("train", scenes), ("val", val_scenes))}
+    return {
+        split: FeatureCache(work / "cache", model, name, data_id, split, len(s)).build(s)
+        for split, s in (("train", scenes), ("val", val_scenes))
+    }
 
 
 def _component(task: dict) -> dict:
@@ -107,23 +109,50 @@ def _component(task: dict) -> dict:
     if task["kind"] == "base":  # the protocol = HEAL's base, then the protocol's feature cache
         st = train_model(_model(a1, archs[a1], "base"), scenes, cost.run(), work / "base")
         cache = _caches(work, protocol, "protocol", data_id, scenes, val_scenes)["train"]
-        return {"s_per_epoch": _per_epoch(st["wall_s"], cost), "protocol_feature_cache_s": cache.build_seconds,
-                "parameters": sum(p.numel() for p in protocol.parameters())}
+        return {
+            "s_per_epoch": _per_epoch(st["wall_s"], cost),
+            "protocol_feature_cache_s": cache.build_seconds,
+            "parameters": sum(p.numel() for p in protocol.parameters()),
+        }
     if task["kind"] == "heal":  # A(i+1)'s encoder against the frozen base
-        _, rec = train_backward(protocol, _model(names[i], archs[names[i]]), names[i], scenes, cost.run(),
-                                work / "heal" / f"a{i + 1}", data_id)
+        _, rec = train_backward(
+            protocol,
+            _model(names[i], archs[names[i]]),
+            names[i],
+            scenes,
+            cost.run(),
+            work / "heal" / f"a{i + 1}",
+            data_id,
+        )
         return {"s_per_epoch": _per_epoch(rec["wall_s"], cost), "parameters": rec["trained_parameters"]}
     if task["kind"] == "stamp":  # A(i+1)'s feature cache and pair (A1's local model is distinct from the protocol)
         local = _model(names[i], archs[names[i]], "local" if i == 0 else "")
         own = _caches(work, local, f"a{i + 1}", data_id, scenes, val_scenes)
         proto = _caches(work, protocol, "protocol", data_id, scenes, val_scenes)  # built by "base": read from disk
-        caches = {"local_train": own["train"], "protocol_train": proto["train"], "local_val": own["val"], "protocol_val": proto["val"]}
+        caches = {
+            "local_train": own["train"],
+            "protocol_train": proto["train"],
+            "local_val": own["val"],
+            "protocol_val": proto["val"],
+        }
         fit_recipe = replace(cost.fit, epochs=cost.epochs_run, batch_size=cost.batch_size)
-        fit = fit_pair(local, protocol, scenes, val_scenes, caches, fit_recipe, work / "stamp" / f"a{i + 1}",
-                       identity=fit_identity(names[i], local, model_digest(local), a1,
-                                             {"id": f"bench-{a1}", "version": "bench"}, protocol, data_id))
-        return {"feature_cache_s": own["train"].build_seconds, "s_per_epoch": _per_epoch(fit["wall_s"]["fit"], cost),
-                "parameters": fit["num_parameters"]["total"]}
+        fit = fit_pair(
+            local,
+            protocol,
+            scenes,
+            val_scenes,
+            caches,
+            fit_recipe,
+            work / "stamp" / f"a{i + 1}",
+            identity=fit_identity(
+                names[i], local, model_digest(local), a1, {"id": f"bench-{a1}", "version": "bench"}, protocol, data_id
+            ),
+        )
+        return {
+            "feature_cache_s": own["train"].build_seconds,
+            "s_per_epoch": _per_epoch(fit["wall_s"]["fit"], cost),
+            "parameters": fit["num_parameters"]["total"],
+        }
     if task["kind"] == "e2e":  # all of A1..A(i+1) together
         k = i + 1
         models = {n: _model(n, archs[n]) for n in names[:k]}
@@ -139,17 +168,22 @@ def _isolated(task: dict) -> dict:
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
         try:
             return pool.submit(_measured_in_process, task).result()
-        except BrokenProcessPool as exc:  # killed (out of memory, a signal): say which measurement, not a pool's traceback
-            raise ValueError(f"efficiency: the process measuring {task['kind']} of A{task['index'] + 1} "
-                             f"({list(task['archs'])[task['index']]}) died: {exc}") from None
+        except (
+            BrokenProcessPool
+        ) as exc:  # killed (out of memory, a signal): say which measurement, not a pool's traceback
+            raise ValueError(
+                f"efficiency: the process measuring {task['kind']} of A{task['index'] + 1} "
+                f"({list(task['archs'])[task['index']]}) died: {exc}"
+            ) from None
 
 
 def _measured_in_process(task: dict) -> dict:
     return {**_component(task), "process": os.getpid()}
 
 
-def _run_components(names: list[str], archs: dict[str, dict], cost: CostRecipe, run: Callable,
-                    say: Callable[[str], None]) -> tuple[dict[str, dict], dict[int, dict]]:
+def _run_components(
+    names: list[str], archs: dict[str, dict], cost: CostRecipe, run: Callable, say: Callable[[str], None]
+) -> tuple[dict[str, dict], dict[int, dict]]:
     """Each agent's HEAL-style encoder (not A1's), its STAMP cache + pair, and the end-to-end training as it
     joins, each in a fresh process; returns (per agent, end-to-end by agent count)."""
     agents: dict[str, dict] = {}
@@ -176,15 +210,28 @@ def _recipe_seconds(names: list[str], agents: dict[str, dict], e2e: dict[int, di
         r["stamp"]["s"] = r["stamp"]["feature_cache_s"] + r["stamp"]["s_per_epoch"] * cost.pair_epochs
         if i:
             r["heal"]["s"] = r["heal"]["s_per_epoch"] * cost.model_epochs
-            per_agent.append({"agent": n, "index": i + 1, "heal_s": r["heal"]["s"], "stamp_s": r["stamp"]["s"],
-                              "heal_over_stamp": r["heal"]["s"] / r["stamp"]["s"]})
+            per_agent.append(
+                {
+                    "agent": n,
+                    "index": i + 1,
+                    "heal_s": r["heal"]["s"],
+                    "stamp_s": r["stamp"]["s"],
+                    "heal_over_stamp": r["heal"]["s"] / r["stamp"]["s"],
+                }
+            )
     for k, r in e2e.items():
         r["s"] = r["s_per_epoch"] * cost.model_epochs * k
     return per_agent
 
 
-def _cost_curves(names: list[str], agents: dict[str, dict], e2e: dict[int, dict], base_s: float, stamp_once: float,
-                 protocol_params: int) -> dict:
+def _cost_curves(
+    names: list[str],
+    agents: dict[str, dict],
+    e2e: dict[int, dict],
+    base_s: float,
+    stamp_once: float,
+    protocol_params: int,
+) -> dict:
     """Every method's cumulative seconds and trained parameters for ``n = 1..N`` agents."""
     curves = {m: {"seconds": [], "parameters": []} for m in METHOD_CURVES}
     curves["end-to-end"]["from_scratch_seconds"] = []
@@ -192,10 +239,16 @@ def _cost_curves(names: list[str], agents: dict[str, dict], e2e: dict[int, dict]
         joined = names[1:n]
         curves["STAMP"]["seconds"].append(stamp_once + sum(agents[a]["stamp"]["s"] for a in joined))
         curves["STAMP"]["parameters"].append(protocol_params + sum(agents[a]["stamp"]["parameters"] for a in joined))
-        curves["STAMP (separate protocol)"]["seconds"].append(stamp_once + sum(agents[a]["stamp"]["s"] for a in names[:n]))
-        curves["STAMP (separate protocol)"]["parameters"].append(protocol_params + sum(agents[a]["stamp"]["parameters"] for a in names[:n]))
+        curves["STAMP (separate protocol)"]["seconds"].append(
+            stamp_once + sum(agents[a]["stamp"]["s"] for a in names[:n])
+        )
+        curves["STAMP (separate protocol)"]["parameters"].append(
+            protocol_params + sum(agents[a]["stamp"]["parameters"] for a in names[:n])
+        )
         curves["HEAL-style"]["seconds"].append(base_s + sum(agents[a]["heal"]["s"] for a in joined))
-        curves["HEAL-style"]["parameters"].append(protocol_params + sum(agents[a]["heal"]["parameters"] for a in joined))
+        curves["HEAL-style"]["parameters"].append(
+            protocol_params + sum(agents[a]["heal"]["parameters"] for a in joined)
+        )
         curves["end-to-end"]["seconds"].append(sum(e2e[k]["s"] for k in range(1, n + 1)))
         curves["end-to-end"]["from_scratch_seconds"].append(e2e[n]["s"])
         curves["end-to-end"]["parameters"].append(e2e[n]["parameters"])
@@ -206,10 +259,14 @@ def _per_additional_agent(per_agent: list[dict]) -> dict:
     """The mean HEAL-style and STAMP seconds per additional agent, and their ratios."""
     heal_mean = sum(p["heal_s"] for p in per_agent) / len(per_agent)
     stamp_mean = sum(p["stamp_s"] for p in per_agent) / len(per_agent)
-    return {"agents": per_agent, "heal_mean_s": heal_mean, "stamp_mean_s": stamp_mean,
-            "heal_over_stamp_mean": heal_mean / stamp_mean,
-            "heal_over_stamp_min": min(p["heal_over_stamp"] for p in per_agent),
-            "stamp_at_most_a_seventh_of_heal": stamp_mean <= heal_mean / 7}
+    return {
+        "agents": per_agent,
+        "heal_mean_s": heal_mean,
+        "stamp_mean_s": stamp_mean,
+        "heal_over_stamp_mean": heal_mean / stamp_mean,
+        "heal_over_stamp_min": min(p["heal_over_stamp"] for p in per_agent),
+        "stamp_at_most_a_seventh_of_heal": stamp_mean <= heal_mean / 7,
+    }
 
 
 def measure_training_costs(
@@ -230,14 +287,27 @@ def measure_training_costs(
     val_scenes = list(val_scenes)[:1] or scenes[:1]
     data_id = dict(data_id or {}, bench="efficiency", scenes=len(scenes))
     load_before = _loadavg()
-    common = {"archs": archs, "cost": cost, "scenes": scenes, "val_scenes": val_scenes, "work": str(Path(work)), "data_id": data_id,
-              "threads": torch.get_num_threads()}
+    common = {
+        "archs": archs,
+        "cost": cost,
+        "scenes": scenes,
+        "val_scenes": val_scenes,
+        "work": str(Path(work)),
+        "data_id": data_id,
+        "threads": torch.get_num_threads(),
+    }
     run = lambda kind, i=0: _isolated({**common, "kind": kind, "index": i})  # noqa: E731
 
     a1 = names[0]
-    say(f"protocol / HEAL base {a1}: {cost.epochs_run} epoch(s) on {len(scenes)} scenes, then the protocol's feature cache")
+    say(
+        f"protocol / HEAL base {a1}: {cost.epochs_run} epoch(s) on {len(scenes)} scenes, then the protocol's feature cache"
+    )
     base = run("base")
-    base_epoch, proto_cache_s, protocol_params = base["s_per_epoch"], base["protocol_feature_cache_s"], base["parameters"]
+    base_epoch, proto_cache_s, protocol_params = (
+        base["s_per_epoch"],
+        base["protocol_feature_cache_s"],
+        base["parameters"],
+    )
     agents, e2e = _run_components(names, archs, cost, run, say)
 
     # recipes: seconds per epoch x the recipe's epochs
@@ -250,10 +320,19 @@ def measure_training_costs(
         "agents": names,
         "cost_recipe": asdict(cost),
         "scenes": len(scenes),
-        "machine": {"platform": f"{platform.machine()} {os.cpu_count()} cpu", "torch_threads": torch.get_num_threads(),
-                    "load_average_before": load_before, "load_average_after": _loadavg()},
-        "one_time": {"protocol_or_base_s_per_epoch": base_epoch, "protocol_or_base_s": base_s, "protocol_feature_cache_s": proto_cache_s,
-                     "protocol_parameters": protocol_params, "process": base["process"]},
+        "machine": {
+            "platform": f"{platform.machine()} {os.cpu_count()} cpu",
+            "torch_threads": torch.get_num_threads(),
+            "load_average_before": load_before,
+            "load_average_after": _loadavg(),
+        },
+        "one_time": {
+            "protocol_or_base_s_per_epoch": base_epoch,
+            "protocol_or_base_s": base_s,
+            "protocol_feature_cache_s": proto_cache_s,
+            "protocol_parameters": protocol_params,
+            "process": base["process"],
+        },
         "per_agent": agents,
         "end_to_end": {str(k): v for k, v in e2e.items()},
         "curves": curves,
@@ -271,7 +350,12 @@ def efficiency_figure(result: dict):
     import matplotlib.pyplot as plt
 
     n = list(range(1, len(result["agents"]) + 1))
-    styles = {"STAMP": ("-", "o"), "STAMP (separate protocol)": (":", "o"), "HEAL-style": ("-", "s"), "end-to-end": ("-", "^")}
+    styles = {
+        "STAMP": ("-", "o"),
+        "STAMP (separate protocol)": (":", "o"),
+        "HEAL-style": ("-", "s"),
+        "end-to-end": ("-", "^"),
+    }
     fig, (ax_p, ax_t, ax_r) = plt.subplots(1, 3, figsize=(15.5, 3.9))
     for m, c in result["curves"].items():
         ls, mk = styles[m]
@@ -284,8 +368,11 @@ def efficiency_figure(result: dict):
         ax.set_xticks(n)
         ax.grid(alpha=0.3)
     pa = result["per_additional_agent"]
-    ax_t.set_title(f"per additional agent: HEAL-style {pa['heal_mean_s'] / 60:.1f} min, STAMP {pa['stamp_mean_s'] / 60:.1f} min "
-                   f"({pa['heal_over_stamp_mean']:.1f}x)", fontsize=9)
+    ax_t.set_title(
+        f"per additional agent: HEAL-style {pa['heal_mean_s'] / 60:.1f} min, STAMP {pa['stamp_mean_s'] / 60:.1f} min "
+        f"({pa['heal_over_stamp_mean']:.1f}x)",
+        fontsize=9,
+    )
     if "encoder_width" in result:
         ax_p.set_title(f"roster encoders at {result['encoder_width']}x the zoo's channel width", fontsize=9)
     ax_p.legend(fontsize=8)
@@ -294,9 +381,17 @@ def efficiency_figure(result: dict):
     enc = [result["per_agent"][p["agent"]]["heal"]["parameters"] / 1e6 for p in rows]
     ax_r.scatter(enc, [p["heal_over_stamp"] for p in rows], color="tab:green", zorder=3)
     for x, p in zip(enc, rows):
-        ax_r.annotate(f"A{p['index']}", (x, p["heal_over_stamp"]), textcoords="offset points", xytext=(4, 3), fontsize=8)
+        ax_r.annotate(
+            f"A{p['index']}", (x, p["heal_over_stamp"]), textcoords="offset points", xytext=(4, 3), fontsize=8
+        )
     ax_r.axhline(7.2, color="0.4", ls="--", lw=1, label="paper: 7.2x on average")
-    ax_r.axhline(pa["heal_over_stamp_mean"], color="tab:green", ls=":", lw=1, label=f"this run, on average: {pa['heal_over_stamp_mean']:.1f}x")
+    ax_r.axhline(
+        pa["heal_over_stamp_mean"],
+        color="tab:green",
+        ls=":",
+        lw=1,
+        label=f"this run, on average: {pa['heal_over_stamp_mean']:.1f}x",
+    )
     ax_r.set_xscale("log")
     ax_r.set_xlabel("parameters HEAL-style trains for the agent (M)")
     ax_r.set_ylabel("HEAL-style / STAMP time for the agent")

@@ -130,7 +130,9 @@ def make_pgd(epsilon: float = 0.3, steps: int = 5) -> Fault:
 
     def pgd(msg: Outgoing, ctx: FaultContext) -> Outgoing:
         if ctx.protocol is None or ctx.receiver is None or ctx.batch is None:
-            raise ValueError("fault pgd needs the protocol model, the receiver's broadcast and the scene in its context")
+            raise ValueError(
+                "fault pgd needs the protocol model, the receiver's broadcast and the scene in its context"
+            )
         proto, ego = ctx.protocol, ctx.receiver.feature
         sub = FeatureBatch.of_agents(ctx.batch, [0, ctx.index])
         poses = np.stack([ctx.receiver.pose, msg.pose])
@@ -139,16 +141,32 @@ def make_pgd(epsilon: float = 0.3, steps: int = 5) -> Fault:
         def objective(m: torch.Tensor) -> torch.Tensor:
             return proto.head.loss(proto.decode(proto.fuse(torch.cat([ego, m]), sub, poses)), targets)[0]
 
-        bad = pgd_perturb(msg.feature, objective, recipe.epsilon, recipe.steps, recipe.step, channel_scale(msg.feature),
-                          random_start=recipe.random_start, generator=ctx.generator)
+        bad = pgd_perturb(
+            msg.feature,
+            objective,
+            recipe.epsilon,
+            recipe.steps,
+            recipe.step,
+            channel_scale(msg.feature),
+            random_start=recipe.random_start,
+            generator=ctx.generator,
+        )
         return replace(msg, feature=bad)
 
     pgd.name = "pgd" if (epsilon, steps) == (0.3, 5) else f"pgd-eps{epsilon:g}-steps{steps}"
     return pgd
 
 
-BUILTIN: dict[str, Fault] = {"noise": noise, "amplify": amplify, "zeros": zeros, "stale": stale, "replay": replay,
-                             "shift": shift, "wrong-pose": wrong_pose, "pgd": make_pgd()}
+BUILTIN: dict[str, Fault] = {
+    "noise": noise,
+    "amplify": amplify,
+    "zeros": zeros,
+    "stale": stale,
+    "replay": replay,
+    "shift": shift,
+    "wrong-pose": wrong_pose,
+    "pgd": make_pgd(),
+}
 
 
 def resolve_fault(ref: str) -> tuple[str, Fault]:

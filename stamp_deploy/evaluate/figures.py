@@ -10,9 +10,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from ..geometry.boxes import bev_corners  # noqa: E402
+from ..models.agent import FeatureBatch  # noqa: E402
 from ..world.labels import bev_dynamic, bev_static, visible_boxes  # noqa: E402
 from ..world.loader import collate_scenes  # noqa: E402
-from ..models.agent import FeatureBatch  # noqa: E402
 from .hetero import SETTINGS, HeteroSetting, assemble, assign_types  # noqa: E402
 
 __all__ = ["alignment_figure"]
@@ -79,7 +79,14 @@ def alignment_figure(setting: HeteroSetting, scene, scene_index: int = 0):
     batch = collate_scenes([scene])
     feats = {n: setting.agents[n].encode(batch) for n in names}
     fig, axes = plt.subplots(len(names), 6, figsize=(18, 3.1 * len(names)), squeeze=False)
-    titles = ["ground truth", "non-collab output", "w/o CFA output", "STAMP output", "fused feature w/o CFA", "fused feature STAMP"]
+    titles = [
+        "ground truth",
+        "non-collab output",
+        "w/o CFA output",
+        "STAMP output",
+        "fused feature w/o CFA",
+        "fused feature STAMP",
+    ]
     for r, ego in enumerate(names):
         model = setting.agents[ego]
         spec = model.feature_spec
@@ -93,7 +100,9 @@ def alignment_figure(setting: HeteroSetting, scene, scene_index: int = 0):
             outs.append(model.decode(f))
         fused_raw, fused_stamp = fused[1], fused[2]
         _show(axes[r, 0], model, scene)
-        axes[r, 0].set_ylabel(f"{_short(ego)} ({model.task})\nneighbours: {', '.join(_short(t) for t in types[1:])}", fontsize=8)
+        axes[r, 0].set_ylabel(
+            f"{_short(ego)} ({model.task})\nneighbours: {', '.join(_short(t) for t in types[1:])}", fontsize=8
+        )
         for c, out in enumerate(outs, start=1):
             _show(axes[r, c], model, scene, out)
         for c, fused in ((4, fused_raw), (5, fused_stamp)):
@@ -101,7 +110,10 @@ def alignment_figure(setting: HeteroSetting, scene, scene_index: int = 0):
             _bare(axes[r, c])
     for c, t in enumerate(titles):
         axes[0, c].set_title(t, fontsize=10)
-    fig.suptitle(f"scene {scene.scene_id}: {scene.num_agents} CAVs; each row one agent as ego (forward up); "
-                 "boxes: green ground truth, red predictions; feature maps: channel norm", fontsize=11)
+    fig.suptitle(
+        f"scene {scene.scene_id}: {scene.num_agents} CAVs; each row one agent as ego (forward up); "
+        "boxes: green ground truth, red predictions; feature maps: channel norm",
+        fontsize=11,
+    )
     fig.tight_layout()
     return fig

@@ -25,13 +25,21 @@ import torch
 
 from ..geometry.pose import PoseNoise
 from ..geometry.warp import resize_features
-from ..world.loader import collate_scenes
 from ..models.agent import FeatureBatch
-from ..runtime.codecs import DTYPE_CODECS
 from ..models.runner import noisy_poses, plain_metrics
+from ..runtime.codecs import DTYPE_CODECS
+from ..world.loader import collate_scenes
 
-__all__ = ["Group", "HeteroSetting", "assign_types", "assemble", "assemble_runtime", "evaluate_hetero", "fuse_decode_runtime",
-           "SETTINGS"]
+__all__ = [
+    "Group",
+    "HeteroSetting",
+    "assign_types",
+    "assemble",
+    "assemble_runtime",
+    "evaluate_hetero",
+    "fuse_decode_runtime",
+    "SETTINGS",
+]
 
 SETTINGS = ("non-collab", "collab w/o CFA", "STAMP")
 
@@ -90,8 +98,9 @@ def assign_types(names: Sequence[str], ego: str, num_agents: int, scene_index: i
     return [ego] + [others[(k - 1 + scene_index) % len(others)] for k in range(1, num_agents)]
 
 
-def assemble(setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str,
-             memo: dict | None = None) -> tuple[torch.Tensor, list[int]]:
+def assemble(
+    setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str, memo: dict | None = None
+) -> tuple[torch.Tensor, list[int]]:
     """The features the ego fuses in ``mode`` (one of SETTINGS) and which CAVs they come from.
 
     ``feats[name]`` holds every CAV's feature as computed by model ``name``;
@@ -123,8 +132,9 @@ def assemble(setting: HeteroSetting, feats: dict, ego: str, types: list[str], mo
     return torch.cat(rows), keep
 
 
-def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[str], poses: np.ndarray,
-                     memo: dict | None = None):
+def assemble_runtime(
+    setting: HeteroSetting, feats: dict, ego: str, types: list[str], poses: np.ndarray, memo: dict | None = None
+):
     """STAMP through the engines: (features already in the ego frame, CAVs, poses for ``fuse``).
 
     Each neighbour's engine turns its feature into a wire message carrying its
@@ -142,8 +152,15 @@ def assemble_runtime(setting: HeteroSetting, feats: dict, ego: str, types: list[
             continue
         key = (g.name, types[k], k, tuple(poses[k]))
         if key not in memo:
-            sent = setting.engines[types[k]].broadcast(g.name, feats[types[k]][k : k + 1].detach().numpy(), sender=f"cav-{k}",
-                                                       pose=poses[k], timestamp=0.0, codec=codec, budget_bytes=setting.budget_bytes)
+            sent = setting.engines[types[k]].broadcast(
+                g.name,
+                feats[types[k]][k : k + 1].detach().numpy(),
+                sender=f"cav-{k}",
+                pose=poses[k],
+                timestamp=0.0,
+                codec=codec,
+                budget_bytes=setting.budget_bytes,
+            )
             if setting.wire_log is not None:
                 setting.wire_log.append(sent.encoding)
             memo[key] = sent.wire
@@ -174,16 +191,21 @@ def fuse_decode_runtime(model, engine, x: torch.Tensor, sub: FeatureBatch, poses
 def _scored_egos(names: list[str], egos: Sequence[str] | None) -> list[str]:
     """The egos to score (default: every agent); each must be an agent of the evaluation."""
     if len(names) < 2:
-        raise ValueError(f"the heterogeneous evaluation needs at least two agents (one ego and the models of its neighbours), got {names}")
+        raise ValueError(
+            f"the heterogeneous evaluation needs at least two agents (one ego and the models of its neighbours), got {names}"
+        )
     egos = list(names if egos is None else egos)
     unknown = [e for e in egos if e not in names]
     if unknown or not egos:
-        raise ValueError(f"ego {unknown[0] if unknown else '(none)'!r} is not an agent of the evaluation ({', '.join(names)})")
+        raise ValueError(
+            f"ego {unknown[0] if unknown else '(none)'!r} is not an agent of the evaluation ({', '.join(names)})"
+        )
     return egos
 
 
-def _rows(setting: HeteroSetting, names: list[str], settings: Sequence[str],
-          variants: dict[str, HeteroSetting] | None) -> list[tuple[str, HeteroSetting, str]]:
+def _rows(
+    setting: HeteroSetting, names: list[str], settings: Sequence[str], variants: dict[str, HeteroSetting] | None
+) -> list[tuple[str, HeteroSetting, str]]:
     """(row label, its setting, its mode) for every row; models and pairs put in eval mode."""
     rows = [(st, setting, st) for st in settings]
     for label, v in (variants or {}).items():
@@ -199,8 +221,18 @@ def _rows(setting: HeteroSetting, names: list[str], settings: Sequence[str],
     return rows
 
 
-def _score_runtime_row(model, acc: dict, st_setting: HeteroSetting, feats: dict, ego: str, types: list[str], batch,
-                       poses: dict, sigmas: Sequence[float], memo: dict) -> None:
+def _score_runtime_row(
+    model,
+    acc: dict,
+    st_setting: HeteroSetting,
+    feats: dict,
+    ego: str,
+    types: list[str],
+    batch,
+    poses: dict,
+    sigmas: Sequence[float],
+    memo: dict,
+) -> None:
     """A STAMP row through the engines: the message carries the noisy pose, so it is assembled per noise level."""
     for s in sigmas:
         x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s], memo)
@@ -209,8 +241,19 @@ def _score_runtime_row(model, acc: dict, st_setting: HeteroSetting, feats: dict,
         model.update_metric(acc[s], model.predict(out), sub)
 
 
-def _score_torch_row(model, acc: dict, st_setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str, batch,
-                     poses: dict, sigmas: Sequence[float], memo: dict) -> None:
+def _score_torch_row(
+    model,
+    acc: dict,
+    st_setting: HeteroSetting,
+    feats: dict,
+    ego: str,
+    types: list[str],
+    mode: str,
+    batch,
+    poses: dict,
+    sigmas: Sequence[float],
+    memo: dict,
+) -> None:
     """A row in torch: assembled once, fused at every noise level (once for a lone ego)."""
     x, keep = assemble(st_setting, feats, ego, types, mode, memo)
     sub = FeatureBatch.of_agents(batch, keep)
@@ -222,8 +265,17 @@ def _score_torch_row(model, acc: dict, st_setting: HeteroSetting, feats: dict, e
         model.update_metric(acc[s], model.predict(out), sub)
 
 
-def _score_scene(si: int, scene, setting: HeteroSetting, names: list[str], egos: list[str], rows: list, sigmas: Sequence[float],
-                 seed: int, accs: dict) -> None:
+def _score_scene(
+    si: int,
+    scene,
+    setting: HeteroSetting,
+    names: list[str],
+    egos: list[str],
+    rows: list,
+    sigmas: Sequence[float],
+    seed: int,
+    accs: dict,
+) -> None:
     """Every row's metrics of every ego updated with scene ``si`` (every model encodes it once)."""
     batch = collate_scenes([scene])
     feats = {n: setting.agents[n].encode(batch) for n in names}  # every model on every CAV's sensors

@@ -37,13 +37,13 @@ import numpy as np
 import torch
 
 from ..atomic import sha256_bytes, write_bytes
+from ..export.guard_profile import GUARD_SCENES, calibrate_guard, calibration_scenes
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
 from ..models.runner import fuse_predict, noisy_poses, plain_metrics
 from ..runtime.guard import Guard, View, message_theta
 from ..runtime.trust import FRESHNESS_WINDOW_S, is_fresh
 from ..world.loader import collate_scenes
-from ..export.guard_profile import GUARD_SCENES, calibrate_guard, calibration_scenes
 from .faults import BUILTIN, SCENE_PERIOD_S, FaultContext, Outgoing, resolve_fault
 from .hetero import HeteroSetting, assign_types
 from .setting import hetero_setting
@@ -72,7 +72,9 @@ class RobustSetting:
 class _Tally:
     """Guard decisions and timings over the evaluation."""
 
-    counts: dict = field(default_factory=dict)  # (sigma, fault, "clean"|"faulty") -> {"messages", "refused", reasons...}
+    counts: dict = field(
+        default_factory=dict
+    )  # (sigma, fault, "clean"|"faulty") -> {"messages", "refused", reasons...}
     guard_s: float = 0.0
     judged: int = 0
     reverter_s: float = 0.0
@@ -82,7 +84,9 @@ class _Tally:
     def add(self, sigma: float, fault: str, faulty: bool, reason: str | None, record: dict) -> None:
         if self.log is not None:
             self.log.append({"sigma": sigma, "fault": fault, "faulty": faulty, "reason": reason, **record})
-        c = self.counts.setdefault((sigma, fault, "faulty" if faulty else "clean"), {"messages": 0, "refused": 0, "by": {}})
+        c = self.counts.setdefault(
+            (sigma, fault, "faulty" if faulty else "clean"), {"messages": 0, "refused": 0, "by": {}}
+        )
         c["messages"] += 1
         if reason is not None:
             c["refused"] += 1
@@ -177,9 +181,11 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
         guarded = stamp if len(kept) == len(clean) else fuse_predict(model, sc.batch, own, kept, ego_pose)
         for k, (m, _, _) in clean.items():
             why, scores = decisions[k]
-            tally.add(s, CLEAN, False, why, {"scene": sc.si, "ego": ego, "sender": m.sender, "type": types[k], **scores})
+            tally.add(
+                s, CLEAN, False, why, {"scene": sc.si, "ego": ego, "sender": m.sender, "type": types[k], **scores}
+            )
         for faulty in [CLEAN] + [f for f in rs.faulty if f != ego]:
-            for label in ([CLEAN] if faulty == CLEAN else rs.faults):
+            for label in [CLEAN] if faulty == CLEAN else rs.faults:
                 rows = {"non-collab": (alone, sub), "STAMP": stamp, "STAMP + guard": guarded}
                 hit = [k for k in clean if types[k] == faulty]
                 if hit:
@@ -188,8 +194,9 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
                     model.update_metric(accs[s][faulty][label][row][ego], pred, psub)
 
 
-def _faulty_rows(sc: _Scene, ego: str, types, faulty: str, label: str, s: float, clean: dict, judge: _Ego,
-                 tally: _Tally) -> dict:
+def _faulty_rows(
+    sc: _Scene, ego: str, types, faulty: str, label: str, s: float, clean: dict, judge: _Ego, tally: _Tally
+) -> dict:
     """STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``; the guard judges the
     frame as it arrives (a faulty message is every other message's possible witness)."""
     rs, model = sc.rs, sc.rs.setting.agents[ego]
@@ -211,7 +218,10 @@ def _faulty_rows(sc: _Scene, ego: str, types, faulty: str, label: str, s: float,
     received = [(k, local, msg.pose) for k, (msg, local, _) in frame.items()]
     kept = [(k, local, msg.pose) for k, (msg, local, _) in frame.items() if decisions[k][0] is None]
     stamp = fuse_predict(model, sc.batch, own, received, ego_pose)
-    return {"STAMP": stamp, "STAMP + guard": stamp if len(kept) == len(received) else fuse_predict(model, sc.batch, own, kept, ego_pose)}
+    return {
+        "STAMP": stamp,
+        "STAMP + guard": stamp if len(kept) == len(received) else fuse_predict(model, sc.batch, own, kept, ego_pose),
+    }
 
 
 def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:
@@ -219,21 +229,38 @@ def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:
     for s in sigmas:
         block = out[f"sigma={s}"] = {}
         for faulty, per_fault in accs[s].items():
-            block[faulty] = {label: {row: {ego: plain_metrics(acc.compute()) for ego, acc in per_row.items()}
-                                     for row, per_row in rows.items()} for label, rows in per_fault.items()}
+            block[faulty] = {
+                label: {
+                    row: {ego: plain_metrics(acc.compute()) for ego, acc in per_row.items()}
+                    for row, per_row in rows.items()
+                }
+                for label, rows in per_fault.items()
+            }
     guard = {}
     for (s, label, kind), c in sorted(tally.counts.items(), key=lambda kv: kv[0]):
         guard.setdefault(f"sigma={s}", {}).setdefault(label, {})[kind] = {**c, "rate": c["refused"] / c["messages"]}
-    out["guard"] = {"decisions": guard, "freshness_window_s": FRESHNESS_WINDOW_S,
-                    "time_per_message_ms": {"guard": 1000 * tally.guard_s / max(1, tally.judged),
-                                            "reverter": 1000 * tally.reverter_s / max(1, tally.messages)}}
+    out["guard"] = {
+        "decisions": guard,
+        "freshness_window_s": FRESHNESS_WINDOW_S,
+        "time_per_message_ms": {
+            "guard": 1000 * tally.guard_s / max(1, tally.judged),
+            "reverter": 1000 * tally.reverter_s / max(1, tally.messages),
+        },
+    }
     return out
 
 
 @torch.no_grad()
-def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float] = (0.0, 0.4), seed: int = 0,
-                    egos: Sequence[str] | None = None, progress: Callable[[int], None] | None = None,
-                    log: list | None = None, checkpoint: str | Path | None = None) -> dict:
+def evaluate_robust(
+    rs: RobustSetting,
+    scenes: Sequence,
+    sigmas: Sequence[float] = (0.0, 0.4),
+    seed: int = 0,
+    egos: Sequence[str] | None = None,
+    progress: Callable[[int], None] | None = None,
+    log: list | None = None,
+    checkpoint: str | Path | None = None,
+) -> dict:
     """``{"sigma=S": {faulty type: {fault: {row: {ego: metrics}}}}, "guard": {...}}`` on ``scenes``.
 
     The faulty type ``none`` holds the clean setting (fault ``none``). An ego is never scored under faults
@@ -252,15 +279,25 @@ def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float]
         m.eval()
     for p in rs.pairs().values():
         p.eval()
-    accs = {s: {f: {label: {row: {e: rs.setting.agents[e].metric() for e in egos if e != f} for row in ROWS}
-                    for label in ([CLEAN] if f == CLEAN else rs.faults)} for f in [CLEAN] + faulty} for s in sigmas}
+    accs = {
+        s: {
+            f: {
+                label: {row: {e: rs.setting.agents[e].metric() for e in egos if e != f} for row in ROWS}
+                for label in ([CLEAN] if f == CLEAN else rs.faults)
+            }
+            for f in [CLEAN] + faulty
+        }
+        for s in sigmas
+    }
     key = _run_key(rs, sigmas, seed, egos)
     state = {"key": key, "done": 0, "accs": accs, "tally": _Tally(log=log), "previous": {}}
     if checkpoint is not None:
         state = _resume(Path(checkpoint), state, log)
         if state["done"] > len(scenes):
-            raise ValueError(f"checkpoint {checkpoint}: holds {state['done']} scenes, more than the {len(scenes)} asked; "
-                             f"ask for {state['done']} or more")
+            raise ValueError(
+                f"checkpoint {checkpoint}: holds {state['done']} scenes, more than the {len(scenes)} asked; "
+                f"ask for {state['done']} or more"
+            )
     accs, tally = state["accs"], state["tally"]
     if progress and state["done"]:
         progress(state["done"])
@@ -268,8 +305,10 @@ def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float]
         sc = _Scene(rs, si, scenes[si], sigmas, seed, state["previous"])
         for ego in egos:
             _score_ego(sc, ego, sigmas, accs, tally)
-        state["previous"] = {k: Outgoing(sc.protocol(t, k), sc.poses[sigmas[0]][k].copy(), sc.now, f"cav-{k}")
-                             for (t, k) in reversed(list(sc._protocol))}  # each CAV's message of this scene (its first type's)
+        state["previous"] = {
+            k: Outgoing(sc.protocol(t, k), sc.poses[sigmas[0]][k].copy(), sc.now, f"cav-{k}")
+            for (t, k) in reversed(list(sc._protocol))
+        }  # each CAV's message of this scene (its first type's)
         state["done"] = si + 1
         if checkpoint is not None:
             write_bytes(checkpoint, pickle.dumps(state))
@@ -281,9 +320,15 @@ def evaluate_robust(rs: RobustSetting, scenes: Sequence, sigmas: Sequence[float]
 def _run_key(rs: RobustSetting, sigmas, seed: int, egos) -> str:
     """What a checkpoint must have been written by: the agents, their guards (which depend on the pairs), the
     faults, the faulty types, the egos, the noise levels and the seed."""
-    what = {"agents": list(rs.setting.agents), "guards": {k: g.profile.to_dict() for k, g in rs.guards.items()},
-            "faults": list(rs.faults), "faulty": list(rs.faulty), "egos": list(egos),
-            "sigmas": [float(s) for s in sigmas], "seed": seed}
+    what = {
+        "agents": list(rs.setting.agents),
+        "guards": {k: g.profile.to_dict() for k, g in rs.guards.items()},
+        "faults": list(rs.faults),
+        "faulty": list(rs.faulty),
+        "egos": list(egos),
+        "sigmas": [float(s) for s in sigmas],
+        "seed": seed,
+    }
     return sha256_bytes(json.dumps(what, sort_keys=True).encode())
 
 
@@ -296,17 +341,26 @@ def _resume(path: Path, fresh: dict, log: list | None) -> dict:
     except Exception as exc:  # noqa: BLE001 - a truncated or foreign file: say which
         raise ValueError(f"checkpoint {path}: unreadable ({type(exc).__name__}); remove it to start again") from None
     if not isinstance(state, dict) or state.get("key") != fresh["key"]:
-        raise ValueError(f"checkpoint {path}: written by another run (setting, faults or noise levels differ); "
-                         "remove it or give another --checkpoint")
+        raise ValueError(
+            f"checkpoint {path}: written by another run (setting, faults or noise levels differ); "
+            "remove it or give another --checkpoint"
+        )
     if log is not None:  # the caller's list receives the decisions logged before the interruption
         log[:] = state["tally"].log or []
         state["tally"].log = log
     return state
 
 
-def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] = (), faulty: Sequence[str] = (),
-                   guard_scenes: int = GUARD_SCENES, root=None, seed: int = 0,
-                   say: Callable[[str], None] | None = None) -> RobustSetting:
+def robust_setting(
+    fits=None,
+    agents: Sequence[str] = (),
+    faults: Sequence[str] = (),
+    faulty: Sequence[str] = (),
+    guard_scenes: int = GUARD_SCENES,
+    root=None,
+    seed: int = 0,
+    say: Callable[[str], None] | None = None,
+) -> RobustSetting:
     """The setting of ``stamp eval robust``: the pairs in ``fits`` (default ``exports/fits/protocol``), the faults
     named (default: every built-in) and each ego's guard, calibrated exactly as its pack's export calibrates it
     (:func:`~stamp_deploy.export.guard_profile.calibrate_guard`, its floor trial on the first ``guard_scenes``
@@ -327,8 +381,9 @@ def robust_setting(fits=None, agents: Sequence[str] = (), faults: Sequence[str] 
     guards, members = {}, {name: (model, pairs[name]) for name, model in setting.agents.items()}
     for name, model in setting.agents.items():
         say(f"guard of {name}: calibrating on the group's messages of {len(val)} validation scenes")
-        guards[name] = Guard(calibrate_guard(model, protocol, pairs[name], val, members=members,
-                                             trial_scenes=guard_scenes))
+        guards[name] = Guard(
+            calibrate_guard(model, protocol, pairs[name], val, members=members, trial_scenes=guard_scenes)
+        )
     return RobustSetting(setting, guards, resolved, list(faulty), protocol.eval())
 
 
@@ -339,22 +394,37 @@ def robust_markdown(result: dict, main_metrics: dict[str, str], title: str = "Fa
         for faulty, per_fault in block.items():
             egos = list(next(iter(per_fault.values()))["STAMP"])
             head = "no sender faulty" if faulty == CLEAN else f"faulty sender type: {faulty}"
-            lines += [f"**{sigma.replace('sigma=', 'σ = ')}, {head}**", "",
-                      "| fault | setting | " + " | ".join(f"{e} ({main_metrics[e]})" for e in egos) + " |",
-                      "|---|---|" + "---:|" * len(egos)]
+            lines += [
+                f"**{sigma.replace('sigma=', 'σ = ')}, {head}**",
+                "",
+                "| fault | setting | " + " | ".join(f"{e} ({main_metrics[e]})" for e in egos) + " |",
+                "|---|---|" + "---:|" * len(egos),
+            ]
             for label, rows in per_fault.items():
                 for row in ROWS:
-                    lines.append(f"| {label} | {row} | " + " | ".join(f"{rows[row][e][main_metrics[e]]:.3f}" for e in egos) + " |")
+                    lines.append(
+                        f"| {label} | {row} | "
+                        + " | ".join(f"{rows[row][e][main_metrics[e]]:.3f}" for e in egos)
+                        + " |"
+                    )
             lines.append("")
     g = result["guard"]
-    lines += ["**the guard's decisions** (refused / messages)", "", "| σ | fault | faulty messages refused | clean messages refused |",
-              "|---|---|---:|---:|"]
+    lines += [
+        "**the guard's decisions** (refused / messages)",
+        "",
+        "| σ | fault | faulty messages refused | clean messages refused |",
+        "|---|---|---:|---:|",
+    ]
     for sigma, per_fault in g["decisions"].items():
         for label, kinds in per_fault.items():
-            cell = lambda k: _cell(kinds[k]) if k in kinds else "—"  # noqa: E731
+            cell = lambda k, kinds=kinds: _cell(kinds[k]) if k in kinds else "—"  # noqa: E731
             lines.append(f"| {sigma.replace('sigma=', '')} | {label} | {cell('faulty')} | {cell('clean')} |")
     t = g["time_per_message_ms"]
-    lines += ["", f"The guard's tests took {t['guard']:.2f} ms per message, the reverter (torch) {t['reverter']:.2f} ms.", ""]
+    lines += [
+        "",
+        f"The guard's tests took {t['guard']:.2f} ms per message, the reverter (torch) {t['reverter']:.2f} ms.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -363,7 +433,9 @@ def _cell(c: dict) -> str:
     return f"{c['refused']}/{c['messages']} ({c['rate']:.1%}{'; ' + why if why else ''})"
 
 
-def robust_checks(result: dict, main_metrics: dict[str, str], below_alone: float = 0.01, clean_tolerance: float = 0.005) -> dict:
+def robust_checks(
+    result: dict, main_metrics: dict[str, str], below_alone: float = 0.01, clean_tolerance: float = 0.005
+) -> dict:
     """The issue's bars: with the guard, under every fault, every ego at least its non-collab metric less
     ``below_alone``; without faults, STAMP + guard within ``clean_tolerance`` of STAMP. Returns the worst cases."""
     worst_alone, worst_clean = None, None
@@ -379,5 +451,13 @@ def robust_checks(result: dict, main_metrics: dict[str, str], below_alone: float
                         d = abs(m[key] - rows["STAMP"][ego][key])
                         if worst_clean is None or d > worst_clean["abs_difference"]:
                             worst_clean = {"abs_difference": d, "where": f"{sigma} {ego}"}
-    return {"guard_vs_alone": {**(worst_alone or {}), "ok": worst_alone is not None and worst_alone["guard_minus_alone"] >= -below_alone},
-            "guard_vs_stamp_clean": {**(worst_clean or {}), "ok": worst_clean is not None and worst_clean["abs_difference"] <= clean_tolerance}}
+    return {
+        "guard_vs_alone": {
+            **(worst_alone or {}),
+            "ok": worst_alone is not None and worst_alone["guard_minus_alone"] >= -below_alone,
+        },
+        "guard_vs_stamp_clean": {
+            **(worst_clean or {}),
+            "ok": worst_clean is not None and worst_clean["abs_difference"] <= clean_tolerance,
+        },
+    }

@@ -49,7 +49,9 @@ def fitted_pairs(fits: Path, names: Sequence[str], models: dict):
     for n in names:
         fit_json = Path(fits) / fit_dir_name(n) / FIT_JSON
         if not fit_json.exists():
-            raise FileNotFoundError(f"{fit_json}: no fit for agent {n} (make it with `stamp fit-adapter {n} --out {fit_json.parent}`)")
+            raise FileNotFoundError(
+                f"{fit_json}: no fit for agent {n} (make it with `stamp fit-adapter {n} --out {fit_json.parent}`)"
+            )
         name = read_fit(fit_json).protocol.name
         protocols.setdefault(name, load_card(name))
         pairs[n] = load_pair(fit_json.parent, models[n], protocols[name])[0]
@@ -60,7 +62,9 @@ def _from_fits(models: dict, fits: Path) -> tuple[HeteroSetting, dict]:
     names = list(models)
     pairs, protocols = fitted_pairs(fits, names, models)
     if len(protocols) != 1:
-        raise ValueError(f"the pairs in {fits} were fitted against different protocols ({', '.join(sorted(protocols))}); use --groups")
+        raise ValueError(
+            f"the pairs in {fits} were fitted against different protocols ({', '.join(sorted(protocols))}); use --groups"
+        )
     protocol = next(iter(protocols))
     return HeteroSetting(models, {protocol: pairs}), {protocol: {n: Path(fits) / fit_dir_name(n) for n in names}}
 
@@ -114,11 +118,21 @@ def _check_names(settings: Sequence[str], agents: Sequence[str], egos: Sequence[
     return [s for s in SETTINGS if s in settings] if settings else list(SETTINGS), names
 
 
-def hetero_setting(fits: str | Path | None = None, groups: str | Path | None = None, agents: Sequence[str] = (),
-                   egos: Sequence[str] = (), settings: Sequence[str] = (), variants: Sequence[str] = (),
-                   runtime: str | Path | None = None, agent_packs: str | Path = Path("exports/agents"),
-                   wire: str = "fp32", budget_kb: float | None = None, root=None, seed: int = 0,
-                   say: Callable[[str], None] | None = None) -> HeteroRun:
+def hetero_setting(
+    fits: str | Path | None = None,
+    groups: str | Path | None = None,
+    agents: Sequence[str] = (),
+    egos: Sequence[str] = (),
+    settings: Sequence[str] = (),
+    variants: Sequence[str] = (),
+    runtime: str | Path | None = None,
+    agent_packs: str | Path = Path("exports/agents"),
+    wire: str = "fp32",
+    budget_kb: float | None = None,
+    root=None,
+    seed: int = 0,
+    say: Callable[[str], None] | None = None,
+) -> HeteroRun:
     """The heterogeneous setting: ``agents`` (default the zoo's four) with the pairs in ``fits`` (one group of
     everyone, default ``exports/fits/protocol``) or the groups of ``groups``; ``variants`` are ``LABEL=FITS``
     extra rows; with ``runtime`` (a packs folder), STAMP also runs through onnxruntime engines and real wire
@@ -136,17 +150,39 @@ def hetero_setting(fits: str | Path | None = None, groups: str | Path | None = N
         from .packs import engines_for
 
         engines = engines_for(fit_dirs, runtime, root=root, seed=seed, say=say, agents=models, agents_root=agent_packs)
-        run.variants["onnxruntime"] = HeteroSetting(models, setting.pairs, setting.groups, engines=engines, codec=wire,
-                                                    budget_bytes=None if budget_kb is None else int(budget_kb * 1000),
-                                                    wire_log=run.wire_log)
+        run.variants["onnxruntime"] = HeteroSetting(
+            models,
+            setting.pairs,
+            setting.groups,
+            engines=engines,
+            codec=wire,
+            budget_bytes=None if budget_kb is None else int(budget_kb * 1000),
+            wire_log=run.wire_log,
+        )
     return run
 
 
-def run_hetero(run: HeteroRun, split: str = "test", samples: int | None = None, sigmas: Sequence[float] = (0.0, 0.2, 0.4),
-               root=None, seed: int = 0, progress: Callable[[int], None] | None = None, scenes=None) -> dict:
+def run_hetero(
+    run: HeteroRun,
+    split: str = "test",
+    samples: int | None = None,
+    sigmas: Sequence[float] = (0.0, 0.2, 0.4),
+    root=None,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+    scenes=None,
+) -> dict:
     """Evaluate ``run`` on the first ``samples`` scenes of ``split`` (generated when the split holds fewer; every scene
     it holds when ``samples`` is None), or on ``scenes`` when given: the result of
     :func:`~stamp_deploy.evaluate.hetero.evaluate_hetero` (rows per ego and pose-noise level)."""
     scenes = scenes if scenes is not None else first_scenes(split, samples, root=root, seed=seed)
-    return evaluate_hetero(run.setting, scenes, sigmas=sigmas, seed=seed, progress=progress, settings=run.rows,
-                           variants=run.variants, egos=run.egos or None)
+    return evaluate_hetero(
+        run.setting,
+        scenes,
+        sigmas=sigmas,
+        seed=seed,
+        progress=progress,
+        settings=run.rows,
+        variants=run.variants,
+        egos=run.egos or None,
+    )

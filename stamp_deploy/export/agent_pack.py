@@ -35,8 +35,19 @@ from .onnx_graph import OPSET, count_parameters, export_module
 from .parity import FP32_ATOL, difference
 from .write import GOLDEN_FILE, check_pack_name, created_now, save_golden, tool_versions
 
-__all__ = ["FusionDecoder", "AGENTS_ROOT", "AgentGraph", "make_agent_pack", "check_agent_graph", "write_agent_pack",
-           "export_agent_pack", "ensure_agent_pack", "agent_parity_report", "agent_pack_current", "scene_input"]
+__all__ = [
+    "FusionDecoder",
+    "AGENTS_ROOT",
+    "AgentGraph",
+    "make_agent_pack",
+    "check_agent_graph",
+    "write_agent_pack",
+    "export_agent_pack",
+    "ensure_agent_pack",
+    "agent_parity_report",
+    "agent_pack_current",
+    "scene_input",
+]
 
 AGENTS_ROOT = Path("exports") / "agents"
 
@@ -56,8 +67,10 @@ class FusionDecoder(nn.Module):
 def _check_exportable(agent, ref: str) -> None:
     for part in ("fusion", "head", "to_ego"):
         if not hasattr(agent, part):
-            raise ValueError(f"{ref}: export-agent needs a zoo-style AgentModel (with .fusion, .head and .to_ego); "
-                             f"this model has no {part!r}. Its fusion and decoder are yours to export.")
+            raise ValueError(
+                f"{ref}: export-agent needs a zoo-style AgentModel (with .fusion, .head and .to_ego); "
+                f"this model has no {part!r}. Its fusion and decoder are yours to export."
+            )
 
 
 @torch.no_grad()
@@ -100,16 +113,18 @@ class AgentGraph:
     checks: dict | None = None
 
 
-def make_agent_pack(agent, scenes: Sequence, stage: Callable[[str], None] | None = None,
-                    golden_split: str = "test") -> AgentGraph:
+def make_agent_pack(
+    agent, scenes: Sequence, stage: Callable[[str], None] | None = None, golden_split: str = "test"
+) -> AgentGraph:
     """``agent``'s fusion + decoder in ONNX, and golden samples from ``scenes`` (each collaborative and ego alone)."""
     inputs = [x for scene in scenes for x in scene_input(agent, scene)]
     with torch.no_grad():
         names = list(agent.decode(agent.fusion(torch.from_numpy(inputs[0]), None)))
     (stage or (lambda msg: None))("exporting fusion + decoder to ONNX")
     example = torch.from_numpy(inputs[0] if len(inputs[0]) > 1 else np.repeat(inputs[0], 2, axis=0))
-    graph = export_module(FusionDecoder(agent, names), example, AGENT_INPUT, names, axis=AGENTS_AXIS.name,
-                          max_axis=AGENTS_AXIS.max)
+    graph = export_module(
+        FusionDecoder(agent, names), example, AGENT_INPUT, names, axis=AGENTS_AXIS.name, max_axis=AGENTS_AXIS.max
+    )
     golden: dict[str, np.ndarray] = {}
     for i, x in enumerate(inputs):
         golden[f"sample{i}.{AGENT_INPUT}"] = x
@@ -123,7 +138,9 @@ def check_agent_graph(made: AgentGraph, agent_ref: str) -> dict:
     checks = _replay(new_session(made.blob), made.golden, made.names, made.samples, "sample")
     worst = max(d["max_abs"] for d in checks.values())
     if worst > FP32_ATOL:
-        raise PackError(f"{agent_ref}: onnxruntime differs from torch by {worst:.2e} (> {FP32_ATOL}) on the golden samples")
+        raise PackError(
+            f"{agent_ref}: onnxruntime differs from torch by {worst:.2e} (> {FP32_ATOL}) on the golden samples"
+        )
     made.checks = checks
     return checks
 
@@ -132,12 +149,27 @@ def _agent_manifest_data(name: str, agent_ref: str, agent, made: AgentGraph, fil
     iname, idtype, ishape = graph_io(made.graph.graph.input[0])
     outputs = [dict(zip(("name", "dtype", "shape"), graph_io(vi))) for vi in made.graph.graph.output]
     return {
-        "schema_version": 1, "kind": "agent", "name": name, "created": created_now(),
-        "agent": {"ref": agent_ref, "model_sha256": model_digest(agent), "feature_spec": agent.feature_spec.to_dict(),
-                  "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
-        "model": {"file": AGENT_MODEL, "sha256": files[AGENT_MODEL], "size_bytes": len(made.blob), "opset": OPSET,
-                  "input": {"name": iname, "dtype": idtype, "shape": ishape}, "outputs": outputs,
-                  "max_agents": AGENTS_AXIS.max, "num_parameters": count_parameters(made.graph)},
+        "schema_version": 1,
+        "kind": "agent",
+        "name": name,
+        "created": created_now(),
+        "agent": {
+            "ref": agent_ref,
+            "model_sha256": model_digest(agent),
+            "feature_spec": agent.feature_spec.to_dict(),
+            "task": getattr(agent, "task", None),
+            "main_metric": agent.main_metric,
+        },
+        "model": {
+            "file": AGENT_MODEL,
+            "sha256": files[AGENT_MODEL],
+            "size_bytes": len(made.blob),
+            "opset": OPSET,
+            "input": {"name": iname, "dtype": idtype, "shape": ishape},
+            "outputs": outputs,
+            "max_agents": AGENTS_AXIS.max,
+            "num_parameters": count_parameters(made.graph),
+        },
         "files": files,
         "golden": {"file": GOLDEN_FILE, "samples": made.samples, "split": made.golden_split},
         "parity": {"tolerance": f"max_abs <= {FP32_ATOL}", "checks": made.checks},
@@ -145,12 +177,15 @@ def _agent_manifest_data(name: str, agent_ref: str, agent, made: AgentGraph, fil
     }
 
 
-def write_agent_pack(out_dir: str | Path, name: str, agent_ref: str, agent, made: AgentGraph,
-                     stage: Callable[[str], None] | None = None) -> AgentManifest:
+def write_agent_pack(
+    out_dir: str | Path, name: str, agent_ref: str, agent, made: AgentGraph, stage: Callable[[str], None] | None = None
+) -> AgentManifest:
     """The agent pack folder ``out_dir`` of a checked ``made``; returns its (validated) manifest."""
     check_pack_name(name)
     if made.checks is None:
-        raise PackError(f"{name}: the agent graph was not checked against torch (export.agent_pack.check_agent_graph); not writing it")
+        raise PackError(
+            f"{name}: the agent graph was not checked against torch (export.agent_pack.check_agent_graph); not writing it"
+        )
     with atomic_dir(out_dir) as tmp:
         (stage or (lambda msg: None))("writing the agent pack")
         write_bytes(tmp / AGENT_MODEL, made.blob)
@@ -189,8 +224,14 @@ def export_agent_pack(
     return write_agent_pack(out_dir, name, agent_ref, agent, made, stage)
 
 
-def ensure_agent_pack(agent_ref: str, agent, agents_root: str | Path | None = None, root=None, seed: int = 0,
-                      say: Callable[[str], None] | None = None) -> Path:
+def ensure_agent_pack(
+    agent_ref: str,
+    agent,
+    agents_root: str | Path | None = None,
+    root=None,
+    seed: int = 0,
+    say: Callable[[str], None] | None = None,
+) -> Path:
     """``agents_root/NAME`` (default ``exports/agents``): ``agent``'s agent pack, exported first when missing or
     made from other weights (told to ``say``)."""
     pack_dir = Path(agents_root or AGENTS_ROOT) / Path(agent_ref).name
@@ -201,7 +242,9 @@ def ensure_agent_pack(agent_ref: str, agent, agents_root: str | Path | None = No
 
 
 @torch.no_grad()
-def agent_parity_report(pack_dir: str | Path, manifest: AgentManifest, agent_counts=(1, 3), seed: int = 0, zoo=None) -> dict:
+def agent_parity_report(
+    pack_dir: str | Path, manifest: AgentManifest, agent_counts=(1, 3), seed: int = 0, zoo=None
+) -> dict:
     """What ``stamp verify`` reports for an agent pack: the golden samples replayed, and, when the
     pack's agent resolves to the same weights, the torch model against onnxruntime on random scenes."""
     pack_dir = Path(pack_dir)
@@ -229,7 +272,12 @@ def agent_parity_report(pack_dir: str | Path, manifest: AgentManifest, agent_cou
     for d in checks.values():
         d["ok"] = d["max_abs"] <= FP32_ATOL
         ok &= d["ok"]
-    return {"ok": ok, "tolerance": f"max_abs <= {FP32_ATOL}", "checks": checks, "torch": torch_note or "rebuilt from the zoo"}
+    return {
+        "ok": ok,
+        "tolerance": f"max_abs <= {FP32_ATOL}",
+        "checks": checks,
+        "torch": torch_note or "rebuilt from the zoo",
+    }
 
 
 def agent_pack_current(pack_dir: str | Path, agent) -> bool:

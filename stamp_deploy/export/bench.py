@@ -16,22 +16,44 @@ PAPER_PROTOCOL = FeatureSpec.square(64, 128, 51.2)
 MIB = 1 << 20
 
 
-def pack_size(local: FeatureSpec = PAPER_LOCAL, protocol: FeatureSpec = PAPER_PROTOCOL, hidden: int = 64, blocks: int = 3,
-              kind: str = "convnext") -> dict:
+def pack_size(
+    local: FeatureSpec = PAPER_LOCAL,
+    protocol: FeatureSpec = PAPER_PROTOCOL,
+    hidden: int = 64,
+    blocks: int = 3,
+    kind: str = "convnext",
+) -> dict:
     """Bytes of the adapter and reverter ONNX files (fp32 and fp16-weight twins) for a pair at these shapes."""
     torch.manual_seed(0)
     pair = AdapterReverterPair(local, protocol, hidden=hidden, blocks=blocks, kind=kind).eval()
-    out = {"local": local.to_dict(), "protocol": protocol.to_dict(), "hidden": hidden, "blocks": blocks, "kind": kind,
-           "pair_parameters": pair.num_parameters(), "models": {}}
+    out = {
+        "local": local.to_dict(),
+        "protocol": protocol.to_dict(),
+        "hidden": hidden,
+        "blocks": blocks,
+        "kind": kind,
+        "pair_parameters": pair.num_parameters(),
+        "models": {},
+    }
     for role, module, spec in (("adapter", pair.adapter, local), ("reverter", pair.reverter, protocol)):
         g = optimize_graph(export_module(module, torch.randn(2, spec.channels, spec.height, spec.width), "in", "out"))
         g16 = fp16_weights(g)
-        out["models"][role] = {"fp32_bytes": len(g.SerializeToString()), "fp16_bytes": len(g16.SerializeToString()),
-                               "stored_parameters": count_parameters(g), "torch_parameters": sum(p.numel() for p in module.parameters())}
+        out["models"][role] = {
+            "fp32_bytes": len(g.SerializeToString()),
+            "fp16_bytes": len(g16.SerializeToString()),
+            "stored_parameters": count_parameters(g),
+            "torch_parameters": sum(p.numel() for p in module.parameters()),
+        }
     fp32 = sum(m["fp32_bytes"] for m in out["models"].values())
     fp16 = sum(m["fp16_bytes"] for m in out["models"].values())
-    out["total"] = {"fp32_bytes": fp32, "fp16_bytes": fp16, "fp32_MiB": fp32 / MIB, "fp16_MiB": fp16 / MIB,
-                    "fp32_over_raw_weights": fp32 / (4 * pair.num_parameters()["total"]), "fp16_over_fp32": fp16 / fp32}
+    out["total"] = {
+        "fp32_bytes": fp32,
+        "fp16_bytes": fp16,
+        "fp32_MiB": fp32 / MIB,
+        "fp16_MiB": fp16 / MIB,
+        "fp32_over_raw_weights": fp32 / (4 * pair.num_parameters()["total"]),
+        "fp16_over_fp32": fp16 / fp32,
+    }
     return out
 
 
@@ -121,7 +143,10 @@ def op_profile(model: bytes, x, runs: int = 5) -> dict:
             op = e.get("args", {}).get("op_name", "?")
             per_op[op] = per_op.get(op, 0.0) + e["dur"] / 1e3 / (runs + 1)
     total = sum(per_op.values()) or 1.0
-    return {op: {"ms": round(ms, 2), "share": round(ms / total, 4)} for op, ms in sorted(per_op.items(), key=lambda kv: -kv[1])}
+    return {
+        op: {"ms": round(ms, 2), "share": round(ms / total, 4)}
+        for op, ms in sorted(per_op.items(), key=lambda kv: -kv[1])
+    }
 
 
 def _model_latency(module: torch.nn.Module, spec: FeatureSpec, rate: float, runs: int) -> dict:
@@ -142,11 +167,18 @@ def _model_latency(module: torch.nn.Module, spec: FeatureSpec, rate: float, runs
     ort32 = _median_ms(lambda: s32.run(None, {"in": xn}), runs)
     ort16 = _median_ms(lambda: s16.run(None, {"in": xn}), runs)
     return {
-        "input": list(x.shape), "gflop": round(flops / 1e9, 3), "floor_ms": round(floor_ms, 2),
-        "torch_eager_ms": round(eager, 2), "onnxruntime_exported_ms": round(ort0, 2), "onnxruntime_fp32_ms": round(ort32, 2),
-        "onnxruntime_fp16_weights_ms": round(ort16, 2), "exported_over_floor": round(ort0 / floor_ms, 2),
-        "onnxruntime_over_floor": round(ort32 / floor_ms, 2), "optimized_over_exported": round(ort32 / ort0, 3),
-        "torch_over_onnxruntime": round(eager / ort32, 2), "fp16_over_fp32": round(ort16 / ort32, 2),
+        "input": list(x.shape),
+        "gflop": round(flops / 1e9, 3),
+        "floor_ms": round(floor_ms, 2),
+        "torch_eager_ms": round(eager, 2),
+        "onnxruntime_exported_ms": round(ort0, 2),
+        "onnxruntime_fp32_ms": round(ort32, 2),
+        "onnxruntime_fp16_weights_ms": round(ort16, 2),
+        "exported_over_floor": round(ort0 / floor_ms, 2),
+        "onnxruntime_over_floor": round(ort32 / floor_ms, 2),
+        "optimized_over_exported": round(ort32 / ort0, 3),
+        "torch_over_onnxruntime": round(eager / ort32, 2),
+        "fp16_over_fp32": round(ort16 / ort32, 2),
         "profile": op_profile(g.SerializeToString(), xn),
     }
 
@@ -199,12 +231,21 @@ def _packs_bench(pack_dir, threads: int, runs: int, packs: int) -> dict:
         inproc = _median_ms(lambda: engine.run("bench00", "adapter", x), runs)
         http_ms = _http_ms(engine, entry, x, runs)
         return {
-            "pack": str(pack_dir), "loaded": packs, "shapes": {"adapter": entry.input.shape, "reverter": first.entries["reverter"].input.shape},
-            "load_s_total": round(load_s, 2), "load_ms_per_pack": round(load_s / packs * 1e3, 1),
-            "rss_mib": {"before": round(rss0, 1), "one_pack": round(rss1, 1), "all_loaded": round(rss_n, 1), "after_running_all": round(rss_run, 1)},
+            "pack": str(pack_dir),
+            "loaded": packs,
+            "shapes": {"adapter": entry.input.shape, "reverter": first.entries["reverter"].input.shape},
+            "load_s_total": round(load_s, 2),
+            "load_ms_per_pack": round(load_s / packs * 1e3, 1),
+            "rss_mib": {
+                "before": round(rss0, 1),
+                "one_pack": round(rss1, 1),
+                "all_loaded": round(rss_n, 1),
+                "after_running_all": round(rss_run, 1),
+            },
             "rss_mib_per_additional_pack_loaded": round((rss_n - rss1) / (packs - 1), 2),
             "rss_mib_per_additional_pack_after_runs": round((rss_run - rss1) / (packs - 1), 2),
-            "in_process_ms": round(inproc, 2), "http_round_trip_ms": None if http_ms is None else round(http_ms, 2),
+            "in_process_ms": round(inproc, 2),
+            "http_round_trip_ms": None if http_ms is None else round(http_ms, 2),
             "http_over_in_process": None if http_ms is None else round(http_ms / inproc, 2),
         }
 

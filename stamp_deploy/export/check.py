@@ -24,21 +24,26 @@ from .parity import task_comparison
 __all__ = ["check_twin", "record_golden_check"]
 
 
-def check_twin(made: PackModels, twin: str, loaded: FittedPair, scenes: Sequence, reference: dict | None = None) -> dict:
+def check_twin(
+    made: PackModels, twin: str, loaded: FittedPair, scenes: Sequence, reference: dict | None = None
+) -> dict:
     """The task metrics of ``made``'s ``twin`` models against its fp32 ones on ``scenes``; recorded as the
     twin's ``task_metric`` in ``made.records`` and returned. ``reference``: the fp32 metrics when already
     measured on the same scenes (the ``fp32`` of an earlier check).
 
     Raises :class:`PackError` when the twin moves a metric by more than its tolerance."""
     tolerance = PAIR.twin(twin).task_tolerance
-    cmp = task_comparison(made.pair(), made.pair(twin), loaded.agent, loaded.protocol, scenes, tolerance, twin,
-                          ref_metrics=reference)
+    cmp = task_comparison(
+        made.pair(), made.pair(twin), loaded.agent, loaded.protocol, scenes, tolerance, twin, ref_metrics=reference
+    )
     deltas = cmp["abs_difference"]
     worst = max(deltas.values())
     # as before the split: the two rules differ only where the first difference is NaN (a metric undefined on these scenes)
     refused = worst > tolerance if twin == "fp16" else not cmp["ok"]
     if refused:
-        raise PackError(f"{twin} twins change the task metric by {worst:.4f} (> {tolerance}) on {len(scenes)} test scenes: {deltas}")
+        raise PackError(
+            f"{twin} twins change the task metric by {worst:.4f} (> {tolerance}) on {len(scenes)} test scenes: {deltas}"
+        )
     made.records[twin]["task_metric"] = {k: v for k, v in cmp.items() if k != "ok"}
     return made.records[twin]["task_metric"]
 

@@ -32,11 +32,25 @@ def default_pack_name(agent_ref: str, group: str) -> str:
     return f"{group}--{fit_dir_name(agent_ref)}"
 
 
-def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: str | None = None, group: str | None = None,
-                fp16: bool = False, int8: bool = False, calib_scenes: int = 32, triton: bool = False,
-                sign_key: str | Path | None = None, golden_samples: int = 2, task_scenes: int = 50,
-                guard_scenes: int = GUARD_SCENES, guard_members: Sequence[str | Path] = (), root: str | Path | None = None,
-                seed: int = 0, zoo=None, stage: Callable[[str], None] | None = None) -> Manifest:
+def export_pack(
+    fit_dir: str | Path,
+    out_dir: str | Path | None = None,
+    name: str | None = None,
+    group: str | None = None,
+    fp16: bool = False,
+    int8: bool = False,
+    calib_scenes: int = 32,
+    triton: bool = False,
+    sign_key: str | Path | None = None,
+    golden_samples: int = 2,
+    task_scenes: int = 50,
+    guard_scenes: int = GUARD_SCENES,
+    guard_members: Sequence[str | Path] = (),
+    root: str | Path | None = None,
+    seed: int = 0,
+    zoo=None,
+    stage: Callable[[str], None] | None = None,
+) -> Manifest:
     """Export the pair in ``fit_dir`` as a pack in ``out_dir`` (default ``exports/packs/NAME``); returns its manifest.
 
     ``group`` names the collaboration group the pack is for (default: the
@@ -66,8 +80,9 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
     members = _guard_members(loaded, guard_members, zoo)
     val = calibration_scenes(guard_scenes, bool(members), root, seed)
     stage(f"guard profile from {len(val)} validation scenes")
-    made.guard = calibrate_guard(loaded.agent, loaded.protocol, loaded.pair, val, members=members,
-                                 trial_scenes=guard_scenes).to_dict()
+    made.guard = calibrate_guard(
+        loaded.agent, loaded.protocol, loaded.pair, val, members=members, trial_scenes=guard_scenes
+    ).to_dict()
     fp32_metrics = None  # measured once, by the first twin's check
     if fp16:
         stage("fp16 twins and their task metric")
@@ -75,7 +90,11 @@ def export_pack(fit_dir: str | Path, out_dir: str | Path | None = None, name: st
         fp32_metrics = check_twin(made, "fp16", loaded, test[:task_scenes])["fp32"]
     if int8:
         stage(f"int8 twins: calibrating on {calib_scenes} training scenes")
-        make_twin(made, "int8", calibration_features(loaded.agent, loaded.protocol, first_scenes("train", calib_scenes, root, seed)))
+        make_twin(
+            made,
+            "int8",
+            calibration_features(loaded.agent, loaded.protocol, first_scenes("train", calib_scenes, root, seed)),
+        )
         stage("int8 task metric against fp32")
         check_twin(made, "int8", loaded, test[:task_scenes], reference=fp32_metrics)
         record_golden_check(made, "int8")
@@ -96,9 +115,18 @@ def pack_current(pack_dir: str | Path, fit_dir: str | Path, precision: str = "fp
     return m.files.get(m.source.file) == sha256_file(Path(fit_dir) / "pair.safetensors")
 
 
-def ensure_pack(fit_dir: str | Path, packs_root: str | Path, agent: str, group: str, precision: str = "fp32",
-                root=None, seed: int = 0, say: Callable[[str], None] | None = None, members: Sequence[str | Path] = (),
-                guard_scenes: int = GUARD_SCENES) -> Path:
+def ensure_pack(
+    fit_dir: str | Path,
+    packs_root: str | Path,
+    agent: str,
+    group: str,
+    precision: str = "fp32",
+    root=None,
+    seed: int = 0,
+    say: Callable[[str], None] | None = None,
+    members: Sequence[str | Path] = (),
+    guard_scenes: int = GUARD_SCENES,
+) -> Path:
     """``packs_root/GROUP--AGENT``: the pack of the pair in ``fit_dir`` with the models of ``precision``
     (``fp32``, ``fp16`` or ``int8``), exported first when missing or stale (told to ``say``); ``members``: the
     fit folders of the group's other members, whose messages calibrate the pack's guard on ``guard_scenes``
@@ -108,10 +136,22 @@ def ensure_pack(fit_dir: str | Path, packs_root: str | Path, agent: str, group: 
     if not pack_current(pack_dir, fit_dir, precision):
         twins = "" if precision == "fp32" else f" with {precision} twins"
         scores = f" (the consensus scores on {guard_scenes * SCORE_SCENES})" if members else ""
-        (say or (lambda msg: None))(f"exporting {fit_dir}{twins} -> {pack_dir}; its guard calibrated on {guard_scenes} "
-                                    f"validation scenes{scores}")
-        export_pack(fit_dir, pack_dir, name=name, group=group, fp16=precision == "fp16", int8=precision == "int8",
-                    guard_scenes=guard_scenes, guard_members=members, root=root, seed=seed)
+        (say or (lambda msg: None))(
+            f"exporting {fit_dir}{twins} -> {pack_dir}; its guard calibrated on {guard_scenes} "
+            f"validation scenes{scores}"
+        )
+        export_pack(
+            fit_dir,
+            pack_dir,
+            name=name,
+            group=group,
+            fp16=precision == "fp16",
+            int8=precision == "int8",
+            guard_scenes=guard_scenes,
+            guard_members=members,
+            root=root,
+            seed=seed,
+        )
     return pack_dir
 
 
@@ -126,8 +166,10 @@ def _guard_members(loaded, fit_dirs: Sequence[str | Path], zoo) -> dict:
             continue
         other = load_fitted_pair(d, zoo)
         if other.fit["protocol"]["weights_sha256"] != loaded.fit["protocol"]["weights_sha256"]:
-            raise ValueError(f"guard member {d}: fitted against protocol {other.fit['protocol']['name']!r} "
-                             f"({other.fit['protocol']['weights_sha256'][:12]}), this pair against "
-                             f"{loaded.fit['protocol']['name']!r} ({loaded.fit['protocol']['weights_sha256'][:12]})")
+            raise ValueError(
+                f"guard member {d}: fitted against protocol {other.fit['protocol']['name']!r} "
+                f"({other.fit['protocol']['weights_sha256'][:12]}), this pair against "
+                f"{loaded.fit['protocol']['name']!r} ({loaded.fit['protocol']['weights_sha256'][:12]})"
+            )
         members[other.fit["agent"]["ref"]] = (other.agent, other.pair)
     return members

@@ -73,15 +73,47 @@ import numpy as np
 import torch
 
 from ..models.runner import fuse_predict, plain_metrics
-from ..runtime.guard import (GuardProfile, agreement, best_witness, consensus_refusal, message_theta, overlap_correlation,
-                             plausibility, pooled, registration, spectrum, warp_pooled)
+from ..runtime.guard import (
+    GuardProfile,
+    agreement,
+    best_witness,
+    consensus_refusal,
+    message_theta,
+    overlap_correlation,
+    plausibility,
+    pooled,
+    registration,
+    spectrum,
+    warp_pooled,
+)
 from ..world.dataset import first_scenes
 from ..world.loader import collate_scenes
 
-__all__ = ["calibrate_guard", "profile_from", "choose_floors", "misregistered", "FLOORS", "CLEAN_BUDGET",
-           "PROTECTION_TOLERANCE", "DETECTION_TOLERANCE", "MISREGISTRATION_CELLS", "MISREGISTRATIONS", "MISREGISTRATION_YAW", "GUARD_SCENES",
-           "SCORE_SCENES", "calibration_scenes", "REGISTRATION_FLOORS",
-           "GAIN_MARGIN_LOW", "GAIN_MARGIN_HIGH", "SMOOTHNESS_FACTOR", "AGREEMENT_QUANTILE", "AGREEMENT_MARGIN", "AGREEMENT_MARGIN_ALONE", "MODEL_AGREEMENTS", "MIN_OVERLAP"]
+__all__ = [
+    "calibrate_guard",
+    "profile_from",
+    "choose_floors",
+    "misregistered",
+    "FLOORS",
+    "CLEAN_BUDGET",
+    "PROTECTION_TOLERANCE",
+    "DETECTION_TOLERANCE",
+    "MISREGISTRATION_CELLS",
+    "MISREGISTRATIONS",
+    "MISREGISTRATION_YAW",
+    "GUARD_SCENES",
+    "SCORE_SCENES",
+    "calibration_scenes",
+    "REGISTRATION_FLOORS",
+    "GAIN_MARGIN_LOW",
+    "GAIN_MARGIN_HIGH",
+    "SMOOTHNESS_FACTOR",
+    "AGREEMENT_QUANTILE",
+    "AGREEMENT_MARGIN",
+    "AGREEMENT_MARGIN_ALONE",
+    "MODEL_AGREEMENTS",
+    "MIN_OVERLAP",
+]
 
 GUARD_SCENES = 32  # validation scenes an export calibrates the guard on (with members: the floor trial's)
 SCORE_SCENES = 3  # with members, the consensus scores are gathered on this many times as many validation scenes
@@ -95,14 +127,42 @@ MIN_OVERLAP = 0.1
 MODEL_AGREEMENTS = 10  # reference agreements a member model needs for a floor of its own
 # The floors a member model's messages may be judged at, lowest first: every message fused (a correlation is at
 # least -1), ..., none that the consensus test judges (a correlation is at most 1).
-FLOORS = (-1.0, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.12, 0.14, 0.16, 0.18, 0.2, 0.25, 0.3, 0.35,
-          0.4, 0.5, 1.01)
+FLOORS = (
+    -1.0,
+    -0.02,
+    -0.01,
+    0.0,
+    0.01,
+    0.02,
+    0.03,
+    0.04,
+    0.05,
+    0.06,
+    0.08,
+    0.1,
+    0.12,
+    0.14,
+    0.16,
+    0.18,
+    0.2,
+    0.25,
+    0.3,
+    0.35,
+    0.4,
+    0.5,
+    1.01,
+)
 # The registration floors a member model's messages may be judged at: None, no registration test; then lowest first.
 REGISTRATION_FLOORS = (None, -0.3, -0.25, -0.2, -0.15, -0.12, -0.1, -0.08, -0.06, -0.04, -0.02, 0.0)
-CLEAN_BUDGET = 0.003  # how far a model's floors may move the ego's main metric on clean traffic (refused share x |gain|)
+CLEAN_BUDGET = (
+    0.003  # how far a model's floors may move the ego's main metric on clean traffic (refused share x |gain|)
+)
 PROTECTION_TOLERANCE = 0.002  # misregistered messages that leave the ego within this of alone do no harm
 DETECTION_TOLERANCE = 0.0  # how much less often than the best affordable floor the floor taken may refuse them
-MISREGISTRATION_CELLS = (4.0, 12.0)  # the threat a floor is chosen against: the header pose this many protocol cells off
+MISREGISTRATION_CELLS = (
+    4.0,
+    12.0,
+)  # the threat a floor is chosen against: the header pose this many protocol cells off
 MISREGISTRATIONS = 3  # misregistered headers drawn per calibration message (the last also turned)
 # The last misregistered header of a message is also turned by this many degrees: a wrong heading rotates the map, which
 # the registration test's offsets (translations) catch less surely than a shift.
@@ -118,8 +178,15 @@ def calibration_scenes(guard_scenes: int, members: bool, root=None, seed: int = 
 
 
 @torch.no_grad()
-def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val", members: Mapping | None = None,
-                    trial_scenes: int | None = None) -> GuardProfile:
+def calibrate_guard(
+    agent,
+    protocol,
+    pair,
+    scenes: Sequence,
+    split: str = "val",
+    members: Mapping | None = None,
+    trial_scenes: int | None = None,
+) -> GuardProfile:
     """The guard profile of ``pair`` (``agent``'s, against ``protocol``) from ``scenes`` of ``split``.
 
     ``members``: ``{model ref: (agent model, pair)}`` of every member model of the group (this pair's own included
@@ -140,8 +207,10 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
         own = adapted[0].numpy()
         if members:
             sent = [(ref, p.adapter(a.encode(batch))) for ref, (a, p) in members.items()]
-            wrong = [[misregistered(p, pair.protocol, rng, turn=i == MISREGISTRATIONS - 1) for p in poses]
-                     for i in range(MISREGISTRATIONS)]
+            wrong = [
+                [misregistered(p, pair.protocol, rng, turn=i == MISREGISTRATIONS - 1) for p in poses]
+                for i in range(MISREGISTRATIONS)
+            ]
             trial.scores(dict(sent), own, poses, wrong, si, pair.protocol)
             if trial_scenes is None or si < trial_scenes:
                 trial.begin(batch, local[0:1], poses, wrong)
@@ -155,11 +224,23 @@ def calibrate_guard(agent, protocol, pair, scenes: Sequence, split: str = "val",
                 agreements.setdefault(ref, []).extend(_agreements(own, m, poses, poses[0], pair.protocol))
     if members:  # the members' clean agreements, as the trial scored them
         agreements = {ref: [s[0] for s in scores if s[0] is not None] for ref, scores in trial.clean.items()}
-    reference = f"the messages of {len(members)} members' adapters" if members else "the protocol model's and the ego's own adapter's messages"
-    chosen = trial.floors({ref: v for ref, v in agreements.items() if ref and len(v) >= MODEL_AGREEMENTS}) if trial else None
-    calibration = {"split": split, "scenes": len(scenes), "reference": reference,
-                   **({"trial_scenes": min(trial_scenes or len(scenes), len(scenes))} if members else {})}
-    return profile_from(messages, agreements, calibration, AGREEMENT_MARGIN if members else AGREEMENT_MARGIN_ALONE, chosen)
+    reference = (
+        f"the messages of {len(members)} members' adapters"
+        if members
+        else "the protocol model's and the ego's own adapter's messages"
+    )
+    chosen = (
+        trial.floors({ref: v for ref, v in agreements.items() if ref and len(v) >= MODEL_AGREEMENTS}) if trial else None
+    )
+    calibration = {
+        "split": split,
+        "scenes": len(scenes),
+        "reference": reference,
+        **({"trial_scenes": min(trial_scenes or len(scenes), len(scenes))} if members else {}),
+    }
+    return profile_from(
+        messages, agreements, calibration, AGREEMENT_MARGIN if members else AGREEMENT_MARGIN_ALONE, chosen
+    )
 
 
 def misregistered(pose, spec, rng: np.random.Generator, turn: bool = False) -> np.ndarray:
@@ -208,13 +289,28 @@ def choose_floors(clean: Sequence, misplaced: Sequence, gain: float, harmless: b
     return min((t for t in trials if t[0] >= best - DETECTION_TOLERANCE), key=lambda t: (t[1], t[2]))[3]
 
 
-def _refused(scores: Sequence, floor: float, witness_floor: float | None, registration_floor: float | None) -> np.ndarray:
+def _refused(
+    scores: Sequence, floor: float, witness_floor: float | None, registration_floor: float | None
+) -> np.ndarray:
     """(n,) boolean: which (agreement, witness, registration) triples ``scores`` the consensus rule refuses at these
     floors (None: that test does not judge)."""
-    return np.array([consensus_refusal(a, None if a is None else 1.0, None if witness_floor is None else w, floor,
-                                       -1.0 if witness_floor is None else witness_floor, MIN_OVERLAP, r,
-                                       -math.inf if registration_floor is None else registration_floor) is not None
-                     for a, w, r in scores], dtype=bool).reshape(len(scores))
+    return np.array(
+        [
+            consensus_refusal(
+                a,
+                None if a is None else 1.0,
+                None if witness_floor is None else w,
+                floor,
+                -1.0 if witness_floor is None else witness_floor,
+                MIN_OVERLAP,
+                r,
+                -math.inf if registration_floor is None else registration_floor,
+            )
+            is not None
+            for a, w, r in scores
+        ],
+        dtype=bool,
+    ).reshape(len(scores))
 
 
 def _agreements(own: np.ndarray, sent: torch.Tensor, poses, ego_pose, spec) -> list[float]:
@@ -253,8 +349,10 @@ class _FloorTrial:
         for kind, sets in (("clean", [self.poses]), ("misplaced", self.wrong)):
             for poses in sets:
                 received = [(k, local[k - 1], poses[k]) for k in range(1, len(sent))]
-                self.agent.update_metric(self.accs.setdefault((ref, kind), self.agent.metric()),
-                                         *fuse_predict(self.agent, self.batch, self.own, received, self.poses[0]))
+                self.agent.update_metric(
+                    self.accs.setdefault((ref, kind), self.agent.metric()),
+                    *fuse_predict(self.agent, self.batch, self.own, received, self.poses[0]),
+                )
 
     def scores(self, sent: Mapping, own: np.ndarray, poses, wrong, si: int, spec) -> None:
         """The consensus scores of every member model's messages on scene ``si`` (``sent``: model ref -> every CAV's
@@ -272,11 +370,14 @@ class _FloorTrial:
                 keys = [(others[(j + si) % len(others)], j) for j in range(1, n) if j != k] if others else []
                 witnesses = [views[key] for key in keys]
                 references = [ego] + [spectra[key] for key in keys]
-                self.clean.setdefault(ref, []).append(_scores(mine, views[(ref, k)], witnesses, spectra[(ref, k)],
-                                                              references))
+                self.clean.setdefault(ref, []).append(
+                    _scores(mine, views[(ref, k)], witnesses, spectra[(ref, k)], references)
+                )
                 for header in wrong:
                     view = warp_pooled(x, message_theta(header[k], poses[0], spec))
-                    self.misplaced.setdefault(ref, []).append(_scores(mine, view, witnesses, spectrum(*view), references))
+                    self.misplaced.setdefault(ref, []).append(
+                        _scores(mine, view, witnesses, spectrum(*view), references)
+                    )
 
     def floors(self, agreements: Mapping) -> dict:
         """``{model ref: (floor, witness floor or None, registration floor or None, what it measured)}`` for the
@@ -288,17 +389,28 @@ class _FloorTrial:
             together, misplaced = value(self.accs[(ref, "clean")]), value(self.accs[(ref, "misplaced")])
             clean, wrong = self.clean.get(ref, []), self.misplaced.get(ref, [])
             floors = choose_floors(clean, wrong, together - alone, misplaced >= alone - PROTECTION_TOLERANCE)
-            rate = lambda v: round(float(_refused(v, *floors).mean()), 4) if len(v) else None  # noqa: E731
+            rate = lambda v, floors=floors: round(float(_refused(v, *floors).mean()), 4) if len(v) else None  # noqa: E731
             scores = lambda v, i: _quantiles(s[i] for s in v if s[i] is not None)  # noqa: E731
-            out[ref] = (*floors, {"metric": key, "alone": alone, "all": together, "all_misregistered": misplaced,
-                                  "witness_floor": floors[1], "registration_floor": floors[2],
-                                  "messages": {"clean": len(clean), "misregistered": len(wrong)},
-                                  "witnessed": {"clean": sum(s[1] is not None for s in clean),
-                                                "misregistered": sum(s[1] is not None for s in wrong)},
-                                  "misregistered": {"agreements": sum(s[0] is not None for s in wrong), **scores(wrong, 0)},
-                                  "witness": {"clean": scores(clean, 1), "misregistered": scores(wrong, 1)},
-                                  "registration": {"clean": scores(clean, 2), "misregistered": scores(wrong, 2)},
-                                  "refused": {"clean": rate(clean), "misregistered": rate(wrong)}})
+            out[ref] = (
+                *floors,
+                {
+                    "metric": key,
+                    "alone": alone,
+                    "all": together,
+                    "all_misregistered": misplaced,
+                    "witness_floor": floors[1],
+                    "registration_floor": floors[2],
+                    "messages": {"clean": len(clean), "misregistered": len(wrong)},
+                    "witnessed": {
+                        "clean": sum(s[1] is not None for s in clean),
+                        "misregistered": sum(s[1] is not None for s in wrong),
+                    },
+                    "misregistered": {"agreements": sum(s[0] is not None for s in wrong), **scores(wrong, 0)},
+                    "witness": {"clean": scores(clean, 1), "misregistered": scores(wrong, 1)},
+                    "registration": {"clean": scores(clean, 2), "misregistered": scores(wrong, 2)},
+                    "refused": {"clean": rate(clean), "misregistered": rate(wrong)},
+                },
+            )
         return out
 
 
@@ -307,12 +419,20 @@ def _scores(mine: np.ndarray, view, witnesses, message, references) -> tuple:
     pooled protocol feature ``mine``, None below :data:`MIN_OVERLAP`; its best witness among ``witnesses``; its
     registration score, its spectrum being ``message``, against the ``references``' spectra)."""
     a, overlap = overlap_correlation(mine, *view)
-    return ((a if a is not None and overlap >= MIN_OVERLAP else None), best_witness(*view, witnesses, MIN_OVERLAP),
-            registration(message, references, MIN_OVERLAP))
+    return (
+        (a if a is not None and overlap >= MIN_OVERLAP else None),
+        best_witness(*view, witnesses, MIN_OVERLAP),
+        registration(message, references, MIN_OVERLAP),
+    )
 
 
-def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
-                 agreement_margin: float = AGREEMENT_MARGIN, model_floors: Mapping | None = None) -> GuardProfile:
+def profile_from(
+    messages: Sequence[np.ndarray],
+    agreements,
+    calibration: dict,
+    agreement_margin: float = AGREEMENT_MARGIN,
+    model_floors: Mapping | None = None,
+) -> GuardProfile:
     """The profile of reference protocol features ``messages`` ((C, H, W) each) and reference ``agreements`` (a
     list, or ``{model ref: list}``: a model with at least :data:`MODEL_AGREEMENTS` of them gets its own floor; the
     key None holds agreements of no model), by the margins above (``agreement_margin`` below the agreements'
@@ -326,7 +446,9 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
     floor = lambda v: round(float(np.quantile(v, AGREEMENT_QUANTILE)) - agreement_margin, 6)  # noqa: E731
     models = {ref: v for ref, v in by_model.items() if ref and len(v) >= MODEL_AGREEMENTS}
     chosen = dict(model_floors or {})
-    model_floor = {ref: round(float(chosen[ref][0]), 6) if ref in chosen else floor(v) for ref, v in sorted(models.items())}
+    model_floor = {
+        ref: round(float(chosen[ref][0]), 6) if ref in chosen else floor(v) for ref, v in sorted(models.items())
+    }
     return GuardProfile(
         spread=[round(float(v), 6) for v in spread],
         gain_range=[round(min(gains) - GAIN_MARGIN_LOW, 6), round(max(gains) + GAIN_MARGIN_HIGH, 6)],
@@ -334,17 +456,35 @@ def profile_from(messages: Sequence[np.ndarray], agreements, calibration: dict,
         min_agreement=floor(pooled) if pooled else -1.0,
         min_overlap=MIN_OVERLAP,
         model_agreement=model_floor,
-        model_witness={ref: round(float(chosen[ref][1]), 6) for ref in sorted(models)
-                       if ref in chosen and chosen[ref][1] is not None},
-        model_registration={ref: round(float(chosen[ref][2]), 6) for ref in sorted(models)
-                            if ref in chosen and chosen[ref][2] is not None},
-        calibration={**calibration, "messages": len(messages), "agreements": len(pooled),
-                     "gain": _quantiles(gains), "smoothness": _quantiles(smooths), "agreement": _quantiles(pooled),
-                     "model_agreement": {ref: {"agreements": len(v), **_quantiles(v),
-                                               **({"chosen": chosen[ref][3]} if ref in chosen else {})}
-                                         for ref, v in sorted(models.items())},
-                     "margins": {"gain_low": GAIN_MARGIN_LOW, "gain_high": GAIN_MARGIN_HIGH, "smoothness_factor": SMOOTHNESS_FACTOR,
-                                 "agreement_quantile": AGREEMENT_QUANTILE, "agreement": agreement_margin}},
+        model_witness={
+            ref: round(float(chosen[ref][1]), 6)
+            for ref in sorted(models)
+            if ref in chosen and chosen[ref][1] is not None
+        },
+        model_registration={
+            ref: round(float(chosen[ref][2]), 6)
+            for ref in sorted(models)
+            if ref in chosen and chosen[ref][2] is not None
+        },
+        calibration={
+            **calibration,
+            "messages": len(messages),
+            "agreements": len(pooled),
+            "gain": _quantiles(gains),
+            "smoothness": _quantiles(smooths),
+            "agreement": _quantiles(pooled),
+            "model_agreement": {
+                ref: {"agreements": len(v), **_quantiles(v), **({"chosen": chosen[ref][3]} if ref in chosen else {})}
+                for ref, v in sorted(models.items())
+            },
+            "margins": {
+                "gain_low": GAIN_MARGIN_LOW,
+                "gain_high": GAIN_MARGIN_HIGH,
+                "smoothness_factor": SMOOTHNESS_FACTOR,
+                "agreement_quantile": AGREEMENT_QUANTILE,
+                "agreement": agreement_margin,
+            },
+        },
     )
 
 
@@ -352,4 +492,7 @@ def _quantiles(values) -> dict:
     v = np.asarray(list(values), dtype=np.float64)
     if not len(v):
         return {}
-    return {q: round(float(np.quantile(v, p)), 4) for q, p in (("min", 0.0), ("p02", 0.02), ("p10", 0.1), ("median", 0.5), ("max", 1.0))}
+    return {
+        q: round(float(np.quantile(v, p)), 4)
+        for q, p in (("min", 0.0), ("p02", 0.02), ("p10", 0.1), ("median", 0.5), ("max", 1.0))
+    }

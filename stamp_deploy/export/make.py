@@ -32,14 +32,26 @@ from .onnx_graph import OPSET, count_parameters, export_module, fp16_weights, wi
 from .optimize import optimize_graph
 from .quantize import INT8_RECIPE, count_stored_values, quantize_int8
 
-__all__ = ["FittedPair", "PackModels", "load_fitted_pair", "golden_samples", "golden_outputs", "golden_thetas", "make_pack",
-           "export_pair", "make_twin",
-           "FP16_RECIPE"]
+__all__ = [
+    "FittedPair",
+    "PackModels",
+    "load_fitted_pair",
+    "golden_samples",
+    "golden_outputs",
+    "golden_thetas",
+    "make_pack",
+    "export_pair",
+    "make_twin",
+    "FP16_RECIPE",
+]
 
 FP16_RECIPE = {"mode": "fp16 weights cast to fp32 at load; inputs, outputs and compute fp32"}
 # the manifest's num_parameters of a model: the float weights it stores, or for int8 twins the quantized ones
-_STORED: dict[str | None, Callable[[onnx.ModelProto], int]] = {None: count_parameters, "fp16": count_parameters,
-                                                                 "int8": count_stored_values}
+_STORED: dict[str | None, Callable[[onnx.ModelProto], int]] = {
+    None: count_parameters,
+    "fp16": count_parameters,
+    "int8": count_stored_values,
+}
 
 
 @dataclass
@@ -65,7 +77,9 @@ class PackModels:
     golden_split: str
     specs: dict[str, tuple]  # role -> (input FeatureSpec, output FeatureSpec)
     graphs: dict[str, onnx.ModelProto] = field(default_factory=dict)
-    exported: dict[str, onnx.ModelProto] = field(default_factory=dict)  # role -> the network as exported, before the rewrites
+    exported: dict[str, onnx.ModelProto] = field(
+        default_factory=dict
+    )  # role -> the network as exported, before the rewrites
     blobs: dict[str, bytes] = field(default_factory=dict)
     entries: dict[str, dict] = field(default_factory=dict)
     records: dict[str, dict] = field(default_factory=dict)
@@ -77,11 +91,15 @@ class PackModels:
         in_spec, out_spec = self.specs[role]
         self.graphs[key], self.blobs[key] = graph, blob
         self.entries[key] = {
-            "file": PAIR.file(role, twin), "sha256": sha256_bytes(blob), "size_bytes": len(blob), "opset": OPSET,
+            "file": PAIR.file(role, twin),
+            "sha256": sha256_bytes(blob),
+            "size_bytes": len(blob),
+            "opset": OPSET,
             "precision": PAIR.precision(twin),
             "inputs": [tensor(vi) for vi in graph.graph.input],
             "output": tensor(graph.graph.output[0]),
-            "input_spec": in_spec.to_dict(), "output_spec": out_spec.to_dict(),
+            "input_spec": in_spec.to_dict(),
+            "output_spec": out_spec.to_dict(),
             "num_parameters": _STORED[twin](graph),
         }
 
@@ -136,14 +154,20 @@ def golden_outputs(pair: AdapterReverterPair, x_local: torch.Tensor, x_protocol:
     """The golden samples of ``pair`` for inputs ``x_local`` (adapter) and ``x_protocol`` (reverter, reverter_warp)."""
     spec = pair.local
     reverted, theta = pair.reverter(x_protocol), golden_thetas(len(x_protocol), spec)
-    return {"adapter.input": x_local.numpy(), "adapter.output": pair.adapter(x_local).numpy(),
-            "reverter.input": x_protocol.numpy(), "reverter.output": reverted.numpy(),
-            "reverter_warp.input": x_protocol.numpy(), "reverter_warp.theta": theta,
-            "reverter_warp.output": warp_features(reverted, theta, (spec.height, spec.width)).numpy()}
+    return {
+        "adapter.input": x_local.numpy(),
+        "adapter.output": pair.adapter(x_local).numpy(),
+        "reverter.input": x_protocol.numpy(),
+        "reverter.output": reverted.numpy(),
+        "reverter_warp.input": x_protocol.numpy(),
+        "reverter_warp.theta": theta,
+        "reverter_warp.output": warp_features(reverted, theta, (spec.height, spec.width)).numpy(),
+    }
 
 
-def make_pack(loaded: FittedPair, golden_scenes: Sequence, stage: Callable[[str], None] | None = None,
-              golden_split: str = "test") -> PackModels:
+def make_pack(
+    loaded: FittedPair, golden_scenes: Sequence, stage: Callable[[str], None] | None = None, golden_split: str = "test"
+) -> PackModels:
     """Golden samples from ``golden_scenes`` (of ``golden_split``) and the fp32 ONNX adapter, reverter and reverter_warp."""
     (stage or (lambda msg: None))("exporting adapter and reverter to ONNX")
     return export_pair(loaded.pair, golden_samples(loaded, golden_scenes), golden_split)
@@ -152,20 +176,33 @@ def make_pack(loaded: FittedPair, golden_scenes: Sequence, stage: Callable[[str]
 def export_pair(pair: AdapterReverterPair, golden: dict[str, np.ndarray], golden_split: str) -> PackModels:
     """The fp32 models of ``pair``: the networks exported from torch on the golden inputs and rewritten for onnxruntime
     (:mod:`.optimize`, exact), then the models composed from them."""
-    made = PackModels(golden, golden_split, {"adapter": (pair.local, pair.protocol), "reverter": (pair.protocol, pair.local),
-                                             "reverter_warp": (pair.protocol, pair.local)})
+    made = PackModels(
+        golden,
+        golden_split,
+        {
+            "adapter": (pair.local, pair.protocol),
+            "reverter": (pair.protocol, pair.local),
+            "reverter_warp": (pair.protocol, pair.local),
+        },
+    )
     for role, module in (("adapter", pair.adapter), ("reverter", pair.reverter)):
         io = PAIR.model(role)
         axis = io.input.dynamic_axes[0]
         example = torch.from_numpy(golden[f"{role}.input"])
-        made.exported[role] = export_module(module, example, io.input.name, io.output.name, axis=axis.name, max_axis=axis.max)
+        made.exported[role] = export_module(
+            module, example, io.input.name, io.output.name, axis=axis.name, max_axis=axis.max
+        )
         made.add(role, None, optimize_graph(made.exported[role]))
     made.compose()
     return made
 
 
-def make_twin(made: PackModels, twin: str, calibration: dict[str, list[np.ndarray]] | None = None,
-              calibration_split: str = "train") -> None:
+def make_twin(
+    made: PackModels,
+    twin: str,
+    calibration: dict[str, list[np.ndarray]] | None = None,
+    calibration_split: str = "train",
+) -> None:
     """Add the ``twin`` (``"fp16"`` or ``"int8"``) of the adapter and reverter to ``made``.
 
     fp16: the same graphs with fp16 weights. int8: QDQ graphs calibrated on
@@ -178,10 +215,18 @@ def make_twin(made: PackModels, twin: str, calibration: dict[str, list[np.ndarra
     if twin != "int8" and calibration is not None:
         raise ValueError(f"{twin} twins take no calibration features")
     for role in PAIR.networks:
-        made.add(role, twin, fp16_weights(made.graphs[PAIR.key(role)]) if calibration is None
-                 else quantize_int8(made.exported[role], calibration[role]))
+        made.add(
+            role,
+            twin,
+            fp16_weights(made.graphs[PAIR.key(role)])
+            if calibration is None
+            else quantize_int8(made.exported[role], calibration[role]),
+        )
     made.compose(twin)
     if calibration is None:
         made.records[twin] = dict(FP16_RECIPE)
     else:
-        made.records[twin] = {**INT8_RECIPE, "calibration_data": {"split": calibration_split, "scenes": len(calibration["adapter"])}}
+        made.records[twin] = {
+            **INT8_RECIPE,
+            "calibration_data": {"split": calibration_split, "scenes": len(calibration["adapter"])},
+        }

@@ -51,8 +51,11 @@ def _slim(model: onnx.ModelProto) -> onnx.ModelProto:
         keep = []
         for a in n.attribute:
             v = helper.get_attribute_value(a)
-            if (a.name in _CONV_DEFAULTS and v == _CONV_DEFAULTS[a.name]) or \
-               (a.name in ("strides", "dilations") and all(x == 1 for x in v)) or (a.name == "pads" and not any(v)):
+            if (
+                (a.name in _CONV_DEFAULTS and v == _CONV_DEFAULTS[a.name])
+                or (a.name in ("strides", "dilations") and all(x == 1 for x in v))
+                or (a.name == "pads" and not any(v))
+            ):
                 continue
             keep.append(a)
         del n.attribute[:]
@@ -60,8 +63,15 @@ def _slim(model: onnx.ModelProto) -> onnx.ModelProto:
     return model
 
 
-def export_module(module: torch.nn.Module, example: torch.Tensor, input_name: str, output_name: str | Sequence[str],
-                  dynamic_batch: bool = True, axis: str = "batch", max_axis: int = 1024) -> onnx.ModelProto:
+def export_module(
+    module: torch.nn.Module,
+    example: torch.Tensor,
+    input_name: str,
+    output_name: str | Sequence[str],
+    dynamic_batch: bool = True,
+    axis: str = "batch",
+    max_axis: int = 1024,
+) -> onnx.ModelProto:
     """Export ``module(x)`` to an in-memory ONNX model at opset :data:`OPSET`.
 
     ``output_name``: one name, or one per output when ``module`` returns a
@@ -77,9 +87,17 @@ def export_module(module: torch.nn.Module, example: torch.Tensor, input_name: st
     logging.getLogger("torch.onnx").setLevel(logging.ERROR)
     with warnings.catch_warnings(), contextlib.redirect_stdout(quiet), torch.no_grad():
         warnings.simplefilter("ignore")
-        program = torch.onnx.export(module, (example,), input_names=[input_name], output_names=outputs,
-                                    dynamic_shapes=dynamic, opset_version=OPSET, external_data=False, dynamo=True,
-                                    verbose=False)
+        program = torch.onnx.export(
+            module,
+            (example,),
+            input_names=[input_name],
+            output_names=outputs,
+            dynamic_shapes=dynamic,
+            opset_version=OPSET,
+            external_data=False,
+            dynamo=True,
+            verbose=False,
+        )
     model = _slim(program.model_proto)
     onnx.checker.check_model(model, full_check=True)
     return model
@@ -87,8 +105,11 @@ def export_module(module: torch.nn.Module, example: torch.Tensor, input_name: st
 
 def count_parameters(model: onnx.ModelProto) -> int:
     """Number of stored weight values (floating-point initializers)."""
-    return sum(int(numpy_helper.to_array(t).size) for t in model.graph.initializer
-               if t.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16))
+    return sum(
+        int(numpy_helper.to_array(t).size)
+        for t in model.graph.initializer
+        if t.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16)
+    )
 
 
 def fp16_weights(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -132,12 +153,18 @@ def with_warp(reverter: onnx.ModelProto, theta: str = "theta") -> onnx.ModelProt
     for node in g.node:
         node.output[:] = [reverted if o == result.name else o for o in node.output]
     batch = g.input[0].type.tensor_type.shape.dim[0]
-    g.input.append(helper.make_tensor_value_info(theta, onnx.TensorProto.FLOAT, [batch.dim_param or batch.dim_value, 2, 3]))
+    g.input.append(
+        helper.make_tensor_value_info(theta, onnx.TensorProto.FLOAT, [batch.dim_param or batch.dim_value, 2, 3])
+    )
     size, grid = f"{result.name}.size", f"{result.name}.grid"
-    g.node.extend([
-        helper.make_node("Shape", [reverted], [size]),
-        helper.make_node("AffineGrid", [theta, size], [grid], align_corners=0),
-        helper.make_node("GridSample", [reverted, grid], [result.name], align_corners=0, mode="linear", padding_mode="zeros"),
-    ])
+    g.node.extend(
+        [
+            helper.make_node("Shape", [reverted], [size]),
+            helper.make_node("AffineGrid", [theta, size], [grid], align_corners=0),
+            helper.make_node(
+                "GridSample", [reverted, grid], [result.name], align_corners=0, mode="linear", padding_mode="zeros"
+            ),
+        ]
+    )
     onnx.checker.check_model(out, full_check=True)
     return out

@@ -229,8 +229,10 @@ def _sort(g: onnx.GraphProto) -> None:
                 rest.append(i)
         if len(rest) == len(pending):
             n = g.node[rest[0]]
-            raise ValueError(f"optimize_graph: the rewritten graph has a cycle or a missing input at the {n.op_type} "
-                             f"node with inputs {list(n.input)}")
+            raise ValueError(
+                f"optimize_graph: the rewritten graph has a cycle or a missing input at the {n.op_type} "
+                f"node with inputs {list(n.input)}"
+            )
         pending = rest
     nodes = [onnx.NodeProto() for _ in ordered]
     for copy, i in zip(nodes, ordered):

@@ -40,8 +40,16 @@ from ..pack.manifest import Manifest
 from ..runtime.golden import golden_feeds
 from ..runtime.sessions import new_session
 
-__all__ = ["FP32_ATOL", "FP16_RTOL", "TASK_TOLERANCE", "difference", "parity_report", "task_metrics", "task_comparison",
-           "int8_task_report"]
+__all__ = [
+    "FP32_ATOL",
+    "FP16_RTOL",
+    "TASK_TOLERANCE",
+    "difference",
+    "parity_report",
+    "task_metrics",
+    "task_comparison",
+    "int8_task_report",
+]
 
 
 def difference(ref: np.ndarray, out: np.ndarray) -> dict:
@@ -79,7 +87,9 @@ def _torch_model(pair: AdapterReverterPair, role: str):
     """The torch reference of a pack role: ``fn(inputs as numpy arrays) -> numpy array``."""
     if role == "reverter_warp":
         spec = pair.local
-        return lambda x, theta: warp_features(pair.reverter(torch.from_numpy(x)), theta, (spec.height, spec.width)).numpy()
+        return lambda x, theta: warp_features(
+            pair.reverter(torch.from_numpy(x)), theta, (spec.height, spec.width)
+        ).numpy()
     module = pair.adapter if role == "adapter" else pair.reverter
     return lambda x: module(torch.from_numpy(x)).numpy()
 
@@ -91,7 +101,9 @@ def _random_inputs(entry, batch: int, rng: np.random.Generator) -> list[np.ndarr
         return [x]
     spec = entry.output_spec
     poses = [np.array([*rng.uniform(-20, 20, 2), 0.0, 0.0, rng.uniform(-180, 180), 0.0]) for _ in range(batch)]
-    theta = np.stack([bev_affine_theta(relative_transform(p, np.zeros(6)), spec, spec) for p in poses]).astype(np.float32)
+    theta = np.stack([bev_affine_theta(relative_transform(p, np.zeros(6)), spec, spec) for p in poses]).astype(
+        np.float32
+    )
     return [x, theta]
 
 
@@ -101,8 +113,10 @@ def _model_checks(sess, entry, reference, golden: dict, role: str, batches, rng)
     run = lambda xs: sess.run(None, dict(zip(names, xs)))[0]  # noqa: E731
     xs = list(golden_feeds(golden, role, names).values())
     out = run(xs)
-    checks = {"golden (recorded torch output)": difference(golden[f"{role}.output"], out),
-              "golden (rebuilt torch)": difference(reference(*xs), out)}
+    checks = {
+        "golden (recorded torch output)": difference(golden[f"{role}.output"], out),
+        "golden (rebuilt torch)": difference(reference(*xs), out),
+    }
     for b in batches:
         r = _random_inputs(entry, b, rng)
         checks[f"random batch {b}"] = difference(reference(*r), run(r))
@@ -121,11 +135,17 @@ def parity_report(pack_dir: str | Path, manifest: Manifest, random_batches=(1, 2
         role = key.split(".")[0]
         warped = len(entry.inputs) > 1
         batches = random_batches if entry.input.shape[0] == -1 else (entry.input.shape[0],)
-        checks = _model_checks(new_session(pack_dir / entry.file), entry, _torch_model(pair, role), golden, role, batches, rng)
+        checks = _model_checks(
+            new_session(pack_dir / entry.file), entry, _torch_model(pair, role), golden, role, batches, rng
+        )
         for d in checks.values():
             d["ok"] = _holds(d, entry.precision, warped)
             report["ok"] &= d["ok"] is not False
-        report["models"][key] = {"precision": entry.precision, "tolerance": _tolerance(entry.precision, warped), "checks": checks}
+        report["models"][key] = {
+            "precision": entry.precision,
+            "tolerance": _tolerance(entry.precision, warped),
+            "checks": checks,
+        }
     return report
 
 
@@ -148,45 +168,70 @@ def task_metrics(models: dict[str, bytes | str | Path], agent, protocol, scenes)
         reverted = torch.from_numpy(reverter.run(None, {PROTOCOL_BEV: f_proto})[0])
         protocol.update_metric(acc_p, protocol.predict(protocol.decode(protocol.fuse(adapted, sub))), sub)
         agent.update_metric(acc_a, agent.predict(agent.decode(agent.fuse(reverted, sub))), sub)
-    return {"scenes": len(scenes),
-            "protocol_metric_on_adapted": {protocol.main_metric: float(acc_p.compute()[protocol.main_metric])},
-            "local_metric_on_reverted": {agent.main_metric: float(acc_a.compute()[agent.main_metric])}}
+    return {
+        "scenes": len(scenes),
+        "protocol_metric_on_adapted": {protocol.main_metric: float(acc_p.compute()[protocol.main_metric])},
+        "local_metric_on_reverted": {agent.main_metric: float(acc_a.compute()[agent.main_metric])},
+    }
 
 
-def task_comparison(reference: dict, twin: dict, agent, protocol, scenes, tolerance: float, label: str,
-                    ref_metrics: dict | None = None) -> dict:
+def task_comparison(
+    reference: dict, twin: dict, agent, protocol, scenes, tolerance: float, label: str, ref_metrics: dict | None = None
+) -> dict:
     """Task metrics of a twin pair of models against the reference pair on ``scenes``:
     ``{split, scenes, fp32, LABEL, abs_difference, tolerance, ok}``."""
     m_ref = ref_metrics or task_metrics(reference, agent, protocol, scenes)
     m_twin = task_metrics(twin, agent, protocol, scenes)
-    deltas = {f"{side}/{k}": abs(m_twin[side][k] - m_ref[side][k])
-              for side in ("protocol_metric_on_adapted", "local_metric_on_reverted") for k in m_ref[side]}
-    return {"split": "test", "scenes": len(scenes), "fp32": m_ref, label: m_twin, "abs_difference": deltas,
-            "tolerance": tolerance, "ok": max(deltas.values()) <= tolerance}
+    deltas = {
+        f"{side}/{k}": abs(m_twin[side][k] - m_ref[side][k])
+        for side in ("protocol_metric_on_adapted", "local_metric_on_reverted")
+        for k in m_ref[side]
+    }
+    return {
+        "split": "test",
+        "scenes": len(scenes),
+        "fp32": m_ref,
+        label: m_twin,
+        "abs_difference": deltas,
+        "tolerance": tolerance,
+        "ok": max(deltas.values()) <= tolerance,
+    }
 
 
-def int8_task_report(pack_dir: str | Path, manifest: Manifest, scenes: int = 20, root=None, seed: int = 0, zoo=None) -> dict:
+def int8_task_report(
+    pack_dir: str | Path, manifest: Manifest, scenes: int = 20, root=None, seed: int = 0, zoo=None
+) -> dict:
     """The int8 twins' task metrics against the fp32 models of the same (intact) pack, measured now on
     ``scenes`` test scenes with the zoo's agent and protocol (refused if they are not the pack's weights)."""
     from ..cfa.cache import model_digest
     from ..cfa.job import load_protocol
-    from ..zoo.resolve import resolve_agent
+    from ..pack.io import INT8_TASK_TOLERANCE
     from ..pack.manifest import PackError
     from ..world.dataset import first_scenes
-    from ..pack.io import INT8_TASK_TOLERANCE
+    from ..zoo.resolve import resolve_agent
 
     pack_dir = Path(pack_dir)
     if "adapter.int8" not in manifest.models:
         raise PackError(f"{pack_dir}: no int8 twins (export with --int8)")
     card, protocol = load_protocol(manifest.protocol.name, zoo)
     if card.protocol["weights_sha256"] != manifest.protocol.weights_sha256:
-        raise PackError(f"{pack_dir}: exported for other weights of protocol {manifest.protocol.name}; cannot measure its task metric")
+        raise PackError(
+            f"{pack_dir}: exported for other weights of protocol {manifest.protocol.name}; cannot measure its task metric"
+        )
     agent = resolve_agent(manifest.agent.ref, zoo)
     if model_digest(agent) != manifest.agent.model_sha256:
-        raise PackError(f"{pack_dir}: exported for other weights of agent {manifest.agent.ref}; cannot measure its task metric")
+        raise PackError(
+            f"{pack_dir}: exported for other weights of agent {manifest.agent.ref}; cannot measure its task metric"
+        )
     agent.eval(), protocol.eval()
     test = first_scenes("test", scenes, root, seed)
     files = {k: pack_dir / manifest.models[k].file for k in ("adapter", "reverter", "adapter.int8", "reverter.int8")}
-    return task_comparison({"adapter": files["adapter"], "reverter": files["reverter"]},
-                           {"adapter": files["adapter.int8"], "reverter": files["reverter.int8"]},
-                           agent, protocol, test, INT8_TASK_TOLERANCE, "int8")
+    return task_comparison(
+        {"adapter": files["adapter"], "reverter": files["reverter"]},
+        {"adapter": files["adapter.int8"], "reverter": files["reverter.int8"]},
+        agent,
+        protocol,
+        test,
+        INT8_TASK_TOLERANCE,
+        "int8",
+    )

@@ -30,14 +30,25 @@ from onnx import numpy_helper
 from ..pack.integrity import DEFAULT_DOMAINS
 from ..pack.io import INT8_TASK_TOLERANCE, PAIR
 
-__all__ = ["INT8_TASK_TOLERANCE", "INT8_RECIPE", "calibration_features", "quantize_int8", "count_stored_values", "int8_bench"]
+__all__ = [
+    "INT8_TASK_TOLERANCE",
+    "INT8_RECIPE",
+    "calibration_features",
+    "quantize_int8",
+    "count_stored_values",
+    "int8_bench",
+]
 
 # Weights use 7 of their 8 bits (onnxruntime's reduce_range): its U8S8 kernels on x86 CPUs without VNNI sum pairs of
 # uint8 x int8 products in int16 (VPMADDUBSW), which saturates with full-range weights, so the same twin was less
 # accurate there than on a VNNI CPU; with 7-bit weights no pair can saturate, on any x86 CPU.
-INT8_RECIPE = {"format": "QDQ", "weights": "int8 with 7-bit range (reduce_range), per output channel",
-               "activations": "uint8, per tensor",
-               "calibration": "MinMax over real features of the training split", "preprocess": "quant_pre_process"}
+INT8_RECIPE = {
+    "format": "QDQ",
+    "weights": "int8 with 7-bit range (reduce_range), per output channel",
+    "activations": "uint8, per tensor",
+    "calibration": "MinMax over real features of the training split",
+    "preprocess": "quant_pre_process",
+}
 
 
 def calibration_features(agent, protocol, scenes: Iterable) -> dict[str, list[np.ndarray]]:
@@ -97,9 +108,17 @@ def _quantize_folder(folder: Path) -> None:
     x = np.load(folder / "calibration.npy")
     name = onnx.load(str(src), load_external_data=False).graph.input[0].name
     quant_pre_process(str(src), str(pre))
-    quantize_static(str(pre), str(out), _Reader(name, [x[i : i + 1] for i in range(len(x))]), quant_format=QuantFormat.QDQ,
-                    per_channel=True, reduce_range=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    calibrate_method=CalibrationMethod.MinMax)
+    quantize_static(
+        str(pre),
+        str(out),
+        _Reader(name, [x[i : i + 1] for i in range(len(x))]),
+        quant_format=QuantFormat.QDQ,
+        per_channel=True,
+        reduce_range=True,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        calibrate_method=CalibrationMethod.MinMax,
+    )
 
 
 def quantize_int8(model: onnx.ModelProto, samples: list[np.ndarray]) -> onnx.ModelProto:
@@ -117,7 +136,9 @@ def quantize_int8(model: onnx.ModelProto, samples: list[np.ndarray]) -> onnx.Mod
     q = _clean(q)
     foreign = sorted({n.domain for n in q.graph.node} - set(DEFAULT_DOMAINS))
     if foreign:
-        raise ValueError(f"int8 quantization produced operators outside the default ONNX domain ({foreign}); packs refuse them")
+        raise ValueError(
+            f"int8 quantization produced operators outside the default ONNX domain ({foreign}); packs refuse them"
+        )
     got = next((o.version for o in q.opset_import if o.domain in DEFAULT_DOMAINS), None)
     if got != opset:
         raise ValueError(f"int8 quantization changed the opset from {opset} to {got}")
@@ -137,7 +158,9 @@ def count_stored_values(model: onnx.ModelProto) -> int:
             qparams.update(n.input[1:])
     total = 0
     for t in model.graph.initializer:
-        if t.name in quantized or (t.name not in qparams and t.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16)):
+        if t.name in quantized or (
+            t.name not in qparams and t.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16)
+        ):
             total += int(numpy_helper.to_array(t).size)
     return total
 
@@ -150,8 +173,14 @@ def _timed(fp32: bytes, int8: bytes, x: np.ndarray, name: str, runs: int) -> dic
     s32, s8 = new_session(fp32), new_session(int8)
     ms32 = _median_ms(lambda: s32.run(None, {name: x}), runs)
     ms8 = _median_ms(lambda: s8.run(None, {name: x}), runs)
-    return {"fp32_bytes": len(fp32), "int8_bytes": len(int8), "int8_over_fp32_bytes": round(len(int8) / len(fp32), 3),
-            "fp32_ms": round(ms32, 2), "int8_ms": round(ms8, 2), "int8_speedup": round(ms32 / ms8, 2)}
+    return {
+        "fp32_bytes": len(fp32),
+        "int8_bytes": len(int8),
+        "int8_over_fp32_bytes": round(len(int8) / len(fp32), 3),
+        "fp32_ms": round(ms32, 2),
+        "int8_ms": round(ms8, 2),
+        "int8_speedup": round(ms32 / ms8, 2),
+    }
 
 
 def _paper_shapes_int8(runs: int, calib: int) -> dict:
@@ -171,7 +200,10 @@ def _paper_shapes_int8(runs: int, calib: int) -> dict:
         g = export_module(module, torch.randn(*shape), "in", "out")
         samples = [rng.standard_normal(shape, dtype=np.float32) for _ in range(calib)]
         q = quantize_int8(g, samples)
-        out[role] = {"input": list(shape), **_timed(g.SerializeToString(), q.SerializeToString(), samples[0], "in", runs)}
+        out[role] = {
+            "input": list(shape),
+            **_timed(g.SerializeToString(), q.SerializeToString(), samples[0], "in", runs),
+        }
     return out
 
 
@@ -180,12 +212,19 @@ def _pack_int8(pack_dir: Path, m, runs: int) -> dict:
     from safetensors.numpy import load_file
 
     golden = load_file(str(pack_dir / m.golden.file))
-    out = {"pack": str(pack_dir), "models": {}, "task_metric": m.int8["task_metric"], "calibration": m.int8["calibration_data"]}
+    out = {
+        "pack": str(pack_dir),
+        "models": {},
+        "task_metric": m.int8["task_metric"],
+        "calibration": m.int8["calibration_data"],
+    }
     for role in PAIR.networks:
         e32, e8 = m.models[role], m.models[f"{role}.int8"]
         x = golden[f"{role}.input"][0:1]
-        out["models"][role] = {"input": list(x.shape), **_timed((pack_dir / e32.file).read_bytes(),
-                                                                (pack_dir / e8.file).read_bytes(), x, e32.input.name, runs)}
+        out["models"][role] = {
+            "input": list(x.shape),
+            **_timed((pack_dir / e32.file).read_bytes(), (pack_dir / e8.file).read_bytes(), x, e32.input.name, runs),
+        }
     return out
 
 

@@ -13,8 +13,14 @@ from ..pack.manifest import PackError, pack_kind
 __all__ = ["verify_pack", "verify_report"]
 
 
-def verify_pack(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0,
-                parity: bool = True) -> dict:
+def verify_pack(
+    pack_dir: str | Path,
+    trust: str | Path | None = None,
+    task_scenes: int = 50,
+    root=None,
+    seed: int = 0,
+    parity: bool = True,
+) -> dict:
     """The verification report of the pack in ``pack_dir`` (JSON-ready): ``ok``, ``kind``, ``integrity`` (digests,
     files, ONNX graphs against the manifest, the signature by ``trust`` when given), ``parity`` (golden samples and
     the torch model against onnxruntime), and for int8 twins their task metric measured now on ``task_scenes`` test
@@ -23,8 +29,14 @@ def verify_pack(pack_dir: str | Path, trust: str | Path | None = None, task_scen
     return verify_report(pack_dir, trust, task_scenes, root, seed, parity)[0]
 
 
-def verify_report(pack_dir: str | Path, trust: str | Path | None = None, task_scenes: int = 50, root=None, seed: int = 0,
-                  parity: bool = True):
+def verify_report(
+    pack_dir: str | Path,
+    trust: str | Path | None = None,
+    task_scenes: int = 50,
+    root=None,
+    seed: int = 0,
+    parity: bool = True,
+):
     """``(report, manifest)``: :func:`verify_pack`'s report and the validated manifest (None when unreadable)."""
     try:
         kind = pack_kind(pack_dir)
@@ -44,16 +56,25 @@ def verify_report(pack_dir: str | Path, trust: str | Path | None = None, task_sc
 
 def _integrity_report(pack_dir, trust, kind: str) -> dict:
     manifest, problems = (check_agent_pack if kind == "agent" else check_pack)(pack_dir, trust)
-    return {"pack": str(pack_dir), **({"kind": "agent"} if kind == "agent" else {}),
-            "integrity": {"ok": not problems, "problems": problems}, "manifest": manifest, "parity": None,
-            "signed": trust is not None}
+    return {
+        "pack": str(pack_dir),
+        **({"kind": "agent"} if kind == "agent" else {}),
+        "integrity": {"ok": not problems, "problems": problems},
+        "manifest": manifest,
+        "parity": None,
+        "signed": trust is not None,
+    }
 
 
 def _pair_report(pack_dir, trust, task_scenes: int, root, seed: int) -> dict:
     from .parity import int8_task_report, parity_report
 
     manifest, problems = check_pack(pack_dir, trust)
-    report: dict = {"pack": str(pack_dir), "integrity": {"ok": not problems, "problems": problems}, "manifest": manifest}
+    report: dict = {
+        "pack": str(pack_dir),
+        "integrity": {"ok": not problems, "problems": problems},
+        "manifest": manifest,
+    }
     if manifest is None or problems:
         return report
     report["parity"] = parity_report(pack_dir, manifest)
@@ -69,8 +90,12 @@ def _agent_report(pack_dir, trust) -> dict:
     from .agent_pack import agent_parity_report
 
     manifest, problems = check_agent_pack(pack_dir, trust)
-    report: dict = {"pack": str(pack_dir), "kind": "agent", "integrity": {"ok": not problems, "problems": problems},
-                    "manifest": manifest}
+    report: dict = {
+        "pack": str(pack_dir),
+        "kind": "agent",
+        "integrity": {"ok": not problems, "problems": problems},
+        "manifest": manifest,
+    }
     if manifest is not None and not problems:
         report["parity"] = agent_parity_report(pack_dir, manifest)
         report["signed"] = trust is not None

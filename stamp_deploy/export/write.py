@@ -26,8 +26,16 @@ from ..pack.triton import triton_files
 from ..version import __version__
 from .make import FittedPair, PackModels
 
-__all__ = ["GOLDEN_FILE", "SOURCE_FILE", "check_pack_name", "check_sign_key", "created_now", "tool_versions",
-           "save_golden", "write_pack"]
+__all__ = [
+    "GOLDEN_FILE",
+    "SOURCE_FILE",
+    "check_pack_name",
+    "check_sign_key",
+    "created_now",
+    "tool_versions",
+    "save_golden",
+    "write_pack",
+]
 
 GOLDEN_FILE = "golden.safetensors"
 SOURCE_FILE = "source/pair.safetensors"
@@ -51,7 +59,12 @@ def created_now() -> str:
 
 def tool_versions() -> dict[str, str]:
     """A manifest's ``tools``."""
-    return {"stamp": __version__, "torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__}
+    return {
+        "stamp": __version__,
+        "torch": torch.__version__,
+        "onnx": onnx.__version__,
+        "onnxruntime": onnxruntime.__version__,
+    }
 
 
 def save_golden(path: Path, golden: dict[str, np.ndarray]) -> None:
@@ -76,11 +89,24 @@ def _pack_files(tmp: Path, made: PackModels, fit_dir: Path) -> dict[str, str]:
 def _manifest_data(loaded: FittedPair, made: PackModels, name: str, group: str, files: dict[str, str]) -> dict:
     card, fit, agent, protocol = loaded.card, loaded.fit, loaded.agent, loaded.protocol
     return {
-        "schema_version": SCHEMA_VERSION, "name": name, "group": group, "created": created_now(),
-        "protocol": {"name": card.name, "id": card.protocol["id"], "version": card.protocol["version"],
-                     "weights_sha256": card.protocol["weights_sha256"], "feature_spec": protocol.feature_spec.to_dict()},
-        "agent": {"ref": fit["agent"]["ref"], "model_sha256": fit["agent"]["sha256"], "feature_spec": agent.feature_spec.to_dict(),
-                  "task": getattr(agent, "task", None), "main_metric": agent.main_metric},
+        "schema_version": SCHEMA_VERSION,
+        "name": name,
+        "group": group,
+        "created": created_now(),
+        "protocol": {
+            "name": card.name,
+            "id": card.protocol["id"],
+            "version": card.protocol["version"],
+            "weights_sha256": card.protocol["weights_sha256"],
+            "feature_spec": protocol.feature_spec.to_dict(),
+        },
+        "agent": {
+            "ref": fit["agent"]["ref"],
+            "model_sha256": fit["agent"]["sha256"],
+            "feature_spec": agent.feature_spec.to_dict(),
+            "task": getattr(agent, "task", None),
+            "main_metric": agent.main_metric,
+        },
         "models": made.entries,
         "files": files,
         "golden": {"file": GOLDEN_FILE, "samples": len(made.golden["adapter.input"]), "split": made.golden_split},
@@ -106,8 +132,16 @@ def _triton_files(tmp: Path, name: str, data: dict) -> None:
         data["files"][rel] = sha256_file(tmp / rel)
 
 
-def write_pack(out_dir: str | Path, loaded: FittedPair, made: PackModels, name: str, group: str, triton: bool = False,
-               sign_key: str | Path | None = None, stage: Callable[[str], None] | None = None) -> Manifest:
+def write_pack(
+    out_dir: str | Path,
+    loaded: FittedPair,
+    made: PackModels,
+    name: str,
+    group: str,
+    triton: bool = False,
+    sign_key: str | Path | None = None,
+    stage: Callable[[str], None] | None = None,
+) -> Manifest:
     """The pack folder ``out_dir`` of ``made`` (checked twins only), with a Triton layout and a signature
     if asked; returns its manifest."""
     stage = stage or (lambda msg: None)
@@ -115,7 +149,9 @@ def write_pack(out_dir: str | Path, loaded: FittedPair, made: PackModels, name: 
     check_sign_key(sign_key)
     unchecked = [twin for twin, record in made.records.items() if "task_metric" not in record]
     if unchecked:
-        raise PackError(f"{name}: {', '.join(unchecked)} twins were not checked (export.check.check_twin); not writing them")
+        raise PackError(
+            f"{name}: {', '.join(unchecked)} twins were not checked (export.check.check_twin); not writing them"
+        )
     with atomic_dir(out_dir) as tmp:  # the pack appears whole or not at all
         stage("writing the pack")
         data = _manifest_data(loaded, made, name, group, _pack_files(tmp, made, loaded.fit_dir))

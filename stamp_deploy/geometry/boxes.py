@@ -92,9 +92,7 @@ def bev_polygons(boxes) -> list:
     return list(_polygons(_as_boxes(boxes, "boxes")))
 
 
-def _iou_pairs(
-    a: np.ndarray, b: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _iou_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sparse rotated BEV IoU of validated boxes: ``(ia, ib, iou)`` for the pairs that overlap.
 
     Coordinates are expressed relative to a common origin (the mean centre)
@@ -225,10 +223,7 @@ def points_in_boxes(points_xyz, boxes) -> np.ndarray:
         x, y, z, l, w, h, yaw = b[k]
         # cheap prefilter: z slab and the circumscribed square of the footprint
         cand = np.flatnonzero(
-            (out < 0)
-            & (np.abs(pz - z) <= h / 2.0)
-            & (np.abs(px - x) <= radius[k])
-            & (np.abs(py - y) <= radius[k])
+            (out < 0) & (np.abs(pz - z) <= h / 2.0) & (np.abs(px - x) <= radius[k]) & (np.abs(py - y) <= radius[k])
         )
         if len(cand) == 0:
             continue

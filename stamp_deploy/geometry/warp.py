@@ -28,7 +28,9 @@ def warp_features(features: torch.Tensor, theta: torch.Tensor | np.ndarray, out_
     return F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
-def warp_to_ego(features: torch.Tensor, poses, ego_index: int, src: FeatureSpec, dst: FeatureSpec | None = None) -> torch.Tensor:
+def warp_to_ego(
+    features: torch.Tensor, poses, ego_index: int, src: FeatureSpec, dst: FeatureSpec | None = None
+) -> torch.Tensor:
     """Warp every agent's (N, C, H, W) map into agent ``ego_index``'s frame.
 
     ``poses`` is a sequence of N OPV2V poses (possibly noisy). The ego's own map
@@ -39,7 +41,9 @@ def warp_to_ego(features: torch.Tensor, poses, ego_index: int, src: FeatureSpec,
     return warp_features(features, thetas, (dst.height, dst.width))
 
 
-def warp_batch_to_egos(features: torch.Tensor, poses, record_len, src: FeatureSpec, dst: FeatureSpec | None = None) -> torch.Tensor:
+def warp_batch_to_egos(
+    features: torch.Tensor, poses, record_len, src: FeatureSpec, dst: FeatureSpec | None = None
+) -> torch.Tensor:
     """Warp a batch of scenes: every agent's map into its own scene's ego frame.
 
     ``features`` (A, C, H, W) and ``poses`` (A, 6) hold the agents scene after
@@ -51,7 +55,9 @@ def warp_batch_to_egos(features: torch.Tensor, poses, record_len, src: FeatureSp
     poses = np.asarray(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
     counts = [int(n) for n in (record_len.tolist() if isinstance(record_len, torch.Tensor) else record_len)]
     if sum(counts) != features.shape[0] or len(poses) != features.shape[0]:
-        raise ValueError(f"record_len sums to {sum(counts)} but there are {features.shape[0]} feature maps and {len(poses)} poses")
+        raise ValueError(
+            f"record_len sums to {sum(counts)} but there are {features.shape[0]} feature maps and {len(poses)} poses"
+        )
     thetas = []
     start = 0
     for n in counts:

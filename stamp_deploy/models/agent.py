@@ -83,7 +83,9 @@ def check_agent_model(model, where: str = "model") -> None:
     if missing:
         raise TypeError(f"{where} does not implement the agent-model interface: missing {', '.join(missing)}")
     if not isinstance(model.feature_spec, FeatureSpec):
-        raise TypeError(f"{where}.feature_spec must be a stamp_deploy.spec.FeatureSpec, got {type(model.feature_spec).__name__}")
+        raise TypeError(
+            f"{where}.feature_spec must be a stamp_deploy.spec.FeatureSpec, got {type(model.feature_spec).__name__}"
+        )
     not_callable = [name for name in REQUIRED[1:-1] if not callable(getattr(model, name))]
     if not_callable:
         raise TypeError(f"{where}: {', '.join(not_callable)} must be callable")

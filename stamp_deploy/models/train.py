@@ -21,7 +21,16 @@ from safetensors.torch import load_file, save_file
 from ..atomic import atomic_path, write_json
 from ..world.loader import collate_scenes
 
-__all__ = ["TrainRecipe", "train_model", "train_module", "run_epochs", "save_weights", "load_weights", "save_checkpoint", "load_checkpoint"]
+__all__ = [
+    "TrainRecipe",
+    "train_model",
+    "train_module",
+    "run_epochs",
+    "save_weights",
+    "load_weights",
+    "save_checkpoint",
+    "load_checkpoint",
+]
 
 
 @dataclass(frozen=True)
@@ -72,7 +81,9 @@ def save_checkpoint(ckpt: Path, model, optimizer, state: dict) -> None:
     opt_state = optimizer.state_dict()
     for pid, st in opt_state["state"].items():
         for k, v in st.items():
-            opt_tensors[f"{pid}.{k}"] = v.detach().reshape(-1).clone() if v.dim() == 0 else v.detach().contiguous().clone()
+            opt_tensors[f"{pid}.{k}"] = (
+                v.detach().reshape(-1).clone() if v.dim() == 0 else v.detach().contiguous().clone()
+            )
     with atomic_path(ckpt / "optimizer.safetensors") as tmp:
         save_file(opt_tensors, str(tmp))
     write_json(ckpt / "state.json", state)
@@ -95,10 +106,21 @@ def load_checkpoint(ckpt: Path, model, optimizer) -> dict | None:
     return state
 
 
-def run_epochs(module, optimizer, ckpt: Path, state: dict, epochs: int, n: int, batch_size: int, seed: int,
-               lr_at: Callable[[int], float], step: Callable[[list[int]], dict], progress=None,
-               batches: Callable[[int, int, int, int], list[list[int]]] | None = None,
-               save: Callable[[Path, dict], None] | None = None) -> dict:
+def run_epochs(
+    module,
+    optimizer,
+    ckpt: Path,
+    state: dict,
+    epochs: int,
+    n: int,
+    batch_size: int,
+    seed: int,
+    lr_at: Callable[[int], float],
+    step: Callable[[list[int]], dict],
+    progress=None,
+    batches: Callable[[int, int, int, int], list[list[int]]] | None = None,
+    save: Callable[[Path, dict], None] | None = None,
+) -> dict:
     """The epoch loop shared by model training and adapter fitting (one process or one rank of many).
 
     Epoch e visits the ``n`` samples in an order drawn from (seed, e) alone, in
@@ -162,7 +184,12 @@ def train_module(
     torch.manual_seed(recipe.seed)
     params = [p for p in module.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
-    state = load_checkpoint(ckpt, module, optimizer) or {"epoch": 0, "history": [], "wall_s": 0.0, "recipe": recipe.to_dict()}
+    state = load_checkpoint(ckpt, module, optimizer) or {
+        "epoch": 0,
+        "history": [],
+        "wall_s": 0.0,
+        "recipe": recipe.to_dict(),
+    }
     if state["recipe"] != recipe.to_dict():
         raise ValueError(f"{ckpt}: checkpoint was made with another recipe {state['recipe']}; use another folder")
 
@@ -176,7 +203,19 @@ def train_module(
         return {"loss": float(total.detach()), **{k: float(v) for k, v in parts.items()}}
 
     lr_at = lambda epoch: recipe.lr * recipe.lr_gamma ** (epoch // recipe.lr_step)  # noqa: E731
-    run_epochs(module, optimizer, ckpt, state, recipe.epochs, len(scenes), recipe.batch_size, recipe.seed, lr_at, step, progress)
+    run_epochs(
+        module,
+        optimizer,
+        ckpt,
+        state,
+        recipe.epochs,
+        len(scenes),
+        recipe.batch_size,
+        recipe.seed,
+        lr_at,
+        step,
+        progress,
+    )
     module.eval()
     return state
 
@@ -194,4 +233,6 @@ def train_model(
     history: per-epoch mean losses and the wall time spent in this call plus
     before any interruption.
     """
-    return train_module(model, lambda batch, epoch: model.loss(model(batch), batch), scenes, recipe, checkpoint_dir, progress)
+    return train_module(
+        model, lambda batch, epoch: model.loss(model(batch), batch), scenes, recipe, checkpoint_dir, progress
+    )

@@ -62,14 +62,20 @@ class AgentManifest(_Strict):
             raise ValueError(f"model: file {m.file!r} is not listed in files with the same sha256")
         want = _IO.input
         if m.input.name != want.name or m.input.shape[0] != -1:
-            raise ValueError(f"model: input must be {want.name!r} with a dynamic agent axis, got {m.input.name!r} {m.input.shape}")
+            raise ValueError(
+                f"model: input must be {want.name!r} with a dynamic agent axis, got {m.input.name!r} {m.input.shape}"
+            )
         if m.max_agents > _IO.input.dynamic_axes[0].max:
-            raise ValueError(f"model: max_agents {m.max_agents} exceeds the {want.dynamic_axes[0].name} axis bound "
-                             f"{want.dynamic_axes[0].max}")
+            raise ValueError(
+                f"model: max_agents {m.max_agents} exceeds the {want.dynamic_axes[0].name} axis bound "
+                f"{want.dynamic_axes[0].max}"
+            )
         spec = self.agent.feature_spec
         if m.input.shape[1:] != [spec.channels, spec.height, spec.width]:
-            raise ValueError(f"model: input shape {m.input.shape} does not match the agent's FeatureSpec "
-                             f"{spec.channels}x{spec.height}x{spec.width}")
+            raise ValueError(
+                f"model: input shape {m.input.shape} does not match the agent's FeatureSpec "
+                f"{spec.channels}x{spec.height}x{spec.width}"
+            )
         if len({o.name for o in m.outputs}) != len(m.outputs):
             raise ValueError("model: output names must be distinct")
         for t, allowed in ((m.input, want.dtypes), *((o, _IO.outputs[0].dtypes) for o in m.outputs)):

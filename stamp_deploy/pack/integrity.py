@@ -17,8 +17,16 @@ from ..atomic import sha256_file
 from .io import dtype_of_onnx
 from .manifest import MANIFEST, SIGNATURE, Manifest, ModelEntry, PackError, load_manifest
 
-__all__ = ["file_problems", "onnx_problems", "graph_problems", "graph_io", "check_pack", "check_agent_pack", "require_intact",
-           "ALLOWED_SUFFIXES"]
+__all__ = [
+    "file_problems",
+    "onnx_problems",
+    "graph_problems",
+    "graph_io",
+    "check_pack",
+    "check_agent_pack",
+    "require_intact",
+    "ALLOWED_SUFFIXES",
+]
 
 ALLOWED_SUFFIXES = (".onnx", ".safetensors", ".pbtxt")
 DEFAULT_DOMAINS = ("", "ai.onnx")
@@ -40,7 +48,9 @@ def file_problems(pack_dir: Path, manifest: Manifest) -> list[str]:
             problems.append(f"{rel}: resolves outside the pack")
             continue
         if p.suffix not in ALLOWED_SUFFIXES:
-            problems.append(f"{rel}: file type {p.suffix or '(none)'} is not allowed in a pack ({', '.join(ALLOWED_SUFFIXES)})")
+            problems.append(
+                f"{rel}: file type {p.suffix or '(none)'} is not allowed in a pack ({', '.join(ALLOWED_SUFFIXES)})"
+            )
         if p.stat().st_mode & (stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH):
             problems.append(f"{rel}: is executable; packs hold data only")
         if sha256_file(p) != digest:
@@ -48,7 +58,9 @@ def file_problems(pack_dir: Path, manifest: Manifest) -> list[str]:
     for dirpath, dirnames, filenames in os.walk(pack_dir, followlinks=False):
         for d in list(dirnames):
             if (Path(dirpath) / d).is_symlink():
-                problems.append(f"{(Path(dirpath) / d).relative_to(pack_dir)}: is a symbolic link; packs hold plain files only")
+                problems.append(
+                    f"{(Path(dirpath) / d).relative_to(pack_dir)}: is a symbolic link; packs hold plain files only"
+                )
                 dirnames.remove(d)
         for f in filenames:
             rel = (Path(dirpath) / f).relative_to(pack_dir).as_posix()
@@ -111,8 +123,10 @@ def graph_problems(path: Path, where: str, opset: int, inputs: list, outputs: li
     for t in _tensors(model.graph):
         if t.data_location == onnx.TensorProto.EXTERNAL:
             loc = next((e.value for e in t.external_data if e.key == "location"), "?")
-            problems.append(f"{where}: tensor {t.name!r} keeps its data outside the model (external data {loc!r}); "
-                            "packs must be self-contained")
+            problems.append(
+                f"{where}: tensor {t.name!r} keeps its data outside the model (external data {loc!r}); "
+                "packs must be self-contained"
+            )
     domains = {o.domain for o in model.opset_import} | {n.domain for n in _nodes(model.graph)}
     foreign = sorted(d for d in domains if d not in DEFAULT_DOMAINS)
     if foreign:
@@ -138,7 +152,9 @@ def graph_problems(path: Path, where: str, opset: int, inputs: list, outputs: li
             want = want_info.model_dump()
             for field in ("name", "dtype", "shape"):
                 if have[field] != want[field]:
-                    problems.append(f"{where}: {kind} {field} is {have[field]!r} in the graph, {want[field]!r} in the manifest")
+                    problems.append(
+                        f"{where}: {kind} {field} is {have[field]!r} in the graph, {want[field]!r} in the manifest"
+                    )
     return problems
 
 
@@ -146,8 +162,10 @@ def _spec_problems(key: str, entry: ModelEntry) -> list[str]:
     out = []
     for side, t, spec in (("input", entry.input, entry.input_spec), ("output", entry.output, entry.output_spec)):
         if list(t.shape[1:]) != [spec.channels, spec.height, spec.width]:
-            out.append(f"models.{key}: {side} shape {t.shape} does not match its FeatureSpec "
-                       f"{spec.channels}x{spec.height}x{spec.width}")
+            out.append(
+                f"models.{key}: {side} shape {t.shape} does not match its FeatureSpec "
+                f"{spec.channels}x{spec.height}x{spec.width}"
+            )
     return out
 
 

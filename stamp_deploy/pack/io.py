@@ -43,10 +43,39 @@ from typing import Any, Iterator
 import numpy as np
 
 __all__ = [
-    "FP32_ATOL", "FP16_RTOL", "WARP_RTOL", "TASK_TOLERANCE", "INT8_TASK_TOLERANCE",
-    "DType", "DTYPES", "MANIFEST_DTYPES", "dtype", "dtype_of_numpy", "dtype_of_onnx", "dtype_of_kserve",
-    "Axis", "TensorIO", "ModelIO", "Twin", "PackIO", "FP32_PRECISION", "TWINS", "PRECISIONS",
-    "LOCAL_BEV", "PROTOCOL_BEV", "THETA", "SERVED_ROLES", "AGENT_INPUT", "AGENT_MODEL", "BATCH_AXIS", "AGENTS_AXIS", "MAX_AGENTS", "PAIR", "AGENT", "PACK_IO", "pack_io",
+    "FP32_ATOL",
+    "FP16_RTOL",
+    "WARP_RTOL",
+    "TASK_TOLERANCE",
+    "INT8_TASK_TOLERANCE",
+    "DType",
+    "DTYPES",
+    "MANIFEST_DTYPES",
+    "dtype",
+    "dtype_of_numpy",
+    "dtype_of_onnx",
+    "dtype_of_kserve",
+    "Axis",
+    "TensorIO",
+    "ModelIO",
+    "Twin",
+    "PackIO",
+    "FP32_PRECISION",
+    "TWINS",
+    "PRECISIONS",
+    "LOCAL_BEV",
+    "PROTOCOL_BEV",
+    "THETA",
+    "SERVED_ROLES",
+    "AGENT_INPUT",
+    "AGENT_MODEL",
+    "BATCH_AXIS",
+    "AGENTS_AXIS",
+    "MAX_AGENTS",
+    "PAIR",
+    "AGENT",
+    "PACK_IO",
+    "pack_io",
 ]
 
 # -- tolerances ------------------------------------------------------------------------------------
@@ -62,6 +91,7 @@ INT8_TASK_TOLERANCE = 0.01  # int8 twins: task metric against the fp32 pack
 
 
 # -- the one dtype map -----------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class DType:
@@ -106,6 +136,7 @@ def dtype_of_kserve(datatype: str) -> DType | None:
 
 
 # -- tensors, models, packs ------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Axis:
@@ -231,11 +262,25 @@ _BATCH = (BATCH_AXIS,)
 PAIR = PackIO(
     kind="pair",
     models=(
-        ModelIO("adapter", "adapter.onnx", (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),), (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH),)),
-        ModelIO("reverter", "reverter.onnx", (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH),), (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),)),
-        ModelIO("reverter_warp", "reverter_warp.onnx",
-                (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH), TensorIO(THETA, ("float32",), _BATCH, dims=(2, 3))),
-                (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),), composes="reverter"),
+        ModelIO(
+            "adapter",
+            "adapter.onnx",
+            (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),),
+            (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH),),
+        ),
+        ModelIO(
+            "reverter",
+            "reverter.onnx",
+            (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH),),
+            (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),),
+        ),
+        ModelIO(
+            "reverter_warp",
+            "reverter_warp.onnx",
+            (TensorIO(PROTOCOL_BEV, dynamic_axes=_BATCH), TensorIO(THETA, ("float32",), _BATCH, dims=(2, 3))),
+            (TensorIO(LOCAL_BEV, dynamic_axes=_BATCH),),
+            composes="reverter",
+        ),
     ),
     twins=TWINS,
 )

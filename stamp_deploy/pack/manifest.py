@@ -37,8 +37,18 @@ from ..spec import FeatureSpec, validation_message
 from .io import MANIFEST_DTYPES, PAIR, PRECISIONS
 
 __all__ = [
-    "SCHEMA_VERSION", "MANIFEST", "SIGNATURE", "PackError", "TensorInfo", "ModelEntry", "Manifest",
-    "load_manifest", "manifest_json_schema", "PACK_NAME", "pack_kind", "read_manifest_json",
+    "SCHEMA_VERSION",
+    "MANIFEST",
+    "SIGNATURE",
+    "PackError",
+    "TensorInfo",
+    "ModelEntry",
+    "Manifest",
+    "load_manifest",
+    "manifest_json_schema",
+    "PACK_NAME",
+    "pack_kind",
+    "read_manifest_json",
 ]
 
 SCHEMA_VERSION = 2
@@ -76,8 +86,10 @@ class TensorInfo(_Strict):
     @classmethod
     def _shape(cls, v: list[int]) -> list[int]:
         if len(v) < 2 or any(d == 0 or d < -1 for d in v) or any(d == -1 for d in v[1:]):
-            raise ValueError(f"expected [batch, ...] (e.g. [batch, C, H, W]) with batch -1 (dynamic) or > 0 and "
-                             f"the other sizes > 0, got {v}")
+            raise ValueError(
+                f"expected [batch, ...] (e.g. [batch, C, H, W]) with batch -1 (dynamic) or > 0 and "
+                f"the other sizes > 0, got {v}"
+            )
         return v
 
 
@@ -133,7 +145,10 @@ def _check_io(key: str, m: "ModelEntry", io) -> None:
     want = ([t.name for t in io.inputs], io.output.name)
     if ([t.name for t in m.inputs], m.output.name) != want:
         raise ValueError(f"models.{key}: inputs/output must be named {', '.join(want[0])} -> {want[1]}")
-    for side, t, d in [*((f"input {t.name}", t, d) for t, d in zip(m.inputs, io.inputs)), ("output", m.output, io.output)]:
+    for side, t, d in [
+        *((f"input {t.name}", t, d) for t, d in zip(m.inputs, io.inputs)),
+        ("output", m.output, io.output),
+    ]:
         if t.dtype not in d.dtypes:
             raise ValueError(f"models.{key}: {side} dtype {t.dtype!r}, expected one of {', '.join(d.dtypes)}")
         if d.dims is not None and tuple(t.shape[1:]) != d.dims:
@@ -152,10 +167,15 @@ def check_file_entries(v: dict[str, str]) -> dict[str, str]:
         p = Path(path)
         if p.is_absolute() or ".." in p.parts or "\\" in path or path in (MANIFEST, SIGNATURE) or not path:
             raise ValueError(f"file entry {path!r}: must be a relative path inside the pack")
-        if not path.isprintable() or len(path.encode("utf-8", "surrogatepass")) > MAX_PATH_BYTES or any(
-                len(part.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES for part in p.parts):
-            raise ValueError(f"file entry {path[:60]!r}{'...' if len(path) > 60 else ''}: a file name must be "
-                             f"printable, each part at most {MAX_NAME_BYTES} bytes and the path {MAX_PATH_BYTES}")
+        if (
+            not path.isprintable()
+            or len(path.encode("utf-8", "surrogatepass")) > MAX_PATH_BYTES
+            or any(len(part.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES for part in p.parts)
+        ):
+            raise ValueError(
+                f"file entry {path[:60]!r}{'...' if len(path) > 60 else ''}: a file name must be "
+                f"printable, each part at most {MAX_NAME_BYTES} bytes and the path {MAX_PATH_BYTES}"
+            )
         if not re.fullmatch(r"[0-9a-f]{64}", digest):
             raise ValueError(f"file entry {path!r}: sha256 {digest!r} is not 64 hex digits")
     return v
@@ -176,7 +196,9 @@ class Manifest(_Strict):
     fit: dict  # recipe, validation measures and wall times from fit.json
     fp16: Optional[dict] = None  # how the twins were made and what they measured
     int8: Optional[dict] = None  # quantization recipe, calibration data, task metric against fp32
-    guard: Optional[dict] = None  # the guard's profile of clean messages (runtime.guard.GuardProfile), measured at export
+    guard: Optional[dict] = (
+        None  # the guard's profile of clean messages (runtime.guard.GuardProfile), measured at export
+    )
     tools: dict[str, str]
 
     @field_validator("files")
@@ -191,8 +213,10 @@ class Manifest(_Strict):
                 raise ValueError(f"models: missing {role!r}")
         for key, m in self.models.items():
             if key not in _PAIR_KEYS:
-                raise ValueError(f"models: unknown entry {key!r} (expected {', '.join(ROLES)} and their "
-                                 f"{'/'.join('.' + t.key for t in PAIR.twins)} twins)")
+                raise ValueError(
+                    f"models: unknown entry {key!r} (expected {', '.join(ROLES)} and their "
+                    f"{'/'.join('.' + t.key for t in PAIR.twins)} twins)"
+                )
             role, twin = _PAIR_KEYS[key]
             if m.precision != PAIR.precision(twin):
                 raise ValueError(f"models.{key}: precision {m.precision!r}, expected {PAIR.precision(twin)!r}")
@@ -202,8 +226,10 @@ class Manifest(_Strict):
         for twin in PAIR.twins:
             have = [role for role in ROLES if PAIR.key(role, twin.key) in self.models]
             if have and len(have) != len(ROLES):
-                raise ValueError(f"models: {twin.key} twins of {', '.join(have)} only; a pack holds the {twin.key} twin "
-                                 f"of every model ({', '.join(ROLES)}) or of none")
+                raise ValueError(
+                    f"models: {twin.key} twins of {', '.join(have)} only; a pack holds the {twin.key} twin "
+                    f"of every model ({', '.join(ROLES)}) or of none"
+                )
         for f in (self.golden.file, self.source.file):
             if f not in self.files:
                 raise ValueError(f"{f!r} is not listed in files")
@@ -250,8 +276,10 @@ def read_manifest_json(pack_dir: str | Path) -> dict:
     except _NotStrict as exc:
         raise PackError(f"{path}: {exc}") from None
     if isinstance(data, dict) and data.get("schema_version") != SCHEMA_VERSION and data.get("kind", "pair") == "pair":
-        raise PackError(f"{path}: schema_version {data.get('schema_version')!r}, this stamp reads {SCHEMA_VERSION} "
-                        f"(export the pack again with this stamp)")
+        raise PackError(
+            f"{path}: schema_version {data.get('schema_version')!r}, this stamp reads {SCHEMA_VERSION} "
+            f"(export the pack again with this stamp)"
+        )
     if not isinstance(data, dict):
         raise PackError(f"{path}: not a JSON object")
     return data

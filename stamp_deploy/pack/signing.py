@@ -33,7 +33,9 @@ def generate_keys(out_dir: str | Path, name: str = "stamp-signing") -> tuple[Pat
     fd = os.open(priv, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "wb") as f:
         f.write(pem)
-    write_bytes(pub, key.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+    write_bytes(
+        pub, key.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    )
     return priv, pub
 
 
@@ -52,7 +54,9 @@ def sign_pack(pack_dir: str | Path, private_key: str | Path) -> Path:
         raise FileNotFoundError(f"{private_key}: no such signing key (make one with `stamp keys generate`)")
     sig = pack_dir / SIGNATURE
     try:
-        signing.Config().use_elliptic_key_signer(private_key=private_key).set_hashing_config(_hashing()).sign(pack_dir, sig)
+        signing.Config().use_elliptic_key_signer(private_key=private_key).set_hashing_config(_hashing()).sign(
+            pack_dir, sig
+        )
     except ValueError as exc:
         raise PackError(f"{private_key}: cannot sign with this key ({exc})") from None
     return sig
@@ -69,7 +73,9 @@ def signature_problems(pack_dir: str | Path, public_key: str | Path) -> list[str
     if not sig.is_file():
         return [f"{SIGNATURE}: missing; the pack is not signed but a trusted key was given"]
     try:
-        verifying.Config().use_elliptic_key_verifier(public_key=public_key).set_hashing_config(_hashing()).verify(pack_dir, sig)
+        verifying.Config().use_elliptic_key_verifier(public_key=public_key).set_hashing_config(_hashing()).verify(
+            pack_dir, sig
+        )
     except Exception as exc:  # model_signing raises ValueError and library-specific errors alike
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         return [f"{SIGNATURE}: signature check failed against {public_key.name}: {first[:300]}"]

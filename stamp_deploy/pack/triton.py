@@ -18,12 +18,23 @@ from typing import Any
 from .io import SERVED_ROLES, dtype
 from .manifest import ModelEntry, TensorInfo
 
-__all__ = ["TRITON_DIR", "MAX_BATCH", "PLATFORM", "model_config", "served_config", "to_pbtxt", "triton_config", "triton_files"]
+__all__ = [
+    "TRITON_DIR",
+    "MAX_BATCH",
+    "PLATFORM",
+    "model_config",
+    "served_config",
+    "to_pbtxt",
+    "triton_config",
+    "triton_files",
+]
 
 TRITON_DIR = "triton"
 MAX_BATCH = 8
 PLATFORM = "onnxruntime_onnx"
-_ENUM_FIELDS = frozenset({"data_type", "kind", "format"})  # enum-typed fields of Triton's ModelConfig: unquoted in text format
+_ENUM_FIELDS = frozenset(
+    {"data_type", "kind", "format"}
+)  # enum-typed fields of Triton's ModelConfig: unquoted in text format
 
 
 def _dims(t: TensorInfo) -> list[int]:
@@ -50,10 +61,16 @@ def served_config(model_name: str, input: TensorInfo, output: TensorInfo) -> dic
     name and the version policy."""
     c = model_config(model_name, input, output)
     with_format = lambda t: {"name": t["name"], "data_type": t["data_type"], "format": "FORMAT_NONE", "dims": t["dims"]}  # noqa: E731
-    return {"name": c["name"], "platform": c["platform"], "backend": "onnxruntime", "max_batch_size": c["max_batch_size"],
-            "input": [with_format(t) for t in c["input"]], "output": c["output"],
-            "instance_group": [{"name": model_name, **g} for g in c["instance_group"]],
-            "version_policy": {"latest": {"num_versions": 1}}}
+    return {
+        "name": c["name"],
+        "platform": c["platform"],
+        "backend": "onnxruntime",
+        "max_batch_size": c["max_batch_size"],
+        "input": [with_format(t) for t in c["input"]],
+        "output": c["output"],
+        "instance_group": [{"name": model_name, **g} for g in c["instance_group"]],
+        "version_policy": {"latest": {"num_versions": 1}},
+    }
 
 
 def _pbtxt_value(key: str, value: Any) -> str:

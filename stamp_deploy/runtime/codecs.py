@@ -22,8 +22,22 @@ import numpy as np
 from ..pack.io import PROTOCOL_BEV
 from .wire import F32_MAX, MessageError, check_shape, json_ints, json_numbers, show, strict_json, tensor_entry
 
-__all__ = ["Codec", "NAMES", "TAGS", "INDEX_KEY", "DTYPE_CODECS", "get_codec", "tag_codec", "encode_payload", "Layout",
-           "read_layout", "build_feature", "message_size", "select_cells", "background"]
+__all__ = [
+    "Codec",
+    "NAMES",
+    "TAGS",
+    "INDEX_KEY",
+    "DTYPE_CODECS",
+    "get_codec",
+    "tag_codec",
+    "encode_payload",
+    "Layout",
+    "read_layout",
+    "build_feature",
+    "message_size",
+    "select_cells",
+    "background",
+]
 
 TENSOR_KEY = PROTOCOL_BEV  # the broadcast feature is the adapter's output
 INDEX_KEY = "cell_index"
@@ -31,7 +45,13 @@ NAMES = ("fp32", "fp16", "int8", "sparse-fp32", "sparse-fp16", "sparse-int8")
 TAGS = ("raw", "int8", "sparse", "sparse-int8")
 DTYPE_CODECS = {"float32": "fp32", "float16": "fp16"}  # the raw codec of each feature dtype
 _VALUE_TAGS = {"raw": ("F16", "F32"), "int8": ("I8",), "sparse": ("F16", "F32"), "sparse-int8": ("I8",)}
-_DTYPES = {"F32": np.dtype("<f4"), "F16": np.dtype("<f2"), "I8": np.dtype("i1"), "U16": np.dtype("<u2"), "U32": np.dtype("<u4")}
+_DTYPES = {
+    "F32": np.dtype("<f4"),
+    "F16": np.dtype("<f2"),
+    "I8": np.dtype("i1"),
+    "U16": np.dtype("<u2"),
+    "U32": np.dtype("<u4"),
+}
 _COUNT = re.compile(r"0|[1-9][0-9]{0,15}")
 
 
@@ -78,7 +98,11 @@ def get_codec(name: str) -> Codec:
     if name not in NAMES:
         raise MessageError(f"unknown codec {show(name)}: expected one of {', '.join(NAMES)}")
     values = {"fp32": "F32", "fp16": "F16", "int8": "I8"}[name.removeprefix("sparse-")]
-    tag = ("sparse" if name.startswith("sparse-") else "raw") if values != "I8" else ("sparse-int8" if name.startswith("sparse-") else "int8")
+    tag = (
+        ("sparse" if name.startswith("sparse-") else "raw")
+        if values != "I8"
+        else ("sparse-int8" if name.startswith("sparse-") else "int8")
+    )
     return Codec(name, tag, values)
 
 
@@ -123,7 +147,10 @@ def _quantize(x: np.ndarray) -> tuple[np.ndarray, dict[str, str]]:
     with np.errstate(over="ignore"):  # x / scale may overflow float32 for a huge value in a tiny channel: clipped below
         q = np.rint(x32 / scale32[:, None])
     q += zero[:, None].astype(np.float32)
-    return np.clip(q, -128, 127).astype(np.int8), {"scale": scale_text, "zero_point": "[" + ",".join(str(int(z)) for z in zero) + "]"}
+    return np.clip(q, -128, 127).astype(np.int8), {
+        "scale": scale_text,
+        "zero_point": "[" + ",".join(str(int(z)) for z in zero) + "]",
+    }
 
 
 def _cast(where: str, x: np.ndarray, tag: str) -> np.ndarray:
@@ -142,7 +169,9 @@ def _cell_indices(cells: Any, total: int) -> np.ndarray:
             raise MessageError(f"cells mask has {arr.size} entries, the grid has {total} cells")
         return np.flatnonzero(arr.ravel())
     if arr.ndim != 1 or (arr.size and arr.dtype.kind not in "iu"):
-        raise MessageError(f"cells must be a boolean mask or a 1-D array of integer cell indices, got {arr.dtype} {arr.shape}")
+        raise MessageError(
+            f"cells must be a boolean mask or a 1-D array of integer cell indices, got {arr.dtype} {arr.shape}"
+        )
     idx = np.sort(arr.astype(np.int64))
     if idx.size and (idx[0] < 0 or idx[-1] >= total):
         raise MessageError(f"cells must be in 0..{total - 1}, got {int(idx[0])}..{int(idx[-1])}")
@@ -151,8 +180,9 @@ def _cell_indices(cells: Any, total: int) -> np.ndarray:
     return idx
 
 
-def encode_payload(feature: np.ndarray, codec: Codec, cells: Any = None, fill: Any = None
-                   ) -> tuple[dict[str, str], list[tuple[str, str, list[int], bytes]]]:
+def encode_payload(
+    feature: np.ndarray, codec: Codec, cells: Any = None, fill: Any = None
+) -> tuple[dict[str, str], list[tuple[str, str, list[int], bytes]]]:
     """(codec metadata, [(tensor key, dtype tag, shape, bytes)]) of a validated ``(1, C, H, W)`` float feature.
 
     Sparse codecs send ``cells`` (flat indices ``h*W + w`` or a boolean mask)
@@ -166,7 +196,9 @@ def encode_payload(feature: np.ndarray, codec: Codec, cells: Any = None, fill: A
         if codec.quantized:
             q, meta = _quantize(x)
             return meta, [(TENSOR_KEY, "I8", list(feature.shape), q.tobytes())]
-        return {}, [(TENSOR_KEY, codec.values, list(feature.shape), _cast("Message.feature", feature, codec.values).tobytes())]
+        return {}, [
+            (TENSOR_KEY, codec.values, list(feature.shape), _cast("Message.feature", feature, codec.values).tobytes())
+        ]
     if cells is None:
         raise MessageError(f"codec {codec.name} needs the cells to send")
     idx = _cell_indices(cells, h * w)
@@ -182,7 +214,12 @@ def encode_payload(feature: np.ndarray, codec: Codec, cells: Any = None, fill: A
         meta.update(qmeta)
         values = (TENSOR_KEY, "I8", [1, c, int(idx.size)], q.tobytes())
     else:
-        values = (TENSOR_KEY, codec.values, [1, c, int(idx.size)], _cast("Message.feature", sent, codec.values).tobytes())
+        values = (
+            TENSOR_KEY,
+            codec.values,
+            [1, c, int(idx.size)],
+            _cast("Message.feature", sent, codec.values).tobytes(),
+        )
     tag = _index_tag(h * w)
     return meta, [values, (INDEX_KEY, tag, [int(idx.size)], idx.astype(_DTYPES[tag]).tobytes())]
 
@@ -204,8 +241,9 @@ def message_size(codec: Codec, shape: tuple[int, int, int, int], cells: int | No
     return header + n * per_cell
 
 
-def select_cells(score: np.ndarray, count: int | None = None, threshold: float | None = None,
-                 order: np.ndarray | None = None) -> tuple[np.ndarray, float | None]:
+def select_cells(
+    score: np.ndarray, count: int | None = None, threshold: float | None = None, order: np.ndarray | None = None
+) -> tuple[np.ndarray, float | None]:
     """Flat indices of the cells to send, by ``score`` (H, W): the ``count`` highest (ties: lower index first;
     ``order``, the cells by decreasing score, may be passed when asking several times), or those above
     ``threshold``; and the threshold that selection amounts to (the lowest score sent)."""
@@ -284,14 +322,25 @@ def _sparse_fill(meta: dict, channels: int, codec) -> np.ndarray:
     return fill
 
 
-def _sparse_layout(header: dict, meta: dict, shape, vtag: str, vdtype: np.dtype, offsets, codec, max_payload: int,
-                   extra: dict[str, Any]) -> tuple[tuple, tuple, int]:
+def _sparse_layout(
+    header: dict,
+    meta: dict,
+    shape,
+    vtag: str,
+    vdtype: np.dtype,
+    offsets,
+    codec,
+    max_payload: int,
+    extra: dict[str, Any],
+) -> tuple[tuple, tuple, int]:
     """(dense shape, tensors, payload bytes) of a sparse message (values then cell indices); adds ``cells`` and
     ``fill`` to ``extra``. Sizes bounded before any allocation."""
     grid, n = _sparse_cells(meta, codec, max_payload)
     _, c, h, w = grid
     if shape != [1, c, n] or any(type(d) is not int for d in shape):
-        raise MessageError(f"{TENSOR_KEY!r} shape must be [1, C, cells] = [1, {c}, {n}] (from 'grid' and 'cells'), got {show(shape)}")
+        raise MessageError(
+            f"{TENSOR_KEY!r} shape must be [1, C, cells] = [1, {c}, {n}] (from 'grid' and 'cells'), got {show(shape)}"
+        )
     itag = _index_tag(h * w)
     got, idtype, ishape, ioffsets = tensor_entry(header, INDEX_KEY, {t: _DTYPES[t] for t in ("U16", "U32")})
     if got != itag:
@@ -349,8 +398,10 @@ def _check_indices(idx: np.ndarray, h: int, w: int) -> None:
         i = int(bad[0])
         if d[i] == 0:
             raise MessageError(f"{INDEX_KEY} repeats cell {int(idx[i])} (positions {i} and {i + 1})")
-        raise MessageError(f"{INDEX_KEY} must be strictly increasing: cell {int(idx[i])} at position {i} "
-                           f"is followed by {int(idx[i + 1])}")
+        raise MessageError(
+            f"{INDEX_KEY} must be strictly increasing: cell {int(idx[i])} at position {i} "
+            f"is followed by {int(idx[i + 1])}"
+        )
 
 
 def build_feature(view: memoryview, base: int, layout: Layout) -> np.ndarray:
@@ -361,7 +412,9 @@ def build_feature(view: memoryview, base: int, layout: Layout) -> np.ndarray:
     _, vdtype, start, end = layout.tensors[0]
     values = np.frombuffer(view, dtype=vdtype, count=(end - start) // vdtype.itemsize, offset=base + start)
     if codec.quantized:
-        values = (values.astype(np.float32).reshape(c, -1) - layout.zero_point[:, None].astype(np.float32)) * layout.scale[:, None]
+        values = (
+            values.astype(np.float32).reshape(c, -1) - layout.zero_point[:, None].astype(np.float32)
+        ) * layout.scale[:, None]
     elif not view.readonly:
         values = values.copy()  # never alias memory the caller may still change
     values = values.astype(values.dtype.newbyteorder("="), copy=False)

@@ -76,8 +76,9 @@ def saliency(feature: np.ndarray, fill: np.ndarray, confidence: np.ndarray | Non
     return np.sqrt(np.einsum("chw,chw->hw", dev, dev)).astype(np.float64), "deviation"
 
 
-def _sparse(enc: Encoder, requested: str, name: str, budget: int | None, threshold: float | None,
-            confidence) -> tuple[bytes, Encoding]:
+def _sparse(
+    enc: Encoder, requested: str, name: str, budget: int | None, threshold: float | None, confidence
+) -> tuple[bytes, Encoding]:
     codec = get_codec(name)
     f = enc.feature
     _, c, h, w = f.shape
@@ -96,8 +97,10 @@ def _sparse(enc: Encoder, requested: str, name: str, budget: int | None, thresho
         return wire, Encoding(requested, name, int(idx.size), total, len(wire), _header(wire), None, low, kind)
     empty = enc.encode(codec, cells=np.zeros(0, np.int64), fill=fill)
     if len(empty) > budget:
-        raise MessageError(f"a budget of {budget:,} bytes is smaller than the smallest {name} message here ({len(empty):,} bytes: "
-                           "header and per-channel numbers)")
+        raise MessageError(
+            f"a budget of {budget:,} bytes is smaller than the smallest {name} message here ({len(empty):,} bytes: "
+            "header and per-channel numbers)"
+        )
     per_cell = message_size(codec, f.shape, cells=1)
     n = min(total, (budget - len(empty)) // per_cell)
     if threshold is not None:
@@ -112,8 +115,13 @@ def _sparse(enc: Encoder, requested: str, name: str, budget: int | None, thresho
     return wire, Encoding(requested, name, int(idx.size), total, len(wire), _header(wire), budget, low, kind)
 
 
-def compress(msg: Message, codec: str = "fp16", budget: int | None = None, threshold: float | None = None,
-             confidence: np.ndarray | None = None) -> tuple[bytes, Encoding]:
+def compress(
+    msg: Message,
+    codec: str = "fp16",
+    budget: int | None = None,
+    threshold: float | None = None,
+    confidence: np.ndarray | None = None,
+) -> tuple[bytes, Encoding]:
     """The wire bytes of ``msg`` in the densest encoding of ``codec`` that fits ``budget`` bytes, and what was chosen."""
     if codec not in CHOICES:
         raise MessageError(f"unknown codec {codec!r}: expected one of {', '.join(CHOICES)}")
@@ -135,7 +143,9 @@ def compress(msg: Message, codec: str = "fp16", budget: int | None = None, thres
     if c.sparse:
         return _sparse(enc, codec, codec, budget, threshold, confidence)
     if budget is None and (threshold is not None or confidence is not None):
-        raise MessageError(f"codec {codec} sends every cell; a threshold or confidence map needs a sparse codec or a budget")
+        raise MessageError(
+            f"codec {codec} sends every cell; a threshold or confidence map needs a sparse codec or a budget"
+        )
     wire = enc.encode(c)
     if budget is None or len(wire) <= budget:
         return wire, _dense(codec, codec, wire, budget)

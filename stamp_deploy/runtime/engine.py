@@ -62,9 +62,22 @@ from .sessions import ORT_ERRORS, new_session, use_global_pool
 from .trust import Credential, GroupTrust, Identity, RevocationList, TrustError
 from .wire import show as _show
 
-__all__ = ["Engine", "LoadedPack", "EngineError", "ModelFailure", "Broadcast", "Reception", "Verdict", "Limits", "PRECISIONS"]
+__all__ = [
+    "Engine",
+    "LoadedPack",
+    "EngineError",
+    "ModelFailure",
+    "Broadcast",
+    "Reception",
+    "Verdict",
+    "Limits",
+    "PRECISIONS",
+]
 
-PRECISIONS = {"fp32": "", **{t.key: f".{t.key}" for t in PAIR.twins}}  # which models of a pack an engine runs: model key suffix
+PRECISIONS = {
+    "fp32": "",
+    **{t.key: f".{t.key}" for t in PAIR.twins},
+}  # which models of a pack an engine runs: model key suffix
 
 
 @dataclass(frozen=True)
@@ -88,10 +101,14 @@ class ModelFailure(EngineError):
 class LoadedPack:
     manifest: Manifest
     path: Path
-    sessions: dict[str, ort.InferenceSession]  # "adapter", "reverter", "reverter_warp" (fp32, or the fp16/int8 twins when asked)
+    sessions: dict[
+        str, ort.InferenceSession
+    ]  # "adapter", "reverter", "reverter_warp" (fp32, or the fp16/int8 twins when asked)
     entries: dict[str, ModelEntry]
     fallback: str | None = None  # why the fp32 models run instead of the int8 twins asked for
-    guard: Guard | None = None  # the guard against faulty senders, from the manifest's profile (None: the pack has none)
+    guard: Guard | None = (
+        None  # the guard against faulty senders, from the manifest's profile (None: the pack has none)
+    )
 
     @property
     def name(self) -> str:
@@ -129,11 +146,21 @@ class Engine:
     verdict says so); a vehicle keeps the default.
     """
 
-    def __init__(self, threads: int = 2, trust: str | Path | None = None, fp16: bool = False,
-                 optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-                 precision: str | None = None, int8_fallback: str | None = None, accept_unsigned: bool = False,
-                 freshness_s: float | None = 0.2, skew_s: float = 0.05, clock: Callable[[], float] = time.time,
-                 limits: Limits | None = None, guard: bool = True):
+    def __init__(
+        self,
+        threads: int = 2,
+        trust: str | Path | None = None,
+        fp16: bool = False,
+        optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+        precision: str | None = None,
+        int8_fallback: str | None = None,
+        accept_unsigned: bool = False,
+        freshness_s: float | None = 0.2,
+        skew_s: float = 0.05,
+        clock: Callable[[], float] = time.time,
+        limits: Limits | None = None,
+        guard: bool = True,
+    ):
         if precision is not None and precision not in PRECISIONS:
             raise EngineError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
         if int8_fallback not in (None, "fp32"):
@@ -182,8 +209,10 @@ class Engine:
         if self.precision == "int8":
             problem = _int8_problem(pack_dir, manifest, entries, sessions)
             if problem is not None and self.int8_fallback is None:
-                raise PackError(f"{pack_dir}: int8 twins refused on this CPU: {problem}; load it with "
-                                "Engine(precision='int8', int8_fallback='fp32') or export it without --int8")
+                raise PackError(
+                    f"{pack_dir}: int8 twins refused on this CPU: {problem}; load it with "
+                    "Engine(precision='int8', int8_fallback='fp32') or export it without --int8"
+                )
             if problem is not None:
                 fallback = f"int8 twins refused on this CPU, running fp32: {problem}"
                 entries, sessions = self._models(pack_dir, manifest, PRECISIONS["fp32"])
@@ -191,7 +220,9 @@ class Engine:
         with self._lock:
             clash = next((p for p in self._packs.values() if p.group == pack.group and p.name != pack.name), None)
             if clash is not None:
-                raise EngineError(f"{pack_dir}: group {pack.group!r} is already served by pack {clash.name!r}; unload it first")
+                raise EngineError(
+                    f"{pack_dir}: group {pack.group!r} is already served by pack {clash.name!r}; unload it first"
+                )
             self._packs[pack.name] = pack
         return pack
 
@@ -227,7 +258,9 @@ class Engine:
             for p in self._packs.values():
                 if p.group == group:
                     return p
-        raise EngineError(f"this vehicle holds no pack for group {group!r} (groups: {', '.join(sorted(self.groups)) or 'none'})")
+        raise EngineError(
+            f"this vehicle holds no pack for group {group!r} (groups: {', '.join(sorted(self.groups)) or 'none'})"
+        )
 
     @property
     def groups(self) -> set[str]:
@@ -269,19 +302,32 @@ class Engine:
         entry = pack.entries[role]
         arrays = (x, *more)
         if len(arrays) != len(entry.inputs):
-            raise EngineError(f"{name}.{role}: takes {len(entry.inputs)} input(s) "
-                              f"({', '.join(t.name for t in entry.inputs)}), got {len(arrays)}")
+            raise EngineError(
+                f"{name}.{role}: takes {len(entry.inputs)} input(s) "
+                f"({', '.join(t.name for t in entry.inputs)}), got {len(arrays)}"
+            )
         for a, want in zip(arrays, entry.inputs):
             _check_input(f"{name}.{role}", a, want, x.shape[0] if isinstance(x, np.ndarray) and x.ndim else None)
         try:
             return pack.sessions[role].run(None, {t.name: a for t, a in zip(entry.inputs, arrays)})[0]
         except ORT_ERRORS as exc:
-            raise ModelFailure(f"{name}.{role}: onnxruntime failed on inputs of shape "
-                              f"{', '.join(str(list(a.shape)) for a in arrays)}: {_first_line(exc)}") from None
+            raise ModelFailure(
+                f"{name}.{role}: onnxruntime failed on inputs of shape "
+                f"{', '.join(str(list(a.shape)) for a in arrays)}: {_first_line(exc)}"
+            ) from None
 
-    def broadcast(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
-                  codec: str = "fp16", budget_bytes: int | None = None, threshold: float | None = None,
-                  confidence: np.ndarray | None = None) -> Broadcast:
+    def broadcast(
+        self,
+        group: str,
+        local_bev: np.ndarray,
+        sender: str,
+        pose: Sequence[float],
+        timestamp: float | None = None,
+        codec: str = "fp16",
+        budget_bytes: int | None = None,
+        threshold: float | None = None,
+        confidence: np.ndarray | None = None,
+    ) -> Broadcast:
         """The broadcast message for ``local_bev`` (1, C, H, W) in ``group``'s protocol space, and how it was encoded.
 
         ``codec``: fp32, fp16, int8, sparse-fp32, sparse-fp16, sparse-int8 or
@@ -297,29 +343,53 @@ class Engine:
         if identity is not None:
             c = identity.credential
             if str(sender) != c.member:
-                raise EngineError(f"sender {str(sender)!r}: this vehicle's credential for group {group!r} is {c.member!r}'s")
+                raise EngineError(
+                    f"sender {str(sender)!r}: this vehicle's credential for group {group!r} is {c.member!r}'s"
+                )
             if (p.id, p.version) != (c.protocol_id, c.protocol_version):
-                raise EngineError(f"group {group!r}'s pack speaks {p.id} v{p.version}, this vehicle's credential is for "
-                                  f"{c.protocol_id} v{c.protocol_version}")
+                raise EngineError(
+                    f"group {group!r}'s pack speaks {p.id} v{p.version}, this vehicle's credential is for "
+                    f"{c.protocol_id} v{c.protocol_version}"
+                )
             if budget_bytes is not None:
                 inner_budget = budget_bytes - identity.overhead
         protocol_bev = self.run(pack.name, "adapter", np.asarray(local_bev, dtype=np.float32))
         if protocol_bev.shape[0] != 1:
             raise EngineError(f"adapt sends one feature map per message, got a batch of {protocol_bev.shape[0]}")
-        msg = Message(p.id, p.version, group, str(sender), self._now(timestamp, "timestamp"), tuple(self._ego(pose, "pose")),
-                      protocol_bev)
+        msg = Message(
+            p.id,
+            p.version,
+            group,
+            str(sender),
+            self._now(timestamp, "timestamp"),
+            tuple(self._ego(pose, "pose")),
+            protocol_bev,
+        )
         try:
             wire, encoding = compress(msg, codec, inner_budget, threshold, confidence)
         except MessageError as exc:
-            less = f" (the budget less the {identity.overhead} bytes of signature and credential)" if identity and budget_bytes else ""
+            less = (
+                f" (the budget less the {identity.overhead} bytes of signature and credential)"
+                if identity and budget_bytes
+                else ""
+            )
             raise EngineError(f"cannot encode the message for group {group!r}{less}: {exc}") from None
         if identity is None:
             return Broadcast(wire, encoding)
         signed = identity.sign(wire)
         return Broadcast(signed, replace(encoding, bytes=len(signed), budget=budget_bytes), identity.overhead)
 
-    def adapt(self, group: str, local_bev: np.ndarray, sender: str, pose: Sequence[float], timestamp: float | None = None,
-              dtype: str | None = None, codec: str | None = None, budget_bytes: int | None = None) -> bytes:
+    def adapt(
+        self,
+        group: str,
+        local_bev: np.ndarray,
+        sender: str,
+        pose: Sequence[float],
+        timestamp: float | None = None,
+        dtype: str | None = None,
+        codec: str | None = None,
+        budget_bytes: int | None = None,
+    ) -> bytes:
         """The broadcast message's bytes (see :meth:`broadcast`); ``dtype`` float32/float16 is the raw codec of that dtype
         (the default: fp16)."""
         if dtype is not None:
@@ -330,8 +400,14 @@ class Engine:
             codec = DTYPE_CODECS[dtype]
         return self.broadcast(group, local_bev, sender, pose, timestamp, codec or "fp16", budget_bytes).wire
 
-    def receive(self, messages: Sequence[bytes], ego_pose: Sequence[float], now: float | None = None,
-                own: np.ndarray | None = None, own_protocol: np.ndarray | None = None) -> Reception:
+    def receive(
+        self,
+        messages: Sequence[bytes],
+        ego_pose: Sequence[float],
+        now: float | None = None,
+        own: np.ndarray | None = None,
+        own_protocol: np.ndarray | None = None,
+    ) -> Reception:
         """One frame's received messages, of any of this vehicle's groups, each accepted or refused on its own: the
         accepted ones as local features in the ego's frame (``features``, (A, C, H, W) in the order given;
         (0, C, H, W) when none is) and a :class:`Verdict` for every message. ``now``: the receiver's time (default
@@ -343,8 +419,10 @@ class Engine:
         each message's pack once per frame), its agreement with the ego's view, its witnesses and its registration
         (:mod:`.guard`). A bad message never raises; a bad ``ego_pose``, ``now``, ``own`` or ``own_protocol`` does."""
         if isinstance(messages, (bytes, bytearray, memoryview, str)) or not isinstance(messages, Sequence):
-            raise EngineError(f"messages must be a list of the frame's messages (bytes), got {type(messages).__name__}: "
-                              "receive([wire], ego_pose) for one")
+            raise EngineError(
+                f"messages must be a list of the frame's messages (bytes), got {type(messages).__name__}: "
+                "receive([wire], ego_pose) for one"
+            )
         ego, now = self._ego(ego_pose), self._now(now)
         return receive_frame(self, messages, ego, now, own, own_protocol)
 
@@ -386,7 +464,9 @@ class Engine:
         theta = np.stack([message_theta(m.pose, ego, spec) for m in msgs])
         return self.run(pack.name, "reverter_warp", x, theta.astype(np.float32))
 
-    def own_protocol(self, pack: LoadedPack, own: np.ndarray | None, own_protocol: np.ndarray | None) -> np.ndarray | None:
+    def own_protocol(
+        self, pack: LoadedPack, own: np.ndarray | None, own_protocol: np.ndarray | None
+    ) -> np.ndarray | None:
         """(C', H', W'): the ego's own protocol feature in ``pack``'s group (given, or its local map ``own`` through
         the pack's adapter); None without either."""
         if own_protocol is not None:
@@ -397,8 +477,10 @@ class Engine:
             return None
         x = np.asarray(x, dtype=np.float32)
         if x.shape != (1, *want) or not np.isfinite(x).all():
-            raise EngineError(f"{name} must be the ego's finite {'protocol feature' if name == 'own_protocol' else 'local map'} "
-                              f"of shape [1, {', '.join(map(str, want))}] for group {pack.group!r}, got {list(x.shape)}")
+            raise EngineError(
+                f"{name} must be the ego's finite {'protocol feature' if name == 'own_protocol' else 'local map'} "
+                f"of shape [1, {', '.join(map(str, want))}] for group {pack.group!r}, got {list(x.shape)}"
+            )
         return (x if name == "own_protocol" else self.run(pack.name, "adapter", x))[0]
 
     # -- the vehicle's own fusion and decoder ----------------------------------------------
@@ -453,17 +535,27 @@ def _existing(path: str | Path, what: str) -> Path:
 def _check_input(where: str, a, want, batch: int | None) -> None:
     """One input of a pack model against its manifest entry: dtype, shape (batch as the first input's), finite."""
     if not isinstance(a, np.ndarray) or a.dtype != DTYPES[want.dtype].numpy:
-        raise EngineError(f"{where}: input {want.name} must be {want.dtype}, got {a.dtype if isinstance(a, np.ndarray) else type(a).__name__}")
-    if (a.ndim != len(want.shape) or list(a.shape[1:]) != want.shape[1:] or a.shape[0] < 1
-            or (want.shape[0] != -1 and a.shape[0] != want.shape[0]) or (batch is not None and a.shape[0] != batch)):
-        raise EngineError(f"{where}: input {want.name} must have shape {want.shape} (-1: any batch, the same for every "
-                          f"input), got {list(a.shape)}")
+        raise EngineError(
+            f"{where}: input {want.name} must be {want.dtype}, got {a.dtype if isinstance(a, np.ndarray) else type(a).__name__}"
+        )
+    if (
+        a.ndim != len(want.shape)
+        or list(a.shape[1:]) != want.shape[1:]
+        or a.shape[0] < 1
+        or (want.shape[0] != -1 and a.shape[0] != want.shape[0])
+        or (batch is not None and a.shape[0] != batch)
+    ):
+        raise EngineError(
+            f"{where}: input {want.name} must have shape {want.shape} (-1: any batch, the same for every "
+            f"input), got {list(a.shape)}"
+        )
     if not np.isfinite(a).all():
         raise EngineError(f"{where}: input {want.name} has NaN or infinite values")
 
 
-def _int8_problem(pack_dir: Path, manifest: Manifest, entries: dict[str, ModelEntry],
-                  sessions: dict[str, ort.InferenceSession]) -> str | None:
+def _int8_problem(
+    pack_dir: Path, manifest: Manifest, entries: dict[str, ModelEntry], sessions: dict[str, ort.InferenceSession]
+) -> str | None:
     """Why the int8 twins may not run on this CPU (their golden error above the manifest's tolerance), or None."""
     from safetensors.numpy import load
 
@@ -484,6 +576,8 @@ def _int8_problem(pack_dir: Path, manifest: Manifest, entries: dict[str, ModelEn
         if not err <= tolerance:
             worst.append(f"{key} error {err:.4g} of the largest output > {tolerance:.4g}")
     if worst:
-        return (f"{'; '.join(worst)} (measured on {machine_summary()}; the export measured "
-                f"{', '.join(f'{k} {v:.4g}' for k, v in check.get('max_rel', {}).items())} on {check.get('cpu', 'an unknown CPU')})")
+        return (
+            f"{'; '.join(worst)} (measured on {machine_summary()}; the export measured "
+            f"{', '.join(f'{k} {v:.4g}' for k, v in check.get('max_rel', {}).items())} on {check.get('cpu', 'an unknown CPU')})"
+        )
     return None

@@ -26,8 +26,12 @@ __all__ = ["FusionDecoderSession"]
 class FusionDecoderSession:
     """One agent pack, checked and loaded: ``run(features (N, C, H, W)) -> {output name: array}``."""
 
-    def __init__(self, pack_dir: str | Path, trust: str | Path | None = None,
-                 optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
+    def __init__(
+        self,
+        pack_dir: str | Path,
+        trust: str | Path | None = None,
+        optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    ):
         self.path = Path(pack_dir)
         self.manifest: AgentManifest = require_intact(self.path, trust, agent=True)
         entry = self.manifest.model
@@ -50,18 +54,25 @@ class FusionDecoderSession:
         want = self.manifest.model.input
         where = f"agent pack {self.name}"
         if not isinstance(features, np.ndarray) or features.dtype != np.float32:
-            raise ValueError(f"{where}: {want.name} must be a float32 array, got "
-                             f"{features.dtype if isinstance(features, np.ndarray) else type(features).__name__}")
+            raise ValueError(
+                f"{where}: {want.name} must be a float32 array, got "
+                f"{features.dtype if isinstance(features, np.ndarray) else type(features).__name__}"
+            )
         if features.ndim != 4 or list(features.shape[1:]) != want.shape[1:]:
-            raise ValueError(f"{where}: {want.name} must have shape [agents, {', '.join(map(str, want.shape[1:]))}], "
-                             f"got {list(features.shape)}")
+            raise ValueError(
+                f"{where}: {want.name} must have shape [agents, {', '.join(map(str, want.shape[1:]))}], "
+                f"got {list(features.shape)}"
+            )
         if not 1 <= features.shape[0] <= self.manifest.model.max_agents:
-            raise ValueError(f"{where}: {features.shape[0]} agents; the graph takes 1 to {self.manifest.model.max_agents}")
+            raise ValueError(
+                f"{where}: {features.shape[0]} agents; the graph takes 1 to {self.manifest.model.max_agents}"
+            )
         if not np.isfinite(features).all():
             raise ValueError(f"{where}: {want.name} has NaN or infinite values")
         try:
             outputs = self.session.run(None, {want.name: features})
         except ORT_ERRORS as exc:
-            raise ValueError(f"{where}: onnxruntime failed on {want.name} of shape {list(features.shape)}: "
-                             f"{str(exc).strip()[:300]}") from None
+            raise ValueError(
+                f"{where}: onnxruntime failed on {want.name} of shape {list(features.shape)}: {str(exc).strip()[:300]}"
+            ) from None
         return dict(zip(self.output_names, outputs))

@@ -30,8 +30,10 @@ LOAD_FLOOR = 1e-4
 
 def golden_feeds(golden: Mapping[str, np.ndarray], role: str, input_names: list[str]) -> dict[str, np.ndarray]:
     """The session inputs of a role's golden samples: ``ROLE.input`` for the feature map, ``ROLE.NAME`` for the others."""
-    return {name: np.ascontiguousarray(golden[f"{role}.input" if i == 0 else f"{role}.{name}"])
-            for i, name in enumerate(input_names)}
+    return {
+        name: np.ascontiguousarray(golden[f"{role}.input" if i == 0 else f"{role}.{name}"])
+        for i, name in enumerate(input_names)
+    }
 
 
 def golden_error(session, golden: Mapping[str, np.ndarray], role: str, input_names: list[str]) -> float:
@@ -44,4 +46,3 @@ def golden_error(session, golden: Mapping[str, np.ndarray], role: str, input_nam
 def load_tolerance(export_error: float) -> float:
     """The largest error a loading CPU may measure for a twin that measured ``export_error`` at export."""
     return export_error * LOAD_MARGIN + LOAD_FLOOR
-

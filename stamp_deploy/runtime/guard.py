@@ -102,10 +102,28 @@ import numpy as np
 
 from ..geometry.pose import bev_affine_theta, relative_transform
 
-__all__ = ["GuardProfile", "Judgement", "View", "Guard", "plausibility", "agreement", "detail", "warp_map",
-           "message_theta", "consensus_refusal", "best_witness", "warp_pooled", "Spectrum", "spectrum", "registration",
-           "REGISTRATION_OFFSETS",
-           "pooled", "overlap_correlation", "DETAIL_CELLS", "PROFILE_VERSION"]
+__all__ = [
+    "GuardProfile",
+    "Judgement",
+    "View",
+    "Guard",
+    "plausibility",
+    "agreement",
+    "detail",
+    "warp_map",
+    "message_theta",
+    "consensus_refusal",
+    "best_witness",
+    "warp_pooled",
+    "Spectrum",
+    "spectrum",
+    "registration",
+    "REGISTRATION_OFFSETS",
+    "pooled",
+    "overlap_correlation",
+    "DETAIL_CELLS",
+    "PROFILE_VERSION",
+]
 
 _EPS = 1e-6
 PROFILE_VERSION = 5  # 5: registration (4: witnesses; 3: consensus in the protocol space; 2: reverted maps; 1: saliency)
@@ -121,13 +139,19 @@ class GuardProfile:
     """What the guard knows of clean messages of a group, for one ego (recorded in that ego's pack)."""
 
     spread: list[float]  # per protocol channel: mean over reference messages of log(spatial std + eps)
-    gain_range: list[float]  # [low, high]: refuse a gain outside (gain: mean over channels of log spread minus the reference)
+    gain_range: list[
+        float
+    ]  # [low, high]: refuse a gain outside (gain: mean over channels of log spread minus the reference)
     min_smoothness: float  # refuse below: mean neighbour-cell correlation of the channels
     min_agreement: float  # refuse below: correlation of the detail of the ego's own protocol feature and the neighbour's, over the overlap
     min_overlap: float = 0.1  # fraction of the ego's grid the neighbour must cover for the consensus test to judge
     model_agreement: dict = field(default_factory=dict)  # sender model (its credential's) -> its own min_agreement
-    model_witness: dict = field(default_factory=dict)  # sender model -> the floor of its witness score (absent: no test)
-    model_registration: dict = field(default_factory=dict)  # sender model -> the floor of its registration score (absent: no test)
+    model_witness: dict = field(
+        default_factory=dict
+    )  # sender model -> the floor of its witness score (absent: no test)
+    model_registration: dict = field(
+        default_factory=dict
+    )  # sender model -> the floor of its registration score (absent: no test)
     calibration: dict = field(default_factory=dict)  # how it was measured: split, scenes, messages, quantiles
     version: int = PROFILE_VERSION  # what the thresholds are thresholds of (:data:`PROFILE_VERSION`)
 
@@ -138,8 +162,10 @@ class GuardProfile:
     def from_dict(cls, data: dict, where: str = "guard profile") -> "GuardProfile":
         version = data.get("version", 1) if isinstance(data, dict) else None
         if version != PROFILE_VERSION:
-            raise ValueError(f"{where}: version {version}, this engine's guard reads version {PROFILE_VERSION} "
-                             "(its tests changed): export the pack again")
+            raise ValueError(
+                f"{where}: version {version}, this engine's guard reads version {PROFILE_VERSION} "
+                "(its tests changed): export the pack again"
+            )
         try:
             profile = cls(**data)
         except TypeError as exc:
@@ -154,7 +180,11 @@ class GuardProfile:
                 raise ValueError(f"{where}: {name} must map model refs to floors")
             floors += list(table.values())
         numbers = [*band, profile.min_smoothness, profile.min_agreement, profile.min_overlap, *profile.spread, *floors]
-        if not profile.spread or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers) or band[0] > band[1]:
+        if (
+            not profile.spread
+            or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers)
+            or band[0] > band[1]
+        ):
             raise ValueError(f"{where}: every threshold and spread must be a finite number, gain_range low <= high")
         return profile
 
@@ -300,8 +330,10 @@ class _Detail:
         inside = np.flatnonzero(m)  # the covered cells, row-major, within the part
         row, col = inside // w, inside % w
         self.cells = (row + ys.start) * width + col + xs.start  # within the grid
-        self._values = (np.take(x.reshape(-1, c), self.cells, axis=0)
-                        - np.take(sums, (row + p) * (w + 2 * p) + col + p, axis=0) / counts[inside][:, None])
+        self._values = (
+            np.take(x.reshape(-1, c), self.cells, axis=0)
+            - np.take(sums, (row + p) * (w + 2 * p) + col + p, axis=0) / counts[inside][:, None]
+        )
 
     @property
     def values(self) -> np.ndarray:
@@ -397,9 +429,16 @@ def agreement(own: np.ndarray, neighbour: np.ndarray, theta: np.ndarray) -> tupl
     return overlap_correlation(pooled(own), b, covered)
 
 
-def consensus_refusal(agree: float | None, overlap: float | None, witness: float | None, floor: float,
-                      witness_floor: float, min_overlap: float, registration: float | None = None,
-                      registration_floor: float = -math.inf) -> str | None:
+def consensus_refusal(
+    agree: float | None,
+    overlap: float | None,
+    witness: float | None,
+    floor: float,
+    witness_floor: float,
+    min_overlap: float,
+    registration: float | None = None,
+    registration_floor: float = -math.inf,
+) -> str | None:
     """Why the consensus tests refuse a plausible message, None when they do not: "registration" when its
     ``registration`` score (not None) is below ``registration_floor``; else, witnessed (``witness`` not None),
     "witnesses" when neither its agreement with the ego's view (over an overlap of at least ``min_overlap``) nor
@@ -441,7 +480,9 @@ class Guard:
         model its credential names."""
         x = np.asarray(protocol_bev)
         if x.ndim != 3 or x.shape[0] != len(self._spread):
-            raise ValueError(f"guard: protocol feature of shape {list(x.shape)}, the profile has {len(self._spread)} channels")
+            raise ValueError(
+                f"guard: protocol feature of shape {list(x.shape)}, the profile has {len(self._spread)} channels"
+            )
         x = _float32(x)  # once, for the plausibility tests and the pooled map alike
         gain, smooth = plausibility(x, self._spread)
         warped, covered = (None, None) if theta is None else warp_pooled(x, theta)
@@ -454,20 +495,29 @@ class Guard:
         mine = None if own is None else np.moveaxis(_hwc(pooled(own)), -1, 0)  # laid out as the warped maps are
         for v in views:
             if mine is not None and v.warped is not None and mine.shape != v.warped.shape:
-                raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
-                                 f"a message pools to {list(v.warped.shape)} (the ego's {list(mine.shape)})")
+                raise ValueError(
+                    f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
+                    f"a message pools to {list(v.warped.shape)} (the ego's {list(mine.shape)})"
+                )
         frame = _Frame(views, [self._implausible(v) is None for v in views], mine)
         return [self._judge(i, frame) for i in range(len(views))]
 
-    def judge(self, protocol_bev: np.ndarray, own: np.ndarray | None = None, theta: np.ndarray | None = None,
-              model: str | None = None) -> Judgement:
+    def judge(
+        self,
+        protocol_bev: np.ndarray,
+        own: np.ndarray | None = None,
+        theta: np.ndarray | None = None,
+        model: str | None = None,
+    ) -> Judgement:
         """Decide on one message alone (no witnesses): its (C', H', W') protocol feature, and (for the consensus test)
         the ego's own protocol feature ``own`` (C', H', W') with ``theta``, the 2x3 warp of the message into the ego's
         frame (the :func:`message_theta` of the pose its header claims). ``model``: the model the sender runs, as its
         credential names it; its messages must reach that model's floor when the profile has one, else the group's."""
         if own is not None and np.shape(own) != np.shape(protocol_bev):
-            raise ValueError(f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
-                             f"the message {list(np.shape(protocol_bev))}")
+            raise ValueError(
+                f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
+                f"the message {list(np.shape(protocol_bev))}"
+            )
         return self.decide([self.view(protocol_bev, theta, model)], own)[0]
 
     def _implausible(self, v: View) -> str | None:
@@ -488,11 +538,28 @@ class Guard:
         if registration_floor is not None and v.warped is not None and frame.plausible[i]:
             score = registration(frame.spectrum(i), frame.references(i), p.min_overlap)
         reason = self._implausible(v) or consensus_refusal(
-            agree, overlap, witness, floor, -1.0 if witness_floor is None else witness_floor, p.min_overlap, score,
-            -math.inf if registration_floor is None else registration_floor)
-        return Judgement(reason is None, reason, v.gain, v.smoothness, agree, overlap, None if agree is None else floor,
-                         witness, None if witness is None else witness_floor, score,
-                         None if score is None else registration_floor)
+            agree,
+            overlap,
+            witness,
+            floor,
+            -1.0 if witness_floor is None else witness_floor,
+            p.min_overlap,
+            score,
+            -math.inf if registration_floor is None else registration_floor,
+        )
+        return Judgement(
+            reason is None,
+            reason,
+            v.gain,
+            v.smoothness,
+            agree,
+            overlap,
+            None if agree is None else floor,
+            witness,
+            None if witness is None else witness_floor,
+            score,
+            None if score is None else registration_floor,
+        )
 
 
 class _Frame:
@@ -510,15 +577,21 @@ class _Frame:
     def witnesses(self, i: int) -> list[int]:
         """The messages that may witness message ``i``: plausible, posed, from a sender of another known model."""
         v = self.views[i]
-        return [j for j, w in enumerate(self.views) if j != i and self.plausible[j] and w.model and w.model != v.model
-                and w.warped is not None]
+        return [
+            j
+            for j, w in enumerate(self.views)
+            if j != i and self.plausible[j] and w.model and w.model != v.model and w.warped is not None
+        ]
 
     def detail(self, i: int | None) -> "_Detail | None":
         """The :func:`detail` of message ``i`` over the cells it covers (None: the ego's own view over its whole
         grid); None when it covers fewer than 4 cells."""
         if i not in self._details:
-            x, covered = (self.mine, np.ones(self.mine.shape[1:], bool)) if i is None else (self.views[i].warped,
-                                                                                              self.views[i].covered)
+            x, covered = (
+                (self.mine, np.ones(self.mine.shape[1:], bool))
+                if i is None
+                else (self.views[i].warped, self.views[i].covered)
+            )
             self._details[i] = _Detail(x, covered) if covered.sum() >= 4 else None
         return self._details[i]
 
@@ -589,8 +662,9 @@ class Spectrum:
 def spectrum(warped: np.ndarray, covered: np.ndarray) -> Spectrum:
     """The :class:`Spectrum` of a pooled (C, H, W) map ``warped`` over its ``covered`` (H, W) cells."""
     covered = np.asarray(covered, dtype=bool)
-    return _spectrum(_Detail(warped, covered).on_grid() if covered.sum() >= 4 else np.zeros(np.shape(warped), np.float32),
-                     covered)
+    return _spectrum(
+        _Detail(warped, covered).on_grid() if covered.sum() >= 4 else np.zeros(np.shape(warped), np.float32), covered
+    )
 
 
 def _spectrum(full: np.ndarray, covered: np.ndarray) -> Spectrum:
@@ -598,8 +672,12 @@ def _spectrum(full: np.ndarray, covered: np.ndarray) -> Spectrum:
     elsewhere)."""
     h, w = covered.shape
     pad = _padded((h, w))
-    return Spectrum(np.fft.rfft2(full, pad), np.fft.rfft2(np.einsum("chw,chw->hw", full, full), pad),
-                    np.fft.rfft2(covered.astype(np.float32), pad), (h, w))
+    return Spectrum(
+        np.fft.rfft2(full, pad),
+        np.fft.rfft2(np.einsum("chw,chw->hw", full, full), pad),
+        np.fft.rfft2(covered.astype(np.float32), pad),
+        (h, w),
+    )
 
 
 def registration(message: Spectrum, references, min_overlap: float) -> float | None:
@@ -619,8 +697,9 @@ def registration(message: Spectrum, references, min_overlap: float) -> float | N
     return float(np.mean(contrasts)) if contrasts else None
 
 
-def _shifted_correlations(ref: Spectrum, msg: Spectrum, min_overlap: float,
-                          conj_detail: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _shifted_correlations(
+    ref: Spectrum, msg: Spectrum, min_overlap: float, conj_detail: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """((H', W') correlation of the reference's detail with the message's shifted by every offset, indexed by the
     offset modulo the padded grid; where it is defined: both details live and the overlap is at least
     ``min_overlap``). The detail being locally mean-free, the correlation is taken about zero. ``conj_detail``: the
@@ -629,8 +708,14 @@ def _shifted_correlations(ref: Spectrum, msg: Spectrum, min_overlap: float,
     h, w = msg.size
     pad = _padded(msg.size)
     conj_detail = np.conj(msg.detail) if conj_detail is None else conj_detail
-    products = np.stack([np.einsum("chw,chw->hw", ref.detail, conj_detail), ref.energy * np.conj(msg.covered),
-                         ref.covered * np.conj(msg.energy), ref.covered * np.conj(msg.covered)])
+    products = np.stack(
+        [
+            np.einsum("chw,chw->hw", ref.detail, conj_detail),
+            ref.energy * np.conj(msg.covered),
+            ref.covered * np.conj(msg.energy),
+            ref.covered * np.conj(msg.covered),
+        ]
+    )
     num, e_ref, e_msg, overlap = np.fft.irfft2(products, pad)
     overlap = overlap / (h * w)
     den = np.sqrt(np.maximum(e_ref, 0.0) * np.maximum(e_msg, 0.0))

@@ -51,7 +51,9 @@ def _start_server(pack_dir: Path, threads: int) -> tuple[subprocess.Popen, dict[
     """``stamp serve`` on free ports; returns the process and {"http": host:port, "grpc": host:port}."""
     stamp = Path(sys.executable).with_name("stamp")
     cmd = [str(stamp), "serve", str(pack_dir), "--port", "0", "--grpc-port", "0", "--threads", str(threads)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "COLUMNS": "400"})
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "COLUMNS": "400"}
+    )
     deadline, lines = time.time() + 120, []
     while time.time() < deadline:
         line = proc.stdout.readline()
@@ -135,9 +137,11 @@ def _rss_mib(rss: list[tuple[float, int]]) -> dict:
     """Server memory idle and at most in the first and second half of the run (MiB)."""
     during = [r for t, r in rss if t > 0]
     half = len(during) // 2
-    return {"idle": round(rss[0][1] / 1024, 1),
-            "first_half_max": round(max(during[:half] or [0]) / 1024, 1),
-            "second_half_max": round(max(during[half:] or [0]) / 1024, 1)}
+    return {
+        "idle": round(rss[0][1] / 1024, 1),
+        "first_half_max": round(max(during[:half] or [0]) / 1024, 1),
+        "second_half_max": round(max(during[half:] or [0]) / 1024, 1),
+    }
 
 
 def _golden(pack_dir: Path):
@@ -159,11 +163,20 @@ def _run(proc: subprocess.Popen, addresses: dict, protocol: str, clients: int, s
     rss, wall = _drive(proc.pid, workers)
     lat = np.array(tally.latencies) * 1e3
     return {
-        "pack": manifest.name, "model": model, "protocol": protocol, "clients": clients, "seconds": round(wall, 1),
-        "requests": len(lat), "errors": len(tally.errors), "first_errors": tally.errors[:5],
+        "pack": manifest.name,
+        "model": model,
+        "protocol": protocol,
+        "clients": clients,
+        "seconds": round(wall, 1),
+        "requests": len(lat),
+        "errors": len(tally.errors),
+        "first_errors": tally.errors[:5],
         "throughput_per_s": round(len(lat) / wall, 2) if wall else 0.0,
-        "latency_ms": {p: round(float(np.percentile(lat, q)), 1) for p, q in (("p50", 50), ("p90", 90), ("p99", 99))} if len(lat) else {},
-        "server_rss_mib": _rss_mib(rss), "tensor": {"input": list(x.shape), "output": list(expected.shape)},
+        "latency_ms": {p: round(float(np.percentile(lat, q)), 1) for p, q in (("p50", 50), ("p90", 90), ("p99", 99))}
+        if len(lat)
+        else {},
+        "server_rss_mib": _rss_mib(rss),
+        "tensor": {"input": list(x.shape), "output": list(expected.shape)},
     }
 
 
@@ -172,8 +185,9 @@ def _ready(addresses: dict) -> None:
         pass
 
 
-def load_test(pack_dir: str | Path, clients: int = 4, seconds: float = 20.0, server_threads: int = 1,
-              protocol: str = "http") -> dict:
+def load_test(
+    pack_dir: str | Path, clients: int = 4, seconds: float = 20.0, server_threads: int = 1, protocol: str = "http"
+) -> dict:
     """Concurrent binary infers of one protocol against a served pack's adapter: latency percentiles, errors and
     server memory. The server is started for this test and stopped after it."""
     if protocol not in PROTOCOLS:
@@ -204,8 +218,14 @@ def _in_process_ms(pack_dir: Path, threads: int, runs: int) -> float:
     return float(np.median(ts) * 1e3)
 
 
-def serve_bench(pack_dir: str | Path, clients: tuple[int, ...] = (1, 4), protocols: tuple[str, ...] = PROTOCOLS,
-                seconds: float = 10.0, server_threads: int = 1, runs: int = 30) -> dict:
+def serve_bench(
+    pack_dir: str | Path,
+    clients: tuple[int, ...] = (1, 4),
+    protocols: tuple[str, ...] = PROTOCOLS,
+    seconds: float = 10.0,
+    server_threads: int = 1,
+    runs: int = 30,
+) -> dict:
     """Every protocol at every client count against one ``stamp serve`` process, and the one-client p50 round
     trip against the in-process call (measured first, the server idle; goal :data:`ROUND_TRIP_GOAL`)."""
     pack_dir = Path(pack_dir)
@@ -222,7 +242,18 @@ def serve_bench(pack_dir: str | Path, clients: tuple[int, ...] = (1, 4), protoco
         _stop_server(proc)
     scale, plus = ROUND_TRIP_GOAL
     trips = {r["protocol"]: r["latency_ms"].get("p50") for r in results if r["clients"] == 1}
-    return {"server_threads": server_threads, "seconds": seconds, "in_process_ms": round(inproc, 2), "runs": results,
-            "round_trip": {p: {"p50_ms": ms, "over_in_process": None if ms is None else round(ms / inproc, 3),
-                               "goal_ms": round(scale * inproc + plus, 2),
-                               "within_goal": ms is not None and ms <= scale * inproc + plus} for p, ms in trips.items()}}
+    return {
+        "server_threads": server_threads,
+        "seconds": seconds,
+        "in_process_ms": round(inproc, 2),
+        "runs": results,
+        "round_trip": {
+            p: {
+                "p50_ms": ms,
+                "over_in_process": None if ms is None else round(ms / inproc, 3),
+                "goal_ms": round(scale * inproc + plus, 2),
+                "within_goal": ms is not None and ms <= scale * inproc + plus,
+            }
+            for p, ms in trips.items()
+        },
+    }

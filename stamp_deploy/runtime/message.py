@@ -27,7 +27,18 @@ from typing import Any
 
 import numpy as np
 
-from .codecs import DTYPE_CODECS, TAGS, TENSOR_KEY, Codec, Layout, build_feature, encode_payload, get_codec, read_layout, tag_codec
+from .codecs import (
+    DTYPE_CODECS,
+    TAGS,
+    TENSOR_KEY,
+    Codec,
+    Layout,
+    build_feature,
+    encode_payload,
+    get_codec,
+    read_layout,
+    tag_codec,
+)
 from .wire import MAX_DIM, MessageError, check_finite, check_shape, exact_keys, json_type, show, strict_json
 
 __all__ = [
@@ -180,7 +191,9 @@ def _encode_feature(feature: Any) -> np.ndarray:
         raise MessageError(f"Message.feature dtype must be float16 or float32, got {feature.dtype}")
     check_shape("Message.feature shape", list(feature.shape))
     if feature.nbytes > MAX_PAYLOAD_BYTES:
-        raise MessageError(f"Message.feature is {feature.nbytes} bytes, more than MAX_PAYLOAD_BYTES ({MAX_PAYLOAD_BYTES})")
+        raise MessageError(
+            f"Message.feature is {feature.nbytes} bytes, more than MAX_PAYLOAD_BYTES ({MAX_PAYLOAD_BYTES})"
+        )
     check_finite("Message.feature", feature)
     return np.ascontiguousarray(feature, dtype=feature.dtype.newbyteorder("<"))
 
@@ -246,13 +259,16 @@ class Header:
         layout = self.layout
         available = len(view) - self.header_bytes
         if available < layout.nbytes:
-            raise MessageError(f"payload is short: {available} bytes after the header, the tensor needs {layout.nbytes}")
+            raise MessageError(
+                f"payload is short: {available} bytes after the header, the tensor needs {layout.nbytes}"
+            )
         if available > layout.nbytes:
             raise MessageError(f"{available - layout.nbytes} trailing bytes after the {layout.nbytes}-byte tensor")
         feature = build_feature(view, self.header_bytes, layout)
         check_finite("feature", feature)
-        return Message(self.protocol_id, self.protocol_version, self.group, self.sender, self.timestamp, self.pose,
-                       feature)
+        return Message(
+            self.protocol_id, self.protocol_version, self.group, self.sender, self.timestamp, self.pose, feature
+        )
 
 
 def read_header(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAYLOAD_BYTES) -> Header:
@@ -262,8 +278,16 @@ def read_header(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAY
     n, meta, layout = _read_header(view, max_payload)
     for name in _STRING_FIELDS:
         _check_text(f"metadata {name!r}", meta[name])
-    return Header(meta["protocol_id"], meta["protocol_version"], meta["group"], meta["sender"],
-                  _parse_timestamp(meta["timestamp"]), _parse_pose(meta["pose"]), layout, _PREFIX + n)
+    return Header(
+        meta["protocol_id"],
+        meta["protocol_version"],
+        meta["group"],
+        meta["sender"],
+        _parse_timestamp(meta["timestamp"]),
+        _parse_pose(meta["pose"]),
+        layout,
+        _PREFIX + n,
+    )
 
 
 def header_of(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAYLOAD_BYTES) -> dict:
@@ -273,8 +297,16 @@ def header_of(data: bytes | bytearray | memoryview, max_payload: int = MAX_PAYLO
     n, meta, layout = _read_header(view, max_payload)
     total = layout.shape[2] * layout.shape[3]
     cells = total if layout.cells is None else layout.cells
-    return {"codec": layout.codec.name, "wire_codec": layout.codec.tag, "shape": list(layout.shape), "cells": cells,
-            "total_cells": total, "header_bytes": _PREFIX + n, "tensor_bytes": layout.nbytes, "bytes": len(view)}
+    return {
+        "codec": layout.codec.name,
+        "wire_codec": layout.codec.tag,
+        "shape": list(layout.shape),
+        "cells": cells,
+        "total_cells": total,
+        "header_bytes": _PREFIX + n,
+        "tensor_bytes": layout.nbytes,
+        "bytes": len(view),
+    }
 
 
 def _read_header(view: memoryview, max_payload: int):
@@ -336,7 +368,9 @@ def _parse_header(raw: bytes) -> dict:
     if not text.startswith(b"{"):
         raise MessageError(f"header is not a JSON object: it must start with '{{', got {show(raw[:16])}")
     if not text.endswith(b"}"):
-        raise MessageError(f"header is not a JSON object: it must end with '}}' (only spaces may follow), got {show(text[-16:])}")
+        raise MessageError(
+            f"header is not a JSON object: it must end with '}}' (only spaces may follow), got {show(text[-16:])}"
+        )
     try:
         decoded = text.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -363,7 +397,9 @@ def _check_metadata(header: dict) -> dict:
     if "version" not in meta:
         raise MessageError("metadata has no 'version'")
     if meta["version"] != str(MESSAGE_VERSION):
-        raise MessageError(f"unknown message version {show(meta['version'])} (this reader knows {str(MESSAGE_VERSION)!r})")
+        raise MessageError(
+            f"unknown message version {show(meta['version'])} (this reader knows {str(MESSAGE_VERSION)!r})"
+        )
     if "codec" not in meta:
         raise MessageError("metadata has no 'codec'")
     if meta["codec"] not in CODECS:

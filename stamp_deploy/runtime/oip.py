@@ -28,18 +28,42 @@ from ..pack.manifest import TensorInfo
 from ..pack.triton import MAX_BATCH
 
 __all__ = [
-    "ROLES", "HEADER_LENGTH", "DATATYPES", "ProtocolError", "Tensor", "model_names", "tensor_metadata",
-    "header_length", "split_body", "check_tensor", "request_tensors", "check_input", "check_outputs",
+    "ROLES",
+    "HEADER_LENGTH",
+    "DATATYPES",
+    "ProtocolError",
+    "Tensor",
+    "model_names",
+    "tensor_metadata",
+    "header_length",
+    "split_body",
+    "check_tensor",
+    "request_tensors",
+    "check_input",
+    "check_outputs",
     "check_binary_flag",
 ]
 
 ROLES = SERVED_ROLES  # each pack P is served as P.adapter and P.reverter
 HEADER_LENGTH = "Inference-Header-Content-Length"
 # KServe v2 datatypes of fixed size, decoded so that a wrong one is refused by name (BYTES is not served)
-DATATYPES: dict[str, np.dtype] = {name: np.dtype(t) for name, t in (
-    ("BOOL", np.bool_), ("UINT8", np.uint8), ("UINT16", np.uint16), ("UINT32", np.uint32), ("UINT64", np.uint64),
-    ("INT8", np.int8), ("INT16", np.int16), ("INT32", np.int32), ("INT64", np.int64),
-    ("FP16", np.float16), ("FP32", np.float32), ("FP64", np.float64))}
+DATATYPES: dict[str, np.dtype] = {
+    name: np.dtype(t)
+    for name, t in (
+        ("BOOL", np.bool_),
+        ("UINT8", np.uint8),
+        ("UINT16", np.uint16),
+        ("UINT32", np.uint32),
+        ("UINT64", np.uint64),
+        ("INT8", np.int8),
+        ("INT16", np.int16),
+        ("INT32", np.int32),
+        ("INT64", np.int64),
+        ("FP16", np.float16),
+        ("FP32", np.float32),
+        ("FP64", np.float64),
+    )
+}
 # a header length is ASCII decimal digits only (int() would also take '+5', ' 5 ', '5_0', '¹²' or other Unicode digits);
 # 20 digits hold any size a body can have, and bound the work before the number is compared with the body
 _DECIMAL = re.compile(r"[0-9]{1,20}")
@@ -71,6 +95,7 @@ def tensor_metadata(t: TensorInfo) -> dict:
 
 # -- the REST body ---------------------------------------------------------------------------------
 
+
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -92,8 +117,10 @@ def _quoted(text: str, limit: int = 40) -> str:
 def header_length(value: str, body_bytes: int) -> int:
     """The number an ``Inference-Header-Content-Length`` header gives: ASCII decimal digits, at most the body."""
     if not _DECIMAL.fullmatch(value):
-        raise ProtocolError(f"{HEADER_LENGTH}: {_quoted(value)} is not a length: ASCII decimal digits 0-9 only, "
-                            f"no sign, space or other characters")
+        raise ProtocolError(
+            f"{HEADER_LENGTH}: {_quoted(value)} is not a length: ASCII decimal digits 0-9 only, "
+            f"no sign, space or other characters"
+        )
     n = int(value)
     if n > body_bytes:
         raise ProtocolError(f"{HEADER_LENGTH}: {n} is more than the {body_bytes} byte request body")
@@ -118,6 +145,7 @@ def split_body(body: bytes, header_value: str | None) -> tuple[dict, bytes]:
 
 
 # -- input tensors ---------------------------------------------------------------------------------
+
 
 def check_tensor(name: str, datatype: str, shape: list[int], parameters: Mapping) -> np.dtype:
     """An input tensor's header by the protocol's rules, whatever the transport: a served datatype (its numpy dtype
@@ -178,7 +206,9 @@ def _binary_sizes(inputs: list, tail: bytes, binary: bool) -> list[int | None]:
         sizes.append(size)
     total = sum(s for s in sizes if s is not None)
     if total != len(tail):
-        raise ProtocolError(f"binary data sizes ({total} bytes) do not add up to the {len(tail)} bytes after the JSON header")
+        raise ProtocolError(
+            f"binary data sizes ({total} bytes) do not add up to the {len(tail)} bytes after the JSON header"
+        )
     return sizes
 
 
@@ -196,15 +226,20 @@ def request_tensors(request: dict, tail: bytes, binary: bool) -> list[Tensor]:
             array = _json_array(tensor, where, shape, dtype)
         else:
             if size != math.prod(shape) * dtype.itemsize:
-                raise ProtocolError(f"{where}: binary_data_size {size} does not match shape {shape} of {datatype} "
-                                    f"({math.prod(shape) * dtype.itemsize} bytes)")
-            array = np.frombuffer(tail, dtype=dtype.newbyteorder("<"), count=math.prod(shape), offset=offset).reshape(shape)
+                raise ProtocolError(
+                    f"{where}: binary_data_size {size} does not match shape {shape} of {datatype} "
+                    f"({math.prod(shape) * dtype.itemsize} bytes)"
+                )
+            array = np.frombuffer(tail, dtype=dtype.newbyteorder("<"), count=math.prod(shape), offset=offset).reshape(
+                shape
+            )
             offset += size
         out.append(Tensor(name, datatype, shape, array))
     return out
 
 
 # -- against the manifest --------------------------------------------------------------------------
+
 
 def _expected_shape(want: TensorInfo) -> str:
     """The shape a model's input must have, as an error names it: ``[1..MAX_BATCH, C, H, W]`` when dynamic."""

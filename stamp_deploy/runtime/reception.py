@@ -160,8 +160,14 @@ class _Refused(Exception):
         self.reason, self.text = reason, text
 
 
-def receive_frame(engine: "Engine", messages: Sequence[bytes], ego: np.ndarray, now: float,
-                  own: np.ndarray | None, own_protocol: np.ndarray | None) -> Reception:
+def receive_frame(
+    engine: "Engine",
+    messages: Sequence[bytes],
+    ego: np.ndarray,
+    now: float,
+    own: np.ndarray | None,
+    own_protocol: np.ndarray | None,
+) -> Reception:
     """The body of :meth:`Engine.receive`: ``ego`` and ``now`` already checked (see the module docstring)."""
     verdicts: list[Verdict | None] = [None] * len(messages)
     limits = engine.limits
@@ -170,9 +176,14 @@ def receive_frame(engine: "Engine", messages: Sequence[bytes], ego: np.ndarray, 
     examined, looked = [], _fair_share(messages, limits.max_messages)
     for k, data in enumerate(messages):
         if k not in looked:
-            verdicts[k] = _refusal(k, None, "over-capacity", f"the engine looks at {limits.max_messages} messages of a "
-                                                            "frame at most (Limits.max_messages), shared out among the "
-                                                            "credentials they carry")
+            verdicts[k] = _refusal(
+                k,
+                None,
+                "over-capacity",
+                f"the engine looks at {limits.max_messages} messages of a "
+                "frame at most (Limits.max_messages), shared out among the "
+                "credentials they carry",
+            )
             continue
         try:
             examined.append(_read(engine, k, data, ego, now, max_bytes))
@@ -186,8 +197,9 @@ def receive_frame(engine: "Engine", messages: Sequence[bytes], ego: np.ndarray, 
     kept = _guarded(engine, kept, verdicts, ego, own, own_protocol)
     features, kept = _reverted(engine, kept, verdicts, ego)
     kept = _remember(engine, kept, verdicts, now)
-    return Reception(features[[i for i, _ in kept]] if kept else _none(engine, features), [c.index for _, c in kept],
-                     verdicts)
+    return Reception(
+        features[[i for i, _ in kept]] if kept else _none(engine, features), [c.index for _, c in kept], verdicts
+    )
 
 
 def _fair_share(messages: Sequence, limit: int) -> set[int]:
@@ -234,7 +246,9 @@ def _read(engine: "Engine", k: int, data, ego: np.ndarray, now: float, max_bytes
         c.header = read_header(c.opened.message)
     except MessageError as exc:
         who = f" from {cred.member!r}" if cred is not None else ""
-        raise Refusal("malformed", f"malformed message{who}: {exc}", *((cred.member, cred.group) if cred else ())) from None
+        raise Refusal(
+            "malformed", f"malformed message{who}: {exc}", *((cred.member, cred.group) if cred else ())
+        ) from None
     head = c.header
     if cred is not None:
         trust.check_claims(head, cred)
@@ -255,16 +269,29 @@ def _pack_of(engine: "Engine", head: Header) -> "LoadedPack":
     who = f"message from {head.sender!r}"
     if pack is None:
         groups = ", ".join(sorted(repr(g) for g in engine.groups)) or "none"
-        raise Refusal("no-pack", f"{who}: this vehicle holds no pack for group {head.group!r} (groups: {groups})",
-                      head.sender, head.group)
+        raise Refusal(
+            "no-pack",
+            f"{who}: this vehicle holds no pack for group {head.group!r} (groups: {groups})",
+            head.sender,
+            head.group,
+        )
     p = pack.manifest.protocol
     if (head.protocol_id, head.protocol_version) != (p.id, p.version):
-        raise Refusal("wrong-protocol", f"{who}: protocol {head.protocol_id!r} v{head.protocol_version!r}, group "
-                                        f"{head.group!r} speaks {p.id!r} v{p.version!r}", head.sender, head.group)
+        raise Refusal(
+            "wrong-protocol",
+            f"{who}: protocol {head.protocol_id!r} v{head.protocol_version!r}, group "
+            f"{head.group!r} speaks {p.id!r} v{p.version!r}",
+            head.sender,
+            head.group,
+        )
     want = (1, *pack.protocol_spec.shape)
     if head.shape != want:
-        raise Refusal("wrong-shape", f"{who}: feature shape {list(head.shape)}, group {head.group!r} expects "
-                                     f"{list(want)}", head.sender, head.group)
+        raise Refusal(
+            "wrong-shape",
+            f"{who}: feature shape {list(head.shape)}, group {head.group!r} expects {list(want)}",
+            head.sender,
+            head.group,
+        )
     return pack
 
 
@@ -282,10 +309,17 @@ def _newest_per_sender(engine: "Engine", examined: list[_Candidate], verdicts: l
             if chosen is not None:
                 same = h.timestamp == chosen.header.timestamp
                 verdicts[c.index] = _refusal(
-                    c.index, h.sender, "replayed" if same else "superseded",
-                    f"message from {h.sender!r} at {h.timestamp!r}: " + (
-                        f"a copy of message {chosen.index} of this frame" if same else
-                        f"message {chosen.index} of this frame, at {chosen.header.timestamp!r}, is newer"), h.group)
+                    c.index,
+                    h.sender,
+                    "replayed" if same else "superseded",
+                    f"message from {h.sender!r} at {h.timestamp!r}: "
+                    + (
+                        f"a copy of message {chosen.index} of this frame"
+                        if same
+                        else f"message {chosen.index} of this frame, at {chosen.header.timestamp!r}, is newer"
+                    ),
+                    h.group,
+                )
                 continue
             try:
                 engine.group_trust.check_signature(c.opened)
@@ -294,8 +328,9 @@ def _newest_per_sender(engine: "Engine", examined: list[_Candidate], verdicts: l
                 verdicts[c.index] = _refusal(c.index, h.sender, r.reason, r.text, h.group)
                 continue
             except MessageError as exc:
-                verdicts[c.index] = _refusal(c.index, h.sender, "malformed", f"malformed message from {h.sender!r}: "
-                                                                             f"{exc}", h.group)
+                verdicts[c.index] = _refusal(
+                    c.index, h.sender, "malformed", f"malformed message from {h.sender!r}: {exc}", h.group
+                )
                 continue
             msg = replace(msg, feature=np.asarray(msg.feature, np.float32))  # cast once: for the guard and the reverter
             c.verified = Verified(msg, c.credential, (h.group, h.sender, h.timestamp))
@@ -309,14 +344,19 @@ def _within_capacity(engine: "Engine", kept: list[_Candidate], verdicts: list) -
     """Step 7: the first ``max_senders`` messages kept, the rest refused."""
     cap = engine.max_senders
     for c in kept[cap:]:
-        verdicts[c.index] = _refusal(c.index, c.header.sender, "over-capacity",
-                                     f"message from {c.header.sender!r}: {cap} senders of this frame were kept before "
-                                     "it (Limits.max_senders)", c.header.group)
+        verdicts[c.index] = _refusal(
+            c.index,
+            c.header.sender,
+            "over-capacity",
+            f"message from {c.header.sender!r}: {cap} senders of this frame were kept before it (Limits.max_senders)",
+            c.header.group,
+        )
     return kept[:cap]
 
 
-def _guarded(engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray, own, own_protocol
-             ) -> list[_Candidate]:
+def _guarded(
+    engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray, own, own_protocol
+) -> list[_Candidate]:
     """Step 8: the messages the guards of their packs accept; verdicts updated. A group's messages are judged
     together: each is the others' witness (:meth:`Guard.decide`)."""
     by_pack: dict[str, list[_Candidate]] = {}
@@ -326,29 +366,41 @@ def _guarded(engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.n
     for cands in by_pack.values():
         pack = cands[0].pack
         if pack.guard is None or not engine.guard:
-            why = ("not judged by a guard: Engine(guard=False)" if not engine.guard else
-                   f"not judged by a guard: pack {pack.name!r} was exported without a guard profile")
+            why = (
+                "not judged by a guard: Engine(guard=False)"
+                if not engine.guard
+                else f"not judged by a guard: pack {pack.name!r} was exported without a guard profile"
+            )
             for c in cands:
                 verdicts[c.index] = replace(verdicts[c.index], text=f"{verdicts[c.index].text}; {why}")
             accepted.update(c.index for c in cands)
             continue
         mine = engine.own_protocol(pack, own, own_protocol)
-        views = [pack.guard.view(c.verified.message.feature[0],
-                                 None if mine is None else message_theta(c.header.pose, ego, pack.protocol_spec),
-                                 None if c.credential is None else c.credential.model)  # as the authority admitted it
-                 for c in cands]
+        views = [
+            pack.guard.view(
+                c.verified.message.feature[0],
+                None if mine is None else message_theta(c.header.pose, ego, pack.protocol_spec),
+                None if c.credential is None else c.credential.model,
+            )  # as the authority admitted it
+            for c in cands
+        ]
         for c, j in zip(cands, pack.guard.decide(views, mine)):
             old = verdicts[c.index]
-            verdicts[c.index] = replace(old, accepted=j.accepted, reason="accepted" if j.accepted else f"guard:{j.reason}",
-                                        text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})",
-                                        guard=j)
+            verdicts[c.index] = replace(
+                old,
+                accepted=j.accepted,
+                reason="accepted" if j.accepted else f"guard:{j.reason}",
+                text=old.text if j.accepted else f"{old.text}; refused by the guard ({j.reason})",
+                guard=j,
+            )
             if j.accepted:
                 accepted.add(c.index)
     return [c for c in kept if c.index in accepted]
 
 
-def _reverted(engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray
-              ) -> tuple[np.ndarray | None, list[tuple[int, _Candidate]]]:
+def _reverted(
+    engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray
+) -> tuple[np.ndarray | None, list[tuple[int, _Candidate]]]:
     """Step 9: the kept messages through their packs' ``reverter_warp`` (one batched call per group): the features
     (N, C, H, W) in order and, for each message whose feature is sound, (its row, the message)."""
     if not kept:
@@ -363,8 +415,10 @@ def _reverted(engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.
         if out is None:
             out = np.empty((len(kept), *local.shape[1:]), np.float32)
         elif local.shape[1:] != out.shape[1:]:
-            raise engine.error(f"group {pack.group!r} reverts to local shape {list(local.shape[1:])}, another group "
-                               f"of this frame to {list(out.shape[1:])}: a vehicle's packs share its local feature")
+            raise engine.error(
+                f"group {pack.group!r} reverts to local shape {list(local.shape[1:])}, another group "
+                f"of this frame to {list(out.shape[1:])}: a vehicle's packs share its local feature"
+            )
         out[idx] = local
     sound = []
     for i, c in enumerate(kept):
@@ -372,9 +426,12 @@ def _reverted(engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.
         if np.isfinite(row).all() and float(np.abs(row).max(initial=0.0)) <= MAX_FEATURE_ABS:
             sound.append((i, c))
             continue
-        verdicts[c.index] = replace(verdicts[c.index], accepted=False, reason="bad-feature",
-                                    text=f"{verdicts[c.index].text}; its reverted local feature is not finite or "
-                                         f"beyond {MAX_FEATURE_ABS:g}")
+        verdicts[c.index] = replace(
+            verdicts[c.index],
+            accepted=False,
+            reason="bad-feature",
+            text=f"{verdicts[c.index].text}; its reverted local feature is not finite or beyond {MAX_FEATURE_ABS:g}",
+        )
     return out, sound
 
 

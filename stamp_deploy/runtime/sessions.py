@@ -19,8 +19,9 @@ __all__ = ["use_global_pool", "global_pool_threads", "new_session", "ORT_ERRORS"
 
 # What a session's run may raise: onnxruntime's own exception classes (none of them a RuntimeError), and the
 # RuntimeError and MemoryError of its Python binding.
-ORT_ERRORS = tuple(c for c in vars(ort.capi.onnxruntime_pybind11_state).values()
-                   if isinstance(c, type) and issubclass(c, Exception)) + (RuntimeError, MemoryError)
+ORT_ERRORS = tuple(
+    c for c in vars(ort.capi.onnxruntime_pybind11_state).values() if isinstance(c, type) and issubclass(c, Exception)
+) + (RuntimeError, MemoryError)
 
 _LOCK = threading.Lock()
 _POOL_THREADS: int | None = None
@@ -48,9 +49,12 @@ def global_pool_threads() -> int | None:
     return _POOL_THREADS
 
 
-def new_session(model: bytes | str | Path, threads: int = 1,
-                optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-                profile: str | None = None) -> ort.InferenceSession:
+def new_session(
+    model: bytes | str | Path,
+    threads: int = 1,
+    optimization: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    profile: str | None = None,
+) -> ort.InferenceSession:
     """A CPU session on the global pool if there is one, else with ``threads`` of its own. ``profile``: a file
     prefix for onnxruntime's profiler (per-node times; ``end_profiling()`` returns the JSON file)."""
     opts = ort.SessionOptions()

@@ -54,8 +54,16 @@ def _guard_ms(feature: np.ndarray, runs: int, frame: int = GUARD_FRAME) -> float
     spec = FeatureSpec(c, h, w, -0.2 * h, -0.2 * w, 0.2 * h, 0.2 * w)
     thetas = [message_theta([3.0 + i, 1.0 - i, 0, 0, 7.0 * (i + 1), 0], [0.0] * 6, spec) for i in range(frame)]
     models = [f"model-{i}" for i in range(frame)]
-    guard = Guard(GuardProfile(spread=[0.0] * c, gain_range=[-1e9, 1e9], min_smoothness=-1.0, min_agreement=-1.0,
-                               model_witness={m: -1.0 for m in models}, model_registration={m: -1.0 for m in models}))
+    guard = Guard(
+        GuardProfile(
+            spread=[0.0] * c,
+            gain_range=[-1e9, 1e9],
+            min_smoothness=-1.0,
+            min_agreement=-1.0,
+            model_witness={m: -1.0 for m in models},
+            model_registration={m: -1.0 for m in models},
+        )
+    )
     judge = lambda i: guard.decide([guard.view(feature, t, m) for t, m in zip(thetas, models)], own)  # noqa: E731
     return _median_ms(judge, runs) / frame
 
@@ -69,16 +77,18 @@ def _median_ms(fn: Callable[[int], object], runs: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def trust_bench(runs: int = 200, first_runs: int = 50, shape: tuple[int, ...] = PAPER_MESSAGE,
-                dtype: str = "float16") -> dict:
+def trust_bench(
+    runs: int = 200, first_runs: int = 50, shape: tuple[int, ...] = PAPER_MESSAGE, dtype: str = "float16"
+) -> dict:
     """Median sign and verify times and the bytes added for one message of ``shape`` and ``dtype``."""
     if runs < 1 or first_runs < 1:
         raise ValueError(f"runs and first_runs must be >= 1, got {runs} and {first_runs}")
     authority, member = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
     t0 = time.time()
     group, sender, protocol = "protocol", "cav-7", ("stamp-sim", "1.0")
-    credential = issue_credential(authority, member.public_key(), sender, group, *protocol, t0 - 60, t0 + 86400,
-                                  model=BENCH_MODEL)
+    credential = issue_credential(
+        authority, member.public_key(), sender, group, *protocol, t0 - 60, t0 + 86400, model=BENCH_MODEL
+    )
     identity = Identity(member, credential)
     feature = np.random.default_rng(0).standard_normal(shape).astype(dtype)
 
@@ -124,10 +134,20 @@ def trust_bench(runs: int = 200, first_runs: int = 50, shape: tuple[int, ...] = 
     ms = result["ms"]
     result["ms"] = {k: round(v, 4) for k, v in ms.items()}
     result["targets"] = {
-        "sign_ms": {"target": TARGETS["sign_ms"], "measured": result["ms"]["sign"], "met": ms["sign"] < TARGETS["sign_ms"]},
-        "verify_ms": {"target": TARGETS["verify_ms"], "measured": result["ms"]["verify"],
-                      "met": ms["verify"] < TARGETS["verify_ms"]},
-        "bytes_added": {"target": TARGETS["bytes_added"], "measured": result["bytes_added"],
-                        "met": result["bytes_added"] < TARGETS["bytes_added"]},
+        "sign_ms": {
+            "target": TARGETS["sign_ms"],
+            "measured": result["ms"]["sign"],
+            "met": ms["sign"] < TARGETS["sign_ms"],
+        },
+        "verify_ms": {
+            "target": TARGETS["verify_ms"],
+            "measured": result["ms"]["verify"],
+            "met": ms["verify"] < TARGETS["verify_ms"],
+        },
+        "bytes_added": {
+            "target": TARGETS["bytes_added"],
+            "measured": result["bytes_added"],
+            "met": result["bytes_added"] < TARGETS["bytes_added"],
+        },
     }
     return result

@@ -12,8 +12,21 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["MessageError", "MAX_DIM", "F32_MAX", "show", "json_type", "strict_json", "exact_keys", "check_shape", "check_finite",
-           "tensor_entry", "json_numbers", "json_ints", "TENSOR_FIELDS"]
+__all__ = [
+    "MessageError",
+    "MAX_DIM",
+    "F32_MAX",
+    "show",
+    "json_type",
+    "strict_json",
+    "exact_keys",
+    "check_shape",
+    "check_finite",
+    "tensor_entry",
+    "json_numbers",
+    "json_ints",
+    "TENSOR_FIELDS",
+]
 
 MAX_DIM = 4096
 TENSOR_FIELDS = ("dtype", "shape", "data_offsets")

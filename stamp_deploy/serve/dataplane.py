@@ -26,7 +26,9 @@ def _requested_outputs(request: dict) -> list[RequestedOutput] | None:
     outputs = request.get("outputs")
     if outputs is None or outputs == []:
         return None
-    if not isinstance(outputs, list) or not all(isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs):
+    if not isinstance(outputs, list) or not all(
+        isinstance(o, dict) and isinstance(o.get("name"), str) for o in outputs
+    ):
         raise ProtocolError("'outputs' must be a list of objects with a 'name'")
     for o in outputs:
         if not isinstance(o.get("parameters") or {}, dict):
@@ -43,15 +45,19 @@ def _infer_request(request: dict, tail: bytes, binary: bool, model_name: str) ->
     check_binary_flag("request", params or {}, "binary_data_output")
     inputs = [InferInput(t.name, t.shape, t.datatype, data=t.array) for t in request_tensors(request, tail, binary)]
     request_id = request.get("id")
-    return InferRequest(model_name, inputs, request_id=None if request_id is None else str(request_id),
-                        parameters=params, request_outputs=_requested_outputs(request))
+    return InferRequest(
+        model_name,
+        inputs,
+        request_id=None if request_id is None else str(request_id),
+        parameters=params,
+        request_outputs=_requested_outputs(request),
+    )
 
 
 class StampDataPlane(DataPlane):
     """DataPlane whose REST v2 decoding follows :mod:`stamp_deploy.runtime.oip`."""
 
-    def decode_inference_request(self, body: bytes | InferenceRequest, headers: dict,
-                                 model_name: str) -> InferRequest:
+    def decode_inference_request(self, body: bytes | InferenceRequest, headers: dict, model_name: str) -> InferRequest:
         try:
             if isinstance(body, bytes):
                 header = headers.get(HEADER_LENGTH.lower())

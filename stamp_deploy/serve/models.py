@@ -65,22 +65,31 @@ class PackModel(Model):
         inputs = request.inputs
         try:
             check_outputs(self.name, self.output, [o.name for o in request.request_outputs or []])
-            check_input(self.name, self.input, [t.name for t in inputs], inputs[0].datatype if inputs else "",
-                        list(inputs[0].shape) if inputs else [])
+            check_input(
+                self.name,
+                self.input,
+                [t.name for t in inputs],
+                inputs[0].datatype if inputs else "",
+                list(inputs[0].shape) if inputs else [],
+            )
         except ProtocolError as exc:
             raise InvalidInput(str(exc)) from None
         try:
             x = inputs[0].as_numpy()
         except ValueError as exc:  # raw gRPC bytes that do not fill the shape
-            raise InvalidInput(f"{self.name}: input {self.input.name!r}: data does not match shape "
-                               f"{list(inputs[0].shape)}: {exc}") from None
+            raise InvalidInput(
+                f"{self.name}: input {self.input.name!r}: data does not match shape {list(inputs[0].shape)}: {exc}"
+            ) from None
         return np.ascontiguousarray(x, dtype=DTYPES[self.input.dtype].numpy)
 
-    async def predict(self, payload: InferRequest, headers: dict | None = None,
-                      response_headers: dict | None = None) -> InferResponse:
+    async def predict(
+        self, payload: InferRequest, headers: dict | None = None, response_headers: dict | None = None
+    ) -> InferResponse:
         x = self._array(payload)
         if self.pack not in self.engine.packs:
-            raise not_ready(self.name, f"its pack is unloaded; load it with POST /v2/repository/models/{self.name}/load")
+            raise not_ready(
+                self.name, f"its pack is unloaded; load it with POST /v2/repository/models/{self.name}/load"
+            )
         try:
             y = await asyncio.get_running_loop().run_in_executor(None, self.engine.run, self.pack, self.role, x)
         except ModelFailure:  # onnxruntime failed on checked inputs: the server's fault (500), never the client's
@@ -89,5 +98,10 @@ class PackModel(Model):
             raise InvalidInput(str(exc)) from None
         out = InferOutput(self.output.name, list(y.shape), DTYPES[self.output.dtype].kserve)
         out.set_data_from_numpy(y, binary_data=True)  # raw bytes: what gRPC sends, and REST unless JSON is asked for
-        return InferResponse(payload.id or generate_uuid(), self.name, [out], use_binary_outputs=payload.use_binary_outputs,
-                             requested_outputs=payload.request_outputs)
+        return InferResponse(
+            payload.id or generate_uuid(),
+            self.name,
+            [out],
+            use_binary_outputs=payload.use_binary_outputs,
+            requested_outputs=payload.request_outputs,
+        )

@@ -37,7 +37,7 @@ __all__ = ["UNSERVED", "StampRESTServer"]
 # Triton routes a stock client calls that a KServe ModelServer does not serve: what each is, and what to use instead
 UNSERVED = {
     "config": "model configuration (Triton's config.pbtxt) is not served by this KServe server: "
-              "the model metadata (GET /v2/models/{model}) gives the inputs and outputs",
+    "the model metadata (GET /v2/models/{model}) gives the inputs and outputs",
     "stats": "inference statistics are not served by this KServe server: scrape /metrics (Prometheus) instead",
 }
 
@@ -49,13 +49,17 @@ async def _validation_error(_request: Request, exc: RequestValidationError) -> J
 
 async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:
     """FastAPI's own refusals (no such route, a method not allowed, a body it cannot read) in KServe's error body."""
-    return JSONResponse(status_code=exc.status_code, headers=getattr(exc, "headers", None),
-                        content={"error": f"{exc.detail}: {request.method} {request.url.path}"})
+    return JSONResponse(
+        status_code=exc.status_code,
+        headers=getattr(exc, "headers", None),
+        content={"error": f"{exc.detail}: {request.method} {request.url.path}"},
+    )
 
 
 def _unserved(what: str):
     async def answer() -> JSONResponse:
         return JSONResponse(status_code=501, content={"error": UNSERVED[what]})
+
     return answer
 
 
@@ -70,7 +74,10 @@ class _RequestHead:
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] == "http":
             headers = dict(scope["headers"])
-            length, chunked = headers.get(b"content-length"), b"chunked" in headers.get(b"transfer-encoding", b"").lower()
+            length, chunked = (
+                headers.get(b"content-length"),
+                b"chunked" in headers.get(b"transfer-encoding", b"").lower(),
+            )
             header_lengths = sum(1 for k, _ in scope["headers"] if k.lower() == _HEADER_LENGTH)
             error = None
             if header_lengths > 1:
@@ -81,9 +88,17 @@ class _RequestHead:
                 error = (413, f"request body of {int(length)} bytes is over the {self.limit} byte limit")
             if error is not None:
                 body = json.dumps({"error": error[1]}).encode()
-                await send({"type": "http.response.start", "status": error[0],
-                            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                        (b"connection", b"close")]})
+                await send(
+                    {
+                        "type": "http.response.start",
+                        "status": error[0],
+                        "headers": [
+                            (b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close"),
+                        ],
+                    }
+                )
                 await send({"type": "http.response.body", "body": body})
                 return
         await self.app(scope, receive, send)
@@ -95,8 +110,16 @@ _HEADER_LENGTH = HEADER_LENGTH.lower().encode()
 class StampRESTServer(RESTServer):
     """KServe's RESTServer with its endpoints on a fresh app, served by uvicorn on ``host``."""
 
-    def __init__(self, data_plane: DataPlane, repository: ModelRepositoryExtension, host: str, port: int,
-                 max_body_bytes: int, grace_period: int, log_requests: bool):
+    def __init__(
+        self,
+        data_plane: DataPlane,
+        repository: ModelRepositoryExtension,
+        host: str,
+        port: int,
+        max_body_bytes: int,
+        grace_period: int,
+        log_requests: bool,
+    ):
         super().__init__("kserve.model_server:app", data_plane, repository, port, grace_period=grace_period)
         self.max_body_bytes = max_body_bytes
         self.config.app = self.create_application()
@@ -106,13 +129,17 @@ class StampRESTServer(RESTServer):
 
     def create_application(self) -> FastAPI:
         """The application of this server: KServe's endpoints and error handlers, stamp's additions."""
-        app = FastAPI(title="stamp serve (KServe ModelServer)", version=metadata.version("kserve"), docs_url=None,
-                      redoc_url=None)
+        app = FastAPI(
+            title="stamp serve (KServe ModelServer)", version=metadata.version("kserve"), docs_url=None, redoc_url=None
+        )
         app.add_api_route("/v2/repository/index", self._index, methods=["POST"])
-        for path, what in (("/v2/models/stats", "stats"), ("/v2/models/{model_name}/stats", "stats"),
-                           ("/v2/models/{model_name}/config", "config"),
-                           ("/v2/models/{model_name}/versions/{model_version}/stats", "stats"),
-                           ("/v2/models/{model_name}/versions/{model_version}/config", "config")):
+        for path, what in (
+            ("/v2/models/stats", "stats"),
+            ("/v2/models/{model_name}/stats", "stats"),
+            ("/v2/models/{model_name}/config", "config"),
+            ("/v2/models/{model_name}/versions/{model_version}/stats", "stats"),
+            ("/v2/models/{model_name}/versions/{model_version}/config", "config"),
+        ):
             app.add_api_route(path, _unserved(what), methods=["GET"])  # before KServe's /v2/models/{model_name}
         self._register_endpoints(app)
         self._add_exception_handlers(app)

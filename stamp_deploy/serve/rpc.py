@@ -50,9 +50,9 @@ __all__ = ["UNSERVED", "GRPCEndpoint", "StampServicer"]
 # Triton methods a stock client calls that a KServe ModelServer does not serve: what each is, and what to use instead
 UNSERVED = {
     "ModelConfig": "model configuration (Triton's config.pbtxt) is not served by this KServe server: "
-                   "ModelMetadata gives the inputs and outputs",
+    "ModelMetadata gives the inputs and outputs",
     "ModelStatistics": "inference statistics are not served by this KServe server: scrape /metrics (Prometheus) "
-                       "on the REST port instead",
+    "on the REST port instead",
 }
 
 
@@ -60,8 +60,10 @@ def _model_name(request, verb: str) -> str:
     """The model a load or unload request names: Triton's ``model_name`` (field 2) or, when that is empty,
     field 1 (KServe's ``model_name``; Triton's ``repository_name``, which names no repository here)."""
     if request.model_name and request.repository_name:
-        raise InvalidInput(f"{verb} {request.model_name!r}: repository_name {request.repository_name!r} is not "
-                           "served: this server has one unnamed repository, leave repository_name empty")
+        raise InvalidInput(
+            f"{verb} {request.model_name!r}: repository_name {request.repository_name!r} is not "
+            "served: this server has one unnamed repository, leave repository_name empty"
+        )
     name = request.model_name or request.repository_name
     if not name:
         raise InvalidInput(f"{verb}: the request names no model (model_name is empty)")
@@ -86,8 +88,10 @@ class StampServicer(InferenceServicer):
     async def RepositoryIndex(self, request, context):
         """Every model with its state, as ``POST /v2/repository/index`` lists them (``ready``: the ready ones)."""
         if request.repository_name:
-            raise InvalidInput(f"repository_name {request.repository_name!r} is not served: this server has one "
-                               "unnamed repository, leave repository_name empty")
+            raise InvalidInput(
+                f"repository_name {request.repository_name!r} is not served: this server has one "
+                "unnamed repository, leave repository_name empty"
+            )
         index = message("RepositoryIndexResponse")
         models = await self.repository.index(request.ready)
         return index(models=[index.ModelIndex(name=m["name"], state=m["state"], reason=m["reason"]) for m in models])
@@ -97,8 +101,10 @@ class StampServicer(InferenceServicer):
         load instead) are refused: a pack is served as exported."""
         name = _model_name(request, "load")
         if request.parameters:
-            raise InvalidInput(f"load {name!r}: parameters {', '.join(sorted(request.parameters))} are not "
-                               "supported: a pack is loaded as exported, from its folder")
+            raise InvalidInput(
+                f"load {name!r}: parameters {', '.join(sorted(request.parameters))} are not "
+                "supported: a pack is loaded as exported, from its folder"
+            )
         await self.repository.load(name)
         return message("RepositoryModelLoadResponse")(model_name=name, isLoaded=True)
 
@@ -123,16 +129,26 @@ def _handlers(servicer: StampServicer) -> dict[str, grpc.RpcMethodHandler]:
     for method in (*kserve, *METHODS):
         request, response = (message_factory.GetMessageClass(t) for t in (method.input_type, method.output_type))
         table[method.name] = grpc.unary_unary_rpc_method_handler(
-            getattr(servicer, method.name), request_deserializer=request.FromString,
-            response_serializer=response.SerializeToString)
+            getattr(servicer, method.name),
+            request_deserializer=request.FromString,
+            response_serializer=response.SerializeToString,
+        )
     return table
 
 
 class GRPCEndpoint:
     """The gRPC server of one StampServer; :meth:`start` and :meth:`stop` run in its event loop."""
 
-    def __init__(self, data_plane: DataPlane, repository: ModelRepositoryExtension, host: str, port: int,
-                 max_message_bytes: int, max_threads: int, grace_period: float):
+    def __init__(
+        self,
+        data_plane: DataPlane,
+        repository: ModelRepositoryExtension,
+        host: str,
+        port: int,
+        max_message_bytes: int,
+        max_threads: int,
+        grace_period: float,
+    ):
         self.data_plane, self.repository = data_plane, repository
         self.host, self.port = host, port
         self.max_message_bytes, self.max_threads, self.grace_period = max_message_bytes, max_threads, grace_period
@@ -144,10 +160,14 @@ class GRPCEndpoint:
 
     async def start(self) -> None:
         """Bind and start serving; ``port`` is then the bound port. OSError when the address cannot be bound."""
-        server = aio.server(futures.ThreadPoolExecutor(max_workers=self.max_threads),
-                            interceptors=(ExceptionToStatusInterceptor(),),
-                            options=[("grpc.max_send_message_length", -1),  # answers are bounded by the models
-                                     ("grpc.max_receive_message_length", self.max_message_bytes)])
+        server = aio.server(
+            futures.ThreadPoolExecutor(max_workers=self.max_threads),
+            interceptors=(ExceptionToStatusInterceptor(),),
+            options=[
+                ("grpc.max_send_message_length", -1),  # answers are bounded by the models
+                ("grpc.max_receive_message_length", self.max_message_bytes),
+            ],
+        )
         servicer = StampServicer(self.data_plane, self.repository)
         server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, _handlers(servicer)),))
         try:

@@ -71,25 +71,57 @@ class StampServer(ModelServer):
     call :meth:`start` and :meth:`shutdown`.
     """
 
-    def __init__(self, engine: Engine, host: str = "127.0.0.1", http_port: int = 8080, grpc_port: int | None = 8081,
-                 max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, threads: int | None = None, log_requests: bool = False,
-                 grace_period: int = 5):
+    def __init__(
+        self,
+        engine: Engine,
+        host: str = "127.0.0.1",
+        http_port: int = 8080,
+        grpc_port: int | None = 8081,
+        max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+        threads: int | None = None,
+        log_requests: bool = False,
+        grace_period: int = 5,
+    ):
         if max_body_bytes < 1:
             raise ValueError(f"max_body_bytes must be positive, got {max_body_bytes}")
         repository = PackRepository(engine)
-        super().__init__(http_port=http_port, grpc_port=grpc_port or 0, registered_models=repository,
-                         enable_grpc=grpc_port is not None, enable_latency_logging=log_requests, grace_period=grace_period,
-                         max_asyncio_workers=threads or min(32, (os.cpu_count() or 1) + 4))
+        super().__init__(
+            http_port=http_port,
+            grpc_port=grpc_port or 0,
+            registered_models=repository,
+            enable_grpc=grpc_port is not None,
+            enable_latency_logging=log_requests,
+            grace_period=grace_period,
+            max_asyncio_workers=threads or min(32, (os.cpu_count() or 1) + 4),
+        )
         _quiet(log_requests)
         self.engine, self.host = engine, host
         self.dataplane = StampDataPlane(model_registry=repository)
         self.model_repository_extension = RepositoryExtension(repository)
         self._socket = _bind(host, http_port)
         self.http_port = self._socket.getsockname()[1]
-        self.rest = StampRESTServer(self.dataplane, self.model_repository_extension, host, self.http_port,
-                                    max_body_bytes, grace_period, log_requests)
-        self.grpc = None if grpc_port is None else GRPCEndpoint(
-            self.dataplane, self.model_repository_extension, host, grpc_port, max_body_bytes, self.max_threads, grace_period)
+        self.rest = StampRESTServer(
+            self.dataplane,
+            self.model_repository_extension,
+            host,
+            self.http_port,
+            max_body_bytes,
+            grace_period,
+            log_requests,
+        )
+        self.grpc = (
+            None
+            if grpc_port is None
+            else GRPCEndpoint(
+                self.dataplane,
+                self.model_repository_extension,
+                host,
+                grpc_port,
+                max_body_bytes,
+                self.max_threads,
+                grace_period,
+            )
+        )
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._started = threading.Event()
@@ -111,8 +143,9 @@ class StampServer(ModelServer):
     # -- lifecycle -------------------------------------------------------------------------------
     async def _serve_all(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._loop.set_default_executor(ThreadPoolExecutor(max_workers=self.max_asyncio_workers,
-                                                           thread_name_prefix="stamp-serve"))
+        self._loop.set_default_executor(
+            ThreadPoolExecutor(max_workers=self.max_asyncio_workers, thread_name_prefix="stamp-serve")
+        )
         if self.grpc is not None:
             await self.grpc.start()
         rest = asyncio.create_task(self.rest.serve([self._socket]))

@@ -76,6 +76,7 @@ def sample_seed(seed: int, split: str, index: int) -> int:
 
 # -- shard (de)serialisation ---------------------------------------------------
 
+
 def _scene_tensors(i: int, s: Scene) -> dict[str, np.ndarray]:
     t = {
         f"{i}.vehicles": s.vehicles,
@@ -173,7 +174,9 @@ def _shards_to_make(
     return todo
 
 
-def _write_shard(split_dir: Path, sh: int, idx: list[int], scenes: list[Scene], cfg: WorldConfig, seed: int, split: str) -> None:
+def _write_shard(
+    split_dir: Path, sh: int, idx: list[int], scenes: list[Scene], cfg: WorldConfig, seed: int, split: str
+) -> None:
     tensors: dict[str, np.ndarray] = {}
     for local, s in enumerate(scenes):
         tensors.update(_scene_tensors(local, s))
@@ -182,7 +185,10 @@ def _write_shard(split_dir: Path, sh: int, idx: list[int], scenes: list[Scene], 
         "digest": cfg.digest(),
         "seed": seed,
         "split": split,
-        "samples": [{"scene_id": s.scene_id, "timestamp": s.timestamp, "agent_ids": [a.agent_id for a in s.agents]} for s in scenes],
+        "samples": [
+            {"scene_id": s.scene_id, "timestamp": s.timestamp, "agent_ids": [a.agent_id for a in s.agents]}
+            for s in scenes
+        ],
     }
     _atomic_save(tensors, {"stamp": json.dumps(meta)}, _shard_path(split_dir, sh))
 
@@ -231,7 +237,14 @@ def _write_index(split_dir: Path, split: str, num_samples: int, shard_size: int,
     for sh in range((num_samples + shard_size - 1) // shard_size):
         path = _shard_path(split_dir, sh)
         shards.append({"file": path.name, "count": len(_shard_meta(path)["indices"]), "sha256": sha256_file(path)})
-    index = {"format": FORMAT_VERSION, "split": split, "num_samples": num_samples, "digest": cfg.digest(), "seed": seed, "shards": shards}
+    index = {
+        "format": FORMAT_VERSION,
+        "split": split,
+        "num_samples": num_samples,
+        "digest": cfg.digest(),
+        "seed": seed,
+        "shards": shards,
+    }
     write_text(split_dir / "index.json", json.dumps(index, indent=2))
 
 
@@ -267,6 +280,7 @@ def generate_split(
 
 
 # -- reading -----------------------------------------------------------------
+
 
 class SceneShards(Sequence[Scene]):
     """Random access to the scenes of one generated split (numpy, no torch)."""
@@ -322,7 +336,14 @@ class SceneShards(Sequence[Scene]):
             )
             for a, agent_id in enumerate(meta["agent_ids"])
         ]
-        return Scene(meta["scene_id"], meta["timestamp"], RoadMap(g("roads"), g("lanes"), g("buildings")), g("vehicles"), g("vehicle_ids"), agents)
+        return Scene(
+            meta["scene_id"],
+            meta["timestamp"],
+            RoadMap(g("roads"), g("lanes"), g("buildings")),
+            g("vehicles"),
+            g("vehicle_ids"),
+            agents,
+        )
 
     def __iter__(self) -> Iterator[Scene]:
         for i in range(len(self)):
@@ -330,6 +351,7 @@ class SceneShards(Sequence[Scene]):
 
 
 # -- the embedded world's scenes ----------------------------------------------
+
 
 def _held(data: Path, split: str) -> int:
     """How many scenes ``split`` of the dataset in ``data`` holds (0 when it does not exist yet)."""
@@ -366,7 +388,9 @@ def first_scenes(
         raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
     if n is None:
         if _held(data, split) == 0 and generate:
-            generate_split(data, split, SPLIT_SIZES[split], WorldConfig(), seed=seed, workers=workers, progress=progress)
+            generate_split(
+                data, split, SPLIT_SIZES[split], WorldConfig(), seed=seed, workers=workers, progress=progress
+            )
         return SceneShards(data, split)
     if n < 0:
         raise ValueError(f"the first {n} scenes of {split!r}: n must be >= 0")

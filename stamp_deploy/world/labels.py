@@ -13,7 +13,15 @@ from ..spec import FeatureSpec
 from .raycast import near_lane, on_road
 from .sample import Scene
 
-__all__ = ["STATIC_CLASSES", "DYNAMIC_CLASSES", "cell_centres_world", "bev_static", "bev_dynamic", "boxes_in_extent", "visible_boxes"]
+__all__ = [
+    "STATIC_CLASSES",
+    "DYNAMIC_CLASSES",
+    "cell_centres_world",
+    "bev_static",
+    "bev_dynamic",
+    "boxes_in_extent",
+    "visible_boxes",
+]
 
 STATIC_CLASSES = ("background", "road", "lane")
 DYNAMIC_CLASSES = ("background", "vehicle")

@@ -41,7 +41,9 @@ class LidarConfig:
         el = np.radians(np.linspace(self.elevation_min_deg, self.elevation_max_deg, self.beams))
         az = np.linspace(-np.pi, np.pi, self.azimuth_steps, endpoint=False)
         el_g, az_g = np.meshgrid(el, az, indexing="ij")
-        return np.stack([np.cos(el_g) * np.cos(az_g), np.cos(el_g) * np.sin(az_g), np.sin(el_g)], axis=-1).reshape(-1, 3)
+        return np.stack([np.cos(el_g) * np.cos(az_g), np.cos(el_g) * np.sin(az_g), np.sin(el_g)], axis=-1).reshape(
+            -1, 3
+        )
 
 
 def ego_body(box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

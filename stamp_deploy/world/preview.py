@@ -45,7 +45,7 @@ def _draw_map(ax, scene: Scene) -> None:
         ax.add_patch(MplPolygon(_corners(cx, cy, length, width, yaw), closed=True, fc="#4a4a50", ec="none", zorder=1))
     for x0, y0, x1, y1 in scene.road_map.lanes:
         ax.plot([x0, x1], [y0, y1], color="#f2f2e6", lw=0.8, zorder=2)
-    for x, y, _z, l, w, h, yaw in scene.road_map.buildings:
+    for x, y, _z, l, w, _h, yaw in scene.road_map.buildings:
         ax.add_patch(MplPolygon(_corners(x, y, l, w, yaw), closed=True, fc="#a08b76", ec="#5a4a3a", lw=0.6, zorder=3))
 
 
@@ -62,8 +62,16 @@ def _draw_lidar_and_vehicles(ax, scene: Scene) -> None:
         x, y, _z, l, w, _h, yaw = box
         is_agent = int(vid) in agent_ids
         colour = AGENT_COLOURS[agent_ids[int(vid)] % 5] if is_agent else "#ffd21f"
-        ax.add_patch(MplPolygon(_corners(x, y, l, w, yaw), closed=True, fc=colour if is_agent else "none",
-                                ec="k" if is_agent else colour, lw=1.2, zorder=5))
+        ax.add_patch(
+            MplPolygon(
+                _corners(x, y, l, w, yaw),
+                closed=True,
+                fc=colour if is_agent else "none",
+                ec="k" if is_agent else colour,
+                lw=1.2,
+                zorder=5,
+            )
+        )
         ax.plot([x, x + 0.5 * l * np.cos(yaw)], [y, y + 0.5 * l * np.sin(yaw)], color="k", lw=0.8, zorder=6)
 
 
@@ -71,12 +79,24 @@ def _draw_agent_ranges(ax, scene: Scene, spec: FeatureSpec) -> None:
     """Each agent's BEV range (dashed) and its name."""
     for k, a in enumerate(scene.agents):
         x, y, yaw = a.lidar_pose[0], a.lidar_pose[1], np.radians(a.lidar_pose[4])
-        ext = _corners(x + (spec.x_min + spec.x_max) / 2 * np.cos(yaw) - (spec.y_min + spec.y_max) / 2 * np.sin(yaw),
-                       y + (spec.x_min + spec.x_max) / 2 * np.sin(yaw) + (spec.y_min + spec.y_max) / 2 * np.cos(yaw),
-                       spec.x_max - spec.x_min, spec.y_max - spec.y_min, yaw)
+        ext = _corners(
+            x + (spec.x_min + spec.x_max) / 2 * np.cos(yaw) - (spec.y_min + spec.y_max) / 2 * np.sin(yaw),
+            y + (spec.x_min + spec.x_max) / 2 * np.sin(yaw) + (spec.y_min + spec.y_max) / 2 * np.cos(yaw),
+            spec.x_max - spec.x_min,
+            spec.y_max - spec.y_min,
+            yaw,
+        )
         ax.add_patch(MplPolygon(ext, closed=True, fc="none", ec=AGENT_COLOURS[k % 5], ls="--", lw=1.0, zorder=6))
-        ax.annotate(f"CAV {a.agent_id}" + (" (ego)" if k == 0 else ""), (x, y), xytext=(4, 4), textcoords="offset points",
-                    color="white", fontsize=8, weight="bold", zorder=7)
+        ax.annotate(
+            f"CAV {a.agent_id}" + (" (ego)" if k == 0 else ""),
+            (x, y),
+            xytext=(4, 4),
+            textcoords="offset points",
+            color="white",
+            fontsize=8,
+            weight="bold",
+            zorder=7,
+        )
 
 
 def _draw_bev(ax, scene: Scene, spec: FeatureSpec) -> None:
@@ -90,8 +110,11 @@ def _draw_bev(ax, scene: Scene, spec: FeatureSpec) -> None:
     ax.set_xlim(ego_xy[0] - span, ego_xy[0] + span)
     ax.set_ylim(ego_xy[1] - span, ego_xy[1] + span)
     ax.set_aspect("equal")
-    ax.set_title(f"scene {scene.scene_id}: {scene.num_agents} CAVs, {len(scene.vehicles)} vehicles, "
-                 f"{len(scene.road_map.buildings)} buildings/walls (world frame, m)", fontsize=10)
+    ax.set_title(
+        f"scene {scene.scene_id}: {scene.num_agents} CAVs, {len(scene.vehicles)} vehicles, "
+        f"{len(scene.road_map.buildings)} buildings/walls (world frame, m)",
+        fontsize=10,
+    )
 
 
 def _draw_ego_labels(axl, scene: Scene, spec: FeatureSpec) -> None:

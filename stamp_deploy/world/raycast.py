@@ -37,8 +37,17 @@ def _hit_ground(origin: np.ndarray, d: np.ndarray, t_best: np.ndarray, hit: np.n
     normal[g] = (0.0, 0.0, 1.0)
 
 
-def _entry_normals(ok: np.ndarray, t_near: np.ndarray, nx: np.ndarray, ny: np.ndarray, lx: np.ndarray, ly: np.ndarray,
-                   dz: np.ndarray, c: float, s: float) -> np.ndarray:
+def _entry_normals(
+    ok: np.ndarray,
+    t_near: np.ndarray,
+    nx: np.ndarray,
+    ny: np.ndarray,
+    lx: np.ndarray,
+    ly: np.ndarray,
+    dz: np.ndarray,
+    c: float,
+    s: float,
+) -> np.ndarray:
     """World-frame normals of the faces the rays ``ok`` enter a box by: the axis whose slab was entered last."""
     tn = t_near[ok]
     on_x = nx[ok] == tn
@@ -50,8 +59,17 @@ def _entry_normals(ok: np.ndarray, t_near: np.ndarray, nx: np.ndarray, ny: np.nd
     return np.stack([c * nl_x - s * nl_y, s * nl_x + c * nl_y, nl_z], axis=1)
 
 
-def _hit_box(k: int, b: np.ndarray, origin: np.ndarray, safe: np.ndarray, inv_z: np.ndarray, max_range: float,
-             t_best: np.ndarray, hit: np.ndarray, normal: np.ndarray) -> None:
+def _hit_box(
+    k: int,
+    b: np.ndarray,
+    origin: np.ndarray,
+    safe: np.ndarray,
+    inv_z: np.ndarray,
+    max_range: float,
+    t_best: np.ndarray,
+    hit: np.ndarray,
+    normal: np.ndarray,
+) -> None:
     """Record the rays' hits of box ``k`` (slab test in its yaw frame) where they are nearer than ``t_best``;
     a box whose bounding sphere lies beyond ``max_range`` is skipped."""
     dx, dy, dz = safe[:, 0], safe[:, 1], safe[:, 2]

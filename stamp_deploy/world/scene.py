@@ -12,7 +12,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SceneConfig", "Road", "StaticWorld", "build_static_world", "place_vehicles", "choose_agents", "VEHICLE_CLASSES"]
+__all__ = [
+    "SceneConfig",
+    "Road",
+    "StaticWorld",
+    "build_static_world",
+    "place_vehicles",
+    "choose_agents",
+    "VEHICLE_CLASSES",
+]
 
 LANE_WIDTH = 3.5
 PARKING_OFFSET = 1.3  # centre of the parking strip beyond the road edge (m)
@@ -46,7 +54,9 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         if not (1 <= self.min_agents <= self.max_agents):
-            raise ValueError(f"SceneConfig: need 1 <= min_agents <= max_agents, got {self.min_agents}, {self.max_agents}")
+            raise ValueError(
+                f"SceneConfig: need 1 <= min_agents <= max_agents, got {self.min_agents}, {self.max_agents}"
+            )
         if not (self.max_agents <= self.min_vehicles <= self.max_vehicles):
             raise ValueError("SceneConfig: need max_agents <= min_vehicles <= max_vehicles")
         if self.agent_max_gap > self.comm_range:
@@ -252,7 +262,9 @@ def build_static_world(rng: np.random.Generator, cfg: SceneConfig) -> StaticWorl
     if len(b):
         b[:, :2] = _rotate_xy(b[:, :2], theta)
         b[:, 6] = theta
-    return StaticWorld(np.asarray(road_rows, dtype=np.float64).reshape(-1, 5), lanes, b, lane_paths, parking_paths, roads, theta)
+    return StaticWorld(
+        np.asarray(road_rows, dtype=np.float64).reshape(-1, 5), lanes, b, lane_paths, parking_paths, roads, theta
+    )
 
 
 def _vehicle_size(rng: np.random.Generator) -> tuple[float, float, float]:

@@ -75,6 +75,8 @@ def simulate_scene(seed: int, cfg: WorldConfig | None = None, timestamp: int = 0
         pose = lidar_pose_of(vehicles[a], cfg.lidar)
         to_world = x_to_world(pose)
         points, hits = scan(cfg.lidar, to_world, vehicles, a, static.buildings, static.roads, static.lanes, rng)
-        images = render(cfg.camera, to_world, vehicles, vehicle_ids, a, static.buildings, static.roads, static.lanes, rng)
+        images = render(
+            cfg.camera, to_world, vehicles, vehicle_ids, a, static.buildings, static.roads, static.lanes, rng
+        )
         frames.append(AgentFrame(int(vehicle_ids[a]), pose, points, images, k, ext, hits))
     return Scene(int(seed), int(timestamp), road_map, vehicles, vehicle_ids, frames)

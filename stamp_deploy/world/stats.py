@@ -19,7 +19,9 @@ from .sample import Scene
 __all__ = ["coverage"]
 
 
-def coverage(scenes: Iterable[Scene], spec: FeatureSpec, min_points: int = 1, progress: Callable[[int], None] | None = None) -> dict:
+def coverage(
+    scenes: Iterable[Scene], spec: FeatureSpec, min_points: int = 1, progress: Callable[[int], None] | None = None
+) -> dict:
     total = own = union = 0
     frames = agents = 0
     points = []

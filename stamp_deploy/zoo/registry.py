@@ -23,12 +23,38 @@ from pydantic import BaseModel, ConfigDict, PrivateAttr, ValidationError, model_
 from ..atomic import sha256_file
 from ..spec import FeatureSpec, validation_message
 
-__all__ = ["ZooError", "ModelCard", "zoo_dir", "list_cards", "setting_agents", "load_card", "load_model", "sha256_file", "CARD_SCHEMA_VERSION"]
+__all__ = [
+    "ZooError",
+    "ModelCard",
+    "zoo_dir",
+    "list_cards",
+    "setting_agents",
+    "load_card",
+    "load_model",
+    "sha256_file",
+    "CARD_SCHEMA_VERSION",
+]
 
 CARD_SCHEMA_VERSION = 1
 KINDS = ("protocol", "agent")
-CARD_FIELDS = ("schema_version", "name", "kind", "modality", "task", "description", "architecture", "feature_spec",
-               "weights", "sha256", "file_size", "num_params", "recipe", "training", "metrics", "reproduce")
+CARD_FIELDS = (
+    "schema_version",
+    "name",
+    "kind",
+    "modality",
+    "task",
+    "description",
+    "architecture",
+    "feature_spec",
+    "weights",
+    "sha256",
+    "file_size",
+    "num_params",
+    "recipe",
+    "training",
+    "metrics",
+    "reproduce",
+)
 
 
 class ZooError(ValueError):
@@ -48,10 +74,16 @@ def zoo_dir() -> Path:
 class ModelCard(BaseModel):
     """A zoo card (``zoo/NAME.json``)."""
 
-    model_config = ConfigDict(extra="ignore", json_schema_extra={  # what _present checks beyond the field types
-        "if": {"properties": {"kind": {"const": "protocol"}}},
-        "then": {"required": ["protocol"], "properties": {"protocol": {"type": "object", "required": ["id", "version"]}}},
-    })
+    model_config = ConfigDict(
+        extra="ignore",
+        json_schema_extra={  # what _present checks beyond the field types
+            "if": {"properties": {"kind": {"const": "protocol"}}},
+            "then": {
+                "required": ["protocol"],
+                "properties": {"protocol": {"type": "object", "required": ["id", "version"]}},
+            },
+        },
+    )
 
     schema_version: Literal[1]
     name: str

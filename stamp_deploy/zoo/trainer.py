@@ -12,13 +12,13 @@ from typing import Callable
 
 import torch
 
-from ..version import __version__
+from ..atomic import sha256_file, write_json
 from ..models.runner import evaluate_model
 from ..models.train import TrainRecipe, save_weights, train_model
+from ..version import __version__
 from ..world.dataset import SceneShards
 from .build import build_model, spec_of
 from .definitions import DEFINITIONS
-from ..atomic import sha256_file, write_json
 from .registry import CARD_SCHEMA_VERSION, ModelCard, ZooError
 
 __all__ = ["ZOO_RECIPE", "NOISE_LEVELS", "architecture_of", "train_entry", "measure"]
@@ -41,15 +41,23 @@ def measure(model, scenes, progress: Callable[[int], None] | None = None, seed: 
     out = {"main_metric": model.main_metric, "noncollab": {}, "collab": {}}
     out["noncollab"]["sigma=0.0"] = evaluate_model(model, scenes, collaborate=False, progress=progress)
     for sigma in NOISE_LEVELS:
-        out["collab"][f"sigma={sigma}"] = evaluate_model(model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=progress)
+        out["collab"][f"sigma={sigma}"] = evaluate_model(
+            model, scenes, collaborate=True, sigma=sigma, seed=seed, progress=progress
+        )
     return out
 
 
 def _data_identity(dataset: Path, n_train: int, n_test: int) -> dict:
     """The world and samples an entry is trained and measured on, as its card records them."""
     world = json.loads((Path(dataset) / "world.json").read_text())
-    return {"world_digest": world["digest"], "dataset_seed": world["seed"], "train_split": "train", "train_samples": n_train,
-            "test_split": "test", "test_samples": n_test}
+    return {
+        "world_digest": world["digest"],
+        "dataset_seed": world["seed"],
+        "train_split": "train",
+        "train_samples": n_train,
+        "test_split": "test",
+        "test_samples": n_test,
+    }
 
 
 def _publish_weights(model, zoo_out: Path, name: str) -> tuple[Path, str]:
@@ -62,8 +70,18 @@ def _publish_weights(model, zoo_out: Path, name: str) -> tuple[Path, str]:
     return weights, digest
 
 
-def _entry_card(name: str, arch: dict, model, weights: Path, digest: str, recipe: TrainRecipe, data: dict, state: dict,
-                metrics: dict, reproduce: str | None) -> ModelCard:
+def _entry_card(
+    name: str,
+    arch: dict,
+    model,
+    weights: Path,
+    digest: str,
+    recipe: TrainRecipe,
+    data: dict,
+    state: dict,
+    metrics: dict,
+    reproduce: str | None,
+) -> ModelCard:
     """The card of a trained entry: its definition, weights, recipe, training record and measured metrics."""
     definition = DEFINITIONS[name]
     return ModelCard(
@@ -79,8 +97,14 @@ def _entry_card(name: str, arch: dict, model, weights: Path, digest: str, recipe
         file_size=weights.stat().st_size,
         num_params=sum(p.numel() for p in model.parameters()),
         recipe={**recipe.to_dict(), "data": data, "homogeneous_collaboration": True},
-        training={"wall_s": round(state["wall_s"], 1), "epochs": state["epoch"], "history": state["history"],
-                  "machine": f"{platform.machine()} {os.cpu_count()} cpu", "torch": torch.__version__, "stamp": __version__},
+        training={
+            "wall_s": round(state["wall_s"], 1),
+            "epochs": state["epoch"],
+            "history": state["history"],
+            "machine": f"{platform.machine()} {os.cpu_count()} cpu",
+            "torch": torch.__version__,
+            "stamp": __version__,
+        },
         metrics={"split": "test", **metrics},
         reproduce=reproduce or f"stamp zoo train {name}",
         protocol={**definition["protocol"], "weights_sha256": digest} if definition["kind"] == "protocol" else None,

@@ -45,7 +45,9 @@ _NAME = "LiftSplatEncoder"
 _MEAN, _STD = 0.5, 0.25
 
 
-def pixels_to_agent(uv: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
+def pixels_to_agent(
+    uv: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor
+) -> torch.Tensor:
     """Back-project pixels at given depths to the agent (LiDAR) frame.
 
     Args:
@@ -120,7 +122,9 @@ class LiftSplatEncoder(BevEncoder):
         c = check_widths(image_channels, 3, "image_channels", _NAME)
         widths = check_widths(bev_channels, 2, "bev_channels", _NAME)
         step = (d1 - d0) / depth_bins
-        self.register_buffer("depths", d0 + step * (torch.arange(depth_bins, dtype=torch.float32) + 0.5), persistent=False)
+        self.register_buffer(
+            "depths", d0 + step * (torch.arange(depth_bins, dtype=torch.float32) + 0.5), persistent=False
+        )
 
         third = _down(c[1], c[2]) if image_stride == 8 else _conv(c[1], c[2])
         self.image_net = nn.Sequential(_down(3, c[0]), _down(c[0], c[1]), third, _conv(c[2], c[2]))
@@ -186,8 +190,13 @@ class LiftSplatEncoder(BevEncoder):
         agent = torch.arange(a, device=points.device).view(a, *([1] * (points.ndim - 2))).expand(points.shape[:-1])
         s = self.spec
         flat, keep, _ = grid_cells(
-            agent.reshape(-1), points.reshape(-1, 3), a, (s.x_min, s.y_min), s.metres_per_cell,
-            (s.height, s.width), self.z_range,
+            agent.reshape(-1),
+            points.reshape(-1, 3),
+            a,
+            (s.x_min, s.y_min),
+            s.metres_per_cell,
+            (s.height, s.width),
+            self.z_range,
         )
         return flat, keep
 

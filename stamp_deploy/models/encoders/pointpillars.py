@@ -139,7 +139,9 @@ class PointPillarsEncoder(BevEncoder):
         canvas = point_feat.new_zeros(n, c, hp * wp)
         agent = torch.div(pillars, hp * wp, rounding_mode="floor")
         channel = torch.arange(c, device=canvas.device)
-        canvas = canvas.index_put((agent.unsqueeze(1), channel.unsqueeze(0), (pillars % (hp * wp)).unsqueeze(1)), pooled)
+        canvas = canvas.index_put(
+            (agent.unsqueeze(1), channel.unsqueeze(0), (pillars % (hp * wp)).unsqueeze(1)), pooled
+        )
         return canvas.view(n, c, hp, wp)
 
     def forward(self, batch: Any) -> torch.Tensor:

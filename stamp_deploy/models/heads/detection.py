@@ -36,8 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...metrics import DetectionAccumulator
 from ...geometry.boxes import rotated_nms
+from ...metrics import DetectionAccumulator
 from ...spec import FeatureSpec
 from ...world.labels import visible_boxes
 from ..layers import conv_bn_relu
@@ -123,7 +123,9 @@ class DetectionHead(nn.Module):
 
         self.shared = conv_bn_relu(spec.channels, hidden, stride=self.stride)
         self.heat_branch = nn.Sequential(conv_bn_relu(hidden, branch_channels), nn.Conv2d(branch_channels, 1, 1))
-        self.reg_branch = nn.Sequential(conv_bn_relu(hidden, branch_channels), nn.Conv2d(branch_channels, len(REG_CHANNELS), 1))
+        self.reg_branch = nn.Sequential(
+            conv_bn_relu(hidden, branch_channels), nn.Conv2d(branch_channels, len(REG_CHANNELS), 1)
+        )
         nn.init.constant_(self.heat_branch[-1].bias, -math.log((1 - 0.1) / 0.1))  # prior 0.1
         nn.init.normal_(self.reg_branch[-1].weight, std=1e-3)
         nn.init.zeros_(self.reg_branch[-1].bias)
@@ -236,7 +238,11 @@ class DetectionHead(nn.Module):
         per = F.smooth_l1_loss(reg, t_reg, reduction="none", beta=self.smooth_l1_beta).sum(dim=1, keepdim=True)
         reg_loss = (per * t_w).sum() / t_w.sum().clamp(min=1.0)
         total = heat_loss + self.reg_weight * reg_loss
-        return total, {"loss": float(total.detach()), "heatmap": float(heat_loss.detach()), "reg": float(reg_loss.detach())}
+        return total, {
+            "loss": float(total.detach()),
+            "heatmap": float(heat_loss.detach()),
+            "reg": float(reg_loss.detach()),
+        }
 
     # ------------------------------------------------------------------ predict
     @torch.no_grad()
@@ -283,7 +289,9 @@ class DetectionHead(nn.Module):
             acc.add(boxes, scores, self.gt_boxes(scene, ego, ag))
 
 
-def centre_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+def centre_focal_loss(
+    logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0
+) -> torch.Tensor:
     """CenterNet's penalty-reduced focal loss, normalised by the number of centres (>= 1).
 
     ``target`` is the Gaussian heatmap (1 at centres); negatives near a centre

@@ -91,7 +91,9 @@ class BevSegmentationHead(nn.Module):
         if class_weights is not None:
             cw = torch.as_tensor(class_weights, dtype=torch.float32)
             if cw.shape != (self.num_classes,) or bool((cw < 0).any()):
-                raise ValueError(f"class_weights must be {self.num_classes} non-negative numbers, got {class_weights!r}")
+                raise ValueError(
+                    f"class_weights must be {self.num_classes} non-negative numbers, got {class_weights!r}"
+                )
             self.register_buffer("class_weights", cw, persistent=False)
         else:
             self.class_weights = None
@@ -104,7 +106,9 @@ class BevSegmentationHead(nn.Module):
         elif hl % spec.height == 0 and wl % spec.width == 0 and hl // spec.height == wl // spec.width:
             k = hl // spec.height  # learned upsampling by an integer factor
             self.upsample = nn.Sequential(
-                nn.ConvTranspose2d(hidden, hidden, k, stride=k, bias=False), nn.BatchNorm2d(hidden), nn.ReLU(inplace=True)
+                nn.ConvTranspose2d(hidden, hidden, k, stride=k, bias=False),
+                nn.BatchNorm2d(hidden),
+                nn.ReLU(inplace=True),
             )
         else:
             self.upsample = nn.Upsample(size=(hl, wl), mode="bilinear", align_corners=False)

@@ -65,31 +65,51 @@ class Credential:
         """``(reason, text)`` when the credential is not valid at ``now`` (seconds since the epoch), else None."""
         t = now * 1000.0
         if t < self.not_before_ms:
-            return "not-yet-valid", (f"credential {self.id[:16]} of {self.member!r} is valid from "
-                                     f"{_iso(self.not_before_ms)}, after now ({_iso(t)})")
+            return "not-yet-valid", (
+                f"credential {self.id[:16]} of {self.member!r} is valid from "
+                f"{_iso(self.not_before_ms)}, after now ({_iso(t)})"
+            )
         if t > self.not_after_ms:
-            return "expired", f"credential {self.id[:16]} of {self.member!r} expired at {_iso(self.not_after_ms)} (now {_iso(t)})"
+            return (
+                "expired",
+                f"credential {self.id[:16]} of {self.member!r} expired at {_iso(self.not_after_ms)} (now {_iso(t)})",
+            )
         return None
 
 
-def issue_credential(authority_private_key: Any, member_public_key: Any, member: str, group: str, protocol_id: str,
-                     protocol_version: str, not_before: float, not_after: float, *, model: str) -> bytes:
+def issue_credential(
+    authority_private_key: Any,
+    member_public_key: Any,
+    member: str,
+    group: str,
+    protocol_id: str,
+    protocol_version: str,
+    not_before: float,
+    not_after: float,
+    *,
+    model: str,
+) -> bytes:
     """A credential (bytes, in the format of docs/formats/wire-message.md) for ``member``'s key, signed by the group's authority.
 
     The keys are key objects, PEM bytes or PEM file paths; ``not_before`` and
     ``not_after`` are seconds since the Unix epoch (stored as milliseconds); ``model`` is the model the member
     runs (its pack's agent ref)."""
     authority = load_private_key(authority_private_key)
-    point = load_public_key(member_public_key).public_bytes(serialization.Encoding.X962,
-                                                            serialization.PublicFormat.CompressedPoint)
+    point = load_public_key(member_public_key).public_bytes(
+        serialization.Encoding.X962, serialization.PublicFormat.CompressedPoint
+    )
     parts = [CREDENTIAL_MAGIC, bytes([CREDENTIAL_VERSION])]
     for name, value in zip(_STRINGS, (member, group, protocol_id, protocol_version, model)):
         parts.append(_string_field(name, value))
     start, end = _ms("not_before", not_before), _ms("not_after", not_after)
     if end <= start:
         raise TrustError(f"not_after ({_iso(end)}) must be after not_before ({_iso(start)})")
-    parts += [point, start.to_bytes(_TIME, "little", signed=True), end.to_bytes(_TIME, "little", signed=True),
-              authority_key_id(authority.public_key())]
+    parts += [
+        point,
+        start.to_bytes(_TIME, "little", signed=True),
+        end.to_bytes(_TIME, "little", signed=True),
+        authority_key_id(authority.public_key()),
+    ]
     body = b"".join(parts)
     return body + _sign(authority, body)
 
@@ -129,8 +149,10 @@ def read_credential(data: Any) -> Credential:
     if raw[:4] != CREDENTIAL_MAGIC:
         _bad(f"credential must start with {CREDENTIAL_MAGIC!r}, got {show(raw[:4])}")
     if raw[4] != CREDENTIAL_VERSION:
-        _bad(f"unknown credential version {raw[4]} (this reader knows {CREDENTIAL_VERSION}"
-             f"{'; a version-1 credential names no model: issue it again' if raw[4] == 1 else ''})")
+        _bad(
+            f"unknown credential version {raw[4]} (this reader knows {CREDENTIAL_VERSION}"
+            f"{'; a version-1 credential names no model: issue it again' if raw[4] == 1 else ''})"
+        )
     pos, strings = 5, []
     for name in _STRINGS:
         n = raw[pos]
@@ -148,8 +170,10 @@ def read_credential(data: Any) -> Credential:
     rest = len(raw) - pos
     want = POINT_BYTES + 2 * _TIME + KEY_ID_BYTES + SIGNATURE_BYTES
     if rest != want:
-        _bad(f"credential has {rest} bytes after its strings, expected exactly {want} "
-             f"(key, validity, authority key id, signature)")
+        _bad(
+            f"credential has {rest} bytes after its strings, expected exactly {want} "
+            f"(key, validity, authority key id, signature)"
+        )
     point = raw[pos : pos + POINT_BYTES]
     if point[0] not in (2, 3):
         _bad(f"credential public key must be a compressed P-256 point (first byte 2 or 3), got {point[0]}")
@@ -162,8 +186,20 @@ def read_credential(data: Any) -> Credential:
     key_id = raw[pos : pos + KEY_ID_BYTES]
     signature = raw[pos + KEY_ID_BYTES :]
     member, group, protocol_id, protocol_version, model = strings
-    return Credential(member, group, protocol_id, protocol_version, model, point, start, end, key_id, signature,
-                      _sha256(raw[:-SIGNATURE_BYTES]).hex(), raw)
+    return Credential(
+        member,
+        group,
+        protocol_id,
+        protocol_version,
+        model,
+        point,
+        start,
+        end,
+        key_id,
+        signature,
+        _sha256(raw[:-SIGNATURE_BYTES]).hex(),
+        raw,
+    )
 
 
 def _bad(text: str):

@@ -44,12 +44,20 @@ class Identity:
             self.credential = read_credential(credential)
         except Refusal as exc:
             raise TrustError(f"credential: {exc}") from None
-        own = self.private_key.public_key().public_bytes(serialization.Encoding.X962, serialization.PublicFormat.CompressedPoint)
+        own = self.private_key.public_key().public_bytes(
+            serialization.Encoding.X962, serialization.PublicFormat.CompressedPoint
+        )
         if own != self.credential.public_key:
-            raise TrustError(f"credential {self.credential.id[:16]} of {self.credential.member!r} is for another key "
-                             "than this private key")
-        self._prefix = ENVELOPE_MAGIC + bytes([ENVELOPE_VERSION]) + len(self.credential.raw).to_bytes(2, "little") \
+            raise TrustError(
+                f"credential {self.credential.id[:16]} of {self.credential.member!r} is for another key "
+                "than this private key"
+            )
+        self._prefix = (
+            ENVELOPE_MAGIC
+            + bytes([ENVELOPE_VERSION])
+            + len(self.credential.raw).to_bytes(2, "little")
             + self.credential.raw
+        )
 
     @classmethod
     def load(cls, private_key_path: str | Path, credential_path: str | Path) -> "Identity":
@@ -98,7 +106,12 @@ def _open_envelope(data: bytes) -> _Envelope:
     n = int.from_bytes(view[5:7], "little")
     end = _ENVELOPE_PREFIX + n
     if end + 8 + SIGNATURE_BYTES > total:
-        raise Refusal("malformed", f"credential length {n} leaves no room for a message and its signature "
-                                   f"in {total} bytes")
-    return _Envelope(bytes(view[_ENVELOPE_PREFIX:end]), view[end : total - SIGNATURE_BYTES],
-                     view[: total - SIGNATURE_BYTES], bytes(view[total - SIGNATURE_BYTES :]))
+        raise Refusal(
+            "malformed", f"credential length {n} leaves no room for a message and its signature in {total} bytes"
+        )
+    return _Envelope(
+        bytes(view[_ENVELOPE_PREFIX:end]),
+        view[end : total - SIGNATURE_BYTES],
+        view[: total - SIGNATURE_BYTES],
+        bytes(view[total - SIGNATURE_BYTES :]),
+    )

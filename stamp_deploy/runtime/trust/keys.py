@@ -34,8 +34,10 @@ def load_public_key(source: Any) -> ec.EllipticCurvePublicKey:
         except (ValueError, TypeError, UnsupportedAlgorithm) as exc:
             raise TrustError(f"{where}: not a PEM public key ({_first_line(exc)})") from None
     if not isinstance(key, ec.EllipticCurvePublicKey) or not isinstance(key.curve, ec.SECP256R1):
-        raise TrustError(f"{_where(source, 'public key')}: not a P-256 (secp256r1) key; make one with "
-                         "`stamp group authority` or `stamp keys generate`")
+        raise TrustError(
+            f"{_where(source, 'public key')}: not a P-256 (secp256r1) key; make one with "
+            "`stamp group authority` or `stamp keys generate`"
+        )
     return key
 
 
@@ -50,8 +52,10 @@ def load_private_key(source: Any) -> ec.EllipticCurvePrivateKey:
         except (ValueError, TypeError, UnsupportedAlgorithm) as exc:
             raise TrustError(f"{where}: not an unencrypted PEM private key ({_first_line(exc)})") from None
     if not isinstance(key, ec.EllipticCurvePrivateKey) or not isinstance(key.curve, ec.SECP256R1):
-        raise TrustError(f"{_where(source, 'private key')}: not a P-256 (secp256r1) key; make one with "
-                         "`stamp group authority` or `stamp keys generate`")
+        raise TrustError(
+            f"{_where(source, 'private key')}: not a P-256 (secp256r1) key; make one with "
+            "`stamp group authority` or `stamp keys generate`"
+        )
     return key
 
 

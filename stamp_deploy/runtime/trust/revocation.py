@@ -49,22 +49,33 @@ class RevocationList:
     revoked: frozenset[str]
 
     def body(self) -> dict:
-        return {"format": REVOCATIONS_FORMAT, "version": REVOCATIONS_VERSION, "group": self.group,
-                "authority": self.authority, "sequence": self.sequence, "issued_ms": self.issued_ms,
-                "revoked": sorted(self.revoked)}
+        return {
+            "format": REVOCATIONS_FORMAT,
+            "version": REVOCATIONS_VERSION,
+            "group": self.group,
+            "authority": self.authority,
+            "sequence": self.sequence,
+            "issued_ms": self.issued_ms,
+            "revoked": sorted(self.revoked),
+        }
 
 
 def _canonical(body: dict) -> bytes:
     return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
 
 
-def sign_revocations(authority_private_key: Any, group: str, sequence: int, revoked: Iterable[str],
-                     issued: float) -> str:
+def sign_revocations(
+    authority_private_key: Any, group: str, sequence: int, revoked: Iterable[str], issued: float
+) -> str:
     """A revocation list's file text (in the format of docs/formats/wire-message.md), signed by the authority."""
     key = load_private_key(authority_private_key)
-    rl = RevocationList(group, authority_key_id(key.public_key()).hex(), sequence, _ms("issued", issued), frozenset(revoked))
+    rl = RevocationList(
+        group, authority_key_id(key.public_key()).hex(), sequence, _ms("issued", issued), frozenset(revoked)
+    )
     body = _check_body(rl.body(), "revocation list")
-    return json.dumps({"body": body, "signature": _sign(key, _canonical(body)).hex()}, indent=2, ensure_ascii=False) + "\n"
+    return (
+        json.dumps({"body": body, "signature": _sign(key, _canonical(body)).hex()}, indent=2, ensure_ascii=False) + "\n"
+    )
 
 
 def read_revocations(source: Any, authority_public_keys: Sequence[Any]) -> RevocationList:
@@ -94,12 +105,18 @@ def read_revocations(source: Any, authority_public_keys: Sequence[Any]) -> Revoc
         raise TrustError(f"{where}: signature must be {2 * SIGNATURE_BYTES} lowercase hex digits")
     keys = {authority_key_id(k).hex(): k for k in (load_public_key(k) for k in authority_public_keys)}
     if body["authority"] not in keys:
-        raise TrustError(f"{where}: signed by authority {body['authority']} of group {body['group']!r}, not by a "
-                         f"trusted authority of that group ({', '.join(sorted(keys)) or 'none trusted'})")
+        raise TrustError(
+            f"{where}: signed by authority {body['authority']} of group {body['group']!r}, not by a "
+            f"trusted authority of that group ({', '.join(sorted(keys)) or 'none trusted'})"
+        )
     if not _verifies(keys[body["authority"]], bytes.fromhex(sig), _canonical(body)):
-        raise TrustError(f"{where}: the signature does not verify against authority {body['authority']} "
-                         f"(the list was changed, or signed by another key)")
-    return RevocationList(body["group"], body["authority"], body["sequence"], body["issued_ms"], frozenset(body["revoked"]))
+        raise TrustError(
+            f"{where}: the signature does not verify against authority {body['authority']} "
+            f"(the list was changed, or signed by another key)"
+        )
+    return RevocationList(
+        body["group"], body["authority"], body["sequence"], body["issued_ms"], frozenset(body["revoked"])
+    )
 
 
 def _is_hex(text: str) -> bool:
@@ -109,7 +126,9 @@ def _is_hex(text: str) -> bool:
 def _check_body(body: Any, where: str) -> dict:
     if not isinstance(body, dict) or set(body) != set(_BODY_KEYS):
         got = sorted(body) if isinstance(body, dict) else type(body).__name__
-        raise TrustError(f"{where}: body must be an object with exactly the keys {', '.join(_BODY_KEYS)}, got {show(got)}")
+        raise TrustError(
+            f"{where}: body must be an object with exactly the keys {', '.join(_BODY_KEYS)}, got {show(got)}"
+        )
     if body["format"] != REVOCATIONS_FORMAT:
         raise TrustError(f"{where}: format must be {REVOCATIONS_FORMAT!r}, got {show(body['format'])}")
     if type(body["version"]) is not int or body["version"] != REVOCATIONS_VERSION:
@@ -140,7 +159,9 @@ def _utf8(text: str) -> bool:
     return True
 
 
-def revoke(list_path: str | Path, authority_private_key: Any, credential: bytes, now: float) -> tuple[RevocationList, bool]:
+def revoke(
+    list_path: str | Path, authority_private_key: Any, credential: bytes, now: float
+) -> tuple[RevocationList, bool]:
     """Add ``credential`` to the revocation list at ``list_path`` (created when missing), signed by its group's
     authority with the next sequence number and written atomically. Returns the list and whether it changed
     (False: the credential was revoked already, the file is left as it is)."""
@@ -151,13 +172,17 @@ def revoke(list_path: str | Path, authority_private_key: Any, credential: bytes,
         raise TrustError(f"credential: {exc}") from None
     own = authority_key_id(key.public_key())
     if cred.authority_key_id != own:
-        raise TrustError(f"credential {cred.id[:16]} of {cred.member!r} was issued by authority {cred.authority_key_id.hex()}, "
-                         f"not by this key ({own.hex()})")
+        raise TrustError(
+            f"credential {cred.id[:16]} of {cred.member!r} was issued by authority {cred.authority_key_id.hex()}, "
+            f"not by this key ({own.hex()})"
+        )
     path = Path(list_path)
     if path.exists():
         old = read_revocations(path, [key.public_key()])
         if old.group != cred.group:
-            raise TrustError(f"{path}: a revocation list of group {old.group!r}, the credential is of group {cred.group!r}")
+            raise TrustError(
+                f"{path}: a revocation list of group {old.group!r}, the credential is of group {cred.group!r}"
+            )
         if cred.id in old.revoked:
             return old, False
         sequence, revoked = old.sequence + 1, old.revoked | {cred.id}

@@ -79,7 +79,9 @@ class Opened:
             cred = self.credential
             if cred is None:
                 raise Refusal("malformed", f"malformed message: {exc}") from None
-            raise Refusal("malformed", f"malformed message from {cred.member!r}: {exc}", cred.member, cred.group) from None
+            raise Refusal(
+                "malformed", f"malformed message from {cred.member!r}: {exc}", cred.member, cred.group
+            ) from None
 
 
 @dataclass(frozen=True)
@@ -103,10 +105,18 @@ class GroupTrust:
     Thread-safe.
     """
 
-    def __init__(self, window_s: float | None = FRESHNESS_WINDOW_S, skew_s: float = CLOCK_SKEW_S, accept_unsigned: bool = False,
-                 replay_capacity: int = 65536, credential_capacity: int = 4096):
+    def __init__(
+        self,
+        window_s: float | None = FRESHNESS_WINDOW_S,
+        skew_s: float = CLOCK_SKEW_S,
+        accept_unsigned: bool = False,
+        replay_capacity: int = 65536,
+        credential_capacity: int = 4096,
+    ):
         for name, v in (("window_s", window_s), ("skew_s", skew_s)):
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0):
+            if v is not None and (
+                isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0
+            ):
                 raise TrustError(f"{name} must be a finite number >= 0, got {show(v)}")
         for name, v in (("replay_capacity", replay_capacity), ("credential_capacity", credential_capacity)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -149,12 +159,16 @@ class GroupTrust:
             keys = [k for keys in self._authorities.values() for k in keys.values()]
             rl = read_revocations(source, keys)
             if rl.group not in self._authorities or bytes.fromhex(rl.authority) not in self._authorities[rl.group]:
-                raise TrustError(f"revocation list of group {rl.group!r} is signed by authority {rl.authority}, which "
-                                 f"this receiver does not trust for that group (Engine.trust_group)")
+                raise TrustError(
+                    f"revocation list of group {rl.group!r} is signed by authority {rl.authority}, which "
+                    f"this receiver does not trust for that group (Engine.trust_group)"
+                )
             held = self._revocations.get((rl.group, rl.authority))
             if held is not None and (rl.sequence < held.sequence or (rl.sequence == held.sequence and rl != held)):
-                raise TrustError(f"revocation list #{rl.sequence} of group {rl.group!r} is not newer than the one held "
-                                 f"(#{held.sequence}); refusing to roll back")
+                raise TrustError(
+                    f"revocation list #{rl.sequence} of group {rl.group!r} is not newer than the one held "
+                    f"(#{held.sequence}); refusing to roll back"
+                )
             self._revocations[(rl.group, rl.authority)] = rl
             return rl
 
@@ -183,8 +197,11 @@ class GroupTrust:
         data = _input(data, now)
         if not is_signed(data):
             if not self.accept_unsigned:
-                raise Refusal("unsigned", "message is not signed (no signed envelope: a version-1 message, or not a "
-                                          "stamp message); only signed messages are accepted (accept_unsigned=False)")
+                raise Refusal(
+                    "unsigned",
+                    "message is not signed (no signed envelope: a version-1 message, or not a "
+                    "stamp message); only signed messages are accepted (accept_unsigned=False)",
+                )
             return Opened(None, data)
         return self._open_signed(data, now)
 
@@ -195,9 +212,14 @@ class GroupTrust:
         if cred is None:
             return
         if not _verifies(opened.public_key, opened.signature, opened.signed_bytes):
-            raise Refusal("bad-signature", f"the signature of the message from {cred.member!r} does not verify against "
-                                           f"its credential {cred.id[:16]} (the message was changed in transit, or "
-                                           "signed with another key)", cred.member, cred.group)
+            raise Refusal(
+                "bad-signature",
+                f"the signature of the message from {cred.member!r} does not verify against "
+                f"its credential {cred.id[:16]} (the message was changed in transit, or "
+                "signed with another key)",
+                cred.member,
+                cred.group,
+            )
 
     def check_claims(self, msg: Message, credential: Credential | None) -> None:
         """Step 9: the message's group, protocol and sender are its credential's (a no-op for an unsigned
@@ -207,12 +229,22 @@ class GroupTrust:
             return
         for reason, what, got, want in (
             ("wrong-group", "group", msg.group, cred.group),
-            ("wrong-protocol", "protocol", (msg.protocol_id, msg.protocol_version), (cred.protocol_id, cred.protocol_version)),
+            (
+                "wrong-protocol",
+                "protocol",
+                (msg.protocol_id, msg.protocol_version),
+                (cred.protocol_id, cred.protocol_version),
+            ),
             ("sender-mismatch", "sender", msg.sender, cred.member),
         ):
             if got != want:
-                raise Refusal(reason, f"message from {msg.sender!r} claims {what} {_show(got)}, its credential "
-                                      f"{cred.id[:16]} is for {_show(want)}", msg.sender, msg.group)
+                raise Refusal(
+                    reason,
+                    f"message from {msg.sender!r} claims {what} {_show(got)}, its credential "
+                    f"{cred.id[:16]} is for {_show(want)}",
+                    msg.sender,
+                    msg.group,
+                )
 
     def authenticate(self, data: Any, now: float) -> tuple[Credential, memoryview]:
         """Steps 1-7 for a signed message: its sender's credential and the version-1 message bytes it signed
@@ -234,8 +266,13 @@ class GroupTrust:
         with self._lock:
             rl = self._revocations.get((cred.group, cred.authority_key_id.hex()))
         if rl is not None and cred.id in rl.revoked:
-            raise Refusal("revoked", f"credential {cred.id[:16]} of {cred.member!r} is revoked by revocation list "
-                                     f"#{rl.sequence} of group {cred.group!r}", cred.member, cred.group)
+            raise Refusal(
+                "revoked",
+                f"credential {cred.id[:16]} of {cred.member!r} is revoked by revocation list "
+                f"#{rl.sequence} of group {cred.group!r}",
+                cred.member,
+                cred.group,
+            )
         return Opened(cred, env.message, checked.public_key, env.signature, env.signed)
 
     def _credential(self, raw: bytes) -> _Checked:
@@ -248,21 +285,39 @@ class GroupTrust:
         cred = read_credential(raw)
         keys = authorities.get(cred.group)
         if not keys:
-            raise Refusal("non-member", f"credential of {cred.member!r} is for group {cred.group!r}, for which no "
-                                        "authority is trusted here", cred.member, cred.group)
+            raise Refusal(
+                "non-member",
+                f"credential of {cred.member!r} is for group {cred.group!r}, for which no authority is trusted here",
+                cred.member,
+                cred.group,
+            )
         authority = keys.get(cred.authority_key_id)
         if authority is None:
-            raise Refusal("non-member", f"credential of {cred.member!r} for group {cred.group!r} was issued by authority "
-                                        f"{cred.authority_key_id.hex()}, not by the group's "
-                                        f"({', '.join(sorted(k.hex() for k in keys))})", cred.member, cred.group)
+            raise Refusal(
+                "non-member",
+                f"credential of {cred.member!r} for group {cred.group!r} was issued by authority "
+                f"{cred.authority_key_id.hex()}, not by the group's "
+                f"({', '.join(sorted(k.hex() for k in keys))})",
+                cred.member,
+                cred.group,
+            )
         if not _verifies(authority, cred.signature, cred.signed_bytes):
-            raise Refusal("bad-credential", f"credential {cred.id[:16]} of {cred.member!r} does not carry a valid "
-                                            f"signature of authority {cred.authority_key_id.hex()}", cred.member, cred.group)
+            raise Refusal(
+                "bad-credential",
+                f"credential {cred.id[:16]} of {cred.member!r} does not carry a valid "
+                f"signature of authority {cred.authority_key_id.hex()}",
+                cred.member,
+                cred.group,
+            )
         try:
             key = ec.EllipticCurvePublicKey.from_encoded_point(ec.SECP256R1(), cred.public_key)
         except ValueError:
-            raise Refusal("bad-credential", f"credential {cred.id[:16]} of {cred.member!r}: its public key is not a "
-                                            "point of P-256", cred.member, cred.group) from None
+            raise Refusal(
+                "bad-credential",
+                f"credential {cred.id[:16]} of {cred.member!r}: its public key is not a point of P-256",
+                cred.member,
+                cred.group,
+            ) from None
         checked = _Checked(cred, key)
         with self._lock:
             if self._authorities.get(cred.group, {}).get(cred.authority_key_id) is authority:  # still trusted
@@ -271,7 +326,9 @@ class GroupTrust:
                 self._checked[raw] = checked
         return checked
 
-    def fresh(self, msg: Message, credential: Credential | None, now: float, pending: Container[tuple] = ()) -> Verified:
+    def fresh(
+        self, msg: Message, credential: Credential | None, now: float, pending: Container[tuple] = ()
+    ) -> Verified:
         """Steps 10-11: ``msg`` is fresh at ``now`` and neither remembered (:meth:`admit`) nor in ``pending``;
         returns it as :class:`Verified` with ``credential``. Raises :class:`Refusal` ``stale``, ``future`` or
         ``replayed``; a no-op check without freshness (``window_s=None``)."""
@@ -282,16 +339,30 @@ class GroupTrust:
                 horizon = self._horizon
             if ts < lo or ts < horizon:
                 edge = f"the window's lower edge {lo:.3f}" if ts < lo else f"the replay cache's horizon {horizon:.3f}"
-                raise Refusal("stale", f"message from {msg.sender!r} at {ts:.3f} is {now - ts:.3f} s old: older than "
-                                       f"{edge} (window {self.window_s:g} s, skew {self.skew_s:g} s)", msg.sender, msg.group)
+                raise Refusal(
+                    "stale",
+                    f"message from {msg.sender!r} at {ts:.3f} is {now - ts:.3f} s old: older than "
+                    f"{edge} (window {self.window_s:g} s, skew {self.skew_s:g} s)",
+                    msg.sender,
+                    msg.group,
+                )
             if ts > now + self.skew_s:
-                raise Refusal("future", f"message from {msg.sender!r} at {ts:.3f} is {ts - now:.3f} s ahead of this "
-                                        f"receiver's clock (skew allowed {self.skew_s:g} s)", msg.sender, msg.group)
+                raise Refusal(
+                    "future",
+                    f"message from {msg.sender!r} at {ts:.3f} is {ts - now:.3f} s ahead of this "
+                    f"receiver's clock (skew allowed {self.skew_s:g} s)",
+                    msg.sender,
+                    msg.group,
+                )
             with self._lock:
                 seen = key in self._seen
             if seen or key in pending:
-                raise Refusal("replayed", f"message from {msg.sender!r} in group {msg.group!r} at {ts!r} was "
-                                          "received before", msg.sender, msg.group)
+                raise Refusal(
+                    "replayed",
+                    f"message from {msg.sender!r} in group {msg.group!r} at {ts!r} was received before",
+                    msg.sender,
+                    msg.group,
+                )
         return Verified(msg, credential, key)
 
     def admit(self, verified: Sequence[Verified], now: float) -> None:
@@ -305,8 +376,12 @@ class GroupTrust:
             for v in verified:
                 if v.key in self._seen or v.key in keys:
                     m = v.message
-                    raise Refusal("replayed", f"message from {m.sender!r} in group {m.group!r} at {m.timestamp!r} "
-                                              "was received before", m.sender, m.group)
+                    raise Refusal(
+                        "replayed",
+                        f"message from {m.sender!r} in group {m.group!r} at {m.timestamp!r} was received before",
+                        m.sender,
+                        m.group,
+                    )
                 keys.add(v.key)
             for k in keys:
                 self._seen[k] = None

@@ -28,9 +28,7 @@ DEFAULT_LIDAR_HEIGHT = 1.9
 """Assumed height (m) of the LiDAR above the ground for such a CAV."""
 
 # p_ue = A @ p_cv  (OpenCV x right, y down, z forward -> UE4 x forward, y right, z up)
-_OPENCV_TO_UE4 = np.array(
-    [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-)
+_OPENCV_TO_UE4 = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 _MIRROR_Y = np.diag([1.0, -1.0, 1.0])
 
 

@@ -131,8 +131,16 @@ def _pcd_metadata(path: Path, header: dict) -> MetaData:
     names = _field_names(path, fields, counts)
     data = _header_data_kind(path, header)
     try:
-        return MetaData(fields=names, size=sizes, type=types, count=counts, points=points, width=width,
-                        height=height, data=Encoding(data))
+        return MetaData(
+            fields=names,
+            size=sizes,
+            type=types,
+            count=counts,
+            points=points,
+            width=width,
+            height=height,
+            data=Encoding(data),
+        )
     except ValidationError as exc:
         detail = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
         raise OPV2VFormatError(f"{path}: bad PCD header: {detail}") from None

@@ -233,9 +233,7 @@ class OPV2VDataset(Sequence):
     ``center_convention`` are those of :func:`read_scene`.
     """
 
-    def __init__(
-        self, root, split: str, *, load_images: bool = True, center_convention: CenterConvention = "opencood"
-    ):
+    def __init__(self, root, split: str, *, load_images: bool = True, center_convention: CenterConvention = "opencood"):
         self.root = Path(root)
         self.split = split
         self.load_images = bool(load_images)
