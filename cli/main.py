@@ -26,7 +26,7 @@ app.command("verify")(verify.verify)
 app.add_typer(pack.keys_app, name="keys")
 bench_baselines.register(bench.app)  # accuracy, efficiency
 bench_adversarial.register(bench.app)  # adversarial
-bench_frame.register(bench.app)  # frame
+bench_frame.register(bench.app)  # frame, flood
 bench_trust.register(bench.app)  # trust
 app.add_typer(bench.app, name="bench")
 app.command("serve")(serve.serve)
