@@ -6,8 +6,24 @@ import typer
 
 from stamp_deploy.version import __version__
 
-from . import (agent_pack, bench, bench_adversarial, bench_baselines, bench_frame, bench_trust, demo, evaluate, fit, group, pack,
-               schemas, serve, verify, world, zoo)
+from . import (
+    agent_pack,
+    bench,
+    bench_adversarial,
+    bench_baselines,
+    bench_frame,
+    bench_trust,
+    demo,
+    evaluate,
+    fit,
+    group,
+    pack,
+    schemas,
+    serve,
+    verify,
+    world,
+    zoo,
+)
 
 app = typer.Typer(
     help="stamp: heterogeneous collaborative perception with STAMP adapters and reverters.",
@@ -40,7 +56,11 @@ def _version(value: bool) -> None:
 
 
 @app.callback()
-def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit.")) -> None:
+def main(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
     """stamp: heterogeneous collaborative perception with STAMP adapters and reverters."""
 
 

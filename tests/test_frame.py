@@ -11,8 +11,17 @@ from stamp_cli.bench_frame import flood_markdown, frame_markdown
 from stamp_cli.main import app
 from stamp_deploy.cfa.translator import AdapterReverterPair
 from stamp_deploy.export.flood import flood_bench
-from stamp_deploy.export.frame import (RECEIVE_STAGES, STAGES, draw_frame, frame_bench, plausible_traffic, random_pack,
-                                       sender_model, sender_poses, traffic_profile)
+from stamp_deploy.export.frame import (
+    RECEIVE_STAGES,
+    STAGES,
+    draw_frame,
+    frame_bench,
+    plausible_traffic,
+    random_pack,
+    sender_model,
+    sender_poses,
+    traffic_profile,
+)
 from stamp_deploy.export.verify import verify_pack
 from stamp_deploy.runtime.guard import Guard, message_theta
 from stamp_deploy.runtime.reception import Limits
@@ -30,11 +39,16 @@ def test_frame_bench_times_the_whole_frame_for_one_and_two_groups(tmp_path):
         assert f["accepted"] == k and f["refused"] == [] and f["guard_judged"], f  # every message through the guard
         assert f["same_features"]  # the stages timed one by one compute what the receive returns
         assert all(ms[s] > 0 for s in STAGES if s != "warp") and ms["warp"] >= 0 and ms["receive"] > 0
-        assert f["total_ms"] == pytest.approx(sum(ms[s] for s in ("adapter", "encode", "sign", "receive", "fuse_decode")),
-                                              abs=0.02)
+        assert f["total_ms"] == pytest.approx(
+            sum(ms[s] for s in ("adapter", "encode", "sign", "receive", "fuse_decode")), abs=0.02
+        )
         assert ms["rest"] == pytest.approx(ms["receive"] - sum(ms[s] for s in RECEIVE_STAGES), abs=0.02)
         gflop = r["gflop"]
-        floor = (f["groups"] * gflop["adapter"] + k * gflop["reverter"] + gflop["fuse_decode"][str(k)]) / r["matmul_gflops_fp32"] * 1e3
+        floor = (
+            (f["groups"] * gflop["adapter"] + k * gflop["reverter"] + gflop["fuse_decode"][str(k)])
+            / r["matmul_gflops_fp32"]
+            * 1e3
+        )
         assert f["floor_ms"] == pytest.approx(floor, rel=0.02) and f["total_over_floor"] > 0
         assert f["total_over_frame"] == pytest.approx(f["total_ms"] / 100, abs=0.001)
         assert f["guard_over_reverter"] == pytest.approx(ms["guard"] / ms["reverter"], rel=0.02)
@@ -56,15 +70,23 @@ def test_the_bench_traffic_passes_every_test_of_its_guard_and_a_shifted_map_does
     assert all(j.accepted for j in judged), judged
     assert all(j.agreement is not None and j.registration is not None for j in judged)
     assert any(j.witness is not None for j in judged)
-    shifted = guard.view(np.roll(traffic[0][0], 8, axis=2).astype(np.float32), message_theta(poses[0], [0.0] * 6, PROTO),
-                         sender_model(0))
+    shifted = guard.view(
+        np.roll(traffic[0][0], 8, axis=2).astype(np.float32), message_theta(poses[0], [0.0] * 6, PROTO), sender_model(0)
+    )
     assert not guard.decide([shifted, *views[1:]], own)[0].accepted
 
 
 def test_flood_bench_bounds_what_one_frame_costs():
     over = Limits().max_messages + 6
-    r = flood_bench(threads=1, one_sender=over, two_models=Limits().max_senders + 4, guard_counts=(2, 6), timeout_s=120,
-                    local=LOCAL, protocol=PROTO)
+    r = flood_bench(
+        threads=1,
+        one_sender=over,
+        two_models=Limits().max_senders + 4,
+        guard_counts=(2, 6),
+        timeout_s=120,
+        local=LOCAL,
+        protocol=PROTO,
+    )
     one, two = r["cases"]
     assert one["finished"] and two["finished"] and not one["torch_loaded"], r
     assert (one["messages"], one["accepted"]) == (over, 1)
@@ -72,7 +94,9 @@ def test_flood_bench_bounds_what_one_frame_costs():
     assert two["accepted"] == Limits().max_senders and two["refused"] == {"over-capacity": 4}
     assert two["guard_judged"] == Limits().max_senders
     assert one["receive_s"] > 0 and one["peak_mib"] >= 0 and two["rss_before_mib"] > 0
-    assert [g["messages"] for g in r["guard_alone"]] == [2, 6] and all(g["accepted"] == g["messages"] for g in r["guard_alone"])
+    assert [g["messages"] for g in r["guard_alone"]] == [2, 6] and all(
+        g["accepted"] == g["messages"] for g in r["guard_alone"]
+    )
     assert "one-sender" in flood_markdown(r) and "guard alone" in flood_markdown(r)
 
 

@@ -70,9 +70,13 @@ def _case_messages(case: dict, data: dict, members) -> list[bytes]:
     if case["name"] == "one-sender":
         ident = members.identity("cav-0", group)
         n = case["messages"]  # distinct timestamps, newest first, all within the freshness window
-        return [signed_message(ident, group, now - 0.15 * i / n, data["poses"][0], data["traffic"][0]) for i in range(n)]
-    return [signed_message(members.identity(f"cav-{i}", group), group, now - 0.01, data["poses"][i], data["traffic"][i])
-            for i in range(case["messages"])]
+        return [
+            signed_message(ident, group, now - 0.15 * i / n, data["poses"][0], data["traffic"][0]) for i in range(n)
+        ]
+    return [
+        signed_message(members.identity(f"cav-{i}", group), group, now - 0.01, data["poses"][i], data["traffic"][i])
+        for i in range(case["messages"])
+    ]
 
 
 def run_case(spec_path: str) -> None:
@@ -82,10 +86,16 @@ def run_case(spec_path: str) -> None:
 
     case = json.loads(Path(spec_path).read_text())
     folder = Path(case["folder"])
-    data = {"traffic": np.load(folder / "traffic.npy", mmap_mode="r"), "poses": json.loads((folder / "poses.json").read_text())}
-    members = Members(folder / "trust", {g: tuple(map(Path, v)) for g, v in case["authorities"].items()},
-                      {m: tuple(map(Path, v)) for m, v in case["keys"].items()},
-                      {(m, g): Path(p) for m, g, p in case["credentials"]})
+    data = {
+        "traffic": np.load(folder / "traffic.npy", mmap_mode="r"),
+        "poses": json.loads((folder / "poses.json").read_text()),
+    }
+    members = Members(
+        folder / "trust",
+        {g: tuple(map(Path, v)) for g, v in case["authorities"].items()},
+        {m: tuple(map(Path, v)) for m, v in case["keys"].items()},
+        {(m, g): Path(p) for m, g, p in case["credentials"]},
+    )
     engine = Engine(threads=case["threads"], clock=lambda: case["now"])
     members.trusted_by(engine)
     engine.load(case["pack"])
@@ -108,8 +118,12 @@ def run_case(spec_path: str) -> None:
     except BaseException as exc:  # noqa: BLE001 - a flood that breaks the engine is a result too
         out.update(finished=False, why=f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}")
     else:
-        out.update(finished=True, accepted=len(r.accepted), refused=dict(Counter(v.reason for v in r.refused)),
-                   guard_judged=sum(v.guard is not None for v in r.verdicts))
+        out.update(
+            finished=True,
+            accepted=len(r.accepted),
+            refused=dict(Counter(v.reason for v in r.refused)),
+            guard_judged=sum(v.guard is not None for v in r.verdicts),
+        )
     out["receive_s"] = time.perf_counter() - t
     out["hwm_kib"] = _status_kib("self", "VmHWM")
     Path(case["result"]).write_text(json.dumps(out))
@@ -139,16 +153,27 @@ def _run_child(case: dict, timeout_s: float) -> dict:
         out = json.loads(result.read_text())
     else:
         out = json.loads(started.read_text()) if started.exists() else {}
-        out.update(finished=False, why=why or f"the process ended with code {child.returncode}: {log.strip()[-300:]}",
-                   hwm_kib=seen, receive_s=None if t_call is None else time.monotonic() - t_call)
+        out.update(
+            finished=False,
+            why=why or f"the process ended with code {child.returncode}: {log.strip()[-300:]}",
+            hwm_kib=seen,
+            receive_s=None if t_call is None else time.monotonic() - t_call,
+        )
     before = out.get("rss_before_kib") or 0
     out["peak_mib"] = round(max((out.get("hwm_kib") or 0) - before, 0) / 1024, 1)
     out["rss_before_mib"] = round(before / 1024, 1)
     return {"name": case["name"], **out}
 
 
-def guard_alone(guard, traffic: np.ndarray, poses: Sequence, models: Sequence[str], own_protocol: np.ndarray,
-                spec: FeatureSpec, counts: Sequence[int]) -> list[dict]:
+def guard_alone(
+    guard,
+    traffic: np.ndarray,
+    poses: Sequence,
+    models: Sequence[str],
+    own_protocol: np.ndarray,
+    spec: FeatureSpec,
+    counts: Sequence[int],
+) -> list[dict]:
     """Seconds the guard takes to judge a frame of the first n messages (views and decision), for n in ``counts``."""
     from ..runtime.guard import message_theta
 
@@ -161,18 +186,25 @@ def guard_alone(guard, traffic: np.ndarray, poses: Sequence, models: Sequence[st
     return out
 
 
-def flood_bench(threads: int = 2, one_sender: int = 1000, two_models: int = 160, timeout_s: float = 600,
-                guard_counts: Sequence[int] = (20, 80, 160), memory_cap_gib: float = 8.0,
-                local: FeatureSpec | None = None, protocol: FeatureSpec | None = None,
-                progress: Callable[[str], None] | None = None) -> dict:
+def flood_bench(
+    threads: int = 2,
+    one_sender: int = 1000,
+    two_models: int = 160,
+    timeout_s: float = 600,
+    guard_counts: Sequence[int] = (20, 80, 160),
+    memory_cap_gib: float = 8.0,
+    local: FeatureSpec | None = None,
+    protocol: FeatureSpec | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     """The two flooded frames of the module docstring, each in a fresh process, and the guard alone (the paper's
     shapes unless ``local`` and ``protocol`` say otherwise)."""
     import torch
 
     from ..cfa.translator import AdapterReverterPair
+    from ..results import machine_summary
     from ..runtime.guard import Guard
     from ..runtime.reception import Limits
-    from ..results import machine_summary
     from .bench import PAPER_LOCAL, PAPER_PROTOCOL
     from .frame import Members, plausible_traffic, random_pack, sender_model, sender_poses, traffic_profile
 
@@ -191,8 +223,11 @@ def flood_bench(threads: int = 2, one_sender: int = 1000, two_models: int = 160,
     traffic = plausible_traffic(own_protocol, poses, protocol, rng)
     models = [sender_model(i) for i in range(n)]
     kept = min(Limits().max_senders, two_models)  # what the engine judges of the two-models frame
-    profile = traffic_profile(own_protocol, [[(traffic[i], poses[i], models[i]) for i in range(kept)],
-                                             [(traffic[0], poses[0], models[0])]], protocol)
+    profile = traffic_profile(
+        own_protocol,
+        [[(traffic[i], poses[i], models[i]) for i in range(kept)], [(traffic[0], poses[0], models[0])]],
+        protocol,
+    )
     say("the guard alone at " + ", ".join(map(str, guard_counts)) + " messages")
     alone = guard_alone(Guard(profile), traffic, poses, models, own_protocol, protocol, guard_counts)
     cases = []
@@ -206,15 +241,31 @@ def flood_bench(threads: int = 2, one_sender: int = 1000, two_models: int = 160,
         pack = random_pack(folder / "g1", pair, "g1--random", "g1", guard=profile)
         for name, count in zip(CASES, (one_sender, two_models)):
             say(f"case {name}: {count} messages in one frame, in a fresh process")
-            case = {"name": name, "messages": count, "folder": str(folder), "pack": str(pack), "group": "g1",
-                    "threads": threads, "now": 1_800_000_000.0, "memory_cap_gib": memory_cap_gib,
-                    "started": str(folder / f"{name}.started"), "result": str(folder / f"{name}.result"),
-                    "authorities": {g: [str(p) for p in v] for g, v in members.authorities.items()},
-                    "keys": {m: [str(p) for p in v] for m, v in members.keys.items()},
-                    "credentials": [[m, g, str(p)] for (m, g), p in members.credentials.items()]}
+            case = {
+                "name": name,
+                "messages": count,
+                "folder": str(folder),
+                "pack": str(pack),
+                "group": "g1",
+                "threads": threads,
+                "now": 1_800_000_000.0,
+                "memory_cap_gib": memory_cap_gib,
+                "started": str(folder / f"{name}.started"),
+                "result": str(folder / f"{name}.result"),
+                "authorities": {g: [str(p) for p in v] for g, v in members.authorities.items()},
+                "keys": {m: [str(p) for p in v] for m, v in members.keys.items()},
+                "credentials": [[m, g, str(p)] for (m, g), p in members.credentials.items()],
+            }
             cases.append({**_run_child(case, timeout_s), "messages": count})
-    return {"threads": threads, "shapes": {"local": list(local.shape), "protocol": list(protocol.shape)},
-            "limits": asdict(Limits()), "machine": machine_summary(),
-            "memory": "peak resident memory (VmHWM, reset by /proc/self/clear_refs before the call) less the resident "
-                      "memory just before the call, in a fresh process per case that imports no torch",
-            "memory_cap_gib": memory_cap_gib, "timeout_s": timeout_s, "cases": cases, "guard_alone": alone}
+    return {
+        "threads": threads,
+        "shapes": {"local": list(local.shape), "protocol": list(protocol.shape)},
+        "limits": asdict(Limits()),
+        "machine": machine_summary(),
+        "memory": "peak resident memory (VmHWM, reset by /proc/self/clear_refs before the call) less the resident "
+        "memory just before the call, in a fresh process per case that imports no torch",
+        "memory_cap_gib": memory_cap_gib,
+        "timeout_s": timeout_s,
+        "cases": cases,
+        "guard_alone": alone,
+    }

@@ -51,8 +51,23 @@ import numpy as np
 
 from ..spec import FeatureSpec
 
-__all__ = ["KS", "STAGES", "FRAME_MS", "MODELS", "random_pack", "random_packs", "random_agent", "random_agent_pack", "sender_poses", "sender_model",
-           "plausible_traffic", "traffic_profile", "Members", "frame_bench", "draw_frame"]
+__all__ = [
+    "KS",
+    "STAGES",
+    "FRAME_MS",
+    "MODELS",
+    "random_pack",
+    "random_packs",
+    "random_agent",
+    "random_agent_pack",
+    "sender_poses",
+    "sender_model",
+    "plausible_traffic",
+    "traffic_profile",
+    "Members",
+    "frame_bench",
+    "draw_frame",
+]
 
 KS = (1, 2, 4, 8)
 STAGES = ("adapter", "encode", "sign", "verify", "decode", "guard", "reverter", "warp", "fuse_decode")
@@ -111,7 +126,9 @@ def random_agent(local: FeatureSpec):
 
     c = local.channels
     fusion = PyramidFusion(c, level_channels=(max(c // 4, 4), max(c // 2, 4), c), level_blocks=(1, 1, 2))
-    return AgentModel("random-pyramid-det", "lidar", "detection", local, nn.Identity(), fusion, DetectionHead(local)).eval()
+    return AgentModel(
+        "random-pyramid-det", "lidar", "detection", local, nn.Identity(), fusion, DetectionHead(local)
+    ).eval()
 
 
 def random_agent_pack(out_dir: Path, agent, name: str = "random-pyramid-det") -> Path:
@@ -131,8 +148,14 @@ def random_agent_pack(out_dir: Path, agent, name: str = "random-pyramid-det") ->
     inputs = [scene, scene[:1]]
     with torch.no_grad():
         names = list(agent.decode(agent.fusion(torch.from_numpy(scene), None)))
-        graph = export_module(FusionDecoder(agent, names), torch.from_numpy(scene), AGENT_INPUT, names,
-                              axis=AGENTS_AXIS.name, max_axis=AGENTS_AXIS.max)
+        graph = export_module(
+            FusionDecoder(agent, names),
+            torch.from_numpy(scene),
+            AGENT_INPUT,
+            names,
+            axis=AGENTS_AXIS.name,
+            max_axis=AGENTS_AXIS.max,
+        )
         golden = {}
         for i, x in enumerate(inputs):
             out = agent.decode(agent.fusion(torch.from_numpy(x), None))
@@ -164,8 +187,14 @@ def sender_model(i: int) -> str:
     return MODELS[(i + i // 2) % 2]
 
 
-def plausible_traffic(own_protocol: np.ndarray, poses: Sequence[Sequence[float]], spec: FeatureSpec,
-                      rng: np.random.Generator, noise: float = 0.05, ego: Sequence[float] = (0.0,) * 6) -> np.ndarray:
+def plausible_traffic(
+    own_protocol: np.ndarray,
+    poses: Sequence[Sequence[float]],
+    spec: FeatureSpec,
+    rng: np.random.Generator,
+    noise: float = 0.05,
+    ego: Sequence[float] = (0.0,) * 6,
+) -> np.ndarray:
     """(N, 1, C, H, W) float16: the ego's own protocol map ``own_protocol`` (C, H, W) as a sender at each of
     ``poses`` sees it (warped into the sender's frame; zero beyond the ego's grid), plus white noise of ``noise``
     times each channel's spread: messages the guard finds plausible, agreeing with the ego's view, in register and
@@ -181,8 +210,13 @@ def plausible_traffic(own_protocol: np.ndarray, poses: Sequence[Sequence[float]]
     return out
 
 
-def traffic_profile(own_protocol: np.ndarray, frames: Sequence[Sequence[tuple]], spec: FeatureSpec,
-                    margin: float = 0.1, ego: Sequence[float] = (0.0,) * 6):
+def traffic_profile(
+    own_protocol: np.ndarray,
+    frames: Sequence[Sequence[tuple]],
+    spec: FeatureSpec,
+    margin: float = 0.1,
+    ego: Sequence[float] = (0.0,) * 6,
+):
     """A GuardProfile that lets ``frames`` through with ``margin``: each frame a list of (feature (1, C, H, W),
     pose, model) as one group's pack judges them together. The spread is the messages' own; every floor is the
     lowest score the guard gives them less ``margin`` (gain band and smoothness likewise), for each model its own;
@@ -192,12 +226,24 @@ def traffic_profile(own_protocol: np.ndarray, frames: Sequence[Sequence[tuple]],
     feats = [np.asarray(f, np.float32)[0] for frame in frames for f, _, _ in frame]
     spread = np.mean([np.log(f.std((1, 2)) + 1e-6) for f in feats], axis=0)
     open_floors = {m: -2.0 for m in MODELS}
-    probe = Guard(GuardProfile([float(s) for s in spread], [-1e3, 1e3], -1.0, -1.0, 0.1, dict(open_floors),
-                               dict(open_floors), dict(open_floors)))
+    probe = Guard(
+        GuardProfile(
+            [float(s) for s in spread],
+            [-1e3, 1e3],
+            -1.0,
+            -1.0,
+            0.1,
+            dict(open_floors),
+            dict(open_floors),
+            dict(open_floors),
+        )
+    )
     mine = np.asarray(own_protocol, np.float32)
     scores: dict[str, list] = {"gain": [], "smoothness": []}
     for frame in frames:
-        views = [probe.view(np.asarray(f, np.float32)[0], message_theta(pose, ego, spec), model) for f, pose, model in frame]
+        views = [
+            probe.view(np.asarray(f, np.float32)[0], message_theta(pose, ego, spec), model) for f, pose, model in frame
+        ]
         for (_, _, model), j in zip(frame, probe.decide(views, mine)):
             scores["gain"].append(j.gain)
             scores["smoothness"].append(j.smoothness)
@@ -210,13 +256,20 @@ def traffic_profile(own_protocol: np.ndarray, frames: Sequence[Sequence[tuple]],
         return float(min(scores[key])) - margin if scores.get(key) else lowest  # no such score: the test lets all by
 
     return GuardProfile(
-        spread=[float(s) for s in spread], gain_range=[min(scores["gain"]) - margin, max(scores["gain"]) + margin],
-        min_smoothness=floor("smoothness"), min_agreement=floor("agreement"), min_overlap=0.1,
+        spread=[float(s) for s in spread],
+        gain_range=[min(scores["gain"]) - margin, max(scores["gain"]) + margin],
+        min_smoothness=floor("smoothness"),
+        min_agreement=floor("agreement"),
+        min_overlap=0.1,
         model_agreement={m: floor(("agreement", m)) for m in MODELS},
         model_witness={m: floor(("witness", m)) for m in MODELS},
         model_registration={m: floor(("registration", m), -2.0) for m in MODELS},
-        calibration={"source": "the bench's own traffic (stamp_deploy.export.frame.traffic_profile)",
-                     "messages": len(feats), "margin": margin})
+        calibration={
+            "source": "the bench's own traffic (stamp_deploy.export.frame.traffic_profile)",
+            "messages": len(feats),
+            "margin": margin,
+        },
+    )
 
 
 @dataclass
@@ -244,8 +297,11 @@ class Members:
             for g in groups:
                 creds[(m, g)] = folder / "credentials" / f"{m}.{g}.cred"
                 creds[(m, g)].parent.mkdir(parents=True, exist_ok=True)
-                creds[(m, g)].write_bytes(issue_credential(authorities[g][0], keys[m][1], m, g, *PROTOCOL,
-                                                           now - _DAY, now + _DAY, model=model))
+                creds[(m, g)].write_bytes(
+                    issue_credential(
+                        authorities[g][0], keys[m][1], m, g, *PROTOCOL, now - _DAY, now + _DAY, model=model
+                    )
+                )
         return cls(folder, authorities, keys, creds)
 
     def identity(self, member: str, group: str):
@@ -311,8 +367,16 @@ class _Bench:
 
 def _frame_messages(b: _Bench, k: int, groups: tuple, t: float) -> list[bytes]:
     """The frame of the first ``k`` senders at time ``t``, round-robin over ``groups``, each signed by its member."""
-    return [signed_message(b.members.identity(f"cav-{i}", groups[i % len(groups)]), groups[i % len(groups)], t,
-                           b.poses[i], b.traffic[i]) for i in range(k)]
+    return [
+        signed_message(
+            b.members.identity(f"cav-{i}", groups[i % len(groups)]),
+            groups[i % len(groups)],
+            t,
+            b.poses[i],
+            b.traffic[i],
+        )
+        for i in range(k)
+    ]
 
 
 def _stages(b: _Bench, packs: dict, msgs: list[bytes], now: float) -> tuple[dict, np.ndarray]:
@@ -347,8 +411,10 @@ def _stages(b: _Bench, packs: dict, msgs: list[bytes], now: float) -> tuple[dict
     by_group = {g: ms for g, ms in by_group.items() if ms}
     for g, ms in by_group.items():
         p = packs[g]
-        p.guard.decide([p.guard.view(m.feature[0], message_theta(m.pose, ego, p.protocol_spec), model)
-                        for m, model in ms], b.own_protocol[0])
+        p.guard.decide(
+            [p.guard.view(m.feature[0], message_theta(m.pose, ego, p.protocol_spec), model) for m, model in ms],
+            b.own_protocol[0],
+        )
     lap("guard")
     for g, ms in by_group.items():
         engine.run(packs[g].name, "reverter", np.concatenate([m.feature for m, _ in ms], dtype=np.float32))
@@ -382,9 +448,14 @@ def _frame(b: _Bench, k: int, groups: tuple) -> dict:
     ms["rest"] = ms["receive"] - sum(ms[s] for s in RECEIVE_STAGES)
     refused = sorted({v.reason for r in receptions for v in r.refused})
     order = [i for g in groups for i in range(k) if groups[i % len(groups)] == g]  # the stages' features: by group
-    return {"ms": {s: round(v, 2) for s, v in ms.items()}, "accepted": min(len(r.accepted) for r in receptions),
-            "refused": refused, "guard_judged": all(v.guard is not None for r in receptions for v in r.verdicts),
-            "same_features": len(receptions[-1].accepted) == k and bool(np.array_equal(scene[1:], receptions[-1].features[order]))}
+    return {
+        "ms": {s: round(v, 2) for s, v in ms.items()},
+        "accepted": min(len(r.accepted) for r in receptions),
+        "refused": refused,
+        "guard_judged": all(v.guard is not None for r in receptions for v in r.verdicts),
+        "same_features": len(receptions[-1].accepted) == k
+        and bool(np.array_equal(scene[1:], receptions[-1].features[order])),
+    }
 
 
 def _row(f: dict, k: int, groups: int, flops: dict, rate: float) -> dict:
@@ -392,14 +463,28 @@ def _row(f: dict, k: int, groups: int, flops: dict, rate: float) -> dict:
     floor = (groups * flops["adapter"] + k * flops["reverter"] + flops["fuse_decode"][k]) / (rate * 1e9) * 1e3
     total = ms["adapter"] + ms["encode"] + ms["sign"] + ms["receive"] + ms["fuse_decode"]
     guard, reverter = ms["guard"] / k, ms["reverter"] / k
-    return {"k": k, "groups": groups, **f, "total_ms": round(total, 2), "floor_ms": round(floor, 2),
-            "total_over_floor": round(total / floor, 3), "total_over_frame": round(total / FRAME_MS, 3),
-            "guard_ms_per_message": round(guard, 2), "reverter_ms_per_message": round(reverter, 2),
-            "guard_over_reverter": round(guard / reverter, 3) if reverter > 0 else None}
+    return {
+        "k": k,
+        "groups": groups,
+        **f,
+        "total_ms": round(total, 2),
+        "floor_ms": round(floor, 2),
+        "total_over_floor": round(total / floor, 3),
+        "total_over_frame": round(total / FRAME_MS, 3),
+        "guard_ms_per_message": round(guard, 2),
+        "reverter_ms_per_message": round(reverter, 2),
+        "guard_over_reverter": round(guard / reverter, 3) if reverter > 0 else None,
+    }
 
 
-def frame_bench(threads: int = 2, runs: int = 10, ks: Sequence[int] = KS, progress: Callable[[str], None] | None = None,
-                local: FeatureSpec | None = None, protocol: FeatureSpec | None = None) -> dict:
+def frame_bench(
+    threads: int = 2,
+    runs: int = 10,
+    ks: Sequence[int] = KS,
+    progress: Callable[[str], None] | None = None,
+    local: FeatureSpec | None = None,
+    protocol: FeatureSpec | None = None,
+) -> dict:
     """Per-frame stage times for K senders in one and in two groups, against 100 ms and the floor (the paper's
     shapes unless ``local`` and ``protocol`` say otherwise)."""
     import torch
@@ -424,26 +509,36 @@ def frame_bench(threads: int = 2, runs: int = 10, ks: Sequence[int] = KS, progre
         own_protocol = pair.adapter(torch.from_numpy(own)).numpy()
     say("FLOPs and the matrix-product rate")
     heads = FusionDecoder(agent, ["heatmap", "reg"])
-    flops = {"adapter": _conv_flops(pair.adapter, torch.from_numpy(own)),
-             "reverter": _conv_flops(pair.reverter, torch.from_numpy(own_protocol)),
-             "fuse_decode": {k: _conv_flops(heads, torch.zeros(k + 1, *local.shape)) for k in ks}}
+    flops = {
+        "adapter": _conv_flops(pair.adapter, torch.from_numpy(own)),
+        "reverter": _conv_flops(pair.reverter, torch.from_numpy(own_protocol)),
+        "fuse_decode": {k: _conv_flops(heads, torch.zeros(k + 1, *local.shape)) for k in ks},
+    }
     rate = matmul_gflops(threads)
     n = max(ks)
     poses = sender_poses(n, rng)
     traffic = plausible_traffic(own_protocol[0], poses, protocol, rng)
     groups_of = [("g1",), ("g1", "g2")]
-    frames = [[(traffic[i], poses[i], sender_model(i)) for i in range(k) if i % len(gs) == j]
-              for k in ks for gs in groups_of for j in range(len(gs))]
+    frames = [
+        [(traffic[i], poses[i], sender_model(i)) for i in range(k) if i % len(gs) == j]
+        for k in ks
+        for gs in groups_of
+        for j in range(len(gs))
+    ]
     profile = traffic_profile(own_protocol[0], [f for f in frames if f], protocol)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         engine = Engine(threads=threads, clock=lambda: T0)
-        members = Members.issue(Path(tmp) / "trust", ("g1", "g2"), {"ego": MODELS[0], **{f"cav-{i}": sender_model(i)
-                                                                                          for i in range(n)}})
+        members = Members.issue(
+            Path(tmp) / "trust", ("g1", "g2"), {"ego": MODELS[0], **{f"cav-{i}": sender_model(i) for i in range(n)}}
+        )
         members.trusted_by(engine)
-        say(f"exporting a random pack at {list(local.shape)} -> {list(protocol.shape)} with a guard, for groups g1 and g2")
-        for g, pack in random_packs(Path(tmp), pair, {g: (Path(tmp) / g, f"{g}--random") for g in ("g1", "g2")},
-                                    guard=profile).items():
+        say(
+            f"exporting a random pack at {list(local.shape)} -> {list(protocol.shape)} with a guard, for groups g1 and g2"
+        )
+        for g, pack in random_packs(
+            Path(tmp), pair, {g: (Path(tmp) / g, f"{g}--random") for g in ("g1", "g2")}, guard=profile
+        ).items():
             engine.load(pack)
             engine.identify(g, members.keys["ego"][0], members.credentials[("ego", g)])
         say(f"exporting a random agent pack at {list(local.shape)} (pyramid fusion + detection head)")
@@ -454,14 +549,22 @@ def frame_bench(threads: int = 2, runs: int = 10, ks: Sequence[int] = KS, progre
             for gs in groups_of if k > 1 else groups_of[:1]:
                 say(f"K = {k} in {len(gs)} group(s)")
                 rows.append(_row(_frame(b, k, gs), k, len(gs), flops, rate))
-    return {"threads": threads, "runs": runs, "matmul_gflops_fp32": round(rate, 1),
-            "shapes": {"local": list(local.shape), "protocol": list(protocol.shape)},
-            "gflop": {"adapter": round(flops["adapter"] / 1e9, 3), "reverter": round(flops["reverter"] / 1e9, 3),
-                      "fuse_decode": {str(k): round(v / 1e9, 3) for k, v in flops["fuse_decode"].items()}},
-            "message_codec": "fp16", "frame_ms": FRAME_MS,
-            "agent": "zoo-style pyramid fusion (levels C/4, C/2, C) + detection head, random weights",
-            "guard": {"models": list(MODELS), "profile": "floors from the bench's own traffic less 0.1"},
-            "frames": rows}
+    return {
+        "threads": threads,
+        "runs": runs,
+        "matmul_gflops_fp32": round(rate, 1),
+        "shapes": {"local": list(local.shape), "protocol": list(protocol.shape)},
+        "gflop": {
+            "adapter": round(flops["adapter"] / 1e9, 3),
+            "reverter": round(flops["reverter"] / 1e9, 3),
+            "fuse_decode": {str(k): round(v / 1e9, 3) for k, v in flops["fuse_decode"].items()},
+        },
+        "message_codec": "fp16",
+        "frame_ms": FRAME_MS,
+        "agent": "zoo-style pyramid fusion (levels C/4, C/2, C) + detection head, random weights",
+        "guard": {"models": list(MODELS), "profile": "floors from the bench's own traffic less 0.1"},
+        "frames": rows,
+    }
 
 
 def draw_frame(report: dict, path: Path) -> Path:
@@ -484,8 +587,11 @@ def draw_frame(report: dict, path: Path) -> Path:
     ax.set_xlabel("received messages K (one group)")
     ax.set_ylabel("ms per frame")
     shapes = report["shapes"]
-    ax.set_title(f"One ego's frame: local {'x'.join(map(str, shapes['local']))}, protocol "
-                 f"{'x'.join(map(str, shapes['protocol']))}, {report['threads']} threads", fontsize=10)
+    ax.set_title(
+        f"One ego's frame: local {'x'.join(map(str, shapes['local']))}, protocol "
+        f"{'x'.join(map(str, shapes['protocol']))}, {report['threads']} threads",
+        fontsize=10,
+    )
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     path = Path(path)

@@ -16,11 +16,11 @@ this module is its body. A message of the frame passes, in this order (a refused
    ``wrong-shape``), its pose within :class:`Limits` of the world and of the ego (``out-of-range``: a pose that far
    cannot share the ego's view, and a warp of it would overflow), its timestamp fresh and new (``stale``,
    ``future``, ``replayed``).
-5. **One message per sender.** Of a sender's messages in a group, the newest whose signature verifies is kept;
+5. **One message per sender.** Of a sender's messages in a group the newest whose signature verifies is kept;
    older ones are refused ``superseded`` and copies of the kept one ``replayed``, unverified.
 6. **Signature and payload**: the signature verified, then the payload decoded (its shape is already known).
-7. **Senders per frame.** At most :attr:`Limits.max_senders` messages are kept (in the order given); the rest are
-   refused ``over-capacity``.
+7. **Senders per frame.** At most :attr:`Limits.max_senders` senders are kept, in the order of their newest
+   messages; the others' messages are refused ``over-capacity`` before their signatures are checked.
 8. **Guard**: the pack's guard (:mod:`.guard`) judges the group's messages together (``guard:<test>``); a pack
    exported without a guard profile, or an ``Engine(guard=False)``, says so in each verdict's text.
 9. **Revert and warp**: one ``reverter_warp`` call per group; a message whose local feature is not finite or beyond
@@ -189,8 +189,7 @@ def receive_frame(
             examined.append(_read(engine, k, data, ego, now, max_bytes))
         except (Refusal, _Refused) as r:
             verdicts[k] = _refusal(k, getattr(r, "sender", None), r.reason, r.text, getattr(r, "group", None))
-    kept = _newest_per_sender(engine, examined, verdicts, now)
-    kept = _within_capacity(engine, kept, verdicts)
+    kept = _one_per_sender(engine, examined, verdicts)
     for c in kept:
         how = f"signed, credential {c.credential.id[:16]}" if c.credential is not None else "unsigned"
         verdicts[c.index] = Verdict(c.index, c.header.sender, c.header.group, True, "accepted", how)
@@ -295,63 +294,73 @@ def _pack_of(engine: "Engine", head: Header) -> "LoadedPack":
     return pack
 
 
-def _newest_per_sender(engine: "Engine", examined: list[_Candidate], verdicts: list, now: float) -> list[_Candidate]:
-    """Step 5 and 6: of each sender's messages in a group the newest whose signature verifies and payload decodes;
-    the others refused. In the order given."""
+def _one_per_sender(engine: "Engine", examined: list[_Candidate], verdicts: list) -> list[_Candidate]:
+    """Steps 5 to 7: of each sender's messages in a group the newest whose signature verifies and payload decodes,
+    for at most ``max_senders`` senders (in the order of their newest messages); every other message refused, and
+    only the kept ones' and the forged ones' signatures checked. In the order given."""
     by_sender: dict[tuple[str, str], list[_Candidate]] = {}
     for c in examined:
         by_sender.setdefault((c.header.group, c.header.sender), []).append(c)
-    kept = []
-    for cands in by_sender.values():
+    queues = sorted(
+        (sorted(cands, key=lambda c: (-c.header.timestamp, c.index)) for cands in by_sender.values()),
+        key=lambda q: q[0].index,
+    )
+    cap, kept = engine.max_senders, []
+    for queue in queues:
         chosen = None
-        for c in sorted(cands, key=lambda c: (-c.header.timestamp, c.index)):
-            h = c.header
-            if chosen is not None:
-                same = h.timestamp == chosen.header.timestamp
+        for c in queue:
+            if chosen is None and len(kept) >= cap:
                 verdicts[c.index] = _refusal(
                     c.index,
-                    h.sender,
-                    "replayed" if same else "superseded",
-                    f"message from {h.sender!r} at {h.timestamp!r}: "
-                    + (
-                        f"a copy of message {chosen.index} of this frame"
-                        if same
-                        else f"message {chosen.index} of this frame, at {chosen.header.timestamp!r}, is newer"
-                    ),
-                    h.group,
+                    c.header.sender,
+                    "over-capacity",
+                    f"message from "
+                    f"{c.header.sender!r}: {cap} senders of this frame were kept before it "
+                    "(Limits.max_senders)",
+                    c.header.group,
                 )
-                continue
-            try:
-                engine.group_trust.check_signature(c.opened)
-                msg = h.message(c.opened.message)
-            except Refusal as r:
-                verdicts[c.index] = _refusal(c.index, h.sender, r.reason, r.text, h.group)
-                continue
-            except MessageError as exc:
-                verdicts[c.index] = _refusal(
-                    c.index, h.sender, "malformed", f"malformed message from {h.sender!r}: {exc}", h.group
-                )
-                continue
-            msg = replace(msg, feature=np.asarray(msg.feature, np.float32))  # cast once: for the guard and the reverter
-            c.verified = Verified(msg, c.credential, (h.group, h.sender, h.timestamp))
-            chosen = c
-        if chosen is not None:
-            kept.append(chosen)
+            elif chosen is not None:
+                verdicts[c.index] = _older(c, chosen)
+            elif _verified(engine, c, verdicts):
+                chosen = c
+                kept.append(c)
     return sorted(kept, key=lambda c: c.index)
 
 
-def _within_capacity(engine: "Engine", kept: list[_Candidate], verdicts: list) -> list[_Candidate]:
-    """Step 7: the first ``max_senders`` messages kept, the rest refused."""
-    cap = engine.max_senders
-    for c in kept[cap:]:
+def _older(c: _Candidate, chosen: _Candidate) -> Verdict:
+    """The verdict on a message of a sender whose newer message ``chosen`` the frame keeps."""
+    h, same = c.header, c.header.timestamp == chosen.header.timestamp
+    why = (
+        f"a copy of message {chosen.index} of this frame"
+        if same
+        else f"message {chosen.index} of this frame, at {chosen.header.timestamp!r}, is newer"
+    )
+    return _refusal(
+        c.index,
+        h.sender,
+        "replayed" if same else "superseded",
+        f"message from {h.sender!r} at {h.timestamp!r}: {why}",
+        h.group,
+    )
+
+
+def _verified(engine: "Engine", c: _Candidate, verdicts: list) -> bool:
+    """Step 6 for ``c``: its signature verified and its payload decoded (``c.verified``), else its verdict set."""
+    h = c.header
+    try:
+        engine.group_trust.check_signature(c.opened)
+        msg = h.message(c.opened.message)
+    except Refusal as r:
+        verdicts[c.index] = _refusal(c.index, h.sender, r.reason, r.text, h.group)
+        return False
+    except MessageError as exc:
         verdicts[c.index] = _refusal(
-            c.index,
-            c.header.sender,
-            "over-capacity",
-            f"message from {c.header.sender!r}: {cap} senders of this frame were kept before it (Limits.max_senders)",
-            c.header.group,
+            c.index, h.sender, "malformed", f"malformed message from {h.sender!r}: {exc}", h.group
         )
-    return kept[:cap]
+        return False
+    msg = replace(msg, feature=np.asarray(msg.feature, np.float32))  # cast once: for the guard and the reverter
+    c.verified = Verified(msg, c.credential, (h.group, h.sender, h.timestamp))
+    return True
 
 
 def _guarded(
