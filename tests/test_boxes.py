@@ -170,6 +170,14 @@ box_strategy = st.tuples(
 )
 
 
+def test_iou_of_nested_boxes_with_collinear_edges():
+    """One box inside another of the same width and heading: a case GEOS's floating overlay gets wrong."""
+    a = np.array([[0, 0, 0, 3.0, 1.1875, 1.0, 4.359375]])
+    b = np.array([[0, 0, 0, 4.25, 1.1875, 1.0, 4.359375]])
+    assert bev_iou_matrix(a, b)[0, 0] == pytest.approx(3.0 / 4.25, abs=1e-9)
+    assert bev_iou_matrix(b, a)[0, 0] == pytest.approx(3.0 / 4.25, abs=1e-9)
+
+
 @settings(max_examples=150, deadline=None)
 @given(a=box_strategy, b=box_strategy, dx=st.floats(-3, 3), dy=st.floats(-3, 3))
 def test_iou_properties(a, b, dx, dy):

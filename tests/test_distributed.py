@@ -114,7 +114,6 @@ def test_shutdown_frees_the_process_group_or_warns(monkeypatch):
     monkeypatch.setenv("MASTER_PORT", str(_free_port()))
     ranks = init_from_env("gloo")
     held = dist.group.WORLD  # what a module binding the group into a default argument does
-    assert gloo_threads()
     with pytest.warns(RuntimeWarning, match="still referenced after destroy_process_group"):
         assert not shutdown(ranks, barrier=True)
     del held

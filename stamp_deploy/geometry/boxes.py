@@ -112,6 +112,11 @@ def _iou_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     if len(ia) == 0:
         return empty
     inter = shapely.area(shapely.intersection(pa[ia], pb[ib]))
+    # GEOS's floating overlay can lose the whole intersection of boxes whose edges are collinear (one inside the
+    # other, same width and heading); snap rounding on a 1 nm grid is robust to it, and those pairs are recomputed so
+    redo = inter == 0.0
+    if redo.any():
+        inter[redo] = shapely.area(shapely.intersection(pa[ia[redo]], pb[ib[redo]], grid_size=1e-9))
     # polygon areas (not l * w) so that intersection and union use the same arithmetic
     area_a = shapely.area(pa)[ia]
     area_b = shapely.area(pb)[ib]
