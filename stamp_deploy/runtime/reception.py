@@ -156,6 +156,8 @@ class _Candidate:
 
 
 class _Refused(Exception):
+    """A message refused before anything of it was read that could name its sender (its type or its size)."""
+
     def __init__(self, reason: str, text: str):
         self.reason, self.text = reason, text
 
