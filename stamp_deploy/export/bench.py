@@ -71,15 +71,20 @@ def _median_ms(fn, runs: int, warmup: int = 2) -> float:
 
 
 def conv_flops(module: torch.nn.Module, x: torch.Tensor) -> int:
-    """2 x multiply-accumulates of every Conv2d for input ``x`` (the dominant cost; norms and GELU not counted)."""
+    """2 x multiply-accumulates of every Conv2d and ConvTranspose2d for input ``x`` (the dominant cost; norms and
+    GELU not counted): a convolution's per output element, a transposed one's per input element."""
     total = 0
 
     def hook(m, inp, out):
         nonlocal total
         k = m.kernel_size[0] * m.kernel_size[1]
-        total += 2 * out.numel() * (m.in_channels // m.groups) * k
+        if isinstance(m, torch.nn.ConvTranspose2d):
+            total += 2 * inp[0].numel() * (m.out_channels // m.groups) * k
+        else:
+            total += 2 * out.numel() * (m.in_channels // m.groups) * k
 
-    handles = [m.register_forward_hook(hook) for m in module.modules() if isinstance(m, torch.nn.Conv2d)]
+    convs = (torch.nn.Conv2d, torch.nn.ConvTranspose2d)
+    handles = [m.register_forward_hook(hook) for m in module.modules() if isinstance(m, convs)]
     with torch.no_grad():
         module(x)
     for h in handles:

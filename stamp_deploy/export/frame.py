@@ -330,26 +330,6 @@ def signed_message(identity, group: str, timestamp: float, pose: Sequence[float]
 # --------------------------------------------------------------------------- the frame
 
 
-def _conv_flops(module, x) -> int:
-    """:func:`~stamp_deploy.export.bench.conv_flops` of ``module`` on ``x``, transposed convolutions included."""
-    import torch
-
-    from .bench import conv_flops
-
-    total = 0
-
-    def hook(m, inp, out):
-        nonlocal total
-        total += 2 * inp[0].numel() * (m.out_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
-
-    handles = [m.register_forward_hook(hook) for m in module.modules() if isinstance(m, torch.nn.ConvTranspose2d)]
-    try:
-        return conv_flops(module, x) + total  # conv_flops runs the module once
-    finally:
-        for h in handles:
-            h.remove()
-
-
 @dataclass
 class _Bench:
     """What every frame of the bench shares: the engine with its packs, the ego's maps and the senders."""
@@ -493,7 +473,7 @@ def frame_bench(
     from ..runtime.engine import Engine
     from ..runtime.sessions import use_global_pool
     from .agent_pack import FusionDecoder
-    from .bench import PAPER_LOCAL, PAPER_PROTOCOL, matmul_gflops
+    from .bench import PAPER_LOCAL, PAPER_PROTOCOL, conv_flops, matmul_gflops
 
     local, protocol = local or PAPER_LOCAL, protocol or PAPER_PROTOCOL
     say = progress or (lambda msg: None)
@@ -510,9 +490,9 @@ def frame_bench(
     say("FLOPs and the matrix-product rate")
     heads = FusionDecoder(agent, ["heatmap", "reg"])
     flops = {
-        "adapter": _conv_flops(pair.adapter, torch.from_numpy(own)),
-        "reverter": _conv_flops(pair.reverter, torch.from_numpy(own_protocol)),
-        "fuse_decode": {k: _conv_flops(heads, torch.zeros(k + 1, *local.shape)) for k in ks},
+        "adapter": conv_flops(pair.adapter, torch.from_numpy(own)),
+        "reverter": conv_flops(pair.reverter, torch.from_numpy(own_protocol)),
+        "fuse_decode": {k: conv_flops(heads, torch.zeros(k + 1, *local.shape)) for k in ks},
     }
     rate = matmul_gflops(threads)
     n = max(ks)

@@ -434,10 +434,6 @@ class Engine:
         fusable = agent.manifest.model.max_agents - 1 if agent is not None else self.limits.max_senders
         return max(1, min(self.limits.max_senders, fusable))
 
-    @staticmethod
-    def error(text: str) -> EngineError:
-        return EngineError(text)
-
     def _ego(self, ego_pose: Sequence[float], what: str = "ego_pose") -> np.ndarray:
         """``ego_pose`` as 6 float64 numbers, finite and within the engine's :class:`Limits`, else EngineError."""
         try:

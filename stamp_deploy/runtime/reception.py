@@ -173,8 +173,8 @@ def receive_frame(
     """The body of :meth:`Engine.receive`: ``ego`` and ``now`` already checked (see the module docstring)."""
     verdicts: list[Verdict | None] = [None] * len(messages)
     limits = engine.limits
-    packs = list(engine.packs.values())
-    max_bytes = max((_max_wire_bytes(p) for p in packs), default=None)  # None: no pack, every message refused no-pack
+    held = {p.group: p for p in engine.packs.values()}  # the packs of this frame: one per group
+    max_bytes = max((_max_wire_bytes(p) for p in held.values()), default=None)  # None: no pack, all refused no-pack
     examined, looked = [], _fair_share(messages, limits.max_messages)
     for k, data in enumerate(messages):
         if k not in looked:
@@ -188,7 +188,7 @@ def receive_frame(
             )
             continue
         try:
-            examined.append(_read(engine, k, data, ego, now, max_bytes))
+            examined.append(_read(engine, held, k, data, ego, now, max_bytes))
         except (Refusal, _Refused) as r:
             verdicts[k] = _refusal(k, getattr(r, "sender", None), r.reason, r.text, getattr(r, "group", None))
     kept = _one_per_sender(engine, examined, verdicts)
@@ -199,7 +199,7 @@ def receive_frame(
     features, kept = _reverted(engine, kept, verdicts, ego)
     kept = _remember(engine, kept, verdicts, now)
     return Reception(
-        features[[i for i, _ in kept]] if kept else _none(engine, features), [c.index for _, c in kept], verdicts
+        features[[i for i, _ in kept]] if kept else _none(held, features), [c.index for _, c in kept], verdicts
     )
 
 
@@ -232,7 +232,7 @@ def _max_wire_bytes(pack: "LoadedPack") -> int:
     return _HEADER_ALLOWANCE + h * w * (4 * c + 4) + _ENVELOPE_ALLOWANCE
 
 
-def _read(engine: "Engine", k: int, data, ego: np.ndarray, now: float, max_bytes: int | None) -> _Candidate:
+def _read(engine: "Engine", held: dict, k: int, data, ego: np.ndarray, now: float, max_bytes: int | None) -> _Candidate:
     """Steps 2 to 4 of the module docstring for message ``k``: what can be checked before its signature."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise _Refused("malformed", f"a message must be bytes, got {type(data).__name__}")
@@ -253,7 +253,7 @@ def _read(engine: "Engine", k: int, data, ego: np.ndarray, now: float, max_bytes
     head = c.header
     if cred is not None:
         trust.check_claims(head, cred)
-    c.pack = _pack_of(engine, head)
+    c.pack = _pack_of(held, head)
     problem = engine.limits.pose_problem(head.pose)
     far = math.hypot(head.pose[0] - ego[0], head.pose[1] - ego[1])
     if problem is None and far > engine.limits.max_range_m:
@@ -264,12 +264,13 @@ def _read(engine: "Engine", k: int, data, ego: np.ndarray, now: float, max_bytes
     return c
 
 
-def _pack_of(engine: "Engine", head: Header) -> "LoadedPack":
-    """The pack that receives a message of ``head``'s group, protocol and shape; :class:`Refusal` if none is held."""
-    pack = next((p for p in engine.packs.values() if p.group == head.group), None)
+def _pack_of(held: dict, head: Header) -> "LoadedPack":
+    """The pack of ``held`` (group -> pack) that receives a message of ``head``'s group, protocol and shape;
+    :class:`Refusal` if none is held."""
+    pack = held.get(head.group)
     who = f"message from {head.sender!r}"
     if pack is None:
-        groups = ", ".join(sorted(repr(g) for g in engine.groups)) or "none"
+        groups = ", ".join(sorted(repr(g) for g in held)) or "none"
         raise Refusal(
             "no-pack",
             f"{who}: this vehicle holds no pack for group {head.group!r} (groups: {groups})",
@@ -426,7 +427,9 @@ def _reverted(
         if out is None:
             out = np.empty((len(kept), *local.shape[1:]), np.float32)
         elif local.shape[1:] != out.shape[1:]:
-            raise engine.error(
+            from .engine import EngineError  # the engine imports this module
+
+            raise EngineError(
                 f"group {pack.group!r} reverts to local shape {list(local.shape[1:])}, another group "
                 f"of this frame to {list(out.shape[1:])}: a vehicle's packs share its local feature"
             )
@@ -434,7 +437,7 @@ def _reverted(
     sound = []
     for i, c in enumerate(kept):
         row = out[i]
-        if np.isfinite(row).all() and float(np.abs(row).max(initial=0.0)) <= MAX_FEATURE_ABS:
+        if float(np.abs(row).max(initial=0.0)) <= MAX_FEATURE_ABS:  # False for NaN too: max propagates it
             sound.append((i, c))
             continue
         verdicts[c.index] = replace(
@@ -459,9 +462,9 @@ def _remember(engine: "Engine", kept: list[tuple[int, _Candidate]], verdicts: li
     return out
 
 
-def _none(engine: "Engine", features: np.ndarray | None) -> np.ndarray:
+def _none(held: dict, features: np.ndarray | None) -> np.ndarray:
     """The features of a frame that kept no message: (0, C, H, W) when the vehicle's packs share one local shape."""
     if features is not None:
         return features[:0]
-    shapes = {p.local_spec.shape for p in engine.packs.values()}
+    shapes = {p.local_spec.shape for p in held.values()}
     return np.zeros((0, *shapes.pop()) if len(shapes) == 1 else (0,), np.float32)
