@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from ..atomic import sha256_bytes, write_bytes
-from ..export.guard_profile import GUARD_SCENES, calibrate_guard, calibration_scenes
+from ..export.guard_profile import GUARD_SCENES, calibrate_group, calibration_scenes
 from ..geometry.pose import PoseNoise
 from ..models.agent import FeatureBatch
 from ..models.runner import fuse_predict, noisy_poses, plain_metrics
@@ -363,9 +363,8 @@ def robust_setting(
 ) -> RobustSetting:
     """The setting of ``stamp eval robust``: the pairs in ``fits`` (default ``exports/fits/protocol``), the faults
     named (default: every built-in) and each ego's guard, calibrated exactly as its pack's export calibrates it
-    (:func:`~stamp_deploy.export.guard_profile.calibrate_guard`, its floor trial on the first ``guard_scenes``
-    validation scenes and the consensus scores on :func:`~stamp_deploy.export.guard_profile.calibration_scenes`,
-    the reference traffic every member's messages, as a pack exported with the group's fits is)."""
+    (:func:`~stamp_deploy.export.guard_profile.calibrate_group` on the group's clean traffic of the first
+    ``guard_scenes`` validation scenes, as a pack exported with the group's fits is)."""
     say = say or (lambda msg: None)
     run = hetero_setting(fits=fits, agents=agents, root=root, seed=seed, say=say)
     setting = run.setting
@@ -377,13 +376,11 @@ def robust_setting(
     from ..zoo.registry import load_model
 
     protocol = load_model(next(iter(setting.pairs)))
-    val = calibration_scenes(guard_scenes, True, root, seed)
-    guards, members = {}, {name: (model, pairs[name]) for name, model in setting.agents.items()}
-    for name, model in setting.agents.items():
-        say(f"guard of {name}: calibrating on the group's messages of {len(val)} validation scenes")
-        guards[name] = Guard(
-            calibrate_guard(model, protocol, pairs[name], val, members=members, trial_scenes=guard_scenes)
-        )
+    val = calibration_scenes(guard_scenes, root, seed)
+    members = {name: (model, pairs[name]) for name, model in setting.agents.items()}
+    say(f"guards: calibrating on the group's clean traffic of {len(val)} validation scenes")
+    profiles = calibrate_group(members, val)
+    guards = {name: Guard(profiles[name]) for name in setting.agents}
     return RobustSetting(setting, guards, resolved, list(faulty), protocol.eval())
 
 

@@ -15,10 +15,9 @@ from typing import Callable, Sequence
 from ..atomic import sha256_file
 from ..cfa.job import fit_dir_name
 from ..pack.manifest import Manifest, PackError, load_manifest
-from ..runtime.guard import PROFILE_VERSION
 from ..world.dataset import first_scenes
 from .check import check_twin, record_golden_check
-from .guard_profile import GUARD_SCENES, SCORE_SCENES, calibrate_guard, calibration_scenes
+from .guard_profile import GUARD_SCENES, calibrate_guard, calibration_scenes
 from .make import load_fitted_pair, make_pack, make_twin
 from .quantize import calibration_features
 from .write import check_pack_name, check_sign_key, write_pack
@@ -61,10 +60,8 @@ def export_pack(
     task metric must be within 0.01 of the fp32 pack's. The guard against
     faulty senders is calibrated on ``guard_scenes`` validation scenes
     (:mod:`.guard_profile`) and its profile recorded in the manifest: on the
-    messages of this pair and of the group's other members' pairs, the fit
-    folders ``guard_members``, when given (their consensus scores on
-    :data:`~.guard_profile.SCORE_SCENES` times as many); otherwise on the
-    protocol model's and this pair's. The
+    clean messages of this pair and of the group's other members' pairs, the
+    fit folders ``guard_members`` (this pair's alone without them). The
     scenes are the embedded world's (``root``, ``seed``), generated where missing.
     """
     stage = stage or (lambda msg: None)
@@ -78,11 +75,9 @@ def export_pack(
     test = first_scenes("test", max(golden_samples, task_scenes if fp16 or int8 else 0), root, seed)
     made = make_pack(loaded, test[:golden_samples], stage)
     members = _guard_members(loaded, guard_members, zoo)
-    val = calibration_scenes(guard_scenes, bool(members), root, seed)
-    stage(f"guard profile from {len(val)} validation scenes")
-    made.guard = calibrate_guard(
-        loaded.agent, loaded.protocol, loaded.pair, val, members=members, trial_scenes=guard_scenes
-    ).to_dict()
+    val = calibration_scenes(guard_scenes, root, seed)
+    stage(f"guard profile from the group's clean traffic on {len(val)} validation scenes")
+    made.guard = calibrate_guard(loaded.fit["agent"]["ref"], members, val).to_dict()
     fp32_metrics = None  # measured once, by the first twin's check
     if fp16:
         stage("fp16 twins and their task metric")
@@ -110,8 +105,8 @@ def pack_current(pack_dir: str | Path, fit_dir: str | Path, precision: str = "fp
         return False
     if precision != "fp32" and f"adapter.{precision}" not in m.models:
         return False
-    if m.guard is None or m.guard.get("version", 1) != PROFILE_VERSION:
-        return False  # exported before packs recorded the guard's profile, or a profile of older tests
+    if m.guard is None:
+        return False  # exported without a guard (a profile of other tests fails the manifest's own validation)
     return m.files.get(m.source.file) == sha256_file(Path(fit_dir) / "pair.safetensors")
 
 
@@ -135,10 +130,8 @@ def ensure_pack(
     pack_dir = Path(packs_root) / name
     if not pack_current(pack_dir, fit_dir, precision):
         twins = "" if precision == "fp32" else f" with {precision} twins"
-        scores = f" (the consensus scores on {guard_scenes * SCORE_SCENES})" if members else ""
         (say or (lambda msg: None))(
-            f"exporting {fit_dir}{twins} -> {pack_dir}; its guard calibrated on {guard_scenes} "
-            f"validation scenes{scores}"
+            f"exporting {fit_dir}{twins} -> {pack_dir}; its guard calibrated on {guard_scenes} validation scenes"
         )
         export_pack(
             fit_dir,
@@ -157,9 +150,7 @@ def ensure_pack(
 
 def _guard_members(loaded, fit_dirs: Sequence[str | Path], zoo) -> dict:
     """``{agent ref: (agent model, pair)}`` of this pair and of the fits ``fit_dirs`` (the group's other members), each
-    checked to be fitted against the same protocol; empty without ``fit_dirs``."""
-    if not fit_dirs:
-        return {}
+    checked to be fitted against the same protocol; this pair alone without ``fit_dirs``."""
     members, mine = {loaded.fit["agent"]["ref"]: (loaded.agent, loaded.pair)}, Path(loaded.fit_dir).resolve()
     for d in fit_dirs:
         if Path(d).resolve() == mine:

@@ -218,52 +218,61 @@ def traffic_profile(
     ego: Sequence[float] = (0.0,) * 6,
 ):
     """A GuardProfile that lets ``frames`` through with ``margin``: each frame a list of (feature (1, C, H, W),
-    pose, model) as one group's pack judges them together. The spread is the messages' own; every floor is the
-    lowest score the guard gives them less ``margin`` (gain band and smoothness likewise), for each model its own;
-    every model has a witness and a registration floor, so that every test runs."""
-    from ..runtime.guard import Guard, GuardProfile, message_theta
+    pose, model) as one group's pack judges them together. The plausibility model and the basis are the messages'
+    own (:func:`~.guard_profile.plausibility_model`, its ceiling the highest atypicality among them times
+    1 + ``margin``); every floor is the lowest score the guard gives them less ``margin``, for each model its own,
+    so that every test runs."""
+    from ..runtime.guard import (
+        PROFILE_VERSION,
+        Floors,
+        Guard,
+        GuardProfile,
+        Whitening,
+        channel_statistics,
+        message_theta,
+        open_profile,
+    )
+    from .guard_profile import basis_of, plausibility_model
 
     feats = [np.asarray(f, np.float32)[0] for frame in frames for f, _, _ in frame]
-    spread = np.mean([np.log(f.std((1, 2)) + 1e-6) for f in feats], axis=0)
-    open_floors = {m: -2.0 for m in MODELS}
-    probe = Guard(
-        GuardProfile(
-            [float(s) for s in spread],
-            [-1e3, 1e3],
-            -1.0,
-            -1.0,
-            0.1,
-            dict(open_floors),
-            dict(open_floors),
-            dict(open_floors),
-        )
+    stats = [channel_statistics(f) for f in feats]
+    draft = plausibility_model(np.stack([st for st, _ in stats]), np.ones(len(stats), bool))
+    ceiling = max(Whitening(draft)(st) for st, _ in stats) * (1 + margin) + margin
+    base = dict(
+        version=PROFILE_VERSION,
+        plausibility=draft.model_copy(update={"max_atypicality": ceiling}),
+        min_smoothness=min(sm for _, sm in stats) - margin,
+        basis=basis_of(feats),
+        min_overlap=0.1,
     )
+    probe = Guard(GuardProfile(**base, floors=open_profile(1).floors))
     mine = np.asarray(own_protocol, np.float32)
-    scores: dict[str, list] = {"gain": [], "smoothness": []}
+    scores: dict = {}
     for frame in frames:
         views = [
             probe.view(np.asarray(f, np.float32)[0], message_theta(pose, ego, spec), model) for f, pose, model in frame
         ]
-        for (_, _, model), j in zip(frame, probe.decide(views, mine)):
-            scores["gain"].append(j.gain)
-            scores["smoothness"].append(j.smoothness)
-            for test, value in (("agreement", j.agreement), ("witness", j.witness), ("registration", j.registration)):
+        for (_, _, model), sc in zip(frame, probe.scores(views, mine)):
+            for test in ("agreement", "witness", "registration", "texture"):
+                value = getattr(sc, test)
                 if value is not None:
                     scores.setdefault((test, model), []).append(value)
                     scores.setdefault(test, []).append(value)
+    lowest = probe.profile.floors
 
-    def floor(key, lowest: float = -1.0) -> float:
-        return float(min(scores[key])) - margin if scores.get(key) else lowest  # no such score: the test lets all by
+    def floors(model=None) -> Floors:
+        key = (lambda t: t) if model is None else (lambda t: (t, model))
+        return Floors(
+            **{
+                t: float(min(scores[key(t)])) - margin if scores.get(key(t)) else getattr(lowest, t)
+                for t in ("agreement", "witness", "registration", "texture")
+            }
+        )
 
     return GuardProfile(
-        spread=[float(s) for s in spread],
-        gain_range=[min(scores["gain"]) - margin, max(scores["gain"]) + margin],
-        min_smoothness=floor("smoothness"),
-        min_agreement=floor("agreement"),
-        min_overlap=0.1,
-        model_agreement={m: floor(("agreement", m)) for m in MODELS},
-        model_witness={m: floor(("witness", m)) for m in MODELS},
-        model_registration={m: floor(("registration", m), -2.0) for m in MODELS},
+        **base,
+        floors=floors(),
+        model_floors={m: floors(m) for m in MODELS},
         calibration={
             "source": "the bench's own traffic (stamp_deploy.export.frame.traffic_profile)",
             "messages": len(feats),

@@ -34,6 +34,7 @@ from typing import Annotated, Literal, Optional
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ..spec import FeatureSpec, validation_message
+from .guard_profile import GuardProfile
 from .io import MANIFEST_DTYPES, PAIR, PRECISIONS
 
 __all__ = [
@@ -196,9 +197,7 @@ class Manifest(_Strict):
     fit: dict  # recipe, validation measures and wall times from fit.json
     fp16: Optional[dict] = None  # how the twins were made and what they measured
     int8: Optional[dict] = None  # quantization recipe, calibration data, task metric against fp32
-    guard: Optional[dict] = (
-        None  # the guard's profile of clean messages (runtime.guard.GuardProfile), measured at export
-    )
+    guard: Optional[GuardProfile] = None  # the guard's profile of the group's clean traffic, measured at export
     tools: dict[str, str]
 
     @field_validator("files")

@@ -55,7 +55,7 @@ from .codecs import DTYPE_CODECS
 from .compress import Encoding, compress
 from .fusion import FusionDecoderSession
 from .golden import golden_error
-from .guard import Guard, GuardProfile, message_theta
+from .guard import Guard, message_theta
 from .message import Message, MessageError
 from .reception import Limits, Reception, Verdict, receive_frame
 from .sessions import ORT_ERRORS, new_session, use_global_pool
@@ -502,18 +502,17 @@ class Engine:
 
 
 def _guard(pack_dir: Path, manifest: Manifest) -> Guard | None:
-    """The pack's guard, from its manifest's profile (a malformed profile refuses the pack)."""
+    """The pack's guard, from its manifest's profile (validated with the manifest; one for another channel count
+    refuses the pack)."""
     if manifest.guard is None:
         return None
-    where = f"{pack_dir}: manifest guard"
-    try:
-        profile = GuardProfile.from_dict(manifest.guard, where)
-    except ValueError as exc:
-        raise PackError(str(exc)) from None
     channels = manifest.protocol.feature_spec.shape[0]
-    if len(profile.spread) != channels:
-        raise PackError(f"{where}: spread has {len(profile.spread)} channels, the pack's protocol feature {channels}")
-    return Guard(profile)
+    if manifest.guard.channels != channels:
+        raise PackError(
+            f"{pack_dir}: manifest guard: basis of {manifest.guard.channels} channels, "
+            f"the pack's protocol feature has {channels}"
+        )
+    return Guard(manifest.guard)
 
 
 def _first_line(exc: BaseException) -> str:

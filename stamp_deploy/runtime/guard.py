@@ -1,119 +1,100 @@
 """A guard against faulty senders: per message, before fusion, whether to use it (numpy only).
 
 A correctly signed, well-formed message can still carry garbage: a failed
-sensor, a corrupted pack, a compromised member. The guard decides from what the
-ego can know, in four tests:
+sensor, a corrupted pack, a compromised member. The guard judges each
+message from what the ego can know, in two kinds of test, read from one
+:class:`GuardProfile` (recorded in the ego's pack, measured at export on clean
+validation traffic only: :mod:`stamp_deploy.export.guard_profile`):
 
-1. **Plausibility** of the protocol feature (the payload) against the group's
-   protocol statistics, measured at export time on real scenes and recorded in
-   the pack (:class:`GuardProfile`), in the manner of MADE's statistical test:
-   the feature's *gain* (mean over channels of the log spatial spread, against
-   the reference's) must lie in the calibrated band: amplified features rise
-   above it, dead ones fall far below (the band is wider below: an adapter's
-   features may be quieter than the protocol model's, and a quiet message
-   harms less than a loud one); its *smoothness* (correlation of neighbouring
-   cells, averaged over channels), which real BEV features have and noise has
-   not.
-2. **Consensus** with the ego's own view, in the spirit of ROBOSAC: where the
-   neighbour's protocol feature, warped into the ego's frame by the pose its
-   header claims, overlaps the ego's own protocol feature (what its adapter
-   broadcasts), the two maps' *detail* must agree. Both live in the group's
-   protocol space, the one space every member's adapter was fitted to, and
-   differ only by what each vehicle saw; the test runs before any reverter.
-   Detail is what is left of a map after subtracting its local mean over
-   :data:`DETAIL_CELLS` cells (the objects and edges, not each sensor's slow
-   fall-off with range), computed on 2 x 2 pooled cells, which keeps the test
-   cheap beside the reverter; the Pearson correlation of the two details over
-   the overlap must reach the calibrated floor. A replayed, misregistered or
-   fabricated map puts its objects where the ego sees none. With too little
-   overlap the consensus test abstains. The floor is the sender's model's
-   (the model its credential names) when the profile was calibrated on that
-   model's traffic: members' adapters agree with the ego to different
-   degrees (on the embedded world's test scenes, a LiDAR detector's messages
-   agreed with another LiDAR detector ego up to twice as well as a camera's
-   did), and one floor for all lets the best-agreeing model's misregistered
-   messages through; each model's floor is chosen at export by what it costs
-   and saves the ego's own task (:mod:`stamp_deploy.export.guard_profile`). Why the protocol space: it is where the members'
-   messages are comparable without a reverter's own signature on them, and in
-   an exploratory probe on 16 test scenes it separated shifted and wrongly
-   posed maps from clean ones better than the reverted maps in the ego's local
-   space did; what the test catches is measured by ``stamp eval robust``
-   (docs/results.md, section robust).
-3. **Witnesses**: the consensus of ROBOSAC is among the collaborators, not
-   only with the ego. Where a message overlaps, inside the ego's grid, the
-   message of another member that runs *another* model (its credential names
-   it; a fault of a model's pack or software is shared by all its senders, so
-   they are no independent witnesses of each other), the two maps' detail is
-   correlated over the cells both cover, as in the consensus test; the
-   message's *witness* score is the best such correlation. A witnessed
-   message is believed when the ego's own view or a witness vouches for it:
-   the better of its agreement and its witness score must reach the sender
-   model's witness floor (an unwitnessed one is judged by the consensus test
-   alone, at that model's agreement floor). An ego that sees little itself (a
-   camera beside LiDAR senders) cannot tell a misregistered LiDAR map from a
-   good one on its own view's word, but two LiDAR maps of the same street
-   agree where both are right: in ``stamp eval robust`` on 200 of the
-   embedded world's test scenes at pose noise 0.4, with the guard of profile
-   version 4 (before the registration test), the witness score of a LiDAR detector's messages beside the camera had
-   median 0.28 clean, 0.05 shifted by 8 cells and 0.015 wrongly posed (119
-   witnessed messages each; the clean ones reach down to -0.06, so the tails
-   overlap). Only messages that pass the plausibility tests witness.
-4. **Registration**: a map in register agrees with what sees the same
-   street best where its header puts it; a shifted or wrongly posed one
-   agrees better somewhere else, whatever the level of its agreement (which
-   differs by ego and model, and is what leaves the tests above weak against
-   misregistration). Against each reference (the ego's own view, and each
-   witness), the message is correlated, as in the consensus test, at the
-   claimed alignment and shifted by every offset of
-   :data:`REGISTRATION_OFFSETS` pooled cells (4 to 12 cells of the protocol
-   grid); its *registration* score is the mean over the references of the
-   correlation at the claimed alignment less the best at an offset, and must
-   reach the sender model's registration floor (``model_registration``). The
-   correlations at every offset come at once from the maps' spectra
-   (:class:`Spectrum`, the cross-correlation theorem), each map's computed once
-   per frame. In the guard calibration of the road-segmentation ego on 96
-   validation scenes of the embedded world (its profile's calibration record),
-   a LiDAR detector's clean messages scored from -0.12 up (median 0.01), the
-   same messages under headers 4 to 12 cells off at most -0.01 (median -0.13).
+**Plausibility: is it a protocol feature at all?** These tests read the
+message alone, against the group's protocol feature distribution, the same for
+every ego of the group, so a message that is not a protocol feature is refused
+whoever receives it and whatever refusing it costs:
 
-A message is judged with the others of its frame (:meth:`Guard.decide`):
-each is first made a :class:`View` (its plausibility scores and its pooled map
-warped into the ego's frame, computed once), then every test reads the views.
-:func:`consensus_refusal` is the one rule the engine, the evaluation and the
-export's calibration apply to the consensus scores.
+1. *Atypicality*, in the manner of MADE's statistical test: a message's
+   per-channel statistics (each channel's mean and its log spatial standard
+   deviation, 2C numbers) are standardised and whitened against those of the
+   group's clean messages (principal components of their variance, the rest of
+   the variance pooled), and their mean square must not exceed the calibrated
+   ceiling. Levels, signs and the roles of the channels are what a scale,
+   an offset, a flipped sign, a permutation of channels or one channel
+   amplified change; a real scene's message moves them together in the ways
+   that clean traffic shows (a busy street raises every channel's spread),
+   which the whitening allows for and a per-channel band does not.
+2. *Smoothness*: the correlation of neighbouring cells, averaged over channels,
+   which real BEV features have and noise has not.
 
-Thresholds are calibrated at export time on clean messages of real scenes (the
-group members' adapters' features when the export is given the group's fits,
-else the protocol model's and the ego's own adapter's; and the ego's agreement
-with them), with margins that keep false refusals rare; every decision returns
-its scores so the engine and the evaluation log them. The warp is the field's
-(``affine_grid`` and bilinear ``grid_sample`` with zero padding and
-align_corners=False) in numpy, :func:`warp_map`, so the engine and the torch
-evaluation judge with the same code.
+**Consistency: does it agree with what the ego and the others see?** Where a
+plausible message, warped into the ego's frame by the pose its header claims,
+covers at least ``min_overlap`` of the ego's grid, its *detail* (the map less
+its local mean over :data:`DETAIL_CELLS` cells: objects and edges, not each
+sensor's slow fall-off with range, on 2 x 2 pooled cells projected onto the
+profile's ``basis``, the few directions of the protocol's channels that carry
+most of its variance, which keeps the tests a small part of a reverter's
+time) is compared, in the spirit of ROBOSAC:
+
+3. *Texture*: the message's detail over the ego's grid against its detail over
+   its own grid (log ratio of their energies per cell); a map made flat where
+   the ego is (nothing to compare, nothing for the ego to gain) is refused
+   rather than waved through.
+4. *Registration*: against each reference (the ego's own view, each witness)
+   the detail correlation at the claimed alignment less the best at any offset
+   of :data:`REGISTRATION_OFFSETS` pooled cells (from the maps' spectra,
+   :class:`Spectrum`): a map in register agrees best where its header puts
+   it; a shifted, wrongly posed or mirrored one agrees better elsewhere.
+5. *Agreement* with the ego's own protocol feature: the Pearson correlation of
+   the two details over the overlap. It abstains only where the ego sees
+   nothing to compare (its own detail there is flat).
+6. *Witnesses*: the best detail correlation with the message of another member
+   running *another* model (a fault of a model's pack is shared by all its
+   senders), over the cells both cover. A witness may vouch for what the ego
+   cannot see; it never overrules what the ego sees: a message must pass every
+   test that can judge it (the ego's agreement included), and a colluder
+   sending the same fabricated map does not lift a refusal by the ego.
+
+Each consistency test has a floor per sender model (the model its credential
+names; :class:`Floors`), because members' adapters agree with one ego to
+different degrees; every floor is a low quantile of that model's clean scores
+on validation scenes, none is switched off, and a model the profile does not
+know is judged at the floors of all models' traffic together. Only plausible
+messages witness or are registered.
+
+A frame is judged at once (:meth:`Guard.decide`): each message is first made a
+:class:`View` (its plausibility scores and its projected, pooled map warped
+into the ego's frame), then :meth:`Guard.scores` computes every test's score
+and :func:`refusal` applies the floors. The engine, ``stamp eval robust`` and
+the export's calibration all call these, so what is calibrated is what runs.
+The warp is the field's (``affine_grid`` and bilinear ``grid_sample`` with zero
+padding and align_corners=False) in numpy, :func:`warp_map`, so the engine and
+the torch evaluation judge with the same code.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from ..geometry.pose import bev_affine_theta, relative_transform
+from ..pack.guard_profile import PROFILE_VERSION, Floors, GuardProfile, Plausibility
 
 __all__ = [
     "GuardProfile",
+    "Floors",
+    "Plausibility",
     "Judgement",
+    "Scores",
     "View",
     "Guard",
-    "plausibility",
-    "agreement",
+    "refusal",
+    "channel_statistics",
+    "open_profile",
+    "Whitening",
     "detail",
     "warp_map",
     "message_theta",
-    "consensus_refusal",
-    "best_witness",
     "warp_pooled",
     "Spectrum",
     "spectrum",
@@ -123,103 +104,131 @@ __all__ = [
     "overlap_correlation",
     "DETAIL_CELLS",
     "PROFILE_VERSION",
+    "REASONS",
 ]
 
 _EPS = 1e-6
-PROFILE_VERSION = 5  # 5: registration (4: witnesses; 3: consensus in the protocol space; 2: reverted maps; 1: saliency)
-POOL = 2  # the consensus test works on POOL x POOL cell means
-DETAIL_CELLS = 9  # the local mean the consensus test subtracts: over this many cells of each axis (at full resolution)
+POOL = 2  # the consistency tests work on POOL x POOL cell means
+DETAIL_CELLS = (
+    9  # the local mean the consistency tests subtract: over this many cells of each axis (at full resolution)
+)
 # The registration test compares the correlation at the claimed alignment with that at every offset of at least
 # REGISTRATION_OFFSETS[0] and at most REGISTRATION_OFFSETS[1] pooled cells along either axis (Chebyshev distance).
 REGISTRATION_OFFSETS = (2, 6)
+MAX_WITNESSES = 3  # the witnesses a message is compared with, at most (those that overlap it most)
+# Why the guard refuses, in the order its tests are applied.
+REASONS = ("atypical", "smoothness", "texture", "registration", "agreement", "witnesses")
 
 
 @dataclass(frozen=True)
-class GuardProfile:
-    """What the guard knows of clean messages of a group, for one ego (recorded in that ego's pack)."""
+class Scores:
+    """One message's scores in its frame (None: the test could not judge it)."""
 
-    spread: list[float]  # per protocol channel: mean over reference messages of log(spatial std + eps)
-    gain_range: list[
-        float
-    ]  # [low, high]: refuse a gain outside (gain: mean over channels of log spread minus the reference)
-    min_smoothness: float  # refuse below: mean neighbour-cell correlation of the channels
-    min_agreement: float  # refuse below: correlation of the detail of the ego's own protocol feature and the neighbour's, over the overlap
-    min_overlap: float = 0.1  # fraction of the ego's grid the neighbour must cover for the consensus test to judge
-    model_agreement: dict = field(default_factory=dict)  # sender model (its credential's) -> its own min_agreement
-    model_witness: dict = field(
-        default_factory=dict
-    )  # sender model -> the floor of its witness score (absent: no test)
-    model_registration: dict = field(
-        default_factory=dict
-    )  # sender model -> the floor of its registration score (absent: no test)
-    calibration: dict = field(default_factory=dict)  # how it was measured: split, scenes, messages, quantiles
-    version: int = PROFILE_VERSION  # what the thresholds are thresholds of (:data:`PROFILE_VERSION`)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict, where: str = "guard profile") -> "GuardProfile":
-        version = data.get("version", 1) if isinstance(data, dict) else None
-        if version != PROFILE_VERSION:
-            raise ValueError(
-                f"{where}: version {version}, this engine's guard reads version {PROFILE_VERSION} "
-                "(its tests changed): export the pack again"
-            )
-        try:
-            profile = cls(**data)
-        except TypeError as exc:
-            raise ValueError(f"{where}: {exc}") from None
-        band = profile.gain_range
-        if not isinstance(band, list) or len(band) != 2:
-            raise ValueError(f"{where}: gain_range must be [low, high]")
-        floors = []
-        for name in ("model_agreement", "model_witness", "model_registration"):
-            table = getattr(profile, name)
-            if not isinstance(table, dict) or not all(isinstance(k, str) and k for k in table):
-                raise ValueError(f"{where}: {name} must map model refs to floors")
-            floors += list(table.values())
-        numbers = [*band, profile.min_smoothness, profile.min_agreement, profile.min_overlap, *profile.spread, *floors]
-        if (
-            not profile.spread
-            or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers)
-            or band[0] > band[1]
-        ):
-            raise ValueError(f"{where}: every threshold and spread must be a finite number, gain_range low <= high")
-        return profile
+    atypicality: float
+    smoothness: float
+    agreement: float | None = None
+    overlap: float | None = None  # the fraction of the ego's grid the message covers (None: no pose)
+    witness: float | None = None
+    registration: float | None = None
+    texture: float | None = None
 
 
 @dataclass(frozen=True)
 class Judgement:
-    """One message's decision and its scores (None: the test did not run)."""
+    """One message's decision, its scores and the floors they were held to."""
 
     accepted: bool
-    reason: str | None  # "gain", "smoothness", "registration", "witnesses", "agreement", or None when accepted
-    gain: float
+    reason: str | None  # one of :data:`REASONS`, None when accepted
+    atypicality: float
     smoothness: float
     agreement: float | None
     overlap: float | None
-    floor: float | None = None  # the agreement floor applied: the sender model's, else the group's
-    witness: float | None = None  # the best agreement with another model's message over their common overlap
-    witness_floor: float | None = None  # the witness floor applied (None: the test did not judge)
-    registration: float | None = None  # the mean registration contrast over the ego's view and the witnesses
-    registration_floor: float | None = None  # the registration floor applied (None: the test did not judge)
+    witness: float | None = None
+    registration: float | None = None
+    texture: float | None = None
+    floors: dict | None = None  # the sender model's :class:`Floors` (as a dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def plausibility(protocol_bev: np.ndarray, spread: np.ndarray) -> tuple[float, float]:
-    """(gain, smoothness) of a (C, H, W) protocol feature against the reference log spreads ``spread`` (C,)."""
-    x = _float32(protocol_bev)
-    c = x - x.mean((1, 2), keepdims=True)
-    energy = np.einsum("chw,chw->c", c, c)
-    std = np.sqrt(energy / (x.shape[1] * x.shape[2]))
-    gain = float(np.mean(np.log(std + _EPS) - spread))
-    num = np.einsum("chw,chw->c", c[:, :, 1:], c[:, :, :-1]) + np.einsum("chw,chw->c", c[:, 1:, :], c[:, :-1, :])
+def refusal(s: Scores, profile: GuardProfile, floors: Floors) -> str | None:
+    """Why a message with scores ``s`` is refused (one of :data:`REASONS`), None when it is not: the plausibility
+    tests against ``profile``, then each consistency test that could judge it against ``floors``. A score that is
+    not a number fails its test. The one rule of the guard, at run time and in its calibration."""
+    if not s.atypicality <= profile.plausibility.max_atypicality:
+        return "atypical"
+    if not s.smoothness >= profile.min_smoothness:
+        return "smoothness"
+    for reason, score, floor in (
+        ("texture", s.texture, floors.texture),
+        ("registration", s.registration, floors.registration),
+        ("agreement", s.agreement, floors.agreement),
+        ("witnesses", s.witness, floors.witness),
+    ):
+        if score is not None and not score >= floor:
+            return reason
+    return None
+
+
+def open_profile(channels: int, models=(), basis_channels: int = 8) -> GuardProfile:
+    """A profile that accepts every finite message while running every test (each model of ``models`` with floors
+    of its own): what a benchmark of the guard's cost or a lab without calibration traffic judges with. Its basis
+    is the first ``basis_channels`` channels."""
+    lowest = Floors(agreement=-1.0, witness=-1.0, registration=-2.0, texture=-1e9)
+    k = min(basis_channels, channels)
+    return GuardProfile(
+        version=PROFILE_VERSION,
+        plausibility=Plausibility(
+            center=[0.0] * (2 * channels),
+            scale=[1.0] * (2 * channels),
+            components=[],
+            variances=[],
+            residual=1.0,
+            max_atypicality=1e300,
+        ),
+        min_smoothness=-1.0,
+        basis=[[1.0 if j == i else 0.0 for j in range(channels)] for i in range(k)],
+        floors=lowest,
+        model_floors={m: lowest for m in models},
+        calibration={"source": "open_profile: no calibration, every test run, nothing refused"},
+    )
+
+
+def channel_statistics(x: np.ndarray) -> tuple[np.ndarray, float]:
+    """((2C,) float64: each channel's mean, then each channel's log(spatial std + 1e-6); the smoothness: the mean
+    over live channels of the correlation of neighbouring cells) of a (C, H, W) map."""
+    x = _float32(x)
+    n = x.shape[1] * x.shape[2]
+    mean = x.mean((1, 2), dtype=np.float64)
+    c = x - mean.astype(np.float32)[:, None, None]
+    energy = np.einsum("chw,chw->c", c, c, dtype=np.float64)
+    std = np.sqrt(energy / n)
+    num = np.einsum("chw,chw->c", c[:, :, 1:], c[:, :, :-1], dtype=np.float64) + np.einsum(
+        "chw,chw->c", c[:, 1:, :], c[:, :-1, :], dtype=np.float64
+    )
     live = std > _EPS
     smooth = float(np.mean(num[live] / (2 * energy[live] + _EPS))) if live.any() else 0.0
-    return gain, smooth
+    return np.concatenate([mean, np.log(std + _EPS)]), smooth
+
+
+class Whitening:
+    """:class:`Plausibility` as arrays, to compute the atypicality of a statistics vector."""
+
+    def __init__(self, p: Plausibility):
+        self.center, self.scale = np.asarray(p.center), np.asarray(p.scale)
+        self.components = np.asarray(p.components, dtype=np.float64).reshape(len(p.variances), len(p.center))
+        self.variances, self.residual = np.asarray(p.variances), p.residual
+
+    def __call__(self, stats: np.ndarray) -> float:
+        """The atypicality of a message's statistics (:func:`channel_statistics`): the mean over them of their squared
+        whitened values (about 1 for a clean message; infinite when it is not a number)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            z = (stats - self.center) / self.scale
+            along = self.components @ z
+            rest = max(float(z @ z - along @ along), 0.0)
+            value = (float(np.sum(along * along / self.variances)) + rest / self.residual) / len(z)
+        return value if math.isfinite(value) else math.inf
 
 
 @functools.cache
@@ -420,51 +429,18 @@ def overlap_correlation(a: np.ndarray, b: np.ndarray, covered: np.ndarray) -> tu
     return (None if covered.sum() < 4 else _correlation(a, b, covered)), float(covered.mean())
 
 
-def agreement(own: np.ndarray, neighbour: np.ndarray, theta: np.ndarray) -> tuple[float | None, float]:
-    """(correlation of the two maps' detail over the overlap or None when constant, overlap fraction) of two
-    (C, H, W) protocol features: ``own``, the ego's (its adapter's output), and ``neighbour``, a neighbour's as
-    sent, warped into the ego's frame by ``theta`` (2x3, :func:`message_theta` of the pose its header claims). The
-    overlap is where the warped map samples the neighbour's grid."""
-    b, covered = warp_map(pooled(neighbour), theta)
-    return overlap_correlation(pooled(own), b, covered)
-
-
-def consensus_refusal(
-    agree: float | None,
-    overlap: float | None,
-    witness: float | None,
-    floor: float,
-    witness_floor: float,
-    min_overlap: float,
-    registration: float | None = None,
-    registration_floor: float = -math.inf,
-) -> str | None:
-    """Why the consensus tests refuse a plausible message, None when they do not: "registration" when its
-    ``registration`` score (not None) is below ``registration_floor``; else, witnessed (``witness`` not None),
-    "witnesses" when neither its agreement with the ego's view (over an overlap of at least ``min_overlap``) nor
-    its witness score reaches ``witness_floor``; else "agreement" when that agreement is below ``floor``. A message
-    is refused when the registration test or the others refuse it: the registration test alone is this rule with
-    ``floor`` and ``witness_floor`` at -1 (no correlation is below), the others alone this rule without
-    ``registration_floor``, which is how the export's calibration counts refusals at every combination of floors.
-    The one rule the guard and its calibration (:mod:`stamp_deploy.export.guard_profile`) apply."""
-    if registration is not None and not registration >= registration_floor:
-        return "registration"
-    own = agree if agree is not None and overlap is not None and overlap >= min_overlap else None
-    if witness is not None:
-        return None if max(witness, -math.inf if own is None else own) >= witness_floor else "witnesses"
-    return "agreement" if own is not None and not own >= floor else None
-
-
 @dataclass(frozen=True)
 class View:
     """One message as the guard sees it: its plausibility scores, the model its sender runs (its credential's; None:
-    unknown), and its pooled protocol map warped into the ego's frame with the cells it covers (None: no pose)."""
+    unknown), its projected, pooled map warped into the ego's frame with the cells it covers (None: no pose), and
+    the log energy per cell of its detail over its own grid (what the texture test compares with)."""
 
-    gain: float
+    atypicality: float
     smoothness: float
     model: str | None = None
     warped: np.ndarray | None = None
     covered: np.ndarray | None = None
+    texture: float | None = None
 
 
 class Guard:
@@ -472,35 +448,62 @@ class Guard:
 
     def __init__(self, profile: GuardProfile):
         self.profile = profile
-        self._spread = np.asarray(profile.spread, dtype=np.float32)
+        self._whiten = Whitening(profile.plausibility)
+        self._basis = np.asarray(profile.basis, dtype=np.float32)
+
+    def project(self, x: np.ndarray) -> np.ndarray:
+        """(K, H // POOL, W // POOL): a (C, H, W) map pooled and projected onto the profile's basis, as the
+        consistency tests compare maps."""
+        p = pooled(x)
+        c, h, w = p.shape
+        return (self._basis @ p.reshape(c, h * w)).reshape(len(self._basis), h, w)
 
     def view(self, protocol_bev: np.ndarray, theta: np.ndarray | None = None, model: str | None = None) -> View:
         """The :class:`View` of one message: its (C', H', W') protocol feature, ``theta`` the 2x3 warp into the ego's
-        frame (the :func:`message_theta` of the pose its header claims; None: no consensus tests) and ``model`` the
-        model its credential names."""
+        frame (the :func:`message_theta` of the pose its header claims; None: no consistency tests) and ``model``
+        the model its credential names."""
         x = np.asarray(protocol_bev)
-        if x.ndim != 3 or x.shape[0] != len(self._spread):
+        if x.ndim != 3 or x.shape[0] != self.profile.channels:
             raise ValueError(
-                f"guard: protocol feature of shape {list(x.shape)}, the profile has {len(self._spread)} channels"
+                f"guard: protocol feature of shape {list(x.shape)}, the profile has {self.profile.channels} channels"
             )
         x = _float32(x)  # once, for the plausibility tests and the pooled map alike
-        gain, smooth = plausibility(x, self._spread)
-        warped, covered = (None, None) if theta is None else warp_pooled(x, theta)
-        return View(gain, smooth, model if isinstance(model, str) and model else None, warped, covered)
+        stats, smooth = channel_statistics(x)
+        model = model if isinstance(model, str) and model else None
+        if theta is None:
+            return View(self._whiten(stats), smooth, model)
+        small = self.project(x)
+        own = _Detail(small, np.ones(small.shape[1:], bool)).values
+        warped, covered = warp_map(small, theta)
+        return View(self._whiten(stats), smooth, model, warped, covered, _log_energy(own))
 
-    def decide(self, views: list[View], own: np.ndarray | None = None) -> list[Judgement]:
-        """The judgements of one frame's messages (their :meth:`view`), with the ego's own protocol feature ``own``
-        (C', H', W'; None: no consensus with the ego's view): each message's witnesses are the others that pass the
-        plausibility tests and whose senders run another known model."""
-        mine = None if own is None else np.moveaxis(_hwc(pooled(own)), -1, 0)  # laid out as the warped maps are
+    def scores(self, views: list[View], own: np.ndarray | None = None) -> list[Scores]:
+        """Every test's score of one frame's messages (their :meth:`view`), with the ego's own protocol feature
+        ``own`` (C', H', W'; None: no comparison with the ego's view): each message's witnesses are the others that
+        pass the plausibility tests and whose senders run another known model."""
+        mine = None if own is None else self.project(own)
         for v in views:
             if mine is not None and v.warped is not None and mine.shape != v.warped.shape:
                 raise ValueError(
                     f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
                     f"a message pools to {list(v.warped.shape)} (the ego's {list(mine.shape)})"
                 )
-        frame = _Frame(views, [self._implausible(v) is None for v in views], mine)
-        return [self._judge(i, frame) for i in range(len(views))]
+        p = self.profile
+        plausible = [
+            v.atypicality <= p.plausibility.max_atypicality and v.smoothness >= p.min_smoothness for v in views
+        ]
+        frame = _Frame(views, plausible, mine, p.min_overlap)
+        return [frame.scores(i) for i in range(len(views))]
+
+    def decide(self, views: list[View], own: np.ndarray | None = None) -> list[Judgement]:
+        """The judgements of one frame's messages (their :meth:`view`): their :meth:`scores` held to the floors of
+        their senders' models by :func:`refusal`."""
+        out = []
+        for v, s in zip(views, self.scores(views, own)):
+            floors = self.profile.floors_of(v.model)
+            reason = refusal(s, self.profile, floors)
+            out.append(Judgement(reason is None, reason, **asdict(s), floors=floors.model_dump()))
+        return out
 
     def judge(
         self,
@@ -509,10 +512,9 @@ class Guard:
         theta: np.ndarray | None = None,
         model: str | None = None,
     ) -> Judgement:
-        """Decide on one message alone (no witnesses): its (C', H', W') protocol feature, and (for the consensus test)
-        the ego's own protocol feature ``own`` (C', H', W') with ``theta``, the 2x3 warp of the message into the ego's
-        frame (the :func:`message_theta` of the pose its header claims). ``model``: the model the sender runs, as its
-        credential names it; its messages must reach that model's floor when the profile has one, else the group's."""
+        """Decide on one message alone (no witnesses): its (C', H', W') protocol feature and, for the consistency
+        tests, the ego's own protocol feature ``own`` with ``theta``, the 2x3 warp of the message into the ego's
+        frame; ``model``: the model its credential names."""
         if own is not None and np.shape(own) != np.shape(protocol_bev):
             raise ValueError(
                 f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
@@ -520,68 +522,57 @@ class Guard:
             )
         return self.decide([self.view(protocol_bev, theta, model)], own)[0]
 
-    def _implausible(self, v: View) -> str | None:
-        p = self.profile
-        if not p.gain_range[0] <= v.gain <= p.gain_range[1]:
-            return "gain"
-        return None if v.smoothness >= p.min_smoothness else "smoothness"
 
-    def _judge(self, i: int, frame: "_Frame") -> Judgement:
-        p, v, mine = self.profile, frame.views[i], frame.mine
-        agree, overlap = (None, None) if mine is None or v.warped is None else frame.agreement(i)
-        floor = p.model_agreement.get(v.model, p.min_agreement) if v.model else p.min_agreement
-        witness_floor = p.model_witness.get(v.model) if v.model else None
-        registration_floor = p.model_registration.get(v.model) if v.model else None
-        witness = score = None
-        if witness_floor is not None and v.warped is not None:
-            witness = _best_of([frame.pair(i, j) for j in frame.witnesses(i)], p.min_overlap)
-        if registration_floor is not None and v.warped is not None and frame.plausible[i]:
-            score = registration(frame.spectrum(i), frame.references(i), p.min_overlap)
-        reason = self._implausible(v) or consensus_refusal(
-            agree,
-            overlap,
-            witness,
-            floor,
-            -1.0 if witness_floor is None else witness_floor,
-            p.min_overlap,
-            score,
-            -math.inf if registration_floor is None else registration_floor,
-        )
-        return Judgement(
-            reason is None,
-            reason,
-            v.gain,
-            v.smoothness,
-            agree,
-            overlap,
-            None if agree is None else floor,
-            witness,
-            None if witness is None else witness_floor,
-            score,
-            None if score is None else registration_floor,
-        )
+def _log_energy(values: np.ndarray) -> float:
+    """log of the mean over cells of a (K, N) detail's squared norm (very negative when it is flat)."""
+    n = values.shape[1]
+    return math.log(float(np.einsum("kn,kn->", values, values)) / max(n, 1) + 1e-12)
 
 
 class _Frame:
-    """One frame's views as :meth:`Guard.decide` judges them: which pass the plausibility tests, the ego's pooled
+    """One frame's views as :meth:`Guard.scores` scores them: which pass the plausibility tests, the ego's projected
     view, and what the tests read of them, each computed once when a test first needs it: every message's
     :func:`detail` over the cells it covers, the correlation of every two messages over the cells both cover (the
     same whichever of the two is judged) and every map's :class:`Spectrum`."""
 
-    def __init__(self, views: list[View], plausible: list[bool], mine: np.ndarray | None):
-        self.views, self.plausible, self.mine = views, plausible, mine
+    def __init__(self, views: list[View], plausible: list[bool], mine: np.ndarray | None, min_overlap: float):
+        self.views, self.plausible, self.mine, self.min_overlap = views, plausible, mine, min_overlap
         self._details: dict = {}
         self._pairs: dict = {}
         self._spectra: dict = {}
+        self._witnesses: dict = {}
+
+    def scores(self, i: int) -> Scores:
+        """Message ``i``'s :class:`Scores`."""
+        v = self.views[i]
+        if v.warped is None:
+            return Scores(v.atypicality, v.smoothness)
+        overlap = float(v.covered.mean())
+        if not self.plausible[i] or overlap < self.min_overlap:
+            return Scores(v.atypicality, v.smoothness, overlap=overlap)
+        d = self.detail(i)
+        texture = None if d is None or v.texture is None else _log_energy(d.values) - v.texture
+        agree = None
+        if self.mine is not None and d is not None:
+            agree = _pearson(detail(self.mine, v.covered), d.values)
+        witness = _best_of([self.pair(i, j) for j in self.witnesses(i)], self.min_overlap)
+        score = registration(self.spectrum(i), self.references(i), self.min_overlap)
+        return Scores(v.atypicality, v.smoothness, agree, overlap, witness, score, texture)
 
     def witnesses(self, i: int) -> list[int]:
-        """The messages that may witness message ``i``: plausible, posed, from a sender of another known model."""
-        v = self.views[i]
-        return [
-            j
-            for j, w in enumerate(self.views)
-            if j != i and self.plausible[j] and w.model and w.model != v.model and w.warped is not None
-        ]
+        """The messages that may witness message ``i``: plausible, posed, from a sender of another known model; of
+        those, the :data:`MAX_WITNESSES` that cover most cells in common with it (the first of equals), so a frame
+        costs at most that many comparisons per message."""
+        if i not in self._witnesses:
+            v = self.views[i]
+            candidates = [
+                j
+                for j, w in enumerate(self.views)
+                if j != i and self.plausible[j] and w.model and w.model != v.model and w.warped is not None
+            ]
+            common = {j: int(np.count_nonzero(v.covered & self.views[j].covered)) for j in candidates}
+            self._witnesses[i] = sorted(candidates, key=lambda j: -common[j])[:MAX_WITNESSES]
+        return self._witnesses[i]
 
     def detail(self, i: int | None) -> "_Detail | None":
         """The :func:`detail` of message ``i`` over the cells it covers (None: the ego's own view over its whole
@@ -594,12 +585,6 @@ class _Frame:
             )
             self._details[i] = _Detail(x, covered) if covered.sum() >= 4 else None
         return self._details[i]
-
-    def agreement(self, i: int) -> tuple[float | None, float]:
-        """:func:`overlap_correlation` of the ego's view and message ``i`` over the cells the message covers."""
-        covered = self.views[i].covered
-        d = self.detail(i)
-        return (None if d is None else _pearson(detail(self.mine, covered), d.values)), float(covered.mean())
 
     def pair(self, i: int, j: int) -> tuple[float | None, float]:
         """:func:`overlap_correlation` of messages ``i`` and ``j`` over the cells both cover."""
@@ -626,15 +611,8 @@ class _Frame:
 
 def warp_pooled(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A (C, H, W) protocol feature pooled as the consensus tests pool it and warped by ``theta`` (2x3) into the
-    ego's frame, with the cells it covers: what :func:`best_witness` compares."""
+    ego's frame, with the cells it covers."""
     return warp_map(pooled(x), theta)
-
-
-def best_witness(warped: np.ndarray, covered: np.ndarray, witnesses, min_overlap: float) -> float | None:
-    """The best :func:`_correlation` of one pooled, warped message ``warped`` (its ``covered`` cells) with the
-    ``witnesses`` ((warped, covered) each, in the same frame) over the cells both cover, among those that cover at
-    least ``min_overlap`` of the grid together; None without one."""
-    return _best_of([overlap_correlation(warped, other, covered & theirs) for other, theirs in witnesses], min_overlap)
 
 
 def _best_of(correlations, min_overlap: float) -> float | None:

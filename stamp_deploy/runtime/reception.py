@@ -67,11 +67,12 @@ REASONS = {
     "out-of-range": "the sender's pose is outside the world, or too far from the ego to share its view",
     "superseded": "a newer message of the same sender in the same group came in this frame",
     "bad-feature": "the reverted local feature is not finite or beyond MAX_FEATURE_ABS",
-    "guard:gain": "the guard: the feature's level is not that of the protocol's features",
+    "guard:atypical": "the guard: the feature's per-channel levels and spreads are not those of the protocol's features",
     "guard:smoothness": "the guard: the feature's spatial structure is not that of the protocol's features",
+    "guard:texture": "the guard: the map is flat where the ego's grid is, unlike the rest of it",
+    "guard:registration": "the guard: the map agrees better with the ego's view or a witness when shifted",
     "guard:agreement": "the guard: the map disagrees with what the ego sees where they overlap",
-    "guard:witnesses": "the guard: the map disagrees with the ego's view and every witness",
-    "guard:registration": "the guard: the map agrees better with the ego's view when shifted",
+    "guard:witnesses": "the guard: the map disagrees with the best of the other models' messages",
 }
 
 

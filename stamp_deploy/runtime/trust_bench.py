@@ -33,7 +33,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 
 from ..results import machine_summary
 from ..spec import FeatureSpec
-from .guard import Guard, GuardProfile, message_theta
+from .guard import Guard, message_theta, open_profile
 from .message import Message, decode, encode
 from .trust import GroupTrust, Identity, issue_credential
 
@@ -54,16 +54,7 @@ def _guard_ms(feature: np.ndarray, runs: int, frame: int = GUARD_FRAME) -> float
     spec = FeatureSpec(c, h, w, -0.2 * h, -0.2 * w, 0.2 * h, 0.2 * w)
     thetas = [message_theta([3.0 + i, 1.0 - i, 0, 0, 7.0 * (i + 1), 0], [0.0] * 6, spec) for i in range(frame)]
     models = [f"model-{i}" for i in range(frame)]
-    guard = Guard(
-        GuardProfile(
-            spread=[0.0] * c,
-            gain_range=[-1e9, 1e9],
-            min_smoothness=-1.0,
-            min_agreement=-1.0,
-            model_witness={m: -1.0 for m in models},
-            model_registration={m: -1.0 for m in models},
-        )
-    )
+    guard = Guard(open_profile(c, models))
     judge = lambda i: guard.decide([guard.view(feature, t, m) for t, m in zip(thetas, models)], own)  # noqa: E731
     return _median_ms(judge, runs) / frame
 
