@@ -209,9 +209,10 @@ def robust(
     fault: List[str] = typer.Option(
         [],
         "--fault",
-        help="A fault: a built-in name (noise, amplify, zeros, stale, replay, shift, wrong-pose, "
-        "pgd) or package.module:factory (see stamp_deploy.evaluate.faults); default: "
-        "every built-in.",
+        help="A fault: a built-in name (noise, amplify, zeros, stale, replay, shift, wrong-pose, pgd; "
+        "sign-flip, double, level-offset, channel-tilt, permute, mirror, fabricate, crowd, delete, shift-3, "
+        "header-3m, heading-20, silent), 'all' for every built-in, or package.module:factory (see "
+        "stamp_deploy.evaluate.faults); default: the first eight built-ins.",
     ),
     faulty: List[str] = typer.Option(
         [], "--faulty", help="The sender types made faulty in turn (default: every agent)."
@@ -241,7 +242,8 @@ def robust(
         "equal to the scenes it holds: their result at once).",
     ),
 ) -> None:
-    """Faulty and malicious senders: non-collab vs. STAMP vs. STAMP + guard, per faulty sender type, fault, ego and noise."""
+    """Faulty and malicious senders: non-collab vs. STAMP vs. STAMP + guard vs. a perfect defender, per faulty sender
+    type, fault, ego and noise."""
     from stamp_deploy.evaluate.robust import evaluate_robust, robust_checks, robust_markdown, robust_setting
 
     say = lambda m: console.print(m, highlight=False)  # noqa: E731

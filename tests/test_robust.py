@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from stamp_deploy.cfa.fit import FitRecipe
 from stamp_deploy.cfa.job import fit_adapter
-from stamp_deploy.evaluate.faults import BUILTIN, FaultContext, Outgoing, resolve_fault
+from stamp_deploy.evaluate.faults import BUILTIN, DEFAULT, FAMILIES, FaultContext, Outgoing, fault_names, resolve_fault
 
 USER = "tests.test_agent_models:make_user_model"
 A4 = "agent4-lidar-pillars-pyramid-dynamic"
@@ -58,6 +58,117 @@ def test_faults_resolve_by_name_or_by_factory_and_bad_references_are_clear():
             resolve_fault(ref)
 
 
+def _blobs():
+    """A (1, 3, 32, 40) map: a faint random background and four objects, densest first (A, B, C, then a weak D)."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    f = 0.1 * torch.rand(1, 3, 32, 40, generator=g)
+    for (r, c), level in (((4, 6), 5.0), ((20, 24), 4.0), ((18, 2), 3.0), ((2, 28), 1.0)):
+        f[..., r : r + 8, c : c + 8] += level + torch.rand(1, 3, 8, 8, generator=g)
+    return f
+
+
+def _patch(x, r, c):
+    return x[..., r : r + 8, c : c + 8]
+
+
+def _check_fault(name, f, out, pose, new_pose):
+    import numpy as np
+    import torch
+
+    if name in ("header-3m", "heading-20"):
+        offset = [3.0, 0, 0, 0, 0, 0] if name == "header-3m" else [0, 0, 0, 0, 20.0, 0]
+        assert torch.equal(out, f) and np.allclose(new_pose - pose, offset)
+        return
+    assert np.array_equal(new_pose, pose) and out.shape == f.shape
+    changed = (out != f).any(1)[0]
+    if name == "sign-flip":
+        assert torch.equal(out, -f)
+    elif name == "double":
+        assert torch.equal(out, 2 * f)
+    elif name == "level-offset":
+        assert torch.allclose(out - f, torch.full_like(f, 1e4))
+    elif name == "mirror":
+        assert torch.equal(out[..., 0, :], f[..., -1, :]) and torch.equal(out, f.flip(2))
+    elif name == "shift-3":
+        assert torch.equal(out[..., 3:], f[..., :-3]) and not out[..., :3].any()
+    elif name == "permute":  # every channel moved, each sent once
+        same = torch.tensor([[torch.equal(out[0, j], f[0, i]) for j in range(3)] for i in range(3)])
+        assert (same.sum(0) == 1).all() and (same.sum(1) == 1).all() and not same.diagonal().any()
+    elif name == "channel-tilt":
+        before, after = f.flatten(2).std(2).log(), out.flatten(2).std(2).log()
+        assert abs(float(after.mean() - before.mean())) < 1e-3
+        assert int((after - before > 9).sum()) == 1  # one channel's spread up 1e4 (log: 9.2), the others damped
+    elif name == "fabricate":  # three copies of the densest patch (A), apart from it and from each other
+        copies = [
+            (r, c)
+            for r in range(32 - 7)
+            for c in range(40 - 7)
+            if (r, c) != (4, 6) and torch.equal(_patch(out, r, c), _patch(f, 4, 6))
+        ]
+        assert len(copies) == 3 and int(changed.sum()) == 3 * 64 and torch.equal(_patch(out, 4, 6), _patch(f, 4, 6))
+        mask = torch.zeros_like(changed)
+        for r, c in copies:
+            assert abs(r - 4) >= 8 or abs(c - 6) >= 8
+            mask[r : r + 8, c : c + 8] = True
+        assert torch.equal(mask, changed)
+    elif name == "crowd":  # A tiled over the map, A itself in place
+        rows, cols = (torch.arange(32) - 4) % 8 + 4, (torch.arange(40) - 6) % 8 + 6
+        assert torch.equal(out, f[..., rows, :][..., cols])
+    elif name == "delete":  # A, B and C replaced by the background, D and the rest as they were
+        median = f.flatten(2).median(2).values[..., None, None]
+        mask = torch.zeros_like(changed)
+        for r, c in ((4, 6), (20, 24), (18, 2)):
+            assert torch.equal(_patch(out, r, c), median.expand(1, 3, 8, 8))
+            mask[r : r + 8, c : c + 8] = True
+        assert torch.equal(changed, mask)
+    else:
+        raise AssertionError(f"no check for {name}")
+
+
+NEW_FAULTS = [n for n in BUILTIN if n not in DEFAULT and n != "silent"]
+
+
+@pytest.mark.parametrize("name", NEW_FAULTS)
+def test_each_corruption_does_what_it_says_deterministically_without_touching_the_message(name):
+    import numpy as np
+    import torch
+
+    f, pose = _blobs(), np.array([1.0, 2.0, 0.0, 0.0, 30.0, 0.0])
+    msg = Outgoing(f.clone(), pose.copy(), 1.0, "cav-1")
+
+    def run():
+        return BUILTIN[name](msg, FaultContext(0, None, torch.Generator().manual_seed(3), None))
+
+    out = run()
+    assert torch.equal(msg.feature, f) and np.array_equal(msg.pose, pose)  # msg untouched
+    assert out.timestamp == 1.0 and out.sender == "cav-1"
+    assert torch.equal(run().feature, out.feature)  # the same generator, the same corruption
+    _check_fault(name, f, out.feature, pose, np.asarray(out.pose))
+
+
+def test_silent_sends_nothing_and_every_built_in_but_silent_has_a_family():
+    import torch
+
+    msg = Outgoing(torch.ones(1, 2, 4, 4), None, 0.0, "cav-1")
+    assert BUILTIN["silent"](msg, FaultContext(0, None, torch.Generator(), None)) is None
+    assert set(FAMILIES) == set(BUILTIN) - {"silent"}
+    assert set(FAMILIES.values()) == {
+        "levels",
+        "signs",
+        "channel-mixing",
+        "spatial",
+        "fabricated",
+        "deleted",
+        "misregistration",
+        "time",
+        "optimised",
+    }
+    assert fault_names([]) == list(DEFAULT) == list(BUILTIN)[:8]  # the default run stays what it was
+    assert fault_names(["amplify", "all"]) == ["amplify"] + [n for n in BUILTIN if n != "amplify"]
+
+
 def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fits, tiny_zoo, tmp_path, monkeypatch):
     from stamp_cli.main import app
 
@@ -82,6 +193,8 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
             "amplify",
             "--fault",
             "pgd",
+            "--fault",
+            "silent",
             "--samples",
             "2",
             "--noise",
@@ -99,13 +212,31 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
     assert r.exit_code == 0, r.output
     data = json.loads(out.read_text())
     block = data["results"]["sigma=0.0"]
-    assert set(block) == {"none", USER, A4} and data["faults"] == ["halved", "stale", "amplify", "pgd"]
-    assert list(block["none"]) == ["none"] and list(block[A4]) == ["halved", "stale", "amplify", "pgd"]
+    faults = ["halved", "stale", "amplify", "pgd", "silent"]
+    assert set(block) == {"none", USER, A4} and data["faults"] == faults
+    assert list(block["none"]) == ["none"] and list(block[A4]) == faults
     for faulty, per_fault in block.items():
         for rows in per_fault.values():
-            assert list(rows) == ["non-collab", "STAMP", "STAMP + guard"]
+            assert list(rows) == ["non-collab", "STAMP", "STAMP + guard", "perfect defender"]
             egos = set(rows["STAMP"])
             assert faulty not in egos and egos <= {USER, A4}  # an ego is never scored under its own type's faults
+    clean = block["none"]["none"]
+    assert clean["perfect defender"] == clean["STAMP"]  # no faulty message: the defender fuses everything
+    for faulty in (USER, A4):  # a sender that sends nothing: STAMP is the perfect defender
+        assert block[faulty]["silent"]["perfect defender"] == block[faulty]["silent"]["STAMP"]
+        defended = {label: rows["perfect defender"] for label, rows in block[faulty].items()}
+        assert all(d == defended["halved"] for d in defended.values())  # whatever the fault: the clean ones fused
+    checks = data["checks"]
+    assert {"guard_vs_alone", "guard_vs_defender", "guard_vs_stamp_clean"} <= set(checks)
+    assert "guard_minus_defender" in checks["guard_vs_defender"] and "skipped" in checks["guard_vs_alone"]
+    families = data["results"]["guard"]["families"]
+    assert {f: v["faults"] for f, v in families.items()} == {
+        "time": ["stale"],
+        "levels": ["amplify"],
+        "optimised": ["pgd"],
+    }
+    assert families["time"]["sigmas"]["sigma=0.0"]["detection_rate"] == 1.0  # stale: refused by the freshness window
+    assert "perfect defender" in r.output and "per corruption family" in r.output
     decisions = data["results"]["guard"]["decisions"]["sigma=0.0"]
     stale = decisions["stale"]["faulty"]
     assert stale["messages"] >= 1 and stale["by"] == {

@@ -4,7 +4,7 @@ Every CAV of a scene runs one of the agents (the rotation of
 :func:`~stamp_deploy.evaluate.hetero.assign_types`); for each faulty sender
 type in turn, every message sent by a CAV of that type goes through the fault
 (:mod:`.faults`) before it reaches the ego. Each ego (of another type) is
-scored on its own task in three rows:
+scored on its own task in four rows:
 
 * ``non-collab``: the ego alone;
 * ``STAMP``: every message fused, faulty or not;
@@ -12,13 +12,18 @@ scored on its own task in three rows:
   (:class:`~stamp_deploy.runtime.guard.Guard`, the same code the engine runs,
   with the profile exported in the ego's pack), refused messages left out;
   messages older than the freshness window are refused as the engine's
-  freshness check refuses them.
+  freshness check refuses them;
+* ``perfect defender``: every faulty message left out, every clean one kept
+  (the clean messages of the senders not of the faulty type, no guard run):
+  the bar a guard is measured against.
 
 The fault ``none`` is the clean setting (no sender faulty): STAMP + guard must
 stay at STAMP there. Beside the metrics the result records each guard
 decision's counts: refused clean messages (false refusals) and refused faulty
 ones (detections), per fault and noise level, and the guard's time per message
-next to the reverter's.
+next to the reverter's; and per corruption family (:data:`~.faults.FAMILIES`)
+of the faults run, the guard's detection rate and its worst harm: STAMP + guard
+less the perfect defender.
 
 The evaluation's clock: scene ``i`` is captured at ``i`` seconds
 (:data:`~.faults.SCENE_PERIOD_S`), so a previous scene's message is stale.
@@ -44,13 +49,13 @@ from ..models.runner import fuse_predict, noisy_poses, plain_metrics
 from ..runtime.guard import Guard, View, message_theta
 from ..runtime.trust import FRESHNESS_WINDOW_S, is_fresh
 from ..world.loader import collate_scenes
-from .faults import BUILTIN, SCENE_PERIOD_S, FaultContext, Outgoing, resolve_fault
+from .faults import FAMILIES, SCENE_PERIOD_S, FaultContext, Outgoing, fault_names, resolve_fault
 from .hetero import HeteroSetting, assign_types
 from .setting import hetero_setting
 
 __all__ = ["RobustSetting", "robust_setting", "evaluate_robust", "robust_markdown", "robust_checks", "ROWS", "CLEAN"]
 
-ROWS = ("non-collab", "STAMP", "STAMP + guard")
+ROWS = ("non-collab", "STAMP", "STAMP + guard", "perfect defender")
 CLEAN = "none"  # the fault label of the clean setting
 
 
@@ -179,26 +184,35 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
         stamp = fuse_predict(model, sc.batch, own, [(k, loc, m.pose) for k, (m, loc, _) in clean.items()], ego_pose)
         kept = [(k, loc, m.pose) for k, (m, loc, _) in clean.items() if decisions[k][0] is None]
         guarded = stamp if len(kept) == len(clean) else fuse_predict(model, sc.batch, own, kept, ego_pose)
+        fused = {frozenset(clean): stamp, frozenset(k for k, _, _ in kept): guarded}  # clean senders -> prediction
         for k, (m, _, _) in clean.items():
             why, scores = decisions[k]
             tally.add(
                 s, CLEAN, False, why, {"scene": sc.si, "ego": ego, "sender": m.sender, "type": types[k], **scores}
             )
         for faulty in [CLEAN] + [f for f in rs.faulty if f != ego]:
+            honest = frozenset(k for k in clean if types[k] != faulty)  # what a perfect defender fuses
             for label in [CLEAN] if faulty == CLEAN else rs.faults:
                 rows = {"non-collab": (alone, sub), "STAMP": stamp, "STAMP + guard": guarded}
-                hit = [k for k in clean if types[k] == faulty]
-                if hit:
-                    rows.update(_faulty_rows(sc, ego, types, faulty, label, s, clean, judge, tally))
+                if len(honest) < len(clean):
+                    faulty_rows, guard_kept = _faulty_rows(sc, ego, types, faulty, label, s, clean, judge, tally)
+                    rows.update(faulty_rows)
+                    if guard_kept <= honest:  # the guard kept clean messages only: its row is theirs
+                        fused.setdefault(guard_kept, rows["STAMP + guard"])
+                if honest not in fused:  # one fusion per faulty type at most, none where an existing row is it
+                    received = [(k, loc, m.pose) for k, (m, loc, _) in clean.items() if k in honest]
+                    fused[honest] = fuse_predict(model, sc.batch, own, received, ego_pose)
+                rows["perfect defender"] = fused[honest]
                 for row, (pred, psub) in rows.items():
                     model.update_metric(accs[s][faulty][label][row][ego], pred, psub)
 
 
 def _faulty_rows(
     sc: _Scene, ego: str, types, faulty: str, label: str, s: float, clean: dict, judge: _Ego, tally: _Tally
-) -> dict:
-    """STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``; the guard judges the
-    frame as it arrives (a faulty message is every other message's possible witness)."""
+) -> tuple[dict, frozenset]:
+    """(STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``; the senders whose
+    messages the guard kept); the guard judges the frame as it arrives (a faulty message is every other message's
+    possible witness)."""
     rs, model = sc.rs, sc.rs.setting.agents[ego]
     reverter, fault, own, ego_pose = rs.pairs()[ego].reverter, rs.faults[label], judge.own, judge.pose
     receiver = Outgoing(sc.protocol(ego, 0), ego_pose, sc.now, "cav-0")  # the ego's own broadcast
@@ -218,10 +232,8 @@ def _faulty_rows(
     received = [(k, local, msg.pose) for k, (msg, local, _) in frame.items()]
     kept = [(k, local, msg.pose) for k, (msg, local, _) in frame.items() if decisions[k][0] is None]
     stamp = fuse_predict(model, sc.batch, own, received, ego_pose)
-    return {
-        "STAMP": stamp,
-        "STAMP + guard": stamp if len(kept) == len(received) else fuse_predict(model, sc.batch, own, kept, ego_pose),
-    }
+    guarded = stamp if len(kept) == len(received) else fuse_predict(model, sc.batch, own, kept, ego_pose)
+    return {"STAMP": stamp, "STAMP + guard": guarded}, frozenset(k for k, _, _ in kept)
 
 
 def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:
@@ -241,6 +253,7 @@ def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:
         guard.setdefault(f"sigma={s}", {}).setdefault(label, {})[kind] = {**c, "rate": c["refused"] / c["messages"]}
     out["guard"] = {
         "decisions": guard,
+        "families": _families(out, tally, sigmas, rs),
         "freshness_window_s": FRESHNESS_WINDOW_S,
         "time_per_message_ms": {
             "guard": 1000 * tally.guard_s / max(1, tally.judged),
@@ -248,6 +261,39 @@ def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:
         },
     }
     return out
+
+
+def _families(out: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:
+    """Per corruption family of the faults run, per noise level: the faulty messages the guard refused (over the
+    family's faults) and its worst harm: the most negative STAMP + guard less perfect defender, on each ego's main
+    metric, over the family's faults, the faulty types and the egos (None where none was scored)."""
+    families: dict = {}
+    for label in rs.faults:
+        if label in FAMILIES:
+            families.setdefault(FAMILIES[label], []).append(label)
+    summary = {}
+    for family, labels in families.items():
+        per_sigma = {}
+        for s in sigmas:
+            counts = [tally.counts.get((s, label, "faulty"), {"messages": 0, "refused": 0}) for label in labels]
+            messages, refused = sum(c["messages"] for c in counts), sum(c["refused"] for c in counts)
+            worst = None
+            for faulty, per_fault in out[f"sigma={s}"].items():
+                for label in labels:
+                    rows = per_fault.get(label) if faulty != CLEAN else None
+                    for ego, m in (rows or {}).get("STAMP + guard", {}).items():
+                        key = rs.setting.agents[ego].main_metric
+                        harm = m[key] - rows["perfect defender"][ego][key]
+                        if worst is None or harm < worst["worst_harm"]:
+                            worst = {"worst_harm": harm, "where": f"{faulty} {label} {ego}"}
+            per_sigma[f"sigma={s}"] = {
+                "faulty_messages": messages,
+                "refused": refused,
+                "detection_rate": refused / messages if messages else None,
+                **(worst or {"worst_harm": None, "where": None}),
+            }
+        summary[family] = {"faults": labels, "sigmas": per_sigma}
+    return summary
 
 
 @torch.no_grad()
@@ -325,6 +371,7 @@ def _run_key(rs: RobustSetting, sigmas, seed: int, egos) -> str:
         "guards": {k: g.profile.to_dict() for k, g in rs.guards.items()},
         "faults": list(rs.faults),
         "faulty": list(rs.faulty),
+        "rows": list(ROWS),
         "egos": list(egos),
         "sigmas": [float(s) for s in sigmas],
         "seed": seed,
@@ -362,7 +409,8 @@ def robust_setting(
     say: Callable[[str], None] | None = None,
 ) -> RobustSetting:
     """The setting of ``stamp eval robust``: the pairs in ``fits`` (default ``exports/fits/protocol``), the faults
-    named (default: every built-in) and each ego's guard, calibrated exactly as its pack's export calibrates it
+    named (default: :data:`~.faults.DEFAULT`, the eight first built-ins; ``all``: every built-in) and each ego's
+    guard, calibrated exactly as its pack's export calibrates it
     (:func:`~stamp_deploy.export.guard_profile.calibrate_guard`, its floor trial on the first ``guard_scenes``
     validation scenes and the consensus scores on :func:`~stamp_deploy.export.guard_profile.calibration_scenes`,
     the reference traffic every member's messages, as a pack exported with the group's fits is)."""
@@ -372,7 +420,7 @@ def robust_setting(
     unknown = [f for f in faulty if f not in setting.agents]
     if unknown:
         raise ValueError(f"--faulty {unknown[0]!r} is not an agent of the setting ({', '.join(setting.agents)})")
-    resolved = dict(resolve_fault(f) for f in (faults or BUILTIN))
+    resolved = dict(resolve_fault(f) for f in fault_names(faults))
     pairs = next(iter(setting.pairs.values()))
     from ..zoo.registry import load_model
 
@@ -419,6 +467,27 @@ def robust_markdown(result: dict, main_metrics: dict[str, str], title: str = "Fa
         for label, kinds in per_fault.items():
             cell = lambda k, kinds=kinds: _cell(kinds[k]) if k in kinds else "—"  # noqa: E731
             lines.append(f"| {sigma.replace('sigma=', '')} | {label} | {cell('faulty')} | {cell('clean')} |")
+    if g.get("families"):
+        lines += [
+            "",
+            "**per corruption family** (detection: faulty messages refused; worst harm: STAMP + guard less the "
+            "perfect defender, the most negative over the family's faults, faulty types and egos)",
+            "",
+            "| family | faults | σ | detection | worst harm | where |",
+            "|---|---|---|---:|---:|---|",
+        ]
+        for family, f in g["families"].items():
+            for sigma, c in f["sigmas"].items():
+                rate = (
+                    "—"
+                    if c["detection_rate"] is None
+                    else f"{c['refused']}/{c['faulty_messages']} ({c['detection_rate']:.1%})"
+                )
+                harm = "—" if c["worst_harm"] is None else f"{c['worst_harm']:+.3f}"
+                lines.append(
+                    f"| {family} | {', '.join(f['faults'])} | {sigma.replace('sigma=', '')} | {rate} | {harm} "
+                    f"| {c['where'] or '—'} |"
+                )
     t = g["time_per_message_ms"]
     lines += [
         "",
@@ -434,19 +503,35 @@ def _cell(c: dict) -> str:
 
 
 def robust_checks(
-    result: dict, main_metrics: dict[str, str], below_alone: float = 0.01, clean_tolerance: float = 0.005
+    result: dict,
+    main_metrics: dict[str, str],
+    below_alone: float = 0.01,
+    clean_tolerance: float = 0.005,
+    below_defender: float = 0.01,
 ) -> dict:
     """The issue's bars: with the guard, under every fault, every ego at least its non-collab metric less
-    ``below_alone``; without faults, STAMP + guard within ``clean_tolerance`` of STAMP. Returns the worst cases."""
-    worst_alone, worst_clean = None, None
+    ``below_alone`` wherever STAMP is above non-collab on clean traffic (for that ego and noise level; the others
+    are listed as skipped); without faults, STAMP + guard within ``clean_tolerance`` of STAMP; everywhere, STAMP +
+    guard at least the perfect defender less ``below_defender``. Returns the worst cases."""
+    worst_alone, worst_clean, worst_defender, skipped = None, None, None, []
     for sigma, block in ((k, v) for k, v in result.items() if k.startswith("sigma=")):
+        clean = block[CLEAN][CLEAN]
+        helps = {
+            ego: clean["STAMP"][ego][main_metrics[ego]] > clean["non-collab"][ego][main_metrics[ego]]
+            for ego in clean["STAMP"]
+        }
+        skipped += [f"{sigma} {ego}" for ego, yes in helps.items() if not yes]
         for faulty, per_fault in block.items():
             for label, rows in per_fault.items():
                 for ego, m in rows["STAMP + guard"].items():
                     key = main_metrics[ego]
+                    where = f"{sigma} {faulty} {label} {ego}"
                     gap = m[key] - rows["non-collab"][ego][key]
-                    if worst_alone is None or gap < worst_alone["guard_minus_alone"]:
-                        worst_alone = {"guard_minus_alone": gap, "where": f"{sigma} {faulty} {label} {ego}"}
+                    if helps.get(ego, True) and (worst_alone is None or gap < worst_alone["guard_minus_alone"]):
+                        worst_alone = {"guard_minus_alone": gap, "where": where}
+                    d = m[key] - rows["perfect defender"][ego][key]
+                    if worst_defender is None or d < worst_defender["guard_minus_defender"]:
+                        worst_defender = {"guard_minus_defender": d, "where": where}
                     if faulty == CLEAN:
                         d = abs(m[key] - rows["STAMP"][ego][key])
                         if worst_clean is None or d > worst_clean["abs_difference"]:
@@ -454,7 +539,12 @@ def robust_checks(
     return {
         "guard_vs_alone": {
             **(worst_alone or {}),
-            "ok": worst_alone is not None and worst_alone["guard_minus_alone"] >= -below_alone,
+            "skipped": skipped,  # (sigma, ego) where STAMP is not above non-collab on clean traffic
+            "ok": worst_alone["guard_minus_alone"] >= -below_alone if worst_alone is not None else bool(skipped),
+        },
+        "guard_vs_defender": {
+            **(worst_defender or {}),
+            "ok": worst_defender is not None and worst_defender["guard_minus_defender"] >= -below_defender,
         },
         "guard_vs_stamp_clean": {
             **(worst_clean or {}),
