@@ -20,7 +20,7 @@ with a temporary working folder and data root)::
     >>> sent = engine.broadcast("protocol", np.zeros((1, 96, 32, 32), np.float32), sender="cav-7", pose=[0, 0, 0, 0, 0, 0])
     >>> frame = engine.receive([sent.wire], ego_pose=[0, 0, 0, 0, 0, 0])  # one call per frame, every message judged
     >>> frame.verdicts[0].reason  # a map of zeros is no protocol feature: the pack's guard refuses it
-    'guard:gain'
+    'guard:atypical'
     >>> frame.features.shape  # the accepted messages, reverted and warped into the ego's frame
     (0, 96, 32, 32)
     >>> fit3 = sd.fit_pair("agent3-lidar-pillars-pyramid-static", "protocol", "fits/agent3-lidar-pillars-pyramid-static",

@@ -257,11 +257,12 @@ def test_make_check_write_take_scenes_of_ones_own_and_give_what_export_pack_give
     assert cmp["scenes"] == 2 and cmp["tolerance"] == 0.005 and set(cmp) >= {"fp32", "fp16", "abs_difference"}
     from stamp_deploy.export.guard_profile import calibrate_guard
 
+    ref = loaded.fit["agent"]["ref"]
     made.guard = calibrate_guard(
-        loaded.agent, loaded.protocol, loaded.pair, first_scenes("val", 4, root=tiny_zoo["root"])
+        ref, {ref: (loaded.agent, loaded.pair)}, first_scenes("val", 4, root=tiny_zoo["root"])
     ).to_dict()
     steps = write_pack(tmp_path / "steps", loaded, made, "steps", "protocol")
-    assert steps.guard is not None and steps.guard["calibration"]["scenes"] == 4
+    assert steps.guard is not None and steps.guard.calibration["scenes"] == 4
     whole = export_pack(
         fit_dir,
         tmp_path / "whole",

@@ -26,7 +26,7 @@ from stamp_deploy.cfa.translator import AdapterReverterPair
 from stamp_deploy.export.frame import random_pack
 from stamp_deploy.pack.manifest import PackError
 from stamp_deploy.runtime.engine import Engine, EngineError, Limits
-from stamp_deploy.runtime.guard import GuardProfile
+from stamp_deploy.runtime.guard import open_profile
 from stamp_deploy.runtime.message import MAX_PAYLOAD_BYTES, Message, encode
 from stamp_deploy.runtime.reception import REASONS
 from stamp_deploy.runtime.trust import Identity, TrustError, issue_credential
@@ -40,7 +40,7 @@ PROTOCOL = ("random", "0")  # what random_pack's manifests say
 EGO = [0.0] * 6
 POSE = (4.0, -2.0, 0.0, 0.0, 30.0, 0.0)
 # g1's pack has a guard that passes any plausible feature (its tests still run), g2's pack has none
-LENIENT = GuardProfile(spread=[0.0] * PROTO.channels, gain_range=[-9.0, 9.0], min_smoothness=-1.0, min_agreement=-1.0)
+LENIENT = open_profile(PROTO.channels)
 MEMBERS = {
     "cav-1": "g1",
     "cav-2": "g1",
@@ -363,13 +363,13 @@ def _copy_pack(world, tmp_path, name: str):
 
 def test_a_guard_profile_of_the_wrong_channel_count_refuses_the_pack_at_load(world, tmp_path):
     pack, manifest, write = _copy_pack(world, tmp_path, "bad-guard")
-    manifest["guard"]["spread"] = manifest["guard"]["spread"][:-1]
+    manifest["guard"] = open_profile(3).to_dict()  # a well-formed profile, of 3 channels
     write()
     engine = Engine(threads=1, clock=lambda: NOW)
     with pytest.raises(PackError) as info:
         engine.load(pack)
     text = str(info.value)
-    assert f"{pack}: manifest guard" in text and "spread has 3 channels" in text and "protocol feature 4" in text
+    assert f"{pack}: manifest guard" in text and "basis of 3 channels" in text and "protocol feature has 4" in text
     assert engine.packs == {}
 
 

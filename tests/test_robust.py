@@ -247,13 +247,13 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
     )  # the first scene has no previous message to replay
     assert decisions["pgd"]["faulty"]["messages"] == decisions["halved"]["faulty"]["messages"]
     assert "none" in decisions and decisions["none"]["clean"]["messages"] >= 1
-    assert set(data["guards"]) == {USER, A4} and "gain_range" in data["guards"][A4]
-    assert data["guards"][A4]["calibration"]["reference"] == "the messages of 2 members' adapters"
+    assert set(data["guards"]) == {USER, A4} and "plausibility" in data["guards"][A4]
+    assert sorted(data["guards"][A4]["calibration"]["members"]) == sorted([USER, A4])
     assert "STAMP + guard" in r.output and "halved" in r.output
     log = [json.loads(line) for line in (tmp_path / "decisions.jsonl").read_text().splitlines()]
     assert len(log) == sum(k["messages"] for per_fault in decisions.values() for k in per_fault.values())
     assert all(r["reason"] == "stale" and r["age_s"] > 0.2 for r in log if r["fault"] == "stale")
-    assert all("gain" in r and "agreement" in r for r in log if r["fault"] == "halved")
+    assert all("atypicality" in r and "agreement" in r for r in log if r["fault"] == "halved")
 
 
 def test_the_pgd_fault_raises_the_protocol_models_loss_within_its_bound(tiny_zoo):
@@ -291,14 +291,18 @@ def test_the_pgd_fault_raises_the_protocol_models_loss_within_its_bound(tiny_zoo
 
 def test_an_export_calibrates_its_guard_on_the_groups_members_when_given_their_fits(fits, tiny_zoo, tmp_path):
     from stamp_deploy.export.exporter import export_pack
+    from stamp_deploy.pack.manifest import load_manifest
 
     a4, user = fits / A4, fits / USER.replace(":", ".")
-    common = dict(golden_samples=1, guard_scenes=1, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
+    common = dict(golden_samples=1, guard_scenes=2, root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
     alone = export_pack(a4, tmp_path / "alone", **common).guard
     group = export_pack(a4, tmp_path / "group", guard_members=[user, a4], **common).guard
-    assert alone["calibration"]["reference"] == "the protocol model's and the ego's own adapter's messages"
-    assert group["calibration"]["reference"] == "the messages of 2 members' adapters"  # a4 itself counted once
-    assert group["calibration"]["margins"]["agreement"] < alone["calibration"]["margins"]["agreement"]
+    assert alone.calibration["members"] == [A4] and set(alone.model_floors) == {A4}
+    assert sorted(group.calibration["members"]) == sorted([A4, USER])  # a4 itself counted once
+    assert set(group.model_floors) == {A4, USER}
+    assert group.calibration["seconds"]["total"] > 0 and group.calibration["split"] == "val"
+    # the profile travels in the manifest as a typed record and comes back equal
+    assert load_manifest(tmp_path / "group").guard == group
 
 
 def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_result(fits, tiny_zoo, tmp_path, monkeypatch):
@@ -335,27 +339,23 @@ def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_result(fit
         evaluate_robust(rs, scenes, sigmas=(0.0, 0.4), checkpoint=ckpt)
 
 
-def test_the_guard_chooses_each_member_models_floor_by_what_its_messages_do_to_the_egos_task(
+def test_every_ego_of_a_group_is_calibrated_on_its_clean_traffic_once_with_a_floor_per_sender_model(
     fits, tiny_zoo, monkeypatch
 ):
     from stamp_deploy.evaluate.robust import robust_setting
-    from stamp_deploy.export.guard_profile import FLOORS, MISREGISTRATIONS
+    from stamp_deploy.export.guard_profile import FLOOR_QUANTILE, MIN_SCORES
 
     monkeypatch.setenv("STAMP_ZOO", str(tiny_zoo["zoo"]))
-    rs = robust_setting(fits=fits, agents=[USER, A4], faults=["shift"], guard_scenes=8, root=tiny_zoo["root"])
+    rs = robust_setting(fits=fits, agents=[USER, A4], faults=["shift"], guard_scenes=6, root=tiny_zoo["root"])
+    profiles = [g.profile for g in rs.guards.values()]
+    assert profiles[0].plausibility == profiles[1].plausibility  # one protocol distribution for every ego
+    assert profiles[0].basis == profiles[1].basis
     for ego, guard in rs.guards.items():
         p = guard.profile
-        assert set(p.model_agreement) == {USER, A4}, ego  # both members' models sent enough messages
-        for ref, floor in p.model_agreement.items():
-            record = p.calibration["model_agreement"][ref]
-            chosen = record["chosen"]
-            assert floor in FLOORS and chosen["metric"] == rs.setting.agents[ego].main_metric
-            assert {"alone", "all", "all_misregistered"} <= set(chosen)
-            assert chosen["misregistered"]["agreements"] >= record["agreements"]  # several headers drawn per message
-            assert MISREGISTRATIONS > 1
-            # two member models: each message's witnesses are the other CAVs' messages of the other model
-            assert chosen["witness_floor"] == p.model_witness.get(ref) and chosen["witness_floor"] in (None, *FLOORS)
-            assert chosen["messages"]["misregistered"] == MISREGISTRATIONS * chosen["messages"]["clean"]
-            assert 0 < chosen["witnessed"]["clean"] <= chosen["messages"]["clean"]
-            if floor == FLOORS[0] and ref not in p.model_witness:
-                assert chosen["refused"]["clean"] == 0.0  # the lowest floor refuses no message
+        assert set(p.model_floors) == {USER, A4}, ego
+        for ref, floors in p.model_floors.items():
+            scores = p.calibration["scores"][ref]
+            for test in ("agreement", "registration", "texture"):
+                if scores[test]["n"] >= MIN_SCORES:  # its own floor: below its clean quantile, never off
+                    assert getattr(floors, test) <= scores[test]["p005"] and getattr(floors, test) > -1.0
+        assert p.calibration["rules"]["floor_quantile"] == FLOOR_QUANTILE

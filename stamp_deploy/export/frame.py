@@ -218,10 +218,11 @@ def traffic_profile(
     ego: Sequence[float] = (0.0,) * 6,
 ):
     """A GuardProfile that lets ``frames`` through with ``margin``: each frame a list of (feature (1, C, H, W),
-    pose, model) as one group's pack judges them together. The plausibility model and the basis are the messages'
-    own (:func:`~.guard_profile.plausibility_model`, its ceiling the highest atypicality among them times
-    1 + ``margin``); every floor is the lowest score the guard gives them less ``margin``, for each model its own,
-    so that every test runs."""
+    pose, model) as one group's pack judges them together, against the ego's ``own_protocol`` (C, H, W), or a
+    list of one such map per frame. The plausibility model and the basis are the messages'
+    own (:func:`~.guard_profile.plausibility_model`, fitted on every other message, its ceiling at least the
+    highest atypicality among them all times 1 + ``margin``); every floor is the lowest score the guard gives them
+    less ``margin``, for each model its own, so that every test runs."""
     from ..runtime.guard import (
         PROFILE_VERSION,
         Floors,
@@ -236,8 +237,8 @@ def traffic_profile(
 
     feats = [np.asarray(f, np.float32)[0] for frame in frames for f, _, _ in frame]
     stats = [channel_statistics(f) for f in feats]
-    draft = plausibility_model(np.stack([st for st, _ in stats]), np.ones(len(stats), bool))
-    ceiling = max(Whitening(draft)(st) for st, _ in stats) * (1 + margin) + margin
+    draft = plausibility_model(np.stack([st for st, _ in stats]), np.arange(len(stats)) % 2 == 0)
+    ceiling = max(draft.max_atypicality, max(Whitening(draft)(st) for st, _ in stats) * (1 + margin) + margin)
     base = dict(
         version=PROFILE_VERSION,
         plausibility=draft.model_copy(update={"max_atypicality": ceiling}),
@@ -246,9 +247,10 @@ def traffic_profile(
         min_overlap=0.1,
     )
     probe = Guard(GuardProfile(**base, floors=open_profile(1).floors))
-    mine = np.asarray(own_protocol, np.float32)
+    mines = own_protocol if isinstance(own_protocol, (list, tuple)) else [own_protocol] * len(frames)
     scores: dict = {}
-    for frame in frames:
+    for mine, frame in zip(mines, frames):
+        mine = np.asarray(mine, np.float32)
         views = [
             probe.view(np.asarray(f, np.float32)[0], message_theta(pose, ego, spec), model) for f, pose, model in frame
         ]

@@ -37,8 +37,9 @@ time) is compared, in the spirit of ROBOSAC:
    its own grid (log ratio of their energies per cell); a map made flat where
    the ego is (nothing to compare, nothing for the ego to gain) is refused
    rather than waved through.
-4. *Registration*: against each reference (the ego's own view, each witness)
-   the detail correlation at the claimed alignment less the best at any offset
+4. *Registration*: against the ego's own view (where the ego cannot measure
+   it, the best against any one witness) the detail correlation at the
+   claimed alignment less the best at any offset
    of :data:`REGISTRATION_OFFSETS` pooled cells (from the maps' spectra,
    :class:`Spectrum`): a map in register agrees best where its header puts
    it; a shifted, wrongly posed or mirrored one agrees better elsewhere.
@@ -47,10 +48,12 @@ time) is compared, in the spirit of ROBOSAC:
    nothing to compare (its own detail there is flat).
 6. *Witnesses*: the best detail correlation with the message of another member
    running *another* model (a fault of a model's pack is shared by all its
-   senders), over the cells both cover. A witness may vouch for what the ego
-   cannot see; it never overrules what the ego sees: a message must pass every
-   test that can judge it (the ego's agreement included), and a colluder
-   sending the same fabricated map does not lift a refusal by the ego.
+   senders), over the cells both cover, with at most :data:`MAX_WITNESSES`
+   (those that overlap it most), so a frame costs linear time. A witness
+   vouches for what the ego cannot see and never overrules what it sees: the
+   witness test judges only a message that the agreement test cannot, so a
+   colluder sending the same fabricated map does not lift the ego's refusal,
+   and a liar cannot get an honest message refused.
 
 Each consistency test has a floor per sender model (the model its credential
 names; :class:`Floors`), because members' adapters agree with one ego to
@@ -154,8 +157,10 @@ class Judgement:
 
 def refusal(s: Scores, profile: GuardProfile, floors: Floors) -> str | None:
     """Why a message with scores ``s`` is refused (one of :data:`REASONS`), None when it is not: the plausibility
-    tests against ``profile``, then each consistency test that could judge it against ``floors``. A score that is
-    not a number fails its test. The one rule of the guard, at run time and in its calibration."""
+    tests against ``profile``, then each consistency test that could judge it against ``floors``; the witnesses
+    judge only a message the ego's own view cannot (no agreement score), so a lying witness can neither lift nor
+    cause a refusal of what the ego sees. A score that is not a number fails its test. The one rule of the guard,
+    at run time and in its calibration."""
     if not s.atypicality <= profile.plausibility.max_atypicality:
         return "atypical"
     if not s.smoothness >= profile.min_smoothness:
@@ -164,7 +169,7 @@ def refusal(s: Scores, profile: GuardProfile, floors: Floors) -> str | None:
         ("texture", s.texture, floors.texture),
         ("registration", s.registration, floors.registration),
         ("agreement", s.agreement, floors.agreement),
-        ("witnesses", s.witness, floors.witness),
+        ("witnesses", s.witness if s.agreement is None else None, floors.witness),  # where the ego cannot see
     ):
         if score is not None and not score >= floor:
             return reason
@@ -556,7 +561,7 @@ class _Frame:
         if self.mine is not None and d is not None:
             agree = _pearson(detail(self.mine, v.covered), d.values)
         witness = _best_of([self.pair(i, j) for j in self.witnesses(i)], self.min_overlap)
-        score = registration(self.spectrum(i), self.references(i), self.min_overlap)
+        score = self.registration(i)
         return Scores(v.atypicality, v.smoothness, agree, overlap, witness, score, texture)
 
     def witnesses(self, i: int) -> list[int]:
@@ -603,10 +608,14 @@ class _Frame:
             self._spectra[i] = _spectrum(np.zeros(x.shape, np.float32) if d is None else d.on_grid(), covered)
         return self._spectra[i]
 
-    def references(self, i: int) -> list["Spectrum"]:
-        """What message ``i``'s registration is measured against: the ego's own view and its witnesses."""
-        refs = [] if self.mine is None else [self.spectrum(None)]
-        return refs + [self.spectrum(j) for j in self.witnesses(i)]
+    def registration(self, i: int) -> float | None:
+        """Message ``i``'s :func:`registration` against the ego's own view where that can measure it; else the best
+        against any one of its witnesses (one that vouches for it is enough; none overrules the ego)."""
+        own = None if self.mine is None else registration(self.spectrum(i), [self.spectrum(None)], self.min_overlap)
+        if own is not None:
+            return own
+        scores = [registration(self.spectrum(i), [self.spectrum(j)], self.min_overlap) for j in self.witnesses(i)]
+        return max((v for v in scores if v is not None), default=None)
 
 
 def warp_pooled(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
