@@ -207,11 +207,11 @@ def channel_statistics(x: np.ndarray) -> tuple[np.ndarray, float]:
     n = x.shape[1] * x.shape[2]
     mean = x.mean((1, 2), dtype=np.float64)
     c = x - mean.astype(np.float32)[:, None, None]
-    energy = np.einsum("chw,chw->c", c, c, dtype=np.float64)
+    energy = np.einsum("chw,chw->c", c, c).astype(np.float64)
     std = np.sqrt(energy / n)
-    num = np.einsum("chw,chw->c", c[:, :, 1:], c[:, :, :-1], dtype=np.float64) + np.einsum(
-        "chw,chw->c", c[:, 1:, :], c[:, :-1, :], dtype=np.float64
-    )
+    num = (
+        np.einsum("chw,chw->c", c[:, :, 1:], c[:, :, :-1]) + np.einsum("chw,chw->c", c[:, 1:, :], c[:, :-1, :])
+    ).astype(np.float64)
     live = std > _EPS
     smooth = float(np.mean(num[live] / (2 * energy[live] + _EPS))) if live.any() else 0.0
     return np.concatenate([mean, np.log(std + _EPS)]), smooth
@@ -455,13 +455,15 @@ class Guard:
         self.profile = profile
         self._whiten = Whitening(profile.plausibility)
         self._basis = np.asarray(profile.basis, dtype=np.float32)
+        self._basis_t = np.ascontiguousarray(self._basis.T)  # (C, K), as the projection's product reads it
 
     def project(self, x: np.ndarray) -> np.ndarray:
-        """(K, H // POOL, W // POOL): a (C, H, W) map pooled and projected onto the profile's basis, as the
-        consistency tests compare maps."""
-        p = pooled(x)
-        c, h, w = p.shape
-        return (self._basis @ p.reshape(c, h * w)).reshape(len(self._basis), h, w)
+        """(K, H // POOL, W // POOL): a (C, H, W) map projected onto the profile's basis and pooled (the two
+        commute; projecting first pools K channels instead of C), as the consistency tests compare maps."""
+        x = np.ascontiguousarray(_float32(x))
+        c, h, w = x.shape
+        cells = x.reshape(c, h * w).T @ self._basis_t  # (H W, K): the product laid out as BLAS takes it fastest
+        return pooled(np.ascontiguousarray(cells.T).reshape(len(self._basis), h, w))
 
     def view(self, protocol_bev: np.ndarray, theta: np.ndarray | None = None, model: str | None = None) -> View:
         """The :class:`View` of one message: its (C', H', W') protocol feature, ``theta`` the 2x3 warp into the ego's
