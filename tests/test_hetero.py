@@ -124,9 +124,9 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
         export_pack(
             fit_dir, tmp_path / name, group="all", name=f"all--{name}", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"]
         )
-        engines[name] = Engine(
-            accept_unsigned=True, freshness_s=None
-        )  # the evaluation replays unsigned messages stamped 0.0
+        # the evaluation replays unsigned messages stamped 0.0; its STAMP rows measure collaboration without the
+        # guard (each pack here is exported alone, its guard knowing no other member's traffic)
+        engines[name] = Engine(accept_unsigned=True, freshness_s=None, guard=False)
         engines[name].load(tmp_path / name)
     export_agent_pack(A4, tmp_path / "agent-A4", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
     engines[A4].load_agent(tmp_path / "agent-A4")  # the user's model keeps its own fusion in torch

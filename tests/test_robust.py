@@ -357,5 +357,5 @@ def test_every_ego_of_a_group_is_calibrated_on_its_clean_traffic_once_with_a_flo
             scores = p.calibration["scores"][ref]
             for test in ("agreement", "registration", "texture"):
                 if scores[test]["n"] >= MIN_SCORES:  # its own floor: below its clean quantile, never off
-                    assert getattr(floors, test) <= scores[test]["p005"] and getattr(floors, test) > -1.0
+                    assert getattr(floors, test) <= scores[test]["p02"] and getattr(floors, test) > -1.0
         assert p.calibration["rules"]["floor_quantile"] == FLOOR_QUANTILE

@@ -195,7 +195,7 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
             for label in [CLEAN] if faulty == CLEAN else rs.faults:
                 rows = {"non-collab": (alone, sub), "STAMP": stamp, "STAMP + guard": guarded}
                 if len(honest) < len(clean):
-                    faulty_rows, guard_kept = _faulty_rows(sc, ego, types, faulty, label, s, clean, judge, tally)
+                    faulty_rows, guard_kept = _faulty_rows(sc, ego, types, faulty, label, s, clean, judge, tally, fused)
                     rows.update(faulty_rows)
                     if guard_kept <= honest:  # the guard kept clean messages only: its row is theirs
                         fused.setdefault(guard_kept, rows["STAMP + guard"])
@@ -208,11 +208,21 @@ def _score_ego(sc: _Scene, ego: str, sigmas, accs: dict, tally: _Tally) -> None:
 
 
 def _faulty_rows(
-    sc: _Scene, ego: str, types, faulty: str, label: str, s: float, clean: dict, judge: _Ego, tally: _Tally
+    sc: _Scene,
+    ego: str,
+    types,
+    faulty: str,
+    label: str,
+    s: float,
+    clean: dict,
+    judge: _Ego,
+    tally: _Tally,
+    fused: dict | None = None,
 ) -> tuple[dict, frozenset]:
     """(STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``; the senders whose
     messages the guard kept); the guard judges the frame as it arrives (a faulty message is every other message's
-    possible witness)."""
+    possible witness). ``fused``: the predictions already made from clean messages only (a frozenset of senders ->
+    prediction): a row that fuses exactly such a set is read from it."""
     rs, model = sc.rs, sc.rs.setting.agents[ego]
     reverter, fault, own, ego_pose = rs.pairs()[ego].reverter, rs.faults[label], judge.own, judge.pose
     receiver = Outgoing(sc.protocol(ego, 0), ego_pose, sc.now, "cav-0")  # the ego's own broadcast
@@ -231,9 +241,18 @@ def _faulty_rows(
             tally.add(s, label, True, why, {"scene": sc.si, "ego": ego, "sender": msg.sender, "type": faulty, **scores})
     received = [(k, local, msg.pose) for k, (msg, local, _) in frame.items()]
     kept = [(k, local, msg.pose) for k, (msg, local, _) in frame.items() if decisions[k][0] is None]
-    stamp = fuse_predict(model, sc.batch, own, received, ego_pose)
-    guarded = stamp if len(kept) == len(received) else fuse_predict(model, sc.batch, own, kept, ego_pose)
-    return {"STAMP": stamp, "STAMP + guard": guarded}, frozenset(k for k, _, _ in kept)
+    fused = {} if fused is None else fused
+    sent = frozenset(k for k in frame if types[k] == faulty)  # the faulty messages that arrived
+    both = frozenset(frame)
+    stamp = fused[both] if not sent and both in fused else fuse_predict(model, sc.batch, own, received, ego_pose)
+    mine = frozenset(k for k, _, _ in kept)
+    if len(kept) == len(received):
+        guarded = stamp
+    elif not (mine & sent) and mine in fused:  # only clean messages kept: a fusion made already
+        guarded = fused[mine]
+    else:
+        guarded = fuse_predict(model, sc.batch, own, kept, ego_pose)
+    return {"STAMP": stamp, "STAMP + guard": guarded}, mine
 
 
 def _result(accs: dict, tally: _Tally, sigmas, rs: RobustSetting) -> dict:

@@ -30,8 +30,12 @@ exported without its group's fits has only its own adapter as member). From it:
   quantile of that model's clean scores less a margin
   (:data:`FLOOR_MARGIN`, :data:`TEXTURE_MARGIN`), over all models together for
   a model with fewer than :data:`MIN_SCORES` of them and for models the
-  profile does not know. With six tests at such quantiles, a clean message is
-  refused well under 3 % of the time on the calibration traffic.
+  profile does not know. Three consistency tests judge a message the ego sees
+  (texture, registration, agreement; the witnesses only one it cannot), each
+  at a 1 % quantile: together under the 3 % of clean messages a guard may
+  refuse. (At the 0.5 % quantile less 0.02, a check on 8 training scenes of
+  the embedded world refused no clean message of 76 and left most misregistered
+  ones through: the budget was unspent.)
 
 The members' encodings are the cost; they are computed once per group and
 process (:func:`calibrate_group` remembers the last group), so exporting a
@@ -90,8 +94,8 @@ PLAUSIBILITY_COMPONENTS = 16
 ATYPICALITY_QUANTILE = 0.995
 ATYPICALITY_MARGIN = 1.5  # a factor on the held-out quantile
 SMOOTHNESS_FACTOR = 0.5
-FLOOR_QUANTILE = 0.005
-FLOOR_MARGIN = 0.02  # below a correlation's quantile
+FLOOR_QUANTILE = 0.01
+FLOOR_MARGIN = 0.0  # below a correlation's quantile
 TEXTURE_MARGIN = math.log(4.0)  # below the texture's quantile: a detail a quarter as strong
 MIN_SCORES = 20  # a model's clean scores of a test needed for a floor of its own
 POSE_NOISE = 0.4  # the header pose noise of half the calibration frames (sigma of PoseNoise)
