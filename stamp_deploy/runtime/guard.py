@@ -98,7 +98,6 @@ __all__ = [
     "detail",
     "warp_map",
     "message_theta",
-    "warp_pooled",
     "Spectrum",
     "spectrum",
     "registration",
@@ -409,7 +408,7 @@ def _cell_centres(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
 
 def message_theta(sender_pose, ego_pose, spec) -> np.ndarray:
     """The 2x3 warp of a BEV map on grid ``spec`` (a FeatureSpec) sent from ``sender_pose`` into the frame of the ego
-    at ``ego_pose`` (6 numbers each): what the consensus test warps a message by (on the protocol grid) and the
+    at ``ego_pose`` (6 numbers each): what the consistency tests warp a message by (on the protocol grid) and the
     engine's ``reverter_warp`` its reverted map (on the local grid)."""
     rel = relative_transform(np.asarray(sender_pose, dtype=np.float64), np.asarray(ego_pose, dtype=np.float64))
     return bev_affine_theta(rel, spec, spec)
@@ -618,12 +617,6 @@ class _Frame:
             return own
         scores = [registration(self.spectrum(i), [self.spectrum(j)], self.min_overlap) for j in self.witnesses(i)]
         return max((v for v in scores if v is not None), default=None)
-
-
-def warp_pooled(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A (C, H, W) protocol feature pooled as the consensus tests pool it and warped by ``theta`` (2x3) into the
-    ego's frame, with the cells it covers."""
-    return warp_map(pooled(x), theta)
 
 
 def _best_of(correlations, min_overlap: float) -> float | None:
