@@ -113,8 +113,8 @@ def test_one_colluder_of_another_model_does_not_lift_the_egos_refusal_of_a_fabri
     fake = world["past"]  # another scene's maps, plausible protocol features each, as each sender saw it
     alone = receive(world, {"cav-1": fake["cav-1"], "cav-3": world["clean"]["cav-3"]})
     assert alone.verdicts[0].reason.startswith("guard:") and alone.accepted == [1]
-    # cav-2 (model-b) sends the same fabricated scene: each witnesses the other, the ego's own view still refuses
+    # cav-2 (model-b) sends the same fabricated scene: each would witness the other, the ego's own view still refuses
     both = receive(world, {"cav-1": fake["cav-1"], "cav-2": fake["cav-2"], "cav-3": world["clean"]["cav-3"]})
-    assert both.verdicts[0].guard.witness is not None and both.verdicts[0].guard.witness > 0.5
+    assert both.verdicts[0].guard.agreement is not None  # the ego sees the map: its own view judges it
     assert all(v.reason in ("guard:agreement", "guard:registration") for v in both.verdicts[:2]), both.verdicts
     assert both.accepted == [2]

@@ -561,7 +561,10 @@ class _Frame:
         agree = None
         if self.mine is not None and d is not None:
             agree = _pearson(detail(self.mine, v.covered), d.values)
-        witness = _best_of([self.pair(i, j) for j in self.witnesses(i)], self.min_overlap)
+        # the witnesses judge only what the ego's view cannot (:func:`refusal`): compared only then
+        witness = (
+            None if agree is not None else _best_of([self.pair(i, j) for j in self.witnesses(i)], self.min_overlap)
+        )
         score = self.registration(i)
         return Scores(v.atypicality, v.smoothness, agree, overlap, witness, score, texture)
 
