@@ -272,7 +272,7 @@ def robust(
     console.print(f"checks: {checks}", highlight=False)
     if markdown:
         write_text(markdown, text + "\n")
-    write_results(results, "robust", text)
+    write_results(results, "robust" if seed == 0 else f"robust-seed{seed}", text)  # a world of its own
     if json_out:
         write_json(
             json_out,
