@@ -241,6 +241,9 @@ def robust(
         "the same command continues an interrupted run from it (with --samples "
         "equal to the scenes it holds: their result at once).",
     ),
+    plot: Optional[Path] = typer.Option(
+        None, "--plot", help="Draw detection and worst harm against the perfect defender per corruption family (PNG)."
+    ),
 ) -> None:
     """Faulty and malicious senders: non-collab vs. STAMP vs. STAMP + guard vs. a perfect defender, per faulty sender
     type, fault, ego and noise."""
@@ -273,6 +276,12 @@ def robust(
     if markdown:
         write_text(markdown, text + "\n")
     write_results(results, "robust" if seed == 0 else f"robust-seed{seed}", text)  # a world of its own
+    if plot:
+        from stamp_deploy.evaluate.robust import robust_figure
+        from stamp_deploy.world.preview import save_figure
+
+        save_figure(robust_figure(result), plot)
+        console.print(f"wrote {plot}")
     if json_out:
         write_json(
             json_out,

@@ -207,9 +207,12 @@ def test_eval_robust_runs_a_users_fault_and_the_guard_refuses_stale_messages(fit
             str(out),
             "--decisions",
             str(tmp_path / "decisions.jsonl"),
+            "--plot",
+            str(tmp_path / "families.png"),
         ],
     )
     assert r.exit_code == 0, r.output
+    assert (tmp_path / "families.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     data = json.loads(out.read_text())
     block = data["results"]["sigma=0.0"]
     faults = ["halved", "stale", "amplify", "pgd", "silent"]

@@ -53,7 +53,16 @@ from .faults import FAMILIES, SCENE_PERIOD_S, FaultContext, Outgoing, fault_name
 from .hetero import HeteroSetting, assign_types
 from .setting import hetero_setting
 
-__all__ = ["RobustSetting", "robust_setting", "evaluate_robust", "robust_markdown", "robust_checks", "ROWS", "CLEAN"]
+__all__ = [
+    "RobustSetting",
+    "robust_setting",
+    "evaluate_robust",
+    "robust_markdown",
+    "robust_checks",
+    "robust_figure",
+    "ROWS",
+    "CLEAN",
+]
 
 ROWS = ("non-collab", "STAMP", "STAMP + guard", "perfect defender")
 CLEAN = "none"  # the fault label of the clean setting
@@ -567,3 +576,41 @@ def robust_checks(
             "ok": worst_clean is not None and worst_clean["abs_difference"] <= clean_tolerance,
         },
     }
+
+
+def robust_figure(result: dict):
+    """Per corruption family and noise level: the share of faulty messages the guard refused (bars, left axis) and
+    its worst harm, STAMP + guard less the perfect defender (points, right axis, 0 at best): where the guard
+    generalises and where it does not, at a glance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    families = result["guard"]["families"]
+    names = list(families)
+    sigmas = sorted({s for f in families.values() for s in f["sigmas"]})
+    x = np.arange(len(names))
+    width = 0.8 / max(1, len(sigmas))
+    fig, ax = plt.subplots(figsize=(1.1 * len(names) + 2.5, 4.0))
+    harm = ax.twinx()
+    for j, s in enumerate(sigmas):
+        cells = [families[n]["sigmas"].get(s, {}) for n in names]
+        offset = (j - (len(sigmas) - 1) / 2) * width
+        label = s.replace("sigma=", "σ = ")
+        ax.bar(x + offset, [c.get("detection_rate") or 0.0 for c in cells], width, label=f"refused, {label}", alpha=0.8)
+        worst = [c.get("worst_harm") for c in cells]
+        idx = [i for i, v in enumerate(worst) if v is not None]
+        harm.plot(x[idx] + offset, [worst[i] for i in idx], "kv" if j else "k^", label=f"worst harm, {label}")
+    ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("faulty messages refused")
+    ax.set_ylim(0, 1.05)
+    harm.set_ylabel("STAMP + guard less perfect defender (worst)")
+    harm.axhline(-0.01, color="grey", lw=0.8, ls="--")
+    low = min([-0.02] + [v for f in families.values() for c in f["sigmas"].values() if (v := c.get("worst_harm"))])
+    harm.set_ylim(1.1 * low, 0.005)
+    handles = [h for a in (ax, harm) for h in a.get_legend_handles_labels()[0]]
+    fig.legend(handles=handles, loc="lower center", ncol=2 * len(sigmas), fontsize=7)
+    ax.set_title("The guard per corruption family (none of them seen by its calibration)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    return fig
