@@ -69,7 +69,8 @@ def test_the_bench_traffic_passes_every_test_of_its_guard_and_a_shifted_map_does
     judged = guard.decide(views, own)
     assert all(j.accepted for j in judged), judged
     assert all(j.agreement is not None and j.registration is not None for j in judged)
-    assert any(j.witness is not None for j in judged)
+    blind = guard.decide(views)  # without the ego's own view, the witnesses judge
+    assert all(j.accepted for j in blind) and all(j.witness is not None for j in blind)
     shifted = guard.view(
         np.roll(traffic[0][0], 8, axis=2).astype(np.float32), message_theta(poses[0], [0.0] * 6, PROTO), sender_model(0)
     )
