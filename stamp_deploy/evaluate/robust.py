@@ -226,7 +226,7 @@ def _faulty_rows(
     clean: dict,
     judge: _Ego,
     tally: _Tally,
-    fused: dict | None = None,
+    fused: dict,
 ) -> tuple[dict, frozenset]:
     """(STAMP and STAMP + guard with the messages of type ``faulty`` through fault ``label``; the senders whose
     messages the guard kept); the guard judges the frame as it arrives (a faulty message is every other message's
@@ -250,7 +250,6 @@ def _faulty_rows(
             tally.add(s, label, True, why, {"scene": sc.si, "ego": ego, "sender": msg.sender, "type": faulty, **scores})
     received = [(k, local, msg.pose) for k, (msg, local, _) in frame.items()]
     kept = [(k, local, msg.pose) for k, (msg, local, _) in frame.items() if decisions[k][0] is None]
-    fused = {} if fused is None else fused
     sent = frozenset(k for k in frame if types[k] == faulty)  # the faulty messages that arrived
     both = frozenset(frame)
     stamp = fused[both] if not sent and both in fused else fuse_predict(model, sc.batch, own, received, ego_pose)

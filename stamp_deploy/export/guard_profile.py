@@ -44,14 +44,14 @@ group's packs one after another encodes the scenes once.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
-from typing import Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 
+from ..cfa.cache import model_digest
 from ..geometry.pose import PoseNoise
 from ..models.runner import noisy_poses
 from ..runtime.guard import (
@@ -122,9 +122,7 @@ _LAST: dict = {}  # the last group calibrated: {"key": ..., "profiles": ...}
 
 
 @torch.no_grad()
-def calibrate_group(
-    members: Mapping, scenes: Sequence, split: str = "val", progress: Callable[[str], None] | None = None
-) -> dict[str, GuardProfile]:
+def calibrate_group(members: Mapping, scenes: Sequence, split: str = "val") -> dict[str, GuardProfile]:
     """``{model ref: GuardProfile}``: the profile of an ego of every member model, from the clean traffic of
     ``members`` (``{model ref: (agent model, pair)}``, every model of the group that sends) on ``scenes`` of
     ``split`` (the module docstring says how)."""
@@ -135,7 +133,7 @@ def calibrate_group(
     key = (
         split,
         tuple(s.scene_id for s in scenes),
-        tuple((ref, _digest(p)) for ref, (_, p) in sorted(members.items())),
+        tuple((ref, model_digest(p)) for ref, (_, p) in sorted(members.items())),
     )
     if _LAST.get("key") == key:
         return _LAST["profiles"]
@@ -160,6 +158,8 @@ def calibrate_group(
     probe = Guard(GuardProfile(**base, floors=Floors(**_LOWEST)))
     scores = _clean_scores(probe, traffic, refs, spec)
     seconds = round(time.perf_counter() - t0, 2)
+    whiten = Whitening(plausibility)
+    atypicality, smoothness = _quantiles(whiten(s) for s, _ in stats), _quantiles(s for _, s in stats)
     profiles = {}
     for ego in refs:
         floors, table = _floors(scores[ego], refs)
@@ -172,8 +172,8 @@ def calibrate_group(
                 "scenes": len(scenes),
                 "members": refs,
                 "messages": len(messages),
-                "atypicality": _quantiles(Whitening(plausibility)(s) for s, _ in stats),
-                "smoothness": _quantiles(s for _, s in stats),
+                "atypicality": atypicality,
+                "smoothness": smoothness,
                 "scores": {
                     ref: {t: {"n": len(v), **_quantiles(v)} for t, v in by_test.items()}
                     for ref, by_test in sorted(scores[ego].items())
@@ -192,15 +192,6 @@ def calibrate_group(
         )
     _LAST.update(key=key, profiles=profiles)
     return profiles
-
-
-def _digest(pair) -> str:
-    """A digest of a pair's weights: what identifies a member's traffic for :func:`calibrate_group`'s memory."""
-    h = hashlib.sha256()
-    for name, t in sorted(pair.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().numpy().tobytes())
-    return h.hexdigest()
 
 
 def _scene_traffic(members: Mapping, refs: Sequence[str], scene) -> tuple:
@@ -267,12 +258,11 @@ def _clean_scores(guard: Guard, traffic: Sequence, refs: Sequence[str], spec) ->
             noise = PoseNoise(POSE_NOISE if r % 2 else 0.0, seed=si * m + r)
             poses = noisy_poses(batch, noise)
             types = {k: refs[(k + r + si) % m] for k in range(1, n)}
+            views = [  # what CAV 0 receives, whichever model it runs
+                guard.view(sent[types[k]][k], message_theta(poses[k], poses[0], spec), types[k]) for k in range(1, n)
+            ]
             for ego in refs:
                 own = sent[ego][0].astype(np.float32)
-                views = [
-                    guard.view(sent[types[k]][k], message_theta(poses[k], poses[0], spec), types[k])
-                    for k in range(1, n)
-                ]
                 for k, s in zip(range(1, n), guard.scores(views, own)):
                     for t in _TESTS:
                         v = getattr(s, t)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
 
 __all__ = ["PROFILE_VERSION", "Floors", "Plausibility", "GuardProfile"]
 
@@ -120,8 +120,6 @@ class GuardProfile(_Strict):
     @classmethod
     def from_dict(cls, data, where: str = "guard profile") -> "GuardProfile":
         """The profile in ``data``; a ValueError naming ``where`` and the field when it is malformed."""
-        from pydantic import ValidationError
-
         try:
             return cls.model_validate(data)
         except ValidationError as exc:

@@ -92,6 +92,7 @@ __all__ = [
     "View",
     "Guard",
     "refusal",
+    "implausible",
     "channel_statistics",
     "open_profile",
     "Whitening",
@@ -160,10 +161,9 @@ def refusal(s: Scores, profile: GuardProfile, floors: Floors) -> str | None:
     judge only a message the ego's own view cannot (no agreement score), so a lying witness can neither lift nor
     cause a refusal of what the ego sees. A score that is not a number fails its test. The one rule of the guard,
     at run time and in its calibration."""
-    if not s.atypicality <= profile.plausibility.max_atypicality:
-        return "atypical"
-    if not s.smoothness >= profile.min_smoothness:
-        return "smoothness"
+    why = implausible(s.atypicality, s.smoothness, profile)
+    if why:
+        return why
     for reason, score, floor in (
         ("texture", s.texture, floors.texture),
         ("registration", s.registration, floors.registration),
@@ -173,6 +173,14 @@ def refusal(s: Scores, profile: GuardProfile, floors: Floors) -> str | None:
         if score is not None and not score >= floor:
             return reason
     return None
+
+
+def implausible(atypicality: float, smoothness: float, profile: GuardProfile) -> str | None:
+    """Why the plausibility tests refuse a message of these scores ("atypical", "smoothness"), None when they do not
+    (a score that is not a number fails)."""
+    if not atypicality <= profile.plausibility.max_atypicality:
+        return "atypical"
+    return None if smoothness >= profile.min_smoothness else "smoothness"
 
 
 def open_profile(channels: int, models=(), basis_channels: int = 8) -> GuardProfile:
@@ -494,11 +502,8 @@ class Guard:
                     f"guard: the ego's own protocol feature has shape {list(np.shape(own))}, "
                     f"a message pools to {list(v.warped.shape)} (the ego's {list(mine.shape)})"
                 )
-        p = self.profile
-        plausible = [
-            v.atypicality <= p.plausibility.max_atypicality and v.smoothness >= p.min_smoothness for v in views
-        ]
-        frame = _Frame(views, plausible, mine, p.min_overlap)
+        plausible = [implausible(v.atypicality, v.smoothness, self.profile) is None for v in views]
+        frame = _Frame(views, plausible, mine, self.profile.min_overlap)
         return [frame.scores(i) for i in range(len(views))]
 
     def decide(self, views: list[View], own: np.ndarray | None = None) -> list[Judgement]:
