@@ -6,11 +6,13 @@ Layout of a dataset folder (one per world configuration)::
     ROOT/<config digest>/world.json             the WorldConfig and seed
     ROOT/<config digest>/<split>/index.json     sample count, shard list with sha256
     ROOT/<config digest>/<split>/shard-00000.safetensors
+    ROOT/<config digest>/sequences/<split>/index.json, shard-00000.safetensors, ...   10 Hz sequences
 
 Every sample's seed is derived from (dataset seed, split, index), so splits are
 disjoint and any sample can be regenerated alone, whatever the worker count.
 Shards are written atomically and a rerun skips shards that are complete, so
-an interrupted ``stamp world generate`` resumes where it stopped.
+an interrupted ``stamp world generate`` (or ``stamp world sequences``) resumes where it stopped.
+The sequence shard layout is described in ``docs/formats/sequences.md``.
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ from __future__ import annotations
 import json
 import os
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 from safetensors import safe_open
@@ -27,6 +31,7 @@ from safetensors.numpy import save_file
 
 from ..atomic import atomic_path, sha256_file, write_text
 from .sample import AgentFrame, RoadMap, Scene
+from .sequence import PERIOD_S, SEQUENCE_FRAMES, SceneSequence, simulate_sequence
 from .simulate import WorldConfig, simulate_scene
 
 __all__ = [
@@ -40,12 +45,19 @@ __all__ = [
     "generate_split",
     "SceneShards",
     "first_scenes",
+    "SEQUENCE_SPLIT_SIZES",
+    "generate_sequences",
+    "SequenceShards",
+    "first_sequences",
 ]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
 SPLIT_SIZES = {"train": 800, "val": 100, "test": 200}  # each split's standard size (`stamp world generate`'s defaults)
 SHARD_SIZE = 50
 FORMAT_VERSION = 1
+SEQUENCE_SPLIT_SIZES = {"train": 100, "val": 20, "test": 40}  # each sequence split's standard size
+SEQUENCE_SHARD_SIZE = 10  # a sequence holds SEQUENCE_FRAMES captures per CAV: about 7 scenes' worth
+SEQUENCE_FORMAT_VERSION = 1
 
 
 class DatasetError(RuntimeError):
@@ -77,23 +89,66 @@ def sample_seed(seed: int, split: str, index: int) -> int:
 # -- shard (de)serialisation ---------------------------------------------------
 
 
-def _scene_tensors(i: int, s: Scene) -> dict[str, np.ndarray]:
-    t = {
-        f"{i}.vehicles": s.vehicles,
-        f"{i}.vehicle_ids": s.vehicle_ids,
-        f"{i}.roads": s.road_map.roads,
-        f"{i}.lanes": s.road_map.lanes,
-        f"{i}.buildings": s.road_map.buildings,
+def _frame_tensors(p: str, a: AgentFrame) -> dict[str, np.ndarray]:
+    """One capture's tensors under the key prefix ``p``."""
+    return {
+        p + "pose": a.lidar_pose,
+        p + "lidar": a.lidar,
+        p + "images": a.camera_images,
+        p + "intrinsics": a.camera_intrinsics,
+        p + "extrinsics": a.camera_extrinsics,
+        p + "hits": a.lidar_hits,
     }
+
+
+def _read_frame(g: Callable[[str], np.ndarray], p: str, agent_id: int) -> AgentFrame:
+    """The capture stored under the key prefix ``p`` (``g`` reads one of the sample's tensors)."""
+    return AgentFrame(
+        agent_id=agent_id,
+        lidar_pose=g(p + "pose"),
+        lidar=g(p + "lidar"),
+        camera_images=g(p + "images"),
+        camera_intrinsics=g(p + "intrinsics"),
+        camera_extrinsics=g(p + "extrinsics"),
+        lidar_hits=g(p + "hits"),
+    )
+
+
+def _map_tensors(i: int, m: RoadMap) -> dict[str, np.ndarray]:
+    return {f"{i}.roads": m.roads, f"{i}.lanes": m.lanes, f"{i}.buildings": m.buildings}
+
+
+def _scene_tensors(i: int, s: Scene) -> dict[str, np.ndarray]:
+    t = {f"{i}.vehicles": s.vehicles, f"{i}.vehicle_ids": s.vehicle_ids, **_map_tensors(i, s.road_map)}
     for k, a in enumerate(s.agents):
-        p = f"{i}.{k}."
-        t[p + "pose"] = a.lidar_pose
-        t[p + "lidar"] = a.lidar
-        t[p + "images"] = a.camera_images
-        t[p + "intrinsics"] = a.camera_intrinsics
-        t[p + "extrinsics"] = a.camera_extrinsics
-        t[p + "hits"] = a.lidar_hits
+        t.update(_frame_tensors(f"{i}.{k}.", a))
     return {k: np.ascontiguousarray(v) for k, v in t.items()}
+
+
+def _describe_scene(s: Scene) -> dict:
+    return {"scene_id": s.scene_id, "timestamp": s.timestamp, "agent_ids": [a.agent_id for a in s.agents]}
+
+
+def _sequence_tensors(i: int, s: SceneSequence) -> dict[str, np.ndarray]:
+    t = {
+        f"{i}.start": s.start,
+        f"{i}.velocity": s.velocity,
+        f"{i}.vehicle_ids": s.vehicle_ids,
+        **_map_tensors(i, s.road_map),
+    }
+    for n, row in enumerate(s.frames):
+        for k, a in enumerate(row):
+            t.update(_frame_tensors(f"{i}.{n}.{k}.", a))
+    return {k: np.ascontiguousarray(v) for k, v in t.items()}
+
+
+def _describe_sequence(s: SceneSequence) -> dict:
+    return {
+        "scene_id": s.scene_id,
+        "agents": s.agents,
+        "agent_ids": [int(s.vehicle_ids[a]) for a in s.agents],
+        "phases": [float(p) for p in s.phases],
+    }
 
 
 def _atomic_save(tensors: dict[str, np.ndarray], meta: dict[str, str], path: Path) -> None:
@@ -118,6 +173,32 @@ def _simulate(args: tuple[int, str]) -> Scene:
     return simulate_scene(seed, WorldConfig.from_dict(json.loads(cfg_json)))
 
 
+def _simulate_sequence(args: tuple[int, str], frames: int) -> SceneSequence:
+    seed, cfg_json = args
+    return simulate_sequence(seed, WorldConfig.from_dict(json.loads(cfg_json)), frames=frames)
+
+
+@dataclass(frozen=True)
+class _Kind:
+    """One kind of sample the shard machinery stores: snapshot scenes or sequences."""
+
+    simulate: Callable[[tuple[int, str]], Any]  # (sample seed, config json) -> sample; picklable for worker pools
+    tensors: Callable[[int, Any], dict[str, np.ndarray]]  # (index in shard, sample) -> its tensors
+    describe: Callable[[Any], dict]  # the sample's entry in the shard's metadata
+    stamp: dict  # recorded in every shard and index of this kind; a shard that differs is made again
+    folder: str  # the split folders' parent inside a dataset folder ("" for the dataset folder itself)
+
+
+_SCENES = _Kind(_simulate, _scene_tensors, _describe_scene, {}, "")
+
+
+def _sequence_kind(frames: int) -> _Kind:
+    stamp = {"sequence_format": SEQUENCE_FORMAT_VERSION, "period_s": PERIOD_S, "frames": int(frames)}
+    return _Kind(
+        partial(_simulate_sequence, frames=int(frames)), _sequence_tensors, _describe_sequence, stamp, "sequences"
+    )
+
+
 def _shard_path(split_dir: Path, sh: int) -> Path:
     return split_dir / f"shard-{sh:05d}.safetensors"
 
@@ -134,14 +215,21 @@ def _check_world_json(out: Path, cfg: WorldConfig, seed: int) -> None:
         write_text(world_json, json.dumps(info, indent=2, sort_keys=True))
 
 
-def _grown_size(index_path: Path, cfg: WorldConfig, seed: int, num_samples: int) -> int:
+def _same_kind(meta: dict, cfg: WorldConfig, seed: int, kind: _Kind) -> bool:
+    """Whether a shard's or index's metadata was made with this config, seed and kind."""
+    if meta.get("digest") != cfg.digest() or meta.get("seed") != seed:
+        return False
+    return all(meta.get(k) == v for k, v in kind.stamp.items())
+
+
+def _grown_size(index_path: Path, cfg: WorldConfig, seed: int, num_samples: int, kind: _Kind) -> int:
     """``num_samples``, or the size the split already has if larger (a split never shrinks)."""
     if index_path.exists():
         try:
             existing = json.loads(index_path.read_text())
         except json.JSONDecodeError:
             existing = {}
-        if existing.get("digest") == cfg.digest() and existing.get("seed") == seed:
+        if _same_kind(existing, cfg, seed, kind):
             num_samples = max(num_samples, int(existing.get("num_samples", 0)))
     return num_samples
 
@@ -159,6 +247,7 @@ def _shards_to_make(
     seed: int,
     requested: int,
     progress: Callable[[int], None] | None,
+    kind: _Kind,
 ) -> list[tuple[int, list[int]]]:
     """The (shard, sample indices) not complete on disk yet; ``progress`` is told of the complete ones."""
     n_shards = (num_samples + shard_size - 1) // shard_size
@@ -166,7 +255,7 @@ def _shards_to_make(
     for sh in range(n_shards):
         idx = list(range(sh * shard_size, min(num_samples, (sh + 1) * shard_size)))
         meta = _shard_meta(_shard_path(split_dir, sh))
-        if meta and meta.get("indices") == idx and meta.get("digest") == cfg.digest() and meta.get("seed") == seed:
+        if meta and meta.get("indices") == idx and _same_kind(meta, cfg, seed, kind):
             if progress:
                 progress(_counted(idx, requested))
             continue
@@ -175,20 +264,18 @@ def _shards_to_make(
 
 
 def _write_shard(
-    split_dir: Path, sh: int, idx: list[int], scenes: list[Scene], cfg: WorldConfig, seed: int, split: str
+    split_dir: Path, sh: int, idx: list[int], samples: list, cfg: WorldConfig, seed: int, split: str, kind: _Kind
 ) -> None:
     tensors: dict[str, np.ndarray] = {}
-    for local, s in enumerate(scenes):
-        tensors.update(_scene_tensors(local, s))
+    for local, s in enumerate(samples):
+        tensors.update(kind.tensors(local, s))
     meta = {
         "indices": idx,
         "digest": cfg.digest(),
         "seed": seed,
         "split": split,
-        "samples": [
-            {"scene_id": s.scene_id, "timestamp": s.timestamp, "agent_ids": [a.agent_id for a in s.agents]}
-            for s in scenes
-        ],
+        "samples": [kind.describe(s) for s in samples],
+        **kind.stamp,
     }
     _atomic_save(tensors, {"stamp": json.dumps(meta)}, _shard_path(split_dir, sh))
 
@@ -202,13 +289,14 @@ def _simulate_shards(
     workers: int,
     requested: int,
     progress: Callable[[int], None] | None,
+    kind: _Kind,
 ) -> None:
     """Simulate and write the shards of ``todo``, in this process or in ``workers`` processes."""
     if workers <= 1:
-        _make_shards(map, todo, split_dir, split, cfg, seed, requested, progress)
+        _make_shards(map, todo, split_dir, split, cfg, seed, requested, progress, kind)
         return
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        _make_shards(pool.map, todo, split_dir, split, cfg, seed, requested, progress)
+        _make_shards(pool.map, todo, split_dir, split, cfg, seed, requested, progress, kind)
 
 
 def _make_shards(
@@ -220,19 +308,22 @@ def _make_shards(
     seed: int,
     requested: int,
     progress: Callable[[int], None] | None,
+    kind: _Kind,
 ) -> None:
-    """Simulate each shard's scenes with ``mapper`` (``map`` or a pool's), then write the shard."""
+    """Simulate each shard's samples with ``mapper`` (``map`` or a pool's), then write the shard."""
     cfg_json = json.dumps(cfg.to_dict())
     for sh, idx in todo:
-        scenes = []
-        for i, s in zip(idx, mapper(_simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx])):
-            scenes.append(s)
+        samples = []
+        for i, s in zip(idx, mapper(kind.simulate, [(sample_seed(seed, split, i), cfg_json) for i in idx])):
+            samples.append(s)
             if progress:
                 progress(_counted([i], requested))
-        _write_shard(split_dir, sh, idx, scenes, cfg, seed, split)
+        _write_shard(split_dir, sh, idx, samples, cfg, seed, split, kind)
 
 
-def _write_index(split_dir: Path, split: str, num_samples: int, shard_size: int, cfg: WorldConfig, seed: int) -> None:
+def _write_index(
+    split_dir: Path, split: str, num_samples: int, shard_size: int, cfg: WorldConfig, seed: int, kind: _Kind
+) -> None:
     shards = []
     for sh in range((num_samples + shard_size - 1) // shard_size):
         path = _shard_path(split_dir, sh)
@@ -243,9 +334,38 @@ def _write_index(split_dir: Path, split: str, num_samples: int, shard_size: int,
         "num_samples": num_samples,
         "digest": cfg.digest(),
         "seed": seed,
+        **kind.stamp,
         "shards": shards,
     }
     write_text(split_dir / "index.json", json.dumps(index, indent=2))
+
+
+def _generate(
+    kind: _Kind,
+    out_dir: str | Path,
+    split: str,
+    num_samples: int,
+    cfg: WorldConfig,
+    seed: int,
+    workers: int,
+    shard_size: int,
+    progress: Callable[[int], None] | None,
+) -> Path:
+    """Make sure the split of ``kind`` holds at least its first ``num_samples`` samples; returns its folder."""
+    if num_samples < 0:
+        raise ValueError("num_samples must be >= 0")
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+    out = Path(out_dir)
+    split_dir = out / kind.folder / split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    _check_world_json(out, cfg, seed)
+    requested = num_samples
+    num_samples = _grown_size(split_dir / "index.json", cfg, seed, num_samples, kind)
+    todo = _shards_to_make(split_dir, num_samples, shard_size, cfg, seed, requested, progress, kind)
+    _simulate_shards(todo, split_dir, split, cfg, seed, workers, requested, progress, kind)
+    _write_index(split_dir, split, num_samples, shard_size, cfg, seed, kind)
+    return split_dir
 
 
 def generate_split(
@@ -265,31 +385,42 @@ def generate_split(
     want different sizes of the same split never rewrite each other's data.
     ``progress(n)`` is called with the number of requested samples finished.
     """
-    if num_samples < 0:
-        raise ValueError("num_samples must be >= 0")
-    out = Path(out_dir)
-    split_dir = out / split
-    split_dir.mkdir(parents=True, exist_ok=True)
-    _check_world_json(out, cfg, seed)
-    requested = num_samples
-    num_samples = _grown_size(split_dir / "index.json", cfg, seed, num_samples)
-    todo = _shards_to_make(split_dir, num_samples, shard_size, cfg, seed, requested, progress)
-    _simulate_shards(todo, split_dir, split, cfg, seed, workers, requested, progress)
-    _write_index(split_dir, split, num_samples, shard_size, cfg, seed)
-    return split_dir
+    return _generate(_SCENES, out_dir, split, num_samples, cfg, seed, workers, shard_size, progress)
+
+
+def generate_sequences(
+    out_dir: str | Path,
+    split: str,
+    num_samples: int,
+    cfg: WorldConfig,
+    seed: int = 0,
+    workers: int = 1,
+    shard_size: int = SEQUENCE_SHARD_SIZE,
+    progress: Callable[[int], None] | None = None,
+    frames: int = SEQUENCE_FRAMES,
+) -> Path:
+    """Make sure ``out_dir/sequences/split`` holds at least its first ``num_samples`` sequences of ``frames``
+    frames; returns that folder.
+
+    Sequence i is :func:`~stamp_deploy.world.sequence.simulate_sequence` of
+    ``sample_seed(seed, split, i)``, so it starts from scene i of the snapshot
+    split. Resumable and never shrinking, as :func:`generate_split`; shards
+    made with another ``frames`` are made again.
+    """
+    return _generate(_sequence_kind(frames), out_dir, split, num_samples, cfg, seed, workers, shard_size, progress)
 
 
 # -- reading -----------------------------------------------------------------
 
 
-class SceneShards(Sequence[Scene]):
-    """Random access to the scenes of one generated split (numpy, no torch)."""
+class _Shards(Sequence):
+    """Random access to the samples of one generated split folder (numpy, no torch)."""
 
-    def __init__(self, dataset: str | Path, split: str, verify: bool = False):
-        self.dir = Path(dataset) / split
+    def __init__(self, split_dir: Path, verify: bool, command: str):
+        self.dir = split_dir
         index_path = self.dir / "index.json"
         if not index_path.exists():
-            raise DatasetError(f"{index_path}: no such split; run `stamp world generate` first")
+            raise DatasetError(f"{index_path}: no such split; run `{command}` first")
         try:
             self.index = json.loads(index_path.read_text())
         except json.JSONDecodeError as exc:
@@ -315,6 +446,14 @@ class SceneShards(Sequence[Scene]):
             self._handles[k] = safe_open(str(self.dir / self.index["shards"][k]["file"]), framework="numpy")
         return self._handles[k]
 
+    def _read(self, meta: dict, g: Callable[[str], np.ndarray]):
+        raise NotImplementedError
+
+    def meta(self, i: int) -> dict:
+        """Sample ``i``'s entry in its shard's metadata (ids, agent ids, ...), without reading its tensors."""
+        k, j = self._where[i]
+        return json.loads(self._handle(k).metadata()["stamp"])["samples"][j]
+
     def __getitem__(self, i):  # type: ignore[override]
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
@@ -323,19 +462,21 @@ class SceneShards(Sequence[Scene]):
         k, j = self._where[i]
         f = self._handle(k)
         meta = json.loads(f.metadata()["stamp"])["samples"][j]
-        g = lambda name: f.get_tensor(f"{j}.{name}")  # noqa: E731
-        agents = [
-            AgentFrame(
-                agent_id=agent_id,
-                lidar_pose=g(f"{a}.pose"),
-                lidar=g(f"{a}.lidar"),
-                camera_images=g(f"{a}.images"),
-                camera_intrinsics=g(f"{a}.intrinsics"),
-                camera_extrinsics=g(f"{a}.extrinsics"),
-                lidar_hits=g(f"{a}.hits"),
-            )
-            for a, agent_id in enumerate(meta["agent_ids"])
-        ]
+        return self._read(meta, lambda name: f.get_tensor(f"{j}.{name}"))
+
+    def __iter__(self) -> Iterator:
+        for i in range(len(self)):
+            yield self[i]
+
+
+class SceneShards(_Shards, Sequence[Scene]):
+    """Random access to the scenes of one generated split (numpy, no torch)."""
+
+    def __init__(self, dataset: str | Path, split: str, verify: bool = False):
+        super().__init__(Path(dataset) / split, verify, "stamp world generate")
+
+    def _read(self, meta: dict, g: Callable[[str], np.ndarray]) -> Scene:
+        agents = [_read_frame(g, f"{a}.", agent_id) for a, agent_id in enumerate(meta["agent_ids"])]
         return Scene(
             meta["scene_id"],
             meta["timestamp"],
@@ -345,20 +486,70 @@ class SceneShards(Sequence[Scene]):
             agents,
         )
 
-    def __iter__(self) -> Iterator[Scene]:
-        for i in range(len(self)):
-            yield self[i]
+
+class SequenceShards(_Shards, Sequence[SceneSequence]):
+    """Random access to the sequences of one generated split (``dataset/sequences/split``; numpy, no torch)."""
+
+    def __init__(self, dataset: str | Path, split: str, verify: bool = False):
+        super().__init__(Path(dataset) / "sequences" / split, verify, "stamp world sequences")
+        self.frames = int(self.index.get("frames", 0))
+
+    def _read(self, meta: dict, g: Callable[[str], np.ndarray]) -> SceneSequence:
+        frames = [
+            [_read_frame(g, f"{n}.{k}.", agent_id) for k, agent_id in enumerate(meta["agent_ids"])]
+            for n in range(self.frames)
+        ]
+        return SceneSequence(
+            meta["scene_id"],
+            RoadMap(g("roads"), g("lanes"), g("buildings")),
+            g("vehicle_ids"),
+            g("start"),
+            g("velocity"),
+            meta["agents"],
+            np.asarray(meta["phases"], dtype=np.float64),
+            frames,
+        )
 
 
 # -- the embedded world's scenes ----------------------------------------------
 
 
-def _held(data: Path, split: str) -> int:
-    """How many scenes ``split`` of the dataset in ``data`` holds (0 when it does not exist yet)."""
+def _held(reader: Callable[[], Sequence]) -> int:
+    """How many samples ``reader()`` finds (0 when the split does not exist yet)."""
     try:
-        return len(SceneShards(data, split))
+        return len(reader())
     except DatasetError:
         return 0
+
+
+def _first(
+    what: str,
+    make: Callable[[int], Path],
+    read: Callable[[], Sequence],
+    standard: int,
+    split: str,
+    n: int | None,
+    progress: Callable[[int], None] | None,
+    generate: bool,
+) -> Sequence:
+    """The first ``n`` samples of a split (see :func:`first_scenes`): ``make(k)`` generates its first ``k``,
+    ``read()`` opens it, ``standard`` is its size when ``n`` is None."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+    if n is None:
+        if _held(read) == 0 and generate:
+            make(standard)
+        return read()
+    if n < 0:
+        raise ValueError(f"the first {n} {what} of {split!r}: n must be >= 0")
+    if generate and _held(read) < n:
+        make(n)
+    elif generate and progress is not None:
+        progress(n)  # all of them were there already
+    samples = read()
+    if len(samples) < n:
+        raise DatasetError(f"{samples.dir}: holds {len(samples)} {what}, {n} asked for")
+    return samples[:n]
 
 
 def first_scenes(
@@ -384,21 +575,31 @@ def first_scenes(
     standard size (:data:`SPLIT_SIZES`) first.
     """
     data = default_dataset(root, seed)
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-    if n is None:
-        if _held(data, split) == 0 and generate:
-            generate_split(
-                data, split, SPLIT_SIZES[split], WorldConfig(), seed=seed, workers=workers, progress=progress
-            )
-        return SceneShards(data, split)
-    if n < 0:
-        raise ValueError(f"the first {n} scenes of {split!r}: n must be >= 0")
-    if generate and _held(data, split) < n:
-        generate_split(data, split, n, WorldConfig(), seed=seed, workers=workers, progress=progress)
-    elif generate and progress is not None:
-        progress(n)  # all of them were there already
-    scenes = SceneShards(data, split)
-    if len(scenes) < n:
-        raise DatasetError(f"{scenes.dir}: holds {len(scenes)} scenes, {n} asked for")
-    return scenes[:n]
+
+    def make(k: int) -> Path:
+        return generate_split(data, split, k, WorldConfig(), seed=seed, workers=workers, progress=progress)
+
+    standard = SPLIT_SIZES.get(split, 0)  # an unknown split is refused by _first
+    return _first("scenes", make, lambda: SceneShards(data, split), standard, split, n, progress, generate)
+
+
+def first_sequences(
+    split: str,
+    n: int | None = None,
+    root: str | Path | None = None,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+    workers: int = 2,
+    generate: bool = True,
+) -> Sequence[SceneSequence]:
+    """The first ``n`` sequences of ``split`` of the embedded world, as :func:`first_scenes` gives its scenes:
+    generated first where the split holds fewer (:func:`generate_sequences`, default frames), read where it
+    holds them; ``n`` None: every sequence it holds (a :class:`SequenceShards`), a split that does not exist
+    yet generated at its standard size (:data:`SEQUENCE_SPLIT_SIZES`) first."""
+    data = default_dataset(root, seed)
+
+    def make(k: int) -> Path:
+        return generate_sequences(data, split, k, WorldConfig(), seed=seed, workers=workers, progress=progress)
+
+    standard = SEQUENCE_SPLIT_SIZES.get(split, 0)  # an unknown split is refused by _first
+    return _first("sequences", make, lambda: SequenceShards(data, split), standard, split, n, progress, generate)
