@@ -88,6 +88,102 @@ def preview(
 
 @app.command()
 @clean_errors
+def sequences(
+    split: str = typer.Option("test", help="Split whose sequences to generate (sequence i starts from its scene i)."),
+    count: int = typer.Option(10, "--count", help="Number of sequences."),
+    workers: int = typer.Option(2, help="Worker processes."),
+    root: Optional[Path] = RootOpt,
+    seed: int = SeedOpt,
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the generation times as JSON."),
+) -> None:
+    """Generate 10 Hz sequences of a split as safetensors shards (resumes if interrupted) and time them."""
+    from stamp_deploy.world.dataset import DatasetError, SequenceShards, generate_sequences
+    from stamp_deploy.world.simulate import WorldConfig
+
+    if count < 1:
+        raise ValueError(f"--count must be >= 1, got {count}")
+    out = default_dataset(root, seed)
+    try:
+        held = len(SequenceShards(out, split))
+    except DatasetError:
+        held = 0
+    t0 = time.perf_counter()
+    with progress_bar(f"simulating {split} sequences", count) as advance:
+        generate_sequences(out, split, count, WorldConfig(), seed=seed, workers=workers, progress=advance)
+    dt = time.perf_counter() - t0
+    seqs = SequenceShards(out, split)
+    made = range(min(held, count), count)  # the ones this run simulated (the split held the first `held`)
+    captures = sum(len(seqs.meta(i)["agent_ids"]) for i in made) * seqs.frames
+    result = {
+        "split": split,
+        "sequences": count,
+        "frames": seqs.frames,
+        "workers": workers,
+        "simulated_sequences": len(made),
+        "simulated_captures": captures,
+        "wall_s": dt,
+        "ms_per_sequence": dt / len(made) * 1000 if made else None,
+        "ms_per_capture": dt / captures * 1000 if captures else None,
+    }
+    console.print(f"sequences: [bold]{seqs.dir}[/] ({len(seqs)} held)")
+    if made:
+        console.print(
+            f"simulated {len(made)} sequences, {captures} CAV captures in {dt:.1f} s with {workers} workers: "
+            f"{result['ms_per_sequence']:.0f} ms per sequence, {result['ms_per_capture']:.1f} ms per capture"
+        )
+    else:
+        console.print(f"all {count} sequences were there already (nothing simulated)")
+    if json_out:
+        json_out.write_text(json.dumps(result, indent=2))
+
+
+def _frame_list(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--frames must be comma-separated frame numbers, got {text!r}") from None
+
+
+@app.command("preview-sequence")
+@clean_errors
+def preview_sequence(
+    out: Path = typer.Option(Path("sequence.png"), "--out", help="PNG to write."),
+    seed: int = typer.Option(
+        7, "--scene-seed", help="Seed of a freshly simulated sequence (when no --split is given)."
+    ),
+    split: Optional[str] = typer.Option(None, help="Draw a sequence of a generated split instead."),
+    index: int = typer.Option(0, help="Sequence index in --split."),
+    frames: str = typer.Option("0,2,4,6", help="Comma-separated frames to draw side by side."),
+    root: Optional[Path] = RootOpt,
+    dataset_seed: int = typer.Option(0, "--seed", help="Dataset seed for --split."),
+    extent: float = typer.Option(
+        DEFAULT_HALF_EXTENT, help="Half size (m) of the label extent drawn around each agent."
+    ),
+) -> None:
+    """Draw one sequence: the BEV map at a few frames side by side, with motion, over the ego's front camera."""
+    from stamp_deploy.world.preview import draw_sequence, save_figure
+
+    picks = _frame_list(frames)
+    if split is None:
+        from stamp_deploy.world.sequence import simulate_sequence
+
+        seq = simulate_sequence(seed)
+    else:
+        from stamp_deploy.world.dataset import first_sequences
+
+        if index < 0:
+            raise ValueError(f"--index must be >= 0, got {index}")
+        with progress_bar(f"sequences of the {split} split", index + 1) as advance:
+            seq = first_sequences(split, index + 1, root=root, seed=dataset_seed, progress=advance)[index]
+    path = save_figure(draw_sequence(seq, picks, _spec(extent)), out)
+    moving = int((abs(seq.velocity).sum(axis=1) > 0).sum())
+    console.print(
+        f"wrote {path} (sequence {seq.scene_id}: {seq.num_agents} CAVs, {len(seq.start)} vehicles, {moving} moving)"
+    )
+
+
+@app.command()
+@clean_errors
 def stats(
     split: str = typer.Option("test", help="Split to measure."),
     root: Optional[Path] = RootOpt,

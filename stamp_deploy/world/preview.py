@@ -1,5 +1,6 @@
 """A PNG of one scene: BEV map with roads, lanes, buildings, boxes, agents and
-their LiDAR points, the ego's BEV label rasters, and every camera image."""
+their LiDAR points, the ego's BEV label rasters, and every camera image; and of
+one sequence: the BEV map at a few frames side by side over the ego's front camera."""
 
 from __future__ import annotations
 
@@ -16,8 +17,9 @@ from ..atomic import atomic_path  # noqa: E402
 from ..spec import FeatureSpec  # noqa: E402
 from .labels import bev_dynamic, bev_static  # noqa: E402
 from .sample import CAMERA_NAMES, Scene  # noqa: E402
+from .sequence import SceneSequence  # noqa: E402
 
-__all__ = ["draw_scene", "save_figure"]
+__all__ = ["draw_scene", "draw_sequence", "save_figure"]
 
 AGENT_COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e")
 
@@ -166,5 +168,60 @@ def draw_scene(scene: Scene, spec: FeatureSpec, max_camera_agents: int = 2):
     _draw_ego_labels(fig.add_subplot(grid[0, 2:4]), scene, spec)
     _draw_ego_lidar(fig.add_subplot(grid[0, 4:6]), scene, spec)
     _draw_cameras(fig, grid, scene, n_cam_rows)  # ego and one neighbour
+    fig.tight_layout()
+    return fig
+
+
+def _draw_motion(ax, seq: SceneSequence, t: float, earlier: list[float]) -> None:
+    """Each moving vehicle's velocity arrow at time ``t`` and its faint outlines at the ``earlier`` times."""
+    moving = np.nonzero(np.hypot(seq.velocity[:, 0], seq.velocity[:, 1]) > 0)[0]
+    for te in earlier:
+        for x, y, _z, l, w, _h, yaw in seq.boxes_at(te)[moving]:
+            ax.add_patch(
+                MplPolygon(_corners(x, y, l, w, yaw), closed=True, fc="none", ec="w", lw=0.6, alpha=0.35, zorder=4)
+            )
+    if len(moving):
+        now = seq.boxes_at(t)[moving]
+        v = seq.velocity[moving]
+        ax.quiver(
+            now[:, 0],
+            now[:, 1],
+            v[:, 0],
+            v[:, 1],
+            color="w",
+            angles="xy",
+            scale_units="xy",
+            scale=1.0,
+            width=0.004,
+            zorder=8,
+        )
+
+
+def draw_sequence(seq: SceneSequence, frames: list[int], spec: FeatureSpec):
+    """Figure of a sequence (matplotlib Figure): for each of ``frames``, the BEV map with every vehicle at
+    the ego's capture time of that frame (moving ones with their velocity arrow over 1 s and faint outlines
+    at the ego's earlier capture times), the CAVs' LiDAR points of that frame and each CAV's capture time;
+    under each, the ego's front camera image of that frame."""
+    if not frames:
+        raise ValueError("draw_sequence needs at least one frame")
+    if any(not 0 <= n < seq.num_frames for n in frames):
+        raise ValueError(f"frames {frames} outside the sequence's {seq.num_frames} frames")
+    times = seq.times
+    fig = plt.figure(figsize=(5.2 * len(frames), 7.6))
+    grid = fig.add_gridspec(2, len(frames), height_ratios=[5.0, 1.6])
+    for col, n in enumerate(frames):
+        scene = seq.scene([n] * seq.num_agents)
+        ax = fig.add_subplot(grid[0, col])
+        _draw_bev(ax, scene, spec)
+        _draw_motion(ax, seq, times[n, 0], [float(times[m, 0]) for m in range(n)])
+        clocks = ", ".join(f"{a.agent_id}: {times[n, k] * 1000:.0f}" for k, a in enumerate(scene.agents))
+        ax.set_title(
+            f"sequence {seq.scene_id}, frame {n}: ego t = {times[n, 0] * 1000:.0f} ms\nCAV captures (ms) {clocks}",
+            fontsize=8,
+        )
+        axc = fig.add_subplot(grid[1, col])
+        axc.imshow(seq.frames[n][0].camera_images[0])
+        axc.set_axis_off()
+        axc.set_title(f"ego CAV {scene.agents[0].agent_id} {CAMERA_NAMES[0]}, frame {n}", fontsize=8)
     fig.tight_layout()
     return fig
