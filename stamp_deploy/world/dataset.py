@@ -12,7 +12,20 @@ Every sample's seed is derived from (dataset seed, split, index), so splits are
 disjoint and any sample can be regenerated alone, whatever the worker count.
 Shards are written atomically and a rerun skips shards that are complete, so
 an interrupted ``stamp world generate`` (or ``stamp world sequences``) resumes where it stopped.
-The sequence shard layout is described in ``docs/formats/sequences.md``.
+
+A snapshot shard holds, for its i-th sample, ``i.vehicles``, ``i.vehicle_ids``,
+``i.roads``, ``i.lanes``, ``i.buildings`` and per CAV k ``i.k.pose``, ``i.k.lidar``,
+``i.k.images``, ``i.k.intrinsics``, ``i.k.extrinsics``, ``i.k.hits``; its ``stamp``
+metadata (JSON) holds ``indices``, ``digest``, ``seed``, ``split`` and per sample
+``scene_id``, ``timestamp``, ``agent_ids``.
+
+A sequence shard (:class:`~stamp_deploy.world.sequence.SceneSequence`) holds
+``i.start``, ``i.velocity``, ``i.vehicle_ids``, the map tensors, and per capture
+n of CAV k ``i.n.k.pose`` ... ``i.n.k.hits`` (the six capture tensors above). Its
+metadata adds ``sequence_format``, ``period_s`` and ``frames`` (also in its
+split's index.json; a shard whose values differ is made again) and per sample
+``scene_id``, ``agents`` (indices into the vehicles), ``agent_ids`` and
+``phases`` (seconds).
 """
 
 from __future__ import annotations
