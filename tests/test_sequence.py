@@ -237,3 +237,30 @@ def test_the_one_behind_is_held():
         gap = (cars[1, 0] + velocity[1, 0] * times) - (cars[0, 0] + velocity[0, 0] * times)
         assert np.all(gap >= np.hypot(4.5, 1.8) + 0.3 - 1e-9)
     assert 0 < held < 20  # held exactly when it would catch up
+
+
+def test_opv2v_scenario_of_a_sequence(sequences, tmp_path):
+    import yaml
+
+    from stamp_deploy.world.opv2v import list_frames, read_sequence, write_sequence
+
+    seq = sequences[1]
+    scenario = write_sequence(seq, tmp_path, "test")
+    stamps = [ts for _, ts in list_frames(tmp_path, "test")]
+    assert stamps == [f"{n * 100:06d}" for n in range(seq.num_frames)]
+    frames = read_sequence(scenario, load_images=False)
+    assert [s.timestamp for s in frames] == [n * 100 for n in range(seq.num_frames)]
+    for n, got in enumerate(frames):
+        want = seq.scene([n] * seq.num_agents)
+        assert got.scene_id == want.scene_id
+        np.testing.assert_array_equal(got.vehicle_ids, want.vehicle_ids)
+        np.testing.assert_allclose(got.vehicles[:, :6], want.vehicles[:, :6], atol=1e-6)
+        mine = {a.agent_id: a for a in want.agents}  # the reader orders the agents by their folders' ids
+        assert sorted(mine) == [a.agent_id for a in got.agents]
+        for g in got.agents:
+            w = mine[g.agent_id]
+            np.testing.assert_array_equal(g.lidar_pose, w.lidar_pose)
+            np.testing.assert_array_equal(g.lidar, w.lidar)
+    ego = int(seq.vehicle_ids[seq.agents[0]])
+    doc = yaml.safe_load((scenario / str(ego) / "000300.yaml").read_text())
+    assert doc["ego_speed"] == pytest.approx(np.hypot(*seq.velocity[seq.agents[0]]) * 3.6)

@@ -15,8 +15,8 @@ Modules: :mod:`.pcd` (PCD files), :mod:`.reader` (folders -> scenes, with
 from .conventions import CENTER_CONVENTIONS, DEFAULT_CAR_SIZE, DEFAULT_LIDAR_HEIGHT, CenterConvention
 from .layout import MAP_FILE, OPV2VFormatError, default_scenario_name, scenario_scene_id
 from .pcd import read_pcd, write_pcd
-from .reader import OPV2VDataset, list_frames, read_scene
-from .writer import write_scene, write_split
+from .reader import OPV2VDataset, list_frames, read_scene, read_sequence
+from .writer import write_scene, write_sequence, write_split
 
 __all__ = [
     "OPV2VFormatError",
@@ -31,6 +31,8 @@ __all__ = [
     "read_scene",
     "write_scene",
     "write_split",
+    "read_sequence",
+    "write_sequence",
     "list_frames",
     "scenario_scene_id",
     "default_scenario_name",

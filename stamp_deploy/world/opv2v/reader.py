@@ -27,7 +27,7 @@ from .layout import (
     scenario_scene_id,
 )
 
-__all__ = ["OPV2VDataset", "read_scene", "list_frames"]
+__all__ = ["OPV2VDataset", "read_scene", "read_sequence", "list_frames"]
 
 log = logging.getLogger(__package__)  # "stamp_deploy.world.opv2v", as before the module became a package
 
@@ -218,11 +218,30 @@ def list_frames(root, split: str) -> list[tuple[str, str]]:
         if not agents:
             log.warning("%s: no agent folders; scenario skipped", scenario_dir)
             continue
-        first = agents[0][1]
-        stamps = [p.name[: -len(".yaml")] for p in first.iterdir() if p.name.endswith(".yaml")]
-        stamps = sorted((s for s in stamps if _TIMESTAMP_RE.fullmatch(s)), key=lambda s: (int(s), s))
-        frames.extend((scenario_dir.name, s) for s in stamps)
+        frames.extend((scenario_dir.name, s) for s in _timestamps(agents[0][1]))
     return frames
+
+
+def _timestamps(ego_dir: Path) -> list[str]:
+    """The timestamps with a yaml file in an agent folder, in numeric order."""
+    stamps = [p.name[: -len(".yaml")] for p in ego_dir.iterdir() if p.name.endswith(".yaml")]
+    return sorted((s for s in stamps if _TIMESTAMP_RE.fullmatch(s)), key=lambda s: (int(s), s))
+
+
+def read_sequence(
+    scenario_dir, *, load_images: bool = True, center_convention: CenterConvention = "opencood"
+) -> list[Scene]:
+    """Every frame of one scenario folder, in timestamp order, as Scenes (``Scene.timestamp`` the file
+    stem as an int): consecutive frames of an OPV2V scenario are 10 Hz apart. The timestamps are those
+    of the first agent (the ego), as :func:`list_frames`; ``load_images`` and ``center_convention``
+    are :func:`read_scene`'s."""
+    convention = _check_center_convention(center_convention)
+    scenario_dir = Path(scenario_dir)
+    agents = _agent_dirs(scenario_dir)
+    if not agents:
+        raise OPV2VFormatError(f"{scenario_dir}: no agent folders (integer-named) in scenario")
+    maps: dict[Path, RoadMap] = {}
+    return [_read_scene(scenario_dir, ts, load_images, maps, convention) for ts in _timestamps(agents[0][1])]
 
 
 class OPV2VDataset(Sequence):

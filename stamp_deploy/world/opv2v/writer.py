@@ -16,11 +16,12 @@ from PIL import Image
 
 from ...atomic import write_bytes
 from ..sample import AgentFrame, RoadMap, Scene
+from ..sequence import SceneSequence
 from .conventions import _OPENCV_TO_UE4, CenterConvention, _box_to_opv2v, _camera_cords, _check_center_convention
 from .layout import MAP_FILE, _timestamp_str, default_scenario_name
 from .pcd import _pcd_bytes
 
-__all__ = ["write_scene", "write_split"]
+__all__ = ["write_scene", "write_split", "write_sequence"]
 
 _BaseDumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
@@ -202,3 +203,32 @@ def write_split(
     for scene, (scenario, _) in zip(scenes, keys):
         write_scene(scene, root, split, scenario, center_convention=center_convention)
     return keys
+
+
+def write_sequence(
+    seq: SceneSequence,
+    root,
+    split: str,
+    scenario: str | None = None,
+    *,
+    center_convention: CenterConvention = "opencood",
+) -> Path:
+    """Write ``seq`` as one OPV2V scenario (default name ``f"{scene_id:06d}"``), one timestamp per frame;
+    returns the scenario folder.
+
+    Frame n is :meth:`SceneSequence.scene` of every CAV's n-th capture, written by
+    :func:`write_scene` under the ego's capture time in milliseconds (``000000``,
+    ``000100``, ...), so the scenario's timestamps sort in capture order, 10 Hz
+    apart, as OPV2V's do. Each CAV's ``ego_speed`` is its speed in km/h. The
+    other CAVs' capture-clock phases are not recorded: every yaml of a frame
+    lists the vehicles where they are at the ego's capture time.
+    """
+    speeds = np.hypot(seq.velocity[:, 0], seq.velocity[:, 1]) * 3.6
+    ego_speeds = {int(seq.vehicle_ids[a]): float(speeds[a]) for a in seq.agents}
+    out = None
+    for n in range(seq.num_frames):
+        scene = seq.scene([n] * seq.num_agents)
+        out = write_scene(scene, root, split, scenario, ego_speeds=ego_speeds, center_convention=center_convention)
+    if out is None:
+        raise ValueError(f"sequence {seq.scene_id} has no frames")
+    return out
