@@ -144,8 +144,24 @@ def hetero(
         "each sender's engine sends the densest encoding of --wire that fits.",
     ),
     results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP),
+    latency: List[int] = typer.Option(
+        [],
+        "--latency",
+        help="Latency in ms (repeatable, e.g. 0 100 200 300 400): evaluate on the split's 10 Hz sequences instead, "
+        "every message as late as that, at clean poses, with and without motion compensation "
+        "(row 'STAMP (motion compensated)').",
+    ),
+    correct: bool = typer.Option(
+        False,
+        "--correct",
+        help="Add the row 'STAMP (pose corrected)': each message's pose registered on the ego's view.",
+    ),
+    plot: Optional[Path] = typer.Option(
+        None, "--plot", help="PNG of each ego's main metric against the noise level (or the latency), one line per row."
+    ),
 ) -> None:
-    """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level."""
+    """The paper's heterogeneous table: non-collab vs. collab w/o CFA vs. STAMP, per agent and noise level (or
+    latency)."""
     from stamp_deploy.evaluate.report import hetero_markdown
     from stamp_deploy.evaluate.setting import hetero_setting, run_hetero
 
@@ -164,15 +180,29 @@ def hetero(
         root=root,
         seed=seed,
         say=say,
+        compensate=bool(latency),
+        correct=correct,
     )
-    scenes = split_scenes(split, samples, root=root, seed=seed)
+    if latency:
+        from stamp_deploy.world.dataset import SEQUENCE_SPLIT_SIZES, first_sequences
+
+        with progress_bar(f"generating the {split} sequences", samples or SEQUENCE_SPLIT_SIZES[split]) as advance:
+            scenes = first_sequences(split, samples, root=root, seed=seed, progress=advance)
+        kind = "sequences"
+    else:
+        scenes, kind = split_scenes(split, samples, root=root, seed=seed), "scenes"
     with progress_bar("heterogeneous evaluation", len(scenes)) as advance:
-        result = run_hetero(run, scenes=scenes, sigmas=noise, seed=seed, progress=advance)
+        result = run_hetero(run, scenes=scenes, sigmas=noise, seed=seed, progress=advance, latencies=latency)
     metrics = run.main_metrics
-    text = hetero_markdown(result, metrics, title=f"Heterogeneous collaboration on {split} ({len(scenes)} scenes)")
+    text = hetero_markdown(result, metrics, title=f"Heterogeneous collaboration on {split} ({len(scenes)} {kind})")
     console.print(text)
     if runtime is not None:
         _runtime_summary(run, result, budget_kb)
+    if plot:
+        from stamp_deploy.evaluate.figures import axis_figure
+        from stamp_deploy.world.preview import save_figure
+
+        console.print(f"wrote {save_figure(axis_figure(result, metrics), plot)}")
     if markdown:
         write_text(markdown, text + "\n")
     write_results(results, "hetero", text)
@@ -181,7 +211,9 @@ def hetero(
             json_out,
             {
                 "split": split,
-                "scenes": len(scenes),
+                kind: len(scenes),
+                "latencies_ms": list(latency) or None,
+                "freshness": "none: the evaluation replays its messages (its engines check no freshness)",
                 "settings": run.rows,
                 "main_metrics": metrics,
                 "results": result,
@@ -304,10 +336,16 @@ def _runtime_summary(run, result: dict, budget_kb: Optional[float]) -> None:
 
     from stamp_deploy.evaluate.report import row_difference
 
-    if "STAMP" in run.rows:
-        d = row_difference(result, "STAMP", "STAMP (onnxruntime)")
+    pairs = [("STAMP", "STAMP (onnxruntime)")] if "STAMP" in run.rows else []
+    pairs += [
+        (f"STAMP ({label})", f"STAMP (onnxruntime, {label})")
+        for label in ("motion compensated", "pose corrected")
+        if f"onnxruntime, {label}" in run.variants
+    ]
+    for torch_row, runtime_row in pairs:
+        d = row_difference(result, torch_row, runtime_row)
         console.print(
-            f"STAMP through onnxruntime vs torch: largest metric difference {d['max_abs_difference']:.4f} ({d['where']})",
+            f"{runtime_row} vs {torch_row}: largest metric difference {d['max_abs_difference']:.4f} ({d['where']})",
             highlight=False,
         )
     log, wire = run.wire_log, run.variants["onnxruntime"].codec

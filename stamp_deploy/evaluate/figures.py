@@ -15,7 +15,7 @@ from ..world.labels import bev_dynamic, bev_static, visible_boxes  # noqa: E402
 from ..world.loader import collate_scenes  # noqa: E402
 from .hetero import SETTINGS, HeteroSetting, assemble, assign_types  # noqa: E402
 
-__all__ = ["alignment_figure"]
+__all__ = ["alignment_figure", "axis_figure"]
 
 
 def _norm_map(f: torch.Tensor) -> np.ndarray:
@@ -115,5 +115,25 @@ def alignment_figure(setting: HeteroSetting, scene, scene_index: int = 0):
         "boxes: green ground truth, red predictions; feature maps: channel norm",
         fontsize=11,
     )
+    fig.tight_layout()
+    return fig
+
+
+def axis_figure(result: dict, main_metrics: dict[str, str]):
+    """Each ego's main metric against the result's axis (pose noise σ, or latency in ms), one line per row."""
+    keys = [k for k in result if k != "age_ms"]
+    axis, values = keys[0].split("=", 1)[0], [float(k.split("=", 1)[1]) for k in keys]
+    egos = list(main_metrics)
+    fig, axes = plt.subplots(1, len(egos), figsize=(4.2 * len(egos), 3.6), squeeze=False)
+    for ax, ego in zip(axes[0], egos):
+        for row in result[keys[0]]:
+            ys = [result[k][row][ego][main_metrics[ego]] for k in keys]
+            style = "--" if row == "non-collab" else "-"
+            ax.plot(values, ys, style, marker="o", ms=3, label=row)
+        ax.set_title(f"{_short(ego)} ({main_metrics[ego]})", fontsize=9)
+        ax.set_xlabel("latency (ms)" if axis == "latency" else "pose noise σ (m, °)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("main metric")
+    axes[0][-1].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     return fig

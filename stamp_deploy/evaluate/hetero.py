@@ -13,6 +13,13 @@ in three settings:
 
 Collaboration groups restrict who talks to whom: a neighbour's feature reaches
 the ego only when both belong to a common group, through that group's pairs.
+
+Time and pose: a setting may bring each message forward from its capture time
+to the ego's frame time (``compensate``, from the sender's previous capture:
+:mod:`stamp_deploy.runtime.motion`) and correct its pose against the ego's own
+view (``correct``: :mod:`stamp_deploy.runtime.alignment`), in protocol space
+between adapter and reverter, with the code the engine runs. A scene of a
+sequence carries its clocks as a :class:`Moment` (:mod:`.latency` makes them).
 """
 
 from __future__ import annotations
@@ -27,7 +34,9 @@ from ..geometry.pose import PoseNoise
 from ..geometry.warp import resize_features
 from ..models.agent import FeatureBatch
 from ..models.runner import noisy_poses, plain_metrics
+from ..runtime.alignment import corrector
 from ..runtime.codecs import DTYPE_CODECS
+from ..runtime.motion import compensate
 from ..world.loader import collate_scenes
 
 __all__ = [
@@ -39,6 +48,10 @@ __all__ = [
     "evaluate_hetero",
     "fuse_decode_runtime",
     "SETTINGS",
+    "Moment",
+    "Assembly",
+    "assembly",
+    "corrected_poses",
 ]
 
 SETTINGS = ("non-collab", "collab w/o CFA", "STAMP")
@@ -51,6 +64,31 @@ class Group:
     name: str
     protocol: str
     members: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Moment:
+    """The clocks of a scene cut from a sequence: ``at`` the ego's frame time, ``times`` (A,) each CAV's capture
+    time, and each CAV's previous capture: ``previous`` {model name: (A, C, H, W) features}, ``previous_times`` (A,)
+    and ``previous_poses`` (A, 6), the pose its header carried. Seconds."""
+
+    at: float
+    times: np.ndarray
+    previous: dict
+    previous_times: np.ndarray
+    previous_poses: np.ndarray
+
+
+@dataclass
+class Assembly:
+    """What the ego fuses in one setting: ``x`` the features (ego first), ``keep`` the CAVs they come from, and,
+    for STAMP, the protocol map each message carried into its reverter (None for the ego) and the ego's own
+    protocol feature per group, for the pose correction."""
+
+    x: torch.Tensor
+    keep: list[int]
+    protocols: list = field(default_factory=list)
+    own: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -74,6 +112,10 @@ class HeteroSetting:
     codec: str | None = None
     budget_bytes: int | None = None
     wire_log: list | None = None
+    # Time and pose: bring each message forward to the ego's frame time (needs a Moment with the senders'
+    # previous captures), and correct each message's pose against the ego's own view.
+    compensate: bool = False
+    correct: bool = False
 
     def __post_init__(self) -> None:
         if not self.groups:
@@ -101,80 +143,163 @@ def assign_types(names: Sequence[str], ego: str, num_agents: int, scene_index: i
 def assemble(
     setting: HeteroSetting, feats: dict, ego: str, types: list[str], mode: str, memo: dict | None = None
 ) -> tuple[torch.Tensor, list[int]]:
-    """The features the ego fuses in ``mode`` (one of SETTINGS) and which CAVs they come from.
+    """The features the ego fuses in ``mode`` (one of SETTINGS) and which CAVs they come from (see
+    :func:`assembly`)."""
+    built = assembly(setting, feats, ego, types, mode, memo)
+    return built.x, built.keep
+
+
+def assembly(
+    setting: HeteroSetting,
+    feats: dict,
+    ego: str,
+    types: list[str],
+    mode: str,
+    memo: dict | None = None,
+    moment: Moment | None = None,
+    poses: np.ndarray | None = None,
+) -> Assembly:
+    """The :class:`Assembly` the ego fuses in ``mode`` (one of SETTINGS).
 
     ``feats[name]`` holds every CAV's feature as computed by model ``name``;
     CAV k runs model ``types[k]``. ``memo`` (one dict per scene and setting)
-    keeps each sender's adapted feature for the other egos of the scene.
+    keeps each sender's adapted feature for the other egos of the scene. With
+    ``setting.compensate`` and a ``moment``, each message is brought forward to
+    the ego's frame time from its sender's previous capture (``poses``: what the
+    current captures' headers carry).
     """
     memo = {} if memo is None else memo
     own = feats[ego][0:1]
     if mode == "non-collab":
-        return own, [0]
+        return Assembly(own, [0], [None])
     if mode not in SETTINGS:
         raise ValueError(f"unknown setting {mode!r}; expected one of {SETTINGS}")
     target = setting.agents[ego].feature_spec
-    rows, keep = [own], [0]
+    out = Assembly(own, [0], [None])
+    rows = [own]
     for k in range(1, len(types)):
         t = types[k]
         f = feats[t][k : k + 1]
         if mode == "collab w/o CFA":
             rows.append(resize_features(f, setting.agents[t].feature_spec, target))
+            out.protocols.append(None)
         else:
             g = setting.shared_group(ego, t)
             if g is None:
                 continue  # no common group: this neighbour's message is not for the ego
             key = (g.name, t, k)
             if key not in memo:
-                memo[key] = setting.pairs[g.name][t].adapter(f)
+                memo[key] = _message(setting, g.name, t, k, f, moment, poses)
             rows.append(setting.pairs[g.name][ego].reverter(memo[key]))
-        keep.append(k)
-    return torch.cat(rows), keep
+            out.protocols.append((g.name, memo[key][0]))
+            if setting.correct and g.name not in out.own:
+                out.own[g.name] = setting.pairs[g.name][ego].adapter(own)[0].detach().numpy()
+        out.keep.append(k)
+    out.x = torch.cat(rows)
+    return out
+
+
+def _message(setting: HeteroSetting, group: str, t: str, k: int, f: torch.Tensor, moment, poses) -> torch.Tensor:
+    """CAV k's protocol feature as the ego reverts it: adapted, and brought forward when the setting compensates."""
+    pair = setting.pairs[group][t]
+    protocol = pair.adapter(f)
+    if not setting.compensate or moment is None:
+        return protocol
+    before = pair.adapter(moment.previous[t][k : k + 1])[0].detach().numpy()
+    previous = (before, moment.previous_poses[k], float(moment.previous_times[k]))
+    moved, _ = compensate(
+        protocol[0].detach().numpy(), poses[k], float(moment.times[k]), previous, moment.at, pair.protocol
+    )
+    return torch.from_numpy(np.ascontiguousarray(moved))[None]
+
+
+def corrected_poses(setting: HeteroSetting, built: Assembly, poses: np.ndarray) -> np.ndarray:
+    """``poses`` of the kept CAVs (ego first) with each message's pose corrected against the ego's own protocol
+    view (:func:`stamp_deploy.runtime.alignment.correct_pose`): the poses the ego's fusion warps by."""
+    out = poses.copy()
+    correctors = {}
+    for i, carried in enumerate(built.protocols):
+        if carried is None:
+            continue
+        group, protocol = carried
+        if group not in correctors:
+            spec = next(iter(setting.pairs[group].values())).protocol
+            correctors[group] = corrector(built.own[group], spec)
+        out[i] = correctors[group].correct(protocol.detach().numpy(), poses[i], poses[0]).pose
+    return out
 
 
 def assemble_runtime(
-    setting: HeteroSetting, feats: dict, ego: str, types: list[str], poses: np.ndarray, memo: dict | None = None
+    setting: HeteroSetting,
+    feats: dict,
+    ego: str,
+    types: list[str],
+    poses: np.ndarray,
+    memo: dict | None = None,
+    moment: Moment | None = None,
 ):
     """STAMP through the engines: (features already in the ego frame, CAVs, poses for ``fuse``).
 
     Each neighbour's engine turns its feature into a wire message carrying its
-    (noisy) pose, in the setting's codec and byte budget; the ego's engine reverts it and warps it into the ego's
-    frame. ``fuse`` then gets the ego's pose for those rows, so its own warp is
-    the identity. ``memo`` (one dict per scene and setting) keeps each sent
-    message for the other egos of the scene.
+    (noisy) pose and capture time, in the setting's codec and byte budget; the ego's engine reverts it and warps
+    it into the ego's frame, bringing it forward to the ego's frame time (``setting.compensate``: the senders'
+    previous captures, from ``moment``, reach the ego's engine in the frame before) and correcting its pose
+    against the ego's own map (``setting.correct``). ``fuse`` then gets the ego's pose for those rows, so its own
+    warp is the identity. ``memo`` (one dict per scene and setting) keeps each sent message for the other egos of
+    the scene.
     """
     memo = {} if memo is None else memo
-    codec = setting.codec or DTYPE_CODECS[setting.wire_dtype]
-    wires, keep = [], [0]
+    wires, before, keep = [], [], [0]
     for k in range(1, len(types)):
         g = setting.shared_group(ego, types[k])
         if g is None:
             continue
-        key = (g.name, types[k], k, tuple(poses[k]))
-        if key not in memo:
-            sent = setting.engines[types[k]].broadcast(
-                g.name,
-                feats[types[k]][k : k + 1].detach().numpy(),
-                sender=f"cav-{k}",
-                pose=poses[k],
-                timestamp=0.0,
-                codec=codec,
-                budget_bytes=setting.budget_bytes,
-            )
-            if setting.wire_log is not None:
-                setting.wire_log.append(sent.encoding)
-            memo[key] = sent.wire
-        wires.append(memo[key])
+        at = 0.0 if moment is None else float(moment.times[k])
+        wires.append(_wire(setting, memo, g.name, types[k], k, feats[types[k]][k : k + 1], poses[k], at))
+        if setting.compensate and moment is not None:
+            earlier = moment.previous[types[k]][k : k + 1]
+            then = float(moment.previous_times[k])
+            before.append(_wire(setting, memo, g.name, types[k], k, earlier, moment.previous_poses[k], then))
         keep.append(k)
     rows = [feats[ego][0:1]]
     if wires:  # the ego's one receive call for the frame, as a vehicle makes it
-        frame = setting.engines[ego].receive(wires, poses[0])
-        if frame.refused:
-            raise RuntimeError(f"the engine of {ego} refused a message of the evaluation: {frame.refused[0].text}")
-        rows.append(torch.from_numpy(frame.features))
+        engine = setting.engines[ego]
+        engine.forget()
+        engine.compensate_motion, engine.correct_poses = setting.compensate, setting.correct
+        at = None if moment is None else moment.at
+        if before:
+            _received(engine, ego, before, poses[0], at)  # the frame before: the senders' previous messages
+        own = feats[ego][0:1].numpy() if setting.correct else None
+        rows.append(torch.from_numpy(_received(engine, ego, wires, poses[0], at, own).features))
     p = poses[keep].copy()
     p[1:] = poses[0]
     return torch.cat(rows), keep, p
+
+
+def _wire(setting: HeteroSetting, memo: dict, group: str, t: str, k: int, f: torch.Tensor, pose, at: float) -> bytes:
+    """CAV k's message (its model ``t``, its feature ``f``, its header's pose and capture time), sent once a scene."""
+    key = (group, t, k, tuple(pose), at)
+    if key not in memo:
+        sent = setting.engines[t].broadcast(
+            group,
+            f.detach().numpy(),
+            sender=f"cav-{k}",
+            pose=pose,
+            timestamp=at,
+            codec=setting.codec or DTYPE_CODECS[setting.wire_dtype],
+            budget_bytes=setting.budget_bytes,
+        )
+        if setting.wire_log is not None:
+            setting.wire_log.append(sent.encoding)
+        memo[key] = sent.wire
+    return memo[key]
+
+
+def _received(engine, ego: str, wires: list, pose, at, own=None):
+    frame = engine.receive(wires, pose, now=at, at=at, own=own)
+    if frame.refused:
+        raise RuntimeError(f"the engine of {ego} refused a message of the evaluation: {frame.refused[0].text}")
+    return frame
 
 
 def fuse_decode_runtime(model, engine, x: torch.Tensor, sub: FeatureBatch, poses: np.ndarray) -> dict:
@@ -221,75 +346,86 @@ def _rows(
     return rows
 
 
-def _score_runtime_row(
-    model,
-    acc: dict,
-    st_setting: HeteroSetting,
-    feats: dict,
-    ego: str,
-    types: list[str],
-    batch,
-    poses: dict,
-    sigmas: Sequence[float],
-    memo: dict,
-) -> None:
+@dataclass
+class _Scene:
+    """One scene as every row of every ego scores it: the batch, every model's features of every CAV, the poses per
+    noise level and, for a scene of a sequence, its :class:`Moment`."""
+
+    index: int
+    batch: object
+    feats: dict
+    poses: dict
+    moment: Moment | None = None
+
+
+def _score_runtime_row(model, acc: dict, st_setting: HeteroSetting, scene: _Scene, ego: str, types, sigmas, memo):
     """A STAMP row through the engines: the message carries the noisy pose, so it is assembled per noise level."""
     for s in sigmas:
-        x, keep, p = assemble_runtime(st_setting, feats, ego, types, poses[s], memo)
-        sub = FeatureBatch.of_agents(batch, keep)
+        x, keep, p = assemble_runtime(st_setting, scene.feats, ego, types, scene.poses[s], memo, scene.moment)
+        sub = FeatureBatch.of_agents(scene.batch, keep)
         out = fuse_decode_runtime(model, st_setting.engines[ego], x, sub, p)
         model.update_metric(acc[s], model.predict(out), sub)
 
 
-def _score_torch_row(
-    model,
-    acc: dict,
-    st_setting: HeteroSetting,
-    feats: dict,
-    ego: str,
-    types: list[str],
-    mode: str,
-    batch,
-    poses: dict,
-    sigmas: Sequence[float],
-    memo: dict,
-) -> None:
-    """A row in torch: assembled once, fused at every noise level (once for a lone ego)."""
-    x, keep = assemble(st_setting, feats, ego, types, mode, memo)
-    sub = FeatureBatch.of_agents(batch, keep)
+def _score_torch_row(model, acc: dict, st_setting: HeteroSetting, scene: _Scene, ego: str, types, mode, sigmas, memo):
+    """A row in torch: assembled once, fused at every noise level (once for a lone ego); a row that brings messages
+    forward is assembled per noise level (the motion is estimated between poses its headers carry), and one that
+    corrects poses corrects them per noise level."""
+    built = None
     for s in sigmas:
         if mode == "non-collab" and s != sigmas[0]:
             continue  # noise does not touch a lone ego
-        p = poses[s][keep]
-        out = model.decode(model.fuse(x, sub, p))
+        if built is None or (st_setting.compensate and scene.moment is not None):
+            at_sigma = memo.setdefault(("sigma", s), {}) if st_setting.compensate else memo
+            built = assembly(st_setting, scene.feats, ego, types, mode, at_sigma, scene.moment, scene.poses[s])
+            sub = FeatureBatch.of_agents(scene.batch, built.keep)
+        p = scene.poses[s][built.keep]
+        if st_setting.correct and mode == "STAMP":
+            p = corrected_poses(st_setting, built, p)
+        out = model.decode(model.fuse(built.x, sub, p))
         model.update_metric(acc[s], model.predict(out), sub)
 
 
-def _score_scene(
-    si: int,
-    scene,
-    setting: HeteroSetting,
-    names: list[str],
-    egos: list[str],
-    rows: list,
-    sigmas: Sequence[float],
-    seed: int,
-    accs: dict,
-) -> None:
-    """Every row's metrics of every ego updated with scene ``si`` (every model encodes it once)."""
-    batch = collate_scenes([scene])
-    feats = {n: setting.agents[n].encode(batch) for n in names}  # every model on every CAV's sensors
-    poses = {s: noisy_poses(batch, PoseNoise(s, seed=seed)) for s in sigmas}
+def _score_scene(scene: _Scene, setting: HeteroSetting, names, egos, rows, sigmas, accs: dict) -> None:
+    """Every row's metrics of every ego updated with one scene."""
     memos = {row: {} for row, _, _ in rows}  # what each sender sent, for every ego of this scene
     for ego in egos:
         model = setting.agents[ego]
-        types = assign_types(names, ego, scene.num_agents, si)
+        types = assign_types(names, ego, len(scene.batch.scenes[0].agents), scene.index)
         for row, st_setting, mode in rows:
             acc = {s: accs[s][row][ego] for s in sigmas}
             if mode == "STAMP" and st_setting.engines:
-                _score_runtime_row(model, acc, st_setting, feats, ego, types, batch, poses, sigmas, memos[row])
+                _score_runtime_row(model, acc, st_setting, scene, ego, types, sigmas, memos[row])
             else:
-                _score_torch_row(model, acc, st_setting, feats, ego, types, mode, batch, poses, sigmas, memos[row])
+                _score_torch_row(model, acc, st_setting, scene, ego, types, mode, sigmas, memos[row])
+
+
+def encoded(setting: HeteroSetting, scene, names, index: int, sigmas, seed: int, moment=None) -> _Scene:
+    """Scene ``index`` encoded by every model (every CAV's sensors), with its poses at every noise level."""
+    batch = collate_scenes([scene])
+    feats = {n: setting.agents[n].encode(batch) for n in names}
+    poses = {s: noisy_poses(batch, PoseNoise(s, seed=seed)) for s in sigmas}
+    return _Scene(index, batch, feats, poses, moment)
+
+
+def _start(setting: HeteroSetting, settings, variants, egos, sigmas):
+    """(agent names, egos scored, rows, metric accumulators {sigma: {row: {ego: metric}}})."""
+    names = list(setting.agents)
+    egos = _scored_egos(names, egos)
+    rows = _rows(setting, names, settings, variants)
+    accs = {s: {row: {n: setting.agents[n].metric() for n in egos} for row, _, _ in rows} for s in sigmas}
+    return names, egos, rows, accs
+
+
+def _result(rows, egos, sigmas, accs) -> dict:
+    """``{"sigma=S": {row: {ego: metrics}}}``: a lone ego's row is the same at every noise level."""
+    result: dict = {}
+    for s in sigmas:
+        result[f"sigma={s}"] = {}
+        for row, _, mode in rows:
+            src = accs[sigmas[0]][row] if mode == "non-collab" else accs[s][row]
+            result[f"sigma={s}"][row] = {n: plain_metrics(src[n].compute()) for n in egos}
+    return result
 
 
 @torch.no_grad()
@@ -310,18 +446,9 @@ def evaluate_hetero(
     model encodes each scene once for all rows. Every agent of the setting
     runs on the CAVs; ``egos`` (default: all of them) are the ones scored.
     """
-    names = list(setting.agents)
-    egos = _scored_egos(names, egos)
-    rows = _rows(setting, names, settings, variants)
-    accs = {s: {row: {n: setting.agents[n].metric() for n in egos} for row, _, _ in rows} for s in sigmas}
+    names, egos, rows, accs = _start(setting, settings, variants, egos, sigmas)
     for si in range(len(scenes)):
-        _score_scene(si, scenes[si], setting, names, egos, rows, sigmas, seed, accs)
+        _score_scene(encoded(setting, scenes[si], names, si, sigmas, seed), setting, names, egos, rows, sigmas, accs)
         if progress:
             progress(1)
-    result: dict = {}
-    for s in sigmas:
-        result[f"sigma={s}"] = {}
-        for row, _, mode in rows:
-            src = accs[sigmas[0]][row] if mode == "non-collab" else accs[s][row]
-            result[f"sigma={s}"][row] = {n: plain_metrics(src[n].compute()) for n in egos}
-    return result
+    return _result(rows, egos, sigmas, accs)

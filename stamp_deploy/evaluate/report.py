@@ -2,15 +2,26 @@
 
 from __future__ import annotations
 
-__all__ = ["hetero_markdown", "row_difference"]
+__all__ = ["hetero_markdown", "row_difference", "block_title"]
+
+
+def block_title(key: str, result: dict) -> str:
+    """What a block of the result is: ``sigma=S`` a pose-noise level, ``latency=L`` a latency in milliseconds."""
+    if key.startswith("latency="):
+        latency = key.split("=", 1)[1]
+        age = result.get("age_ms", {}).get(latency)
+        return f"latency {latency} ms" + (f" (messages {age:.0f} ms old on average)" if age is not None else "")
+    return f"pose noise {key.replace('sigma=', 'σ = ')}"
 
 
 def hetero_markdown(result: dict, main_metrics: dict[str, str], title: str = "Heterogeneous collaboration") -> str:
-    """One block per noise level; rows are settings, columns the agents' own metrics."""
+    """One block per noise level (or latency); rows are settings, columns the agents' own metrics."""
     names = list(main_metrics)
     lines = [f"### {title}", ""]
-    for sigma, block in result.items():
-        lines.append(f"**pose noise {sigma.replace('sigma=', 'σ = ')}**")
+    for key, block in result.items():
+        if key == "age_ms":
+            continue
+        lines.append(f"**{block_title(key, result)}**")
         lines.append("")
         lines.append("| setting | " + " | ".join(f"{n} ({main_metrics[n]})" for n in names) + " |")
         lines.append("|---|" + "---:|" * len(names))
@@ -29,6 +40,8 @@ def row_difference(result: dict, row_a: str, row_b: str) -> dict:
     """
     worst, where = 0.0, "no metric"
     for sigma, block in result.items():
+        if sigma == "age_ms":
+            continue
         for agent, metrics in block[row_a].items():
             for k, v in metrics.items():
                 w = block[row_b][agent][k]

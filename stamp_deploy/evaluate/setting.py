@@ -132,11 +132,15 @@ def hetero_setting(
     root=None,
     seed: int = 0,
     say: Callable[[str], None] | None = None,
+    compensate: bool = False,
+    correct: bool = False,
 ) -> HeteroRun:
     """The heterogeneous setting: ``agents`` (default the zoo's four) with the pairs in ``fits`` (one group of
     everyone, default ``exports/fits/protocol``) or the groups of ``groups``; ``variants`` are ``LABEL=FITS``
     extra rows; with ``runtime`` (a packs folder), STAMP also runs through onnxruntime engines and real wire
-    messages of codec ``wire`` (packs exported there when missing or stale)."""
+    messages of codec ``wire`` (packs exported there when missing or stale). ``compensate`` adds the rows
+    ``STAMP (motion compensated)`` (messages brought forward to the ego's frame time, on sequences) and
+    ``correct`` the rows ``STAMP (pose corrected)``, in torch and, with ``runtime``, through the engines."""
     say = say or (lambda msg: None)
     if fits is not None and groups is not None:
         raise ValueError("give --fits (one group of everyone) or --groups FILE, not both")
@@ -146,20 +150,35 @@ def hetero_setting(
     fits = None if groups is not None else Path(fits) if fits is not None else FITS_ROOT / "protocol"
     setting, fit_dirs = _from_fits(models, fits) if fits is not None else _from_groups(models, Path(groups), say)
     run = HeteroRun(setting, models, rows, list(egos), _parse_variants(variants, models), fit_dirs, fits=fits)
+    extra = _time_and_pose(compensate, correct)
+    for label, flags in extra.items():
+        run.variants[label] = HeteroSetting(models, setting.pairs, setting.groups, **flags)
     if runtime is not None:
         from .packs import engines_for
 
         engines = engines_for(fit_dirs, runtime, root=root, seed=seed, say=say, agents=models, agents_root=agent_packs)
-        run.variants["onnxruntime"] = HeteroSetting(
-            models,
-            setting.pairs,
-            setting.groups,
-            engines=engines,
-            codec=wire,
-            budget_bytes=None if budget_kb is None else int(budget_kb * 1000),
-            wire_log=run.wire_log,
-        )
+        for label, flags in {"": {}, **extra}.items():
+            run.variants[f"onnxruntime, {label}" if label else "onnxruntime"] = HeteroSetting(
+                models,
+                setting.pairs,
+                setting.groups,
+                engines=engines,
+                codec=wire,
+                budget_bytes=None if budget_kb is None else int(budget_kb * 1000),
+                wire_log=run.wire_log,
+                **flags,
+            )
     return run
+
+
+def _time_and_pose(compensate: bool, correct: bool) -> dict[str, dict]:
+    """The extra rows' labels and their HeteroSetting flags."""
+    rows = {}
+    if compensate:
+        rows["motion compensated"] = {"compensate": True}
+    if correct:
+        rows["pose corrected"] = {"correct": True}
+    return rows
 
 
 def run_hetero(
@@ -171,10 +190,27 @@ def run_hetero(
     seed: int = 0,
     progress: Callable[[int], None] | None = None,
     scenes=None,
+    latencies: Sequence[int] = (),
 ) -> dict:
     """Evaluate ``run`` on the first ``samples`` scenes of ``split`` (generated when the split holds fewer; every scene
     it holds when ``samples`` is None), or on ``scenes`` when given: the result of
-    :func:`~stamp_deploy.evaluate.hetero.evaluate_hetero` (rows per ego and pose-noise level)."""
+    :func:`~stamp_deploy.evaluate.hetero.evaluate_hetero` (rows per ego and pose-noise level). With ``latencies``
+    (milliseconds), on the split's sequences instead (``scenes``: the sequences), at clean poses: the result of
+    :func:`~stamp_deploy.evaluate.latency.evaluate_latency` (rows per ego and latency)."""
+    if latencies:
+        from ..world.dataset import first_sequences
+        from .latency import evaluate_latency
+
+        sequences = scenes if scenes is not None else first_sequences(split, samples, root=root, seed=seed)
+        return evaluate_latency(
+            run.setting,
+            sequences,
+            latencies,
+            progress=progress,
+            settings=run.rows,
+            variants=run.variants,
+            egos=run.egos or None,
+        )
     scenes = scenes if scenes is not None else first_scenes(split, samples, root=root, seed=seed)
     return evaluate_hetero(
         run.setting,

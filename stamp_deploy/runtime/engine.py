@@ -38,6 +38,7 @@ import math
 import numbers
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -51,6 +52,7 @@ from ..pack.io import DTYPES, MANIFEST_DTYPES, PAIR
 from ..pack.manifest import Manifest, ModelEntry, PackError
 from ..results import machine_summary
 from ..spec import FeatureSpec
+from .alignment import Bounds
 from .codecs import DTYPE_CODECS
 from .compress import Encoding, compress
 from .fusion import FusionDecoderSession
@@ -73,6 +75,8 @@ __all__ = [
     "Limits",
     "PRECISIONS",
 ]
+
+HISTORY_PER_SENDER = 3  # a sender's messages an engine remembers: 300 ms at 10 Hz, what motion is estimated over
 
 PRECISIONS = {
     "fp32": "",
@@ -144,6 +148,13 @@ class Engine:
     ``limits`` the bounds of a frame (:class:`Limits`). ``guard=False`` leaves the
     packs' guards out, for a lab measuring collaboration without them (every
     verdict says so); a vehicle keeps the default.
+
+    Time and pose (:mod:`.motion`, :mod:`.alignment`): ``compensate_motion`` brings
+    each message forward from its capture time to the ego's frame time, from the
+    motion since its sender's previous message (the engine remembers the last
+    accepted message of at most ``history`` senders); ``correct_poses`` registers
+    each message against the ego's own view, when :meth:`receive` is given it,
+    within ``correction_bounds``.
     """
 
     def __init__(
@@ -160,6 +171,10 @@ class Engine:
         clock: Callable[[], float] = time.time,
         limits: Limits | None = None,
         guard: bool = True,
+        compensate_motion: bool = True,
+        correct_poses: bool = True,
+        correction_bounds: Bounds | None = None,
+        history: int = 64,
     ):
         if precision is not None and precision not in PRECISIONS:
             raise EngineError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
@@ -187,6 +202,14 @@ class Engine:
             raise EngineError(f"limits must be a Limits, got {type(limits).__name__}")
         self.limits = limits or Limits()
         self.guard = bool(guard)
+        self.compensate_motion, self.correct_poses = bool(compensate_motion), bool(correct_poses)
+        if correction_bounds is not None and not isinstance(correction_bounds, Bounds):
+            raise EngineError(f"correction_bounds must be a Bounds, got {type(correction_bounds).__name__}")
+        self.correction_bounds = correction_bounds or Bounds()
+        if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+            raise EngineError(f"history must be a positive number of senders, got {history!r}")
+        self._history: OrderedDict[tuple[str, str], list] = OrderedDict()
+        self._history_size = history
         self._identities: dict[str, Identity] = {}  # group -> what this vehicle signs its messages there with
 
     # -- loading ---------------------------------------------------------------------------
@@ -407,6 +430,7 @@ class Engine:
         now: float | None = None,
         own: np.ndarray | None = None,
         own_protocol: np.ndarray | None = None,
+        at: float | None = None,
     ) -> Reception:
         """One frame's received messages, of any of this vehicle's groups, each accepted or refused on its own: the
         accepted ones as local features in the ego's frame (``features``, (A, C, H, W) in the order given;
@@ -417,14 +441,42 @@ class Engine:
         plausibility of the protocol feature and, with ``own_protocol`` (the ego's own protocol feature,
         (1, C', H', W'), as its broadcast computed it) or ``own`` (the ego's local map, (1, C, H, W), adapted by
         each message's pack once per frame), its agreement with the ego's view, its witnesses and its registration
-        (:mod:`.guard`). A bad message never raises; a bad ``ego_pose``, ``now``, ``own`` or ``own_protocol`` does."""
+        (:mod:`.guard`); the same view corrects the messages' poses. ``at``: the ego's frame time, the capture time
+        of its own map and ``ego_pose`` (default ``now``), to which the messages are brought forward. A bad message
+        never raises; a bad ``ego_pose``, ``now``, ``at``, ``own`` or ``own_protocol`` does."""
         if isinstance(messages, (bytes, bytearray, memoryview, str)) or not isinstance(messages, Sequence):
             raise EngineError(
                 f"messages must be a list of the frame's messages (bytes), got {type(messages).__name__}: "
                 "receive([wire], ego_pose) for one"
             )
         ego, now = self._ego(ego_pose), self._now(now)
-        return receive_frame(self, messages, ego, now, own, own_protocol)
+        at = now if at is None else self._now(at, "at")
+        return receive_frame(self, messages, ego, now, own, own_protocol, at)
+
+    def history_of(self, group: str, sender: str) -> list[tuple]:
+        """The last :data:`HISTORY_PER_SENDER` accepted messages of ``sender`` in ``group``, oldest first, as
+        (protocol feature (C, H, W), pose, capture time) each."""
+        with self._lock:
+            return list(self._history.get((group, sender), ()))
+
+    def remember(self, header, feature: np.ndarray) -> None:
+        """Keep an accepted message among its sender's last ones (the sender heard of longest ago forgotten beyond
+        ``history`` senders); a message not newer than the newest kept is not kept."""
+        key = (header.group, header.sender)
+        with self._lock:
+            kept = self._history.setdefault(key, [])
+            if kept and kept[-1][2] >= header.timestamp:
+                return
+            kept.append((np.array(feature, np.float32), tuple(header.pose), float(header.timestamp)))
+            del kept[:-HISTORY_PER_SENDER]
+            self._history.move_to_end(key)
+            while len(self._history) > self._history_size:
+                self._history.popitem(last=False)
+
+    def forget(self) -> None:
+        """Forget every sender's previous message (a new drive, or a replayed recording)."""
+        with self._lock:
+            self._history.clear()
 
     @property
     def max_senders(self) -> int:

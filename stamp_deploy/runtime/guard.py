@@ -98,6 +98,7 @@ __all__ = [
     "Whitening",
     "detail",
     "warp_map",
+    "sample_map",
     "message_theta",
     "Spectrum",
     "spectrum",
@@ -374,18 +375,27 @@ class _Detail:
 def warp_map(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(the (C, H, W) map ``x`` warped by the 2x3 ``theta`` onto a grid of its own size, (H, W) boolean: the cells
     whose sample falls inside ``x``): ``affine_grid`` and bilinear ``grid_sample`` with zero padding and
-    align_corners=False, as :func:`stamp_deploy.geometry.pose.bev_affine_theta` means its theta. Each corner of the
-    samples is gathered at once, every cell's channels together, from the map bordered by a row and column of zeros,
-    where a corner outside the map reads zero (a sample that is not finite reads zeros only); the warped map is the
-    transpose of an (H, W, C) array."""
+    align_corners=False, as :func:`stamp_deploy.geometry.pose.bev_affine_theta` means its theta."""
     x = np.asarray(x, dtype=np.float32)
     t = np.asarray(theta, dtype=np.float64).reshape(2, 3)
     c, h, w = x.shape
     u, v = _cell_centres(h, w)
     su, sv = t[0, 0] * u + t[0, 1] * v + t[0, 2], t[1, 0] * u + t[1, 1] * v + t[1, 2]
+    return sample_map(x, ((sv + 1) * h - 1) / 2, ((su + 1) * w - 1) / 2), (np.abs(su) <= 1) & (np.abs(sv) <= 1)
+
+
+def sample_map(x: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
+    """(C, H', W'): the (C, H, W) map ``x`` sampled bilinearly at the (H', W') cell coordinates ``iy`` (rows) and
+    ``ix`` (columns), a cell's centre at its integer index, zero outside the map (``grid_sample``'s zero padding;
+    a coordinate that is not finite reads zeros only). Each corner of the samples is gathered at once, every cell's
+    channels together, from the map bordered by a row and column of zeros; the result is the transpose of an
+    (H', W', C) array."""
+    x = np.asarray(x, dtype=np.float32)
+    c, h, w = x.shape
+    shape = np.shape(iy)
     # a sample more than a cell outside the map reads only zeros wherever it is: clamp it there
-    ix = np.clip(np.nan_to_num(((su + 1) * w - 1) / 2, nan=-2.0), -2.0, w + 1.0)
-    iy = np.clip(np.nan_to_num(((sv + 1) * h - 1) / 2, nan=-2.0), -2.0, h + 1.0)
+    ix = np.clip(np.nan_to_num(np.asarray(ix, np.float64), nan=-2.0), -2.0, w + 1.0)
+    iy = np.clip(np.nan_to_num(np.asarray(iy, np.float64), nan=-2.0), -2.0, h + 1.0)
     x0, y0 = np.floor(ix), np.floor(iy)
     fx, fy = (ix - x0).astype(np.float32).reshape(-1, 1), (iy - y0).astype(np.float32).reshape(-1, 1)
     x0, y0 = x0.astype(np.int64).reshape(-1), y0.astype(np.int64).reshape(-1)
@@ -402,7 +412,7 @@ def warp_map(x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             out = corner
         else:
             out += corner
-    return np.moveaxis(out.reshape(h, w, c), -1, 0), (np.abs(su) <= 1) & (np.abs(sv) <= 1)
+    return np.moveaxis(out.reshape(*shape, c), -1, 0)
 
 
 @functools.lru_cache(maxsize=8)

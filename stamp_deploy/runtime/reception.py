@@ -23,10 +23,18 @@ this module is its body. A message of the frame passes, in this order (a refused
    messages; the others' messages are refused ``over-capacity`` before their signatures are checked.
 8. **Guard**: the pack's guard (:mod:`.guard`) judges the group's messages together (``guard:<test>``); a pack
    exported without a guard profile, or an ``Engine(guard=False)``, says so in each verdict's text.
-9. **Revert and warp**: one ``reverter_warp`` call per group; a message whose local feature is not finite or beyond
-   :data:`MAX_FEATURE_ABS` is refused ``bad-feature``.
-10. **Replay cache**: only then are the accepted messages remembered; a refused message never is, so a retry of a
-    good message that came with bad ones is not a replay.
+9. **Time and pose** (:mod:`.motion`, :mod:`.alignment`): with the engine's ``compensate_motion``, a message whose
+   sender's previous message the engine remembers is brought forward from its capture time to the ego's frame
+   time ``at`` (its moving objects carried by the motion between the two); with ``correct_poses`` and the ego's
+   own view, its sender pose is corrected by registering it against that view, within :class:`~.alignment.Bounds`
+   (a correction beyond them is not applied, and the verdict says so). The warp of step 10 goes from the
+   (corrected) sender pose at capture to the ego's pose at its frame time, so both vehicles' motion between the
+   two instants is compensated exactly when the poses are right.
+10. **Revert and warp**: one ``reverter_warp`` call per group; a message whose local feature is not finite or beyond
+    :data:`MAX_FEATURE_ABS` is refused ``bad-feature``.
+11. **Replay cache and history**: only then are the accepted messages remembered (for replays, and as their
+    senders' previous messages for step 9); a refused message never is, so a retry of a good message that came
+    with bad ones is not a replay.
 
 A bad message never raises; a bad call (the ego's pose, the clock, the ego's own map) raises
 :class:`~stamp_deploy.runtime.engine.EngineError`. The accepted messages of a frame give the same features whatever
@@ -43,8 +51,10 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from .alignment import Correction, corrector
 from .guard import Judgement, message_theta
 from .message import Header, MessageError, read_header
+from .motion import compensate, earlier
 from .trust import REASONS as TRUST_REASONS
 from .trust import Refusal, Verified
 from .trust.envelope import credential_bytes
@@ -115,7 +125,8 @@ class Verdict:
 
     ``sender`` and ``group``: what the message claims, when that much could be read; ``reason``: ``"accepted"`` or
     a code of :data:`REASONS`; ``text``: the details; ``guard``: the guard's judgement with its scores (None: the
-    guard did not judge it, and ``text`` says why)."""
+    guard did not judge it, and ``text`` says why); ``compensated_s``: how far in time its map was brought forward
+    (None: it was not); ``correction``: its pose correction (None: not attempted)."""
 
     index: int
     sender: str | None
@@ -124,6 +135,8 @@ class Verdict:
     reason: str
     text: str
     guard: Judgement | None = None
+    compensated_s: float | None = None
+    correction: Correction | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,6 +163,7 @@ class _Candidate:
     header: Header | None = None
     pack: "LoadedPack | None" = None
     verified: Verified | None = None
+    aligned: object = None  # the message as step 9 left it (its map brought forward, its pose corrected)
 
     @property
     def credential(self):
@@ -170,8 +184,10 @@ def receive_frame(
     now: float,
     own: np.ndarray | None,
     own_protocol: np.ndarray | None,
+    at: float | None = None,
 ) -> Reception:
-    """The body of :meth:`Engine.receive`: ``ego`` and ``now`` already checked (see the module docstring)."""
+    """The body of :meth:`Engine.receive`: ``ego``, ``now`` and ``at`` (the ego's frame time; None: ``now``) already
+    checked (see the module docstring)."""
     verdicts: list[Verdict | None] = [None] * len(messages)
     limits = engine.limits
     held = {p.group: p for p in engine.packs.values()}  # the packs of this frame: one per group
@@ -196,7 +212,9 @@ def receive_frame(
     for c in kept:
         how = f"signed, credential {c.credential.id[:16]}" if c.credential is not None else "unsigned"
         verdicts[c.index] = Verdict(c.index, c.header.sender, c.header.group, True, "accepted", how)
-    kept = _guarded(engine, kept, verdicts, ego, own, own_protocol)
+    mines = _OwnViews(engine, own, own_protocol)
+    kept = _guarded(engine, kept, verdicts, ego, mines)
+    _aligned(engine, kept, verdicts, ego, now if at is None else at, mines)
     features, kept = _reverted(engine, kept, verdicts, ego)
     kept = _remember(engine, kept, verdicts, now)
     return Reception(
@@ -367,8 +385,20 @@ def _verified(engine: "Engine", c: _Candidate, verdicts: list) -> bool:
     return True
 
 
+class _OwnViews:
+    """The ego's own protocol feature in each pack's group, computed when first asked for (None without one)."""
+
+    def __init__(self, engine: "Engine", own, own_protocol):
+        self.engine, self.own, self.own_protocol, self._done = engine, own, own_protocol, {}
+
+    def of(self, pack: "LoadedPack") -> np.ndarray | None:
+        if pack.name not in self._done:
+            self._done[pack.name] = self.engine.own_protocol(pack, self.own, self.own_protocol)
+        return self._done[pack.name]
+
+
 def _guarded(
-    engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray, own, own_protocol
+    engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray, mines: _OwnViews
 ) -> list[_Candidate]:
     """Step 8: the messages the guards of their packs accept; verdicts updated. A group's messages are judged
     together: each is the others' witness (:meth:`Guard.decide`)."""
@@ -388,7 +418,7 @@ def _guarded(
                 verdicts[c.index] = replace(verdicts[c.index], text=f"{verdicts[c.index].text}; {why}")
             accepted.update(c.index for c in cands)
             continue
-        mine = engine.own_protocol(pack, own, own_protocol)
+        mine = mines.of(pack)
         views = [
             pack.guard.view(
                 c.verified.message.feature[0],
@@ -411,10 +441,48 @@ def _guarded(
     return [c for c in kept if c.index in accepted]
 
 
+def _aligned(engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray, at: float, mines) -> None:
+    """Step 9: each kept message brought forward to ``at`` from its sender's previous message, and its pose
+    corrected against the ego's own view; ``c.aligned`` set and the verdicts say what was done."""
+    correctors: dict[str, object] = {}
+    for c in kept:
+        msg, head, pack = c.verified.message, c.header, c.pack
+        feature, notes, moved, correction = msg.feature[0], [], None, None
+        if engine.compensate_motion:
+            before = earlier(engine.history_of(head.group, head.sender), head.timestamp)
+            feature, flow = compensate(feature, head.pose, head.timestamp, before, at, pack.protocol_spec)
+            if flow is not None:
+                moved = at - head.timestamp
+                notes.append(f"brought forward {moved * 1000:.0f} ms ({int(flow.moving.sum())} cells moving)")
+        pose = head.pose
+        mine = mines.of(pack) if engine.correct_poses else None
+        if mine is not None:
+            if pack.name not in correctors:
+                correctors[pack.name] = corrector(mine, pack.protocol_spec, engine.correction_bounds)
+            correction = correctors[pack.name].correct(feature, head.pose, ego)
+            pose = correction.pose
+            notes.append(_correction_note(correction))
+        c.aligned = replace(msg, feature=feature[None], pose=tuple(pose))
+        v = verdicts[c.index]
+        text = "; ".join([v.text, *notes])
+        verdicts[c.index] = replace(v, text=text, compensated_s=moved, correction=correction)
+
+
+def _correction_note(c: Correction) -> str:
+    dx, dy = c.shift_m
+    if c.reason == "corrected":
+        return f"pose corrected by ({dx:+.2f}, {dy:+.2f}) m"
+    if c.reason == "beyond-bound":
+        return f"pose not corrected: its best registration, ({dx:+.2f}, {dy:+.2f}) m, is beyond the bound"
+    return "pose kept: " + (
+        "in register with the ego's view" if c.reason == "in-register" else "nothing to register on"
+    )
+
+
 def _reverted(
     engine: "Engine", kept: list[_Candidate], verdicts: list, ego: np.ndarray
 ) -> tuple[np.ndarray | None, list[tuple[int, _Candidate]]]:
-    """Step 9: the kept messages through their packs' ``reverter_warp`` (one batched call per group): the features
+    """Step 10: the kept messages through their packs' ``reverter_warp`` (one batched call per group): the features
     (N, C, H, W) in order and, for each message whose feature is sound, (its row, the message)."""
     if not kept:
         return None, []
@@ -424,7 +492,7 @@ def _reverted(
     out: np.ndarray | None = None
     for idx in by_pack.values():
         pack = kept[idx[0]].pack
-        local = engine.revert_warp(pack, [kept[i].verified.message for i in idx], ego)
+        local = engine.revert_warp(pack, [kept[i].aligned or kept[i].verified.message for i in idx], ego)
         if out is None:
             out = np.empty((len(kept), *local.shape[1:]), np.float32)
         elif local.shape[1:] != out.shape[1:]:
@@ -451,7 +519,8 @@ def _reverted(
 
 
 def _remember(engine: "Engine", kept: list[tuple[int, _Candidate]], verdicts: list, now: float) -> list:
-    """Step 10: the accepted messages into the replay cache, one by one (another thread may have taken one first)."""
+    """Step 11: the accepted messages into the replay cache, one by one (another thread may have taken one first),
+    and into the engine's history of its senders' messages."""
     out = []
     for i, c in kept:
         try:
@@ -459,6 +528,7 @@ def _remember(engine: "Engine", kept: list[tuple[int, _Candidate]], verdicts: li
         except Refusal as r:
             verdicts[c.index] = replace(verdicts[c.index], accepted=False, reason=r.reason, text=r.text)
             continue
+        engine.remember(c.header, c.verified.message.feature[0])
         out.append((i, c))
     return out
 
