@@ -128,8 +128,8 @@ def axis_figure(result: dict, main_metrics: dict[str, str]):
     for ax, ego in zip(axes[0], egos):
         for row in result[keys[0]]:
             ys = [result[k][row][ego][main_metrics[ego]] for k in keys]
-            style = "--" if row == "non-collab" else "-"
-            ax.plot(values, ys, style, marker="o", ms=3, label=row)
+            style = "--" if row == "non-collab" else ":" if "onnxruntime" in row else "-"
+            ax.plot(values, ys, style, marker="x" if "onnxruntime" in row else "o", ms=4, label=row)
         ax.set_title(f"{_short(ego)} ({main_metrics[ego]})", fontsize=9)
         ax.set_xlabel("latency (ms)" if axis == "latency" else "pose noise σ (m, °)")
         ax.grid(alpha=0.3)
