@@ -54,6 +54,7 @@ def frame_markdown(r: dict) -> str:
         "verify",
         "decode",
         "guard",
+        "alignment",
         "reverter",
         "warp",
         "rest",
@@ -62,8 +63,8 @@ def frame_markdown(r: dict) -> str:
     )
     lines = [
         "| K | groups | " + " | ".join(cols) + " | total ms | floor ms | × floor | × 100 ms | guard / reverter "
-        "per message | accepted |",
-        "|---:|---:|" + "---:|" * (len(cols) + 6),
+        "per message | pose correction / reverter per message | accepted |",
+        "|---:|---:|" + "---:|" * (len(cols) + 7),
     ]
     for f in r["frames"]:
         ms = f["ms"]
@@ -72,7 +73,8 @@ def frame_markdown(r: dict) -> str:
             + " | ".join(f"{ms[c]:.1f}" for c in cols)
             + f" | {f['total_ms']:.1f} | {f['floor_ms']:.1f} | {f['total_over_floor']:.2f} | "
             f"{f['total_over_frame']:.2f} | {f['guard_ms_per_message']:.1f} / {f['reverter_ms_per_message']:.1f}"
-            f" = {f['guard_over_reverter']:.2f} | {f['accepted']} of {f['k']} |"
+            f" = {f['guard_over_reverter']:.2f} | {f['alignment_ms_per_message']:.1f} / "
+            f"{f['reverter_ms_per_message']:.1f} = {f['alignment_over_reverter']:.2f} | {f['accepted']} of {f['k']} |"
         )
     return "\n".join(lines)
 

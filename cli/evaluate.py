@@ -205,7 +205,7 @@ def hetero(
         console.print(f"wrote {save_figure(axis_figure(result, metrics), plot)}")
     if markdown:
         write_text(markdown, text + "\n")
-    write_results(results, "hetero", text)
+    write_results(results, "hetero-latency" if latency else "hetero-correction" if correct else "hetero", text)
     if json_out:
         write_json(
             json_out,

@@ -463,3 +463,65 @@ def test_a_candidate_without_a_fit_is_refused_with_the_command_that_fits_it(tmp_
     ok, reasons, fit_dir = decisions["g"][A4]
     assert not ok and fit_dir == tmp_path / "fits" / "a4"
     assert f"stamp fit-adapter {A4} --protocol protocol --out {fit_dir}" in reasons[0]
+
+
+def test_time_and_pose_through_the_runtime_equal_torch(fitted, tiny_zoo, tmp_path):
+    """The rows that bring messages forward (on a sequence, 300 ms late) and that correct poses (σ = 0.4) give the
+    same metrics through the engines as in torch: both run the same numpy code on the same protocol maps."""
+    from stamp_deploy.evaluate.latency import captures, evaluate_latency, message_ages
+    from stamp_deploy.export.exporter import export_pack
+    from stamp_deploy.runtime.engine import Engine
+    from stamp_deploy.world.dataset import sample_seed
+    from stamp_deploy.world.sequence import simulate_sequence
+
+    engines = {}
+    for name in fitted["agents"]:
+        fit_dir = fitted["out"] / (USER.replace(":", ".") if name == "user" else name)
+        export_pack(
+            fit_dir, tmp_path / name, group="all", name=f"all--{name}", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"]
+        )
+        engines[name] = Engine(accept_unsigned=True, freshness_s=None, guard=False)
+        engines[name].load(tmp_path / name)
+    pairs = {"all": fitted["pairs"]}
+
+    def rows(**flags):  # the same row in torch and through the engines
+        return HeteroSetting(fitted["agents"], pairs, **flags), HeteroSetting(
+            fitted["agents"], pairs, engines=engines, **flags
+        )
+
+    torch_c, runtime_c = rows(correct=True)
+    res = evaluate_hetero(
+        HeteroSetting(fitted["agents"], pairs),
+        fitted["scenes"],
+        sigmas=(0.4,),
+        settings=(),
+        variants={"corrected": torch_c, "onnxruntime, corrected": runtime_c},
+    )
+    _same_rows(res, "STAMP (corrected)", "STAMP (onnxruntime, corrected)")
+
+    seq = simulate_sequence(sample_seed(0, "test", 0))
+    picks, before = captures(seq, 0.3)
+    assert picks[0] == seq.num_frames - 1 and all(p - b == 2 for p, b in zip(picks[1:], before[1:]))
+    assert all(0.3 <= a < 0.4 + 1e-9 for a in message_ages(seq, 0.3))
+    torch_m, runtime_m = rows(compensate=True)
+    res = evaluate_latency(
+        HeteroSetting(fitted["agents"], pairs),
+        [seq],
+        (300,),
+        settings=("non-collab", "STAMP"),
+        variants={"moved": torch_m, "onnxruntime, moved": runtime_m},
+    )
+    assert set(res) == {"latency=300", "age_ms"} and 300 <= res["age_ms"]["300"] < 400
+    _same_rows(res, "STAMP (moved)", "STAMP (onnxruntime, moved)")
+    with pytest.raises(ValueError, match="too few"):
+        captures(seq, 0.6)
+
+
+def _same_rows(res: dict, a: str, b: str) -> None:
+    for key, block in res.items():
+        if key == "age_ms":
+            continue
+        for agent, metrics in block[a].items():
+            for k, v in metrics.items():
+                w = block[b][agent][k]
+                assert (v != v and w != w) or abs(v - w) <= 0.005, (key, agent, k, v, w)

@@ -71,7 +71,7 @@ __all__ = [
 
 KS = (1, 2, 4, 8)
 STAGES = ("adapter", "encode", "sign", "verify", "decode", "guard", "reverter", "warp", "fuse_decode")
-RECEIVE_STAGES = ("verify", "decode", "guard", "reverter", "warp")  # what Engine.receive does, timed one by one
+RECEIVE_STAGES = ("verify", "decode", "guard", "alignment", "reverter", "warp")  # Engine.receive's, timed one by one
 FRAME_MS = 100.0  # a 10 Hz frame
 MODELS = ("model-a", "model-b")  # the models the senders' credentials name
 PROTOCOL = ("random", "0")  # what random_pack's manifests say
@@ -407,15 +407,28 @@ def _stages(b: _Bench, packs: dict, msgs: list[bytes], now: float) -> tuple[dict
             b.own_protocol[0],
         )
     lap("guard")
+    aligned = {g: _corrected(packs[g], [m for m, _ in ms], b.own_protocol[0], ego) for g, ms in by_group.items()}
+    lap("alignment")
     for g, ms in by_group.items():
         engine.run(packs[g].name, "reverter", np.concatenate([m.feature for m, _ in ms], dtype=np.float32))
     lap("reverter")
-    features = [engine.revert_warp(packs[g], [m for m, _ in ms], ego) for g, ms in by_group.items()]
+    features = [engine.revert_warp(packs[g], aligned[g], ego) for g in by_group]
     lap("revert_warp")
     scene = np.concatenate([b.own, *features])
     engine.fuse_decode(scene)
     lap("fuse_decode")
     return out, scene
+
+
+def _corrected(pack, msgs: list, own: np.ndarray, ego: np.ndarray) -> list:
+    """The messages with their poses corrected against the ego's view, as the engine's receive corrects them (no
+    motion to compensate: the bench's frames are a second apart, beyond what motion is estimated over)."""
+    from dataclasses import replace
+
+    from ..runtime.alignment import corrector
+
+    fix = corrector(own, pack.protocol_spec)
+    return [replace(m, pose=fix.correct(m.feature[0], m.pose, ego).pose) for m in msgs]
 
 
 def _frame(b: _Bench, k: int, groups: tuple) -> dict:
@@ -453,7 +466,7 @@ def _row(f: dict, k: int, groups: int, flops: dict, rate: float) -> dict:
     ms = f["ms"]
     floor = (groups * flops["adapter"] + k * flops["reverter"] + flops["fuse_decode"][k]) / (rate * 1e9) * 1e3
     total = ms["adapter"] + ms["encode"] + ms["sign"] + ms["receive"] + ms["fuse_decode"]
-    guard, reverter = ms["guard"] / k, ms["reverter"] / k
+    guard, reverter, alignment = ms["guard"] / k, ms["reverter"] / k, ms["alignment"] / k
     return {
         "k": k,
         "groups": groups,
@@ -465,6 +478,8 @@ def _row(f: dict, k: int, groups: int, flops: dict, rate: float) -> dict:
         "guard_ms_per_message": round(guard, 2),
         "reverter_ms_per_message": round(reverter, 2),
         "guard_over_reverter": round(guard / reverter, 3) if reverter > 0 else None,
+        "alignment_ms_per_message": round(alignment, 2),
+        "alignment_over_reverter": round(alignment / reverter, 3) if reverter > 0 else None,
     }
 
 

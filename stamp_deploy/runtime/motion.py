@@ -31,11 +31,22 @@ from ..spec import FeatureSpec
 from .alignment import _project, principal_basis
 from .guard import _box_sum, _Detail, message_theta, warp_map
 
-__all__ = ["Flow", "estimate_flow", "extrapolate", "compensate", "earlier", "MAX_SPEED_MS", "MAX_GAP_S", "BASELINE_S"]
+__all__ = [
+    "Flow",
+    "estimate_flow",
+    "extrapolate",
+    "compensate",
+    "earlier",
+    "MAX_SPEED_MS",
+    "MAX_GAP_S",
+    "MAX_AGE_S",
+    "BASELINE_S",
+]
 
 MAX_SPEED_MS = 20.0  # the fastest an object is followed, metres per second
 BASELINE_S = 0.2  # the interval the motion is best estimated over: of a sender's earlier messages, the nearest to it
 MAX_GAP_S = 0.35  # the longest interval between a sender's two messages that motion is estimated over
+MAX_AGE_S = 0.6  # the oldest message brought forward (an engine without a freshness window may be handed older)
 WINDOW_CELLS = 7  # the box a cell's match is scored over
 MIN_CONTRAST = 4.0  # a cell moves only where its detail energy is this many times the map's median
 MIN_GAIN = 0.05  # ... and its best match beats no motion by this much correlation
@@ -149,12 +160,13 @@ def compensate(
     """(the sender's (C, H, W) protocol feature ``current``, captured at ``current_time``, brought forward to the
     ego's frame time ``at``; its :class:`Flow`, None when not estimated): ``previous`` is the same sender's earlier
     message (protocol feature, pose, capture time) or None. Without one, captured more than :data:`MAX_GAP_S`
-    earlier, or with ``at`` not after the capture, the map is returned as it is."""
+    earlier, or with ``at`` not after the capture or more than :data:`MAX_AGE_S` after it, the map is returned as
+    it is."""
     if previous is None:
         return np.asarray(current, np.float32), None
     feature, pose, time_s = previous
     gap, age = current_time - time_s, at - current_time
-    if not (0 < gap <= MAX_GAP_S) or age <= 0:
+    if not (0 < gap <= MAX_GAP_S) or not (0 < age <= MAX_AGE_S):
         return np.asarray(current, np.float32), None
     flow = estimate_flow(feature, current, pose, current_pose, spec, gap)
     return extrapolate(current, flow, age), flow
