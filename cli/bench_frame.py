@@ -25,7 +25,7 @@ def frame(
     results: Optional[Path] = typer.Option(None, "--results", help=RESULTS_HELP),
 ) -> None:
     """The whole per-frame path of a vehicle: own adapter, encode and sign; for K signed messages from K members
-    (in one group and in two) verify, decode, guard, revert + warp, all in one `Engine.receive`; then the agent
+    (in one group and in two) verify, decode, guard, pose correction, revert + warp, all in one `Engine.receive`; then the agent
     pack's fusion and decoder. Every stage's time, the total against 100 ms and against the compute floor, and the
     guard's time per message against the reverter's."""
     from stamp_deploy.export.frame import draw_frame, frame_bench

@@ -33,6 +33,7 @@ from .guard import _shifted_correlations, message_theta, spectrum, warp_map
 __all__ = ["Bounds", "Correction", "correct_pose", "principal_basis", "BASIS_CHANNELS", "SEARCH_CELLS", "corrector"]
 
 BASIS_CHANNELS = 8  # the principal directions of the ego's map that the maps are compared on
+BASIS_CELLS = 4096  # the most cells those directions are computed over
 SEARCH_CELLS = 3  # the translations searched, in cells of the protocol grid along either axis
 
 
@@ -71,8 +72,11 @@ class Correction:
 
 
 def principal_basis(x: np.ndarray, k: int = BASIS_CHANNELS) -> np.ndarray:
-    """(k, C): the ``k`` principal directions of the channels of the (C, H, W) map ``x`` over its cells."""
+    """(k, C): the ``k`` principal directions of the channels of the (C, H, W) map ``x`` over its cells (over every
+    n-th cell of a grid of more than :data:`BASIS_CELLS`, evenly spread, which keeps it a few milliseconds at the
+    paper's shapes)."""
     cells = np.asarray(x, np.float32).reshape(x.shape[0], -1)
+    cells = cells[:, :: -(-cells.shape[1] // BASIS_CELLS)]
     cells = cells - cells.mean(1, keepdims=True)
     _, vectors = np.linalg.eigh(cells @ cells.T)
     return np.ascontiguousarray(vectors[:, ::-1][:, :k].T).astype(np.float32)
