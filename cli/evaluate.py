@@ -198,6 +198,18 @@ def hetero(
     console.print(text)
     if runtime is not None:
         _runtime_summary(run, result, budget_kb)
+    corrections = None
+    if run.correction_log:
+        from stamp_deploy.evaluate.setting import correction_summary
+
+        corrections = correction_summary(run.correction_log)
+        for sigma, c in corrections.items():
+            console.print(
+                f"pose correction at {sigma}: {c['corrected']} of {c['messages']} messages corrected "
+                f"({c['beyond_bound']} beyond the bound); registration error {c['before_m']:.3f} -> {c['after_m']:.3f} m, "
+                f"heading {c['before_deg']:.3f} -> {c['after_deg']:.3f} deg",
+                highlight=False,
+            )
     if plot:
         from stamp_deploy.evaluate.figures import axis_figure
         from stamp_deploy.world.preview import save_figure
@@ -213,6 +225,7 @@ def hetero(
                 "split": split,
                 kind: len(scenes),
                 "latencies_ms": list(latency) or None,
+                "pose_correction": corrections,
                 "freshness": "none: the evaluation replays its messages (its engines check no freshness)",
                 "settings": run.rows,
                 "main_metrics": metrics,

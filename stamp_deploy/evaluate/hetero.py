@@ -30,7 +30,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from ..geometry.pose import PoseNoise
+from ..geometry.pose import PoseNoise, relative_transform
 from ..geometry.warp import resize_features
 from ..models.agent import FeatureBatch
 from ..models.runner import noisy_poses, plain_metrics
@@ -52,6 +52,7 @@ __all__ = [
     "Assembly",
     "assembly",
     "corrected_poses",
+    "correction_error",
 ]
 
 SETTINGS = ("non-collab", "collab w/o CFA", "STAMP")
@@ -116,6 +117,9 @@ class HeteroSetting:
     # previous captures), and correct each message's pose against the ego's own view.
     compensate: bool = False
     correct: bool = False
+    # With ``correct``: each corrected message's registration error before and after (:func:`correction_error`)
+    # is appended here, with its noise level, when this is a list.
+    correction_log: list | None = None
 
     def __post_init__(self) -> None:
         if not self.groups:
@@ -213,20 +217,44 @@ def _message(setting: HeteroSetting, group: str, t: str, k: int, f: torch.Tensor
     return torch.from_numpy(np.ascontiguousarray(moved))[None]
 
 
-def corrected_poses(setting: HeteroSetting, built: Assembly, poses: np.ndarray) -> np.ndarray:
+def corrected_poses(
+    setting: HeteroSetting, built: Assembly, poses: np.ndarray, clean: np.ndarray | None = None, sigma: float = 0.0
+) -> np.ndarray:
     """``poses`` of the kept CAVs (ego first) with each message's pose corrected against the ego's own protocol
-    view (:func:`stamp_deploy.runtime.alignment.correct_pose`): the poses the ego's fusion warps by."""
+    view (:func:`stamp_deploy.runtime.alignment.correct_pose`): the poses the ego's fusion warps by. With the
+    ``clean`` poses and a ``setting.correction_log``, each message's :func:`correction_error` is logged."""
     out = poses.copy()
     correctors = {}
     for i, carried in enumerate(built.protocols):
         if carried is None:
             continue
         group, protocol = carried
+        spec = next(iter(setting.pairs[group].values())).protocol
         if group not in correctors:
-            spec = next(iter(setting.pairs[group].values())).protocol
             correctors[group] = corrector(built.own[group], spec)
-        out[i] = correctors[group].correct(protocol.detach().numpy(), poses[i], poses[0]).pose
+        c = correctors[group].correct(protocol.detach().numpy(), poses[i], poses[0])
+        out[i] = c.pose
+        if clean is not None and setting.correction_log is not None:
+            before = correction_error(poses[i], poses[0], clean[i], clean[0], spec)
+            after = correction_error(out[i], poses[0], clean[i], clean[0], spec)
+            setting.correction_log.append({"sigma": sigma, "reason": c.reason, "before": before, "after": after})
     return out
+
+
+def correction_error(sender, ego, true_sender, true_ego, spec) -> dict:
+    """How far a message warped from ``sender`` into ``ego`` lands from where it belongs (the true poses): the mean
+    displacement of a 9 x 9 lattice over the ego's grid, in metres, and the heading error, in degrees."""
+    wrong = relative_transform(np.asarray(sender, float), np.asarray(ego, float))
+    right = relative_transform(np.asarray(true_sender, float), np.asarray(true_ego, float))
+    d = wrong @ np.linalg.inv(right)
+    xs = np.linspace(spec.x_min, spec.x_max, 9)
+    ys = np.linspace(spec.y_min, spec.y_max, 9)
+    cells = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    moved = cells @ d[:2, :2].T + d[:2, 3]
+    return {
+        "m": float(np.linalg.norm(moved - cells, axis=1).mean()),
+        "deg": float(abs(np.degrees(np.arctan2(d[1, 0], d[0, 0])))),
+    }
 
 
 def assemble_runtime(
@@ -381,7 +409,7 @@ def _score_torch_row(model, acc: dict, st_setting: HeteroSetting, scene: _Scene,
             sub = FeatureBatch.of_agents(scene.batch, built.keep)
         p = scene.poses[s][built.keep]
         if st_setting.correct and mode == "STAMP":
-            p = corrected_poses(st_setting, built, p)
+            p = corrected_poses(st_setting, built, p, scene.batch.lidar_pose.numpy()[built.keep], s)
         out = model.decode(model.fuse(built.x, sub, p))
         model.update_metric(acc[s], model.predict(out), sub)
 

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
+import numpy as np
+
 from ..cfa.groups import resolve_members
 from ..cfa.job import FITS_ROOT, fit_dir_name, load_pair
 from ..cfa.record import FIT_JSON, read_fit
@@ -22,7 +24,7 @@ from ..zoo.registry import load_card, setting_agents
 from ..zoo.resolve import resolve_agent
 from .hetero import SETTINGS, Group, HeteroSetting, evaluate_hetero
 
-__all__ = ["HeteroRun", "fitted_pairs", "hetero_setting", "run_hetero", "check_wire"]
+__all__ = ["HeteroRun", "fitted_pairs", "hetero_setting", "run_hetero", "check_wire", "correction_summary"]
 
 
 @dataclass
@@ -36,6 +38,7 @@ class HeteroRun:
     variants: dict = field(default_factory=dict)  # label -> HeteroSetting, extra rows "STAMP (label)"
     fit_dirs: dict = field(default_factory=dict)  # group -> {agent -> fit folder}
     wire_log: list = field(default_factory=list)  # how each wire message was encoded (with engines)
+    correction_log: list = field(default_factory=list)  # each torch pose correction's error before and after
     fits: Path | None = None  # the folder of the pairs (None: they come from a groups file)
 
     @property
@@ -152,7 +155,8 @@ def hetero_setting(
     run = HeteroRun(setting, models, rows, list(egos), _parse_variants(variants, models), fit_dirs, fits=fits)
     extra = _time_and_pose(compensate, correct)
     for label, flags in extra.items():
-        run.variants[label] = HeteroSetting(models, setting.pairs, setting.groups, **flags)
+        log = run.correction_log if flags.get("correct") else None
+        run.variants[label] = HeteroSetting(models, setting.pairs, setting.groups, correction_log=log, **flags)
     if runtime is not None:
         from .packs import engines_for
 
@@ -222,3 +226,22 @@ def run_hetero(
         variants=run.variants,
         egos=run.egos or None,
     )
+
+
+def correction_summary(log: list) -> dict:
+    """``{"sigma=S": {...}}``: the mean registration error of the messages before and after their pose correction
+    (metres over the ego's grid, heading degrees) and how many were corrected, per noise level."""
+    out = {}
+    for sigma in sorted({e["sigma"] for e in log}):
+        rows = [e for e in log if e["sigma"] == sigma]
+        out[f"sigma={sigma}"] = {
+            "messages": len(rows),
+            "corrected": sum(e["reason"] == "corrected" for e in rows),
+            "beyond_bound": sum(e["reason"] == "beyond-bound" for e in rows),
+            **{
+                f"{when}_{unit}": round(float(np.mean([e[when][unit] for e in rows])), 3)
+                for when in ("before", "after")
+                for unit in ("m", "deg")
+            },
+        }
+    return out
