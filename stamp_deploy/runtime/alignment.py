@@ -8,9 +8,9 @@ they see rather than from GNSS (CoAlign). :func:`correct_pose` searches every tr
 up to :data:`SEARCH_CELLS` cells by the normalised correlation of the two maps' detail (each map less its local
 mean, on the cells both cover, the channels projected onto the principal directions of the ego's own map), computed
 for all translations at once from their spectra (the guard's :func:`~stamp_deploy.runtime.guard.spectrum`), and
-refines the best below a cell by a parabola through its neighbours. The heading is not searched: on validation
-scenes a search of the sender's heading over ±3 degrees doubled the heading error at σ = 0.4 instead of reducing it
-(a rotation about the sender moves only its far cells, where the two views agree least).
+refines the best below a cell by a parabola through its neighbours. The heading is not searched: a rotation about
+the sender moves only its far cells, where the two views agree least, and a search over a few degrees made the
+heading worse, not better, on validation scenes (docs/results.md, section pose correction).
 
 The correction is bounded (:class:`Bounds`): an optimum at the edge of the search, or beyond the bound, is not a
 localisation error but a misregistered message (for the guard's registration test) and is not applied; a correction

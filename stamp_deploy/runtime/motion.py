@@ -5,8 +5,7 @@ A message shows the world when its sender captured it; by the ego's frame time i
 an object is a protocol cell (1 m) further after 100 ms. The receiver keeps each sender's previous message (a short
 history, as CoBEVFlow does; nothing more travels on the wire) and estimates the motion in the sender's map between
 the two captures, over about :data:`BASELINE_S` (a longer baseline divides the error of a displacement measured to a
-fraction of a cell by more time; on validation sequences 200 ms measured LiDAR senders' objects to about 1 m/s,
-100 ms to about 4):
+fraction of a cell by more time; docs/results.md, section motion compensation, has what each baseline measured):
 
 1. the previous map is warped into the sender's current frame by the two poses its headers carry;
 2. at every cell, the displacement of up to :data:`MAX_SPEED_MS` times the interval that best matches the current
