@@ -150,7 +150,8 @@ def neighbours_broadcast(ns):
         ns[name] = sender.adapt(manifest.group, features[k:k + 1], sender=f"cav-{k}", pose=poses[k])
 
 
-ns = {"__name__": "__example__", "local_bev": features[0:1], "own_bev": features[0:1], "my_pose": poses[0]}
+ns = {"__name__": "__example__", "local_bev": features[0:1], "own_bev": features[0:1], "my_pose": poses[0],
+      "my_capture_time": time.time()}
 for lang, code in config["blocks"]:
     if lang != "python":
         continue
