@@ -126,8 +126,8 @@ def _refine(scores: np.ndarray, best: np.ndarray, r: int) -> np.ndarray:
 
 def extrapolate(current: np.ndarray, flow: Flow, age_s: float) -> np.ndarray:
     """The (C, H, W) map ``current`` as it would be ``age_s`` seconds later: its moving cells carried forward by
-    their velocity (each to the nearest cell it lands on; where several land, the one that moved least stays
-    beneath), the cells they leave filled with the local mean of the static cells around them."""
+    their velocity (each to the nearest cell it lands on; where several land on one cell, the one that moved least
+    is kept), the cells they leave filled with the local mean of the static cells around them."""
     x = np.asarray(current, np.float32)
     if not flow.moving.any() or age_s <= 0:
         return x
