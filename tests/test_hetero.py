@@ -110,11 +110,8 @@ def test_variants_are_extra_stamp_rows_of_the_same_pass(fitted):
         )
 
 
-def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
-    """Packs exported from the same pairs, one engine per vehicle type, real wire messages, and
-    the zoo agent's own fusion + decoder from its agent pack: the STAMP row through onnxruntime
-    equals the torch row on every metric."""
-    from stamp_deploy.export.agent_pack import export_agent_pack
+def _engines(fitted, tiny_zoo, tmp_path) -> dict:
+    """One engine per vehicle type, each holding the pack exported from its pair in group ``all``."""
     from stamp_deploy.export.exporter import export_pack
     from stamp_deploy.runtime.engine import Engine
 
@@ -128,6 +125,16 @@ def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
         # guard (each pack here is exported alone, its guard knowing no other member's traffic)
         engines[name] = Engine(accept_unsigned=True, freshness_s=None, guard=False)
         engines[name].load(tmp_path / name)
+    return engines
+
+
+def test_stamp_through_the_runtime_equals_torch(fitted, tiny_zoo, tmp_path):
+    """Packs exported from the same pairs, one engine per vehicle type, real wire messages, and
+    the zoo agent's own fusion + decoder from its agent pack: the STAMP row through onnxruntime
+    equals the torch row on every metric."""
+    from stamp_deploy.export.agent_pack import export_agent_pack
+
+    engines = _engines(fitted, tiny_zoo, tmp_path)
     export_agent_pack(A4, tmp_path / "agent-A4", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"])
     engines[A4].load_agent(tmp_path / "agent-A4")  # the user's model keeps its own fusion in torch
     torch_setting = HeteroSetting(fitted["agents"], {"all": fitted["pairs"]})
@@ -469,19 +476,10 @@ def test_time_and_pose_through_the_runtime_equal_torch(fitted, tiny_zoo, tmp_pat
     """The rows that bring messages forward (on a sequence, 300 ms late) and that correct poses (σ = 0.4) give the
     same metrics through the engines as in torch: both run the same numpy code on the same protocol maps."""
     from stamp_deploy.evaluate.latency import captures, evaluate_latency, message_ages
-    from stamp_deploy.export.exporter import export_pack
-    from stamp_deploy.runtime.engine import Engine
     from stamp_deploy.world.dataset import sample_seed
     from stamp_deploy.world.sequence import simulate_sequence
 
-    engines = {}
-    for name in fitted["agents"]:
-        fit_dir = fitted["out"] / (USER.replace(":", ".") if name == "user" else name)
-        export_pack(
-            fit_dir, tmp_path / name, group="all", name=f"all--{name}", root=tiny_zoo["root"], zoo=tiny_zoo["zoo"]
-        )
-        engines[name] = Engine(accept_unsigned=True, freshness_s=None, guard=False)
-        engines[name].load(tmp_path / name)
+    engines = _engines(fitted, tiny_zoo, tmp_path)
     pairs = {"all": fitted["pairs"]}
 
     def rows(**flags):  # the same row in torch and through the engines

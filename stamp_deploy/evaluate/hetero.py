@@ -441,8 +441,12 @@ def _start(setting: HeteroSetting, settings, variants, egos, sigmas):
     names = list(setting.agents)
     egos = _scored_egos(names, egos)
     rows = _rows(setting, names, settings, variants)
-    accs = {s: {row: {n: setting.agents[n].metric() for n in egos} for row, _, _ in rows} for s in sigmas}
-    return names, egos, rows, accs
+    return names, egos, rows, _accumulators(setting, rows, egos, sigmas)
+
+
+def _accumulators(setting: HeteroSetting, rows, egos, sigmas) -> dict:
+    """Fresh metric accumulators ``{sigma: {row: {ego: metric}}}``."""
+    return {s: {row: {n: setting.agents[n].metric() for n in egos} for row, _, _ in rows} for s in sigmas}
 
 
 def _result(rows, egos, sigmas, accs) -> dict:

@@ -22,7 +22,7 @@ import torch
 from ..runtime.motion import BASELINE_S
 from ..world.loader import collate_scenes
 from ..world.sequence import PERIOD_S
-from .hetero import SETTINGS, HeteroSetting, Moment, _result, _Scene, _score_scene, _start
+from .hetero import SETTINGS, HeteroSetting, Moment, _accumulators, _result, _Scene, _score_scene, _start
 
 __all__ = ["LATENCIES_MS", "captures", "evaluate_latency", "message_ages"]
 
@@ -116,7 +116,7 @@ def evaluate_latency(
     if not latencies_ms or any(not (0 <= float(v) <= 10_000) for v in latencies_ms):
         raise ValueError(f"latencies must be milliseconds between 0 and 10000, got {list(latencies_ms)}")
     names, egos, rows, _ = _start(setting, settings, variants, egos, (0.0,))
-    accs = {L: _start(setting, settings, variants, egos, (0.0,))[3] for L in latencies_ms}
+    accs = {L: _accumulators(setting, rows, egos, (0.0,)) for L in latencies_ms}
     ages: dict = {L: [] for L in latencies_ms}
     for si in range(len(sequences)):
         seq = sequences[si]

@@ -151,8 +151,9 @@ class Engine:
 
     Time and pose (:mod:`.motion`, :mod:`.alignment`): ``compensate_motion`` brings
     each message forward from its capture time to the ego's frame time, from the
-    motion since its sender's previous message (the engine remembers the last
-    accepted message of at most ``history`` senders); ``correct_poses`` registers
+    motion since one of its sender's earlier messages (the engine remembers the
+    last :data:`HISTORY_PER_SENDER` accepted messages of at most ``history``
+    senders); ``correct_poses`` registers
     each message against the ego's own view, when :meth:`receive` is given it,
     within ``correction_bounds``.
     """
@@ -467,7 +468,7 @@ class Engine:
             kept = self._history.setdefault(key, [])
             if kept and kept[-1][2] >= header.timestamp:
                 return
-            kept.append((np.array(feature, np.float32), tuple(header.pose), float(header.timestamp)))
+            kept.append((np.asarray(feature, np.float32), tuple(header.pose), float(header.timestamp)))
             del kept[:-HISTORY_PER_SENDER]
             self._history.move_to_end(key)
             while len(self._history) > self._history_size:
